@@ -1,0 +1,115 @@
+"""Environment steps per second on one core, against gymnasium's Hardcore walker.
+
+Prints one JSON line.  All three figures come from the same run, with the same
+controllers (N(0, 0.1^2) parameters, 24-40-40-4 tanh, NumPy) and episodes of at
+most 2,000 steps with their resets included:
+
+* ``single_steps_per_s``: ``gymnasium.make("poet/ObstacleCourse-v0")`` stepped one
+  course at a time through the gymnasium API;
+* ``lockstep_steps_per_s``: K walkers stepped in lockstep (``rollout_batch``);
+* ``gymnasium_hardcore_steps_per_s``: gymnasium's ``BipedalWalkerHardcore-v3``
+  (unwrapped).
+
+The course is the Hardcore course's obstacle mix in this project's genes: stumps
+1-2 steps high, gaps 2-3 steps wide, stairs of 4 steps 1 step high, roughness 1.
+``worker_rss_mib`` is the resident memory of a fresh process holding one
+environment and a controller after 200 steps.
+
+    python -m benchmarks.env_speed [--seconds 20] [--lockstep 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+
+import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
+from protocol.controller import initial_parameters
+from protocol.encoding import EnvEncoding
+from worker.policy import BatchedPolicy
+from worker.rollout import rollout_batch
+
+HARDCORE_LIKE = EnvEncoding.from_dict(
+    {"roughness": 1.0, "stump_height": [1.0, 2.0], "gap_width": [2.0, 3.0], "step_height": [1.0, 1.0],
+     "step_number": 4}
+)
+MAX_STEPS = 2000
+
+
+def _episodes_per_env(env: gym.Env, controllers: list[BatchedPolicy], seconds: float) -> float:
+    """Steps/s of whole episodes through the gymnasium API, cycling through controllers."""
+    steps, start, episode = 0, time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        policy = controllers[episode % len(controllers)]
+        observation, _ = env.reset(seed=episode)
+        for _ in range(MAX_STEPS):
+            observation, _, terminated, truncated, _ = env.step(policy.act(observation[None])[0])
+            steps += 1
+            if terminated or truncated:
+                break
+        episode += 1
+    return steps / (time.perf_counter() - start)
+
+
+def _lockstep(params: np.ndarray, seconds: float) -> float:
+    steps, start, batch = 0, time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        results = rollout_batch(params, [(HARDCORE_LIKE, batch)], MAX_STEPS)
+        steps += sum(r.steps for r in results)
+        batch += 1
+    return steps / (time.perf_counter() - start)
+
+
+_RSS_PROBE = """
+import gymnasium as gym, worker
+from protocol.controller import initial_parameters
+from worker.policy import BatchedPolicy
+from benchmarks.env_speed import HARDCORE_LIKE
+env = gym.make("poet/ObstacleCourse-v0", encoding=HARDCORE_LIKE, seed=0)
+policy = BatchedPolicy(initial_parameters(0))
+observation, _ = env.reset()
+for _ in range(200):
+    observation, *_ = env.step(policy.act(observation[None])[0])
+with open("/proc/self/status") as status:
+    print(next(int(line.split()[1]) for line in status if line.startswith("VmRSS")))
+"""
+
+
+def worker_rss_mib() -> float:
+    """Resident memory of a fresh process with one environment and controller loaded."""
+    kib = subprocess.run([sys.executable, "-c", _RSS_PROBE], capture_output=True, text=True, check=True)
+    return int(kib.stdout.strip()) / 1024
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=20.0, help="time per measurement")
+    parser.add_argument("--lockstep", type=int, default=32, help="walkers stepped together (K)")
+    args = parser.parse_args()
+    params = np.stack([initial_parameters(seed) for seed in range(args.lockstep)])
+    controllers = [BatchedPolicy(p) for p in params]
+    ours = gym.make("poet/ObstacleCourse-v0", encoding=HARDCORE_LIKE, seed=0, max_steps=MAX_STEPS)
+    hardcore = gym.make("BipedalWalkerHardcore-v3").unwrapped
+    single = _episodes_per_env(ours, controllers, args.seconds)
+    reference = _episodes_per_env(hardcore, controllers, args.seconds)
+    lockstep = _lockstep(params, args.seconds)
+    print(json.dumps({
+        "benchmark": "env_speed",
+        "single_steps_per_s": round(single),
+        "lockstep_steps_per_s": round(lockstep),
+        "lockstep_k": args.lockstep,
+        "gymnasium_hardcore_steps_per_s": round(reference),
+        "single_vs_gymnasium": round(single / reference, 2),
+        "lockstep_vs_gymnasium": round(lockstep / reference, 2),
+        "worker_rss_mib": round(worker_rss_mib(), 1),
+    }))
+
+
+if __name__ == "__main__":
+    main()

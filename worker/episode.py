@@ -1,0 +1,70 @@
+"""One walker's episode on one course: physics step, observation and reward.
+
+Shared by the gymnasium environment (one walker) and the lockstep rollouts (many
+walkers whose lidar and controller are batched), so both compute the same episode.
+The reward is the paper's: 130 * dx (in 1/SCALE units) - 5 * d|hull angle| - 0.00035
+* applied torque, -100 on a fall (the hull touches the ground or the walker leaves
+the course backwards), and the episode ends at the far end of the course.
+"""
+
+from __future__ import annotations
+
+from worker.course import FINISH_X, SCALE, Course
+from worker.walker_world import MOTORS_TORQUE, WalkerWorld
+
+FALL_REWARD = -100.0
+SOLVED_SCORE = 230.0
+TORQUE_COST = 0.00035 * MOTORS_TORQUE
+
+
+def _shaping(x: float, hull_angle: float) -> float:
+    """Progress minus hull tilt; the reward is its change (gymnasium's shaping)."""
+    return 130.0 * x / SCALE - 5.0 * abs(hull_angle)
+
+
+class Episode:
+    """The running state of one episode; ``reset`` rebuilds the same course and push."""
+
+    def __init__(self, course: Course) -> None:
+        self.course = course
+        self.world = WalkerWorld(course)
+        self.prev_shaping = 0.0
+        self.steps = 0
+        self.score = 0.0
+        self.reached_end = False
+        self.done = False
+        self._effort = 0.0
+
+    def advance(self, action: tuple[float, float, float, float]) -> tuple[float, float, list[float]]:
+        """Apply an action and step the physics; return hull x, y and the 14 body observations."""
+        self._effort, x, y, state = self.world.step(action)
+        return x, y, state
+
+    def start(self, action: tuple[float, float, float, float]) -> tuple[float, float, list[float]]:
+        """Gymnasium's reset step: advance once and take the reward baseline, scoring nothing."""
+        x, y, state = self.advance(action)
+        self.prev_shaping = _shaping(x, state[0])
+        return x, y, state
+
+    def settle(self, x: float, hull_angle: float) -> tuple[float, bool]:
+        """Account for the step just advanced: its reward and whether the episode ended."""
+        shaping = _shaping(x, hull_angle)
+        reward = shaping - self.prev_shaping
+        self.prev_shaping = shaping
+        reward -= TORQUE_COST * self._effort
+        terminated = False
+        if self.world.fallen or x < 0:
+            reward = FALL_REWARD
+            terminated = True
+        if x > FINISH_X:
+            terminated = True
+            self.reached_end = True
+        self.steps += 1
+        self.score += reward
+        self.done = terminated
+        return reward, terminated
+
+    @property
+    def solved(self) -> bool:
+        """The paper's success: reached the far end with a score of at least 230."""
+        return self.reached_end and self.score >= SOLVED_SCORE

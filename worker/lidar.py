@@ -1,0 +1,131 @@
+"""The walker's 10 lidar rays, computed from the course's static geometry in NumPy.
+
+Gymnasium casts each ray with ``world.RayCast`` and a Python callback per fixture,
+which costs more than the physics step itself.  The lidar only ever hits static
+terrain, whose geometry is known when the course is built, so the same answer (the
+fraction of the ray's length to the nearest hit, 1.0 when nothing is hit) is computed
+here as ray-segment intersections, vectorized over rays and over many walkers.
+
+It follows Box2D's ray-cast semantics: edges are hit from either side; a polygon is
+hit only where the ray enters it, so for each ray only the polygon sides facing it
+are kept.  Candidate segments are pre-selected per terrain cell (the hull's x
+position divided by the terrain step) and padded with a segment that is never hit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from worker.course import SCALE, TERRAIN_STEP, Course
+
+LIDAR_RANGE = 160 / SCALE
+LIDAR_RAYS = 10
+RAY_ANGLES = np.array([1.5 * i / 10.0 for i in range(LIDAR_RAYS)])
+RAY_DX = np.array([math.sin(a) * LIDAR_RANGE for a in RAY_ANGLES])
+RAY_DY = np.array([-math.cos(a) * LIDAR_RANGE for a in RAY_ANGLES])
+_SLACK = 1e-6
+def _segments(course: Course) -> tuple[np.ndarray, np.ndarray]:
+    """Every ray-hittable segment as (x1, y1, x2, y2), and each one's outward normal.
+
+    Edges get a zero normal (two-sided).  Polygon sides get their outward normal,
+    whatever the winding of the vertices.
+    """
+    rows, normals = [], []
+    for shape in course.shapes:
+        vertices = shape.vertices
+        if len(vertices) == 2:
+            rows.append((*vertices[0], *vertices[1]))
+            normals.append((0.0, 0.0))
+            continue
+        area2 = sum(
+            x0 * y1 - x1 * y0 for (x0, y0), (x1, y1) in zip(vertices, vertices[1:] + vertices[:1])
+        )
+        winding = 1.0 if area2 > 0 else -1.0
+        for (x0, y0), (x1, y1) in zip(vertices, vertices[1:] + vertices[:1]):
+            rows.append((x0, y0, x1, y1))
+            normals.append((winding * (y1 - y0), -winding * (x1 - x0)))
+    return np.array(rows, dtype=np.float64), np.array(normals, dtype=np.float64)
+
+
+def _hit_coefficients(segments: np.ndarray, chosen: np.ndarray, ray: int) -> np.ndarray:
+    """Coefficients (3, 2, n) that make ray-segment hits affine in the ray's origin.
+
+    For a ray from p along d_ray and a segment v1 + s * r, the hit parameters are
+    t = ((v1 - p) x r) / (d x r) and s = ((v1 - p) x d) / (d x r), both affine in p:
+    value - 1/2 = a + b * px + c * py.  A hit is |t - 1/2| <= 1/2 and |s - 1/2| <= 1/2.
+    A segment parallel to the ray gets a = NaN: never a hit.
+    """
+    x1, y1, x2, y2 = segments[chosen].T
+    rx, ry = x2 - x1, y2 - y1
+    dx, dy = RAY_DX[ray], RAY_DY[ray]
+    den = dx * ry - dy * rx
+    parallel = den == 0.0
+    den = np.where(parallel, 1.0, den)
+    a_t = (x1 * ry - y1 * rx) / den - 0.5
+    a_s = (x1 * dy - y1 * dx) / den - 0.5
+    coefficients = np.array([[a_t, a_s], [-ry / den, -dy / den], [rx / den, dx / den]])
+    coefficients[0, :, parallel] = np.nan
+    return coefficients
+
+
+def _candidates(segments: np.ndarray, normals: np.ndarray, cells: int) -> list[list[np.ndarray]]:
+    """Indices of the segments each ray can hit from each cell (a superset, never fewer)."""
+    min_x = np.minimum(segments[:, 0], segments[:, 2])
+    max_x = np.maximum(segments[:, 0], segments[:, 2])
+    two_sided = ~normals.any(axis=1)
+    left = np.arange(cells)[:, None] * TERRAIN_STEP - _SLACK
+    reaches_cell = max_x[None, :] >= left
+    per_ray = []
+    for ray in range(LIDAR_RAYS):
+        right = left + TERRAIN_STEP + abs(RAY_DX[ray]) + 2 * _SLACK
+        facing = two_sided | (normals[:, 0] * RAY_DX[ray] + normals[:, 1] * RAY_DY[ray] < 0)
+        per_ray.append(reaches_cell & (min_x[None, :] <= right) & facing[None, :])
+    return [[np.flatnonzero(mask[cell]) for mask in per_ray] for cell in range(cells)]
+
+
+class CourseWindows:
+    """For each terrain cell and ray, the segments that ray can hit from that cell."""
+
+    def __init__(self, course: Course) -> None:
+        segments, normals = _segments(course)
+        self.cells = int(math.ceil(segments[:, [0, 2]].max() / TERRAIN_STEP)) + 1
+        self._chosen = _candidates(segments, normals, self.cells)
+        self._segments = segments
+        self.width = max(len(idx) for in_cell in self._chosen for idx in in_cell)
+
+    def table(self, cells: int, width: int) -> np.ndarray:
+        """Hit coefficients (6, cells, 10, width), padded with never-hit entries.
+
+        The six rows are a, b, c for t, then a, b, c for s (see ``_hit_coefficients``).
+        """
+        table = np.zeros((3, 2, cells, LIDAR_RAYS, width))
+        table[0] = np.nan
+        for cell, in_cell in enumerate(self._chosen):
+            for ray, idx in enumerate(in_cell):
+                table[:, :, cell, ray, : len(idx)] = _hit_coefficients(self._segments, idx, ray)
+        return table.transpose(1, 0, 2, 3, 4).reshape(6, cells, LIDAR_RAYS, width)
+
+
+class Lidar:
+    """Casts the 10 rays of K walkers at once, each walker on one of the given courses."""
+
+    def __init__(self, windows: Sequence[CourseWindows]) -> None:
+        self.cells = max(w.cells for w in windows)
+        width = max(w.width for w in windows)
+        self.table = np.ascontiguousarray(
+            np.concatenate([w.table(self.cells, width) for w in windows], axis=1)
+        )
+        self.last_cell = np.array([w.cells - 1 for w in windows])
+
+    def cast(self, course_index: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Fractions (K, 10) for hulls at positions (x, y) on the given courses."""
+        cells = np.minimum((np.maximum(x, 0.0) / TERRAIN_STEP).astype(np.int64), self.last_cell[course_index])
+        at, bt, ct, a_s, bs, cs = self.table[:, course_index * self.cells + cells]
+        px, py = x[:, None, None], y[:, None, None]
+        t = at + px * bt + py * ct
+        s = a_s + px * bs + py * cs
+        hit = np.maximum(np.abs(t), np.abs(s)) <= 0.5
+        return np.where(hit, t, 0.5).min(axis=2) + 0.5

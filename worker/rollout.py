@@ -1,0 +1,98 @@
+"""Rollouts: controller parameters on an environment -> total reward, steps, reached end.
+
+``rollout_batch`` steps K walkers in lockstep, each with its own parameters and
+course: one batched controller forward pass and one batched lidar cast per step
+serve all K, so the Python cost per walker shrinks while Box2D's physics (one world
+per walker) stays untouched.  A rollout's result does not depend on the batch it
+ran in: every walker has its own world, and the batched computations are row-wise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.encoding import EnvEncoding
+from worker.env import DEFAULT_MAX_STEPS, course_and_windows, first_observation
+from worker.episode import Episode
+from worker.lidar import Lidar
+from worker.policy import BatchedPolicy
+
+EnvId = tuple[EnvEncoding, int]
+
+
+@dataclass(frozen=True)
+class RolloutResult:
+    """The outcome of one deterministic episode."""
+
+    reward: float
+    steps: int
+    reached_end: bool
+
+
+def rollout(
+    params: np.ndarray, encoding: EnvEncoding | dict, seed: int, max_steps: int = DEFAULT_MAX_STEPS
+) -> RolloutResult:
+    """One episode of the controller ``params`` on the environment (encoding, seed)."""
+    return rollout_batch(np.atleast_2d(params), [(EnvEncoding.from_dict(encoding), seed)], max_steps)[0]
+
+
+class _Lockstep:
+    """K episodes advanced together until every one has ended."""
+
+    def __init__(self, params: np.ndarray, envs: Sequence[EnvId]) -> None:
+        unique = list(dict.fromkeys(envs))
+        built = [course_and_windows(encoding, seed) for encoding, seed in unique]
+        self.lidar = Lidar([windows for _, windows in built])
+        self.episodes = [Episode(built[unique.index(env)][0]) for env in envs]
+        self.course_index = np.array([unique.index(env) for env in envs], dtype=np.int64)
+        self.policy = BatchedPolicy(params)
+        self.alive = np.arange(len(envs))
+        self.observations = np.stack(
+            [first_observation(ep, self.lidar, c) for ep, c in zip(self.episodes, self.course_index)]
+        )
+
+    def step(self, max_steps: int) -> None:
+        """Advance every live episode by one step and drop those that ended."""
+        actions = self.policy.act(self.observations).tolist()
+        live = [self.episodes[k] for k in self.alive]
+        xs, ys, states = [], [], []
+        for episode, action in zip(live, actions):
+            x, y, state = episode.advance(action)
+            xs.append(x)
+            ys.append(y)
+            states.append(state)
+        fractions = self.lidar.cast(self.course_index[self.alive], np.array(xs), np.array(ys))
+        self.observations[:, :14] = states
+        self.observations[:, 14:] = fractions
+        ended = [
+            episode.settle(x, state[0])[1] or episode.steps >= max_steps
+            for episode, x, state in zip(live, xs, states)
+        ]
+        if any(ended):
+            keep = np.flatnonzero(~np.array(ended))
+            self.alive = self.alive[keep]
+            self.observations = self.observations[keep]
+            self.policy = self.policy.rows(keep)
+
+
+def rollout_batch(
+    params: np.ndarray, envs: Sequence[EnvId], max_steps: int = DEFAULT_MAX_STEPS
+) -> list[RolloutResult]:
+    """Episodes of K parameter vectors (K, 2804), row k on ``envs[k]`` (or all on one env).
+
+    ``envs`` holds (encoding, seed) pairs; a single pair is used for every row.
+    """
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+        raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
+    params = np.atleast_2d(params)
+    if len(envs) == 1 and len(params) > 1:
+        envs = list(envs) * len(params)
+    if len(envs) != len(params):
+        raise ValueError(f"rollout_batch: {len(params)} parameter vectors but {len(envs)} environments")
+    lockstep = _Lockstep(params, envs)
+    while len(lockstep.alive):
+        lockstep.step(max_steps)
+    return [RolloutResult(ep.score, ep.steps, ep.reached_end) for ep in lockstep.episodes]

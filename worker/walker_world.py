@@ -1,0 +1,185 @@
+"""A Box2D world holding one course and gymnasium's bipedal walker.
+
+The walker's bodies, fixtures, joints and motors use exactly the definitions of
+gymnasium's BipedalWalker, created in the same order, and the world is stepped with
+the same solver iterations, so that episodes compare with the paper's and with
+published BipedalWalker results.  What is different is only the Python around the
+physics: a fresh world per episode (so that every reset of an environment replays the
+same episode), lean state reads, and no per-step ray-cast callbacks (the lidar is
+computed from the static course geometry, see ``worker.lidar``).
+"""
+
+from __future__ import annotations
+
+import Box2D
+from Box2D.b2 import contactListener, edgeShape, fixtureDef, polygonShape, revoluteJointDef
+
+from worker.course import SCALE, TERRAIN_HEIGHT, TERRAIN_STARTPAD, TERRAIN_STEP, Course
+
+FPS = 50
+VIEWPORT_W, VIEWPORT_H = 600, 400
+MOTORS_TORQUE = 80.0
+SPEED_HIP = 4.0
+SPEED_KNEE = 6.0
+FRICTION = 2.5
+VELOCITY_ITERATIONS = 6 * 30
+POSITION_ITERATIONS = 2 * 30
+TIME_STEP = 1.0 / FPS
+
+HULL_POLY = [(-30, +9), (+6, +9), (+34, +1), (+34, -8), (-30, -8)]
+LEG_DOWN = -8 / SCALE
+LEG_W, LEG_H = 8 / SCALE, 34 / SCALE
+INIT_X = TERRAIN_STEP * TERRAIN_STARTPAD / 2
+INIT_Y = TERRAIN_HEIGHT + 2 * LEG_H
+
+TERRAIN_CATEGORY = 0x0001
+WALKER_CATEGORY = 0x0020
+
+HULL_FD = fixtureDef(
+    shape=polygonShape(vertices=[(x / SCALE, y / SCALE) for x, y in HULL_POLY]),
+    density=5.0,
+    friction=0.1,
+    categoryBits=WALKER_CATEGORY,
+    maskBits=TERRAIN_CATEGORY,
+    restitution=0.0,
+)
+UPPER_LEG_FD = fixtureDef(
+    shape=polygonShape(box=(LEG_W / 2, LEG_H / 2)),
+    density=1.0,
+    restitution=0.0,
+    categoryBits=WALKER_CATEGORY,
+    maskBits=TERRAIN_CATEGORY,
+)
+LOWER_LEG_FD = fixtureDef(
+    shape=polygonShape(box=(0.8 * LEG_W / 2, LEG_H / 2)),
+    density=1.0,
+    restitution=0.0,
+    categoryBits=WALKER_CATEGORY,
+    maskBits=TERRAIN_CATEGORY,
+)
+
+# Observation scale factors (gymnasium's normalization).
+ANGULAR_VELOCITY_SCALE = 2.0 / FPS
+VELOCITY_X_SCALE = 0.3 * (VIEWPORT_W / SCALE) / FPS
+VELOCITY_Y_SCALE = 0.3 * (VIEWPORT_H / SCALE) / FPS
+
+HULL_TAG = -1
+
+
+class _ContactFlags(contactListener):
+    """Records hull contact (a fall) and the lower legs' ground contact."""
+
+    def __init__(self) -> None:
+        contactListener.__init__(self)
+        self.hull_touched = False
+        self.leg_contact = [0.0, 0.0]
+
+    def _mark(self, contact: Box2D.b2Contact, touching: float) -> None:
+        for tag in (contact.fixtureA.body.userData, contact.fixtureB.body.userData):
+            if tag == HULL_TAG:
+                if touching:
+                    self.hull_touched = True
+            elif tag is not None:
+                self.leg_contact[tag] = touching
+
+    def BeginContact(self, contact: Box2D.b2Contact) -> None:  # noqa: N802 (Box2D's name)
+        self._mark(contact, 1.0)
+
+    def EndContact(self, contact: Box2D.b2Contact) -> None:  # noqa: N802 (Box2D's name)
+        self._mark(contact, 0.0)
+
+
+def _create_terrain(world: Box2D.b2World, course: Course) -> None:
+    for shape in course.shapes:
+        if shape.kind == "ground":
+            fixture = fixtureDef(
+                shape=edgeShape(vertices=list(shape.vertices)),
+                friction=FRICTION,
+                categoryBits=TERRAIN_CATEGORY,
+            )
+        else:
+            fixture = fixtureDef(shape=polygonShape(vertices=list(shape.vertices)), friction=FRICTION)
+        world.CreateStaticBody(fixtures=fixture)
+
+
+class WalkerWorld:
+    """One episode's physics: build it with a course, then ``step`` it."""
+
+    def __init__(self, course: Course) -> None:
+        self.contacts = _ContactFlags()
+        self.world = Box2D.b2World(contactListener=self.contacts)
+        _create_terrain(self.world, course)
+        self.hull = self.world.CreateDynamicBody(position=(INIT_X, INIT_Y), fixtures=HULL_FD)
+        self.hull.userData = HULL_TAG
+        self.hull.ApplyForceToCenter((course.initial_force, 0.0), True)
+        self.legs: list[Box2D.b2Body] = []
+        self.joints: list[Box2D.b2RevoluteJoint] = []
+        for side in (-1, +1):
+            self._create_leg(side)
+
+    def _create_leg(self, side: int) -> None:
+        upper = self.world.CreateDynamicBody(
+            position=(INIT_X, INIT_Y - LEG_H / 2 - LEG_DOWN), angle=side * 0.05, fixtures=UPPER_LEG_FD
+        )
+        hip = revoluteJointDef(
+            bodyA=self.hull, bodyB=upper, localAnchorA=(0, LEG_DOWN), localAnchorB=(0, LEG_H / 2),
+            enableMotor=True, enableLimit=True, maxMotorTorque=MOTORS_TORQUE, motorSpeed=side,
+            lowerAngle=-0.8, upperAngle=1.1,
+        )
+        self.legs.append(upper)
+        self.joints.append(self.world.CreateJoint(hip))
+        lower = self.world.CreateDynamicBody(
+            position=(INIT_X, INIT_Y - LEG_H * 3 / 2 - LEG_DOWN), angle=side * 0.05, fixtures=LOWER_LEG_FD
+        )
+        lower.userData = len(self.legs) // 2
+        knee = revoluteJointDef(
+            bodyA=upper, bodyB=lower, localAnchorA=(0, -LEG_H / 2), localAnchorB=(0, LEG_H / 2),
+            enableMotor=True, enableLimit=True, maxMotorTorque=MOTORS_TORQUE, motorSpeed=1,
+            lowerAngle=-1.6, upperAngle=-0.1,
+        )
+        self.legs.append(lower)
+        self.joints.append(self.world.CreateJoint(knee))
+
+    def step(self, action: tuple[float, float, float, float]) -> tuple[float, float, float, list[float]]:
+        """Set the motors from actions in [-1, 1] and advance the physics one step.
+
+        Returns the summed |action| (for the torque cost), the hull position and the 14
+        non-lidar observations in gymnasium's order.  Unrolled: this is the hot path.
+        """
+        j0, j1, j2, j3 = self.joints
+        a0, a1, a2, a3 = action
+        m0, m1, m2, m3 = min(abs(a0), 1.0), min(abs(a1), 1.0), min(abs(a2), 1.0), min(abs(a3), 1.0)
+        j0.motorSpeed = SPEED_HIP if a0 > 0 else (-SPEED_HIP if a0 < 0 else 0.0)
+        j0.maxMotorTorque = MOTORS_TORQUE * m0
+        j1.motorSpeed = SPEED_KNEE if a1 > 0 else (-SPEED_KNEE if a1 < 0 else 0.0)
+        j1.maxMotorTorque = MOTORS_TORQUE * m1
+        j2.motorSpeed = SPEED_HIP if a2 > 0 else (-SPEED_HIP if a2 < 0 else 0.0)
+        j2.maxMotorTorque = MOTORS_TORQUE * m2
+        j3.motorSpeed = SPEED_KNEE if a3 > 0 else (-SPEED_KNEE if a3 < 0 else 0.0)
+        j3.maxMotorTorque = MOTORS_TORQUE * m3
+        self.world.Step(TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
+        hull, contact = self.hull, self.contacts.leg_contact
+        position = hull.position
+        velocity = hull.linearVelocity
+        state = [
+            hull.angle,
+            ANGULAR_VELOCITY_SCALE * hull.angularVelocity,
+            VELOCITY_X_SCALE * velocity.x,
+            VELOCITY_Y_SCALE * velocity.y,
+            j0.angle,
+            j0.speed / SPEED_HIP,
+            j1.angle + 1.0,
+            j1.speed / SPEED_KNEE,
+            contact[0],
+            j2.angle,
+            j2.speed / SPEED_HIP,
+            j3.angle + 1.0,
+            j3.speed / SPEED_KNEE,
+            contact[1],
+        ]
+        return m0 + m1 + m2 + m3, position.x, position.y, state
+
+    @property
+    def fallen(self) -> bool:
+        """Whether the hull has touched the ground (gymnasium's game over)."""
+        return self.contacts.hull_touched
