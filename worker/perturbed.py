@@ -1,0 +1,54 @@
+"""The worker's half of an ES step: mirrored perturbed rollouts from the noise table.
+
+For each offset i the worker rebuilds eps_i = table[offset_i : offset_i + 2804] and
+runs theta + sigma * eps_i and theta - sigma * eps_i on the job's environment.  All
+perturbed controllers of a job run in lockstep groups, and since each rollout's result
+is independent of its group, the answers are the same however a job is split.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from protocol.controller import check_parameters
+from protocol.encoding import EnvEncoding
+from protocol.noise_table import NoiseTable
+from worker.rollout import rollout_batch
+
+LOCKSTEP_WIDTH = 64
+
+
+@dataclass(frozen=True)
+class MirroredResults:
+    """Per offset, the (plus, minus) rollouts' rewards, steps and reached-end flags."""
+
+    rewards: np.ndarray  # (n, 2) float64
+    steps: np.ndarray  # (n, 2) int64
+    reached_end: np.ndarray  # (n, 2) bool
+
+
+def perturbed_rollouts(
+    theta: np.ndarray,
+    sigma: float,
+    offsets: np.ndarray,
+    table: NoiseTable,
+    encoding: EnvEncoding,
+    seed: int,
+    max_steps: int,
+) -> MirroredResults:
+    """Rollouts of theta +- sigma * eps_i for every offset, on the environment (encoding, seed)."""
+    theta = check_parameters(theta)
+    if not (isinstance(sigma, float | int) and np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a finite number > 0, got {sigma!r}")
+    noise = table.perturbations(offsets)
+    count = len(noise)
+    params = np.concatenate([theta + sigma * noise, theta - sigma * noise])
+    results = []
+    for start in range(0, len(params), LOCKSTEP_WIDTH):
+        results += rollout_batch(params[start : start + LOCKSTEP_WIDTH], [(encoding, seed)], max_steps)
+    rewards = np.array([r.reward for r in results]).reshape(2, count).T
+    steps = np.array([r.steps for r in results], dtype=np.int64).reshape(2, count).T
+    reached = np.array([r.reached_end for r in results]).reshape(2, count).T
+    return MirroredResults(rewards, steps, reached)
