@@ -1,0 +1,407 @@
+"""The messages between coordinator and workers: msgpack maps with an explicit schema.
+
+Every message is a map with ``"v"`` (the protocol version) and ``"type"``; arrays
+travel as raw little-endian bytes, never as lists.  ``decode`` checks every field and
+raises ``ProtocolError`` naming the first bad one, so neither side ever acts on a
+malformed message.
+
+The exchange, all through Zenoh queries (``protocol.keys``):
+
+1. ``info``: the worker asks for the run's protocol version and noise table
+   (seed, size, checksum) and builds or loads that table.
+2. ``hello``: the worker introduces itself (id, versions, its table's checksum,
+   processes); the coordinator accepts or refuses it, saying what differs.
+3. ``work``: the worker sends the results of its last batch and asks for more; the
+   coordinator answers with a job batch at once or holds the query until work exists
+   (long poll), answering an empty batch before the worker's timeout.
+4. ``params``: the worker fetches controller parameters by content hash, once.
+
+A job is either ``mirrored`` (rollouts of theta + sigma*eps_i and theta - sigma*eps_i
+for each noise offset i) or ``eval`` (one rollout of theta).  Job ids are unique
+within a coordinator ``epoch``; results of another epoch are stale.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from protocol.controller import PARAMETER_COUNT, ParameterError, check_parameters
+from protocol.encoding import EncodingError, EnvEncoding
+
+PROTOCOL_VERSION = 1
+MAX_STEPS_LIMIT = 100_000
+MAX_ID = 2**63 - 1
+KINDS = ("mirrored", "eval")
+_PARAMS_BYTES = PARAMETER_COUNT * 8
+
+
+class ProtocolError(ValueError):
+    """A message that is not valid; the text names the bad field."""
+
+
+def params_hash(params: np.ndarray) -> str:
+    """Content hash of a parameter vector (sha256 of its little-endian float64 bytes)."""
+    return hashlib.sha256(np.asarray(params, dtype="<f8").tobytes()).hexdigest()[:32]
+
+
+# ---------------------------------------------------------------- field checks
+
+
+def _get(data: dict, name: str, kind: type | tuple[type, ...], where: str) -> Any:
+    if name not in data:
+        raise ProtocolError(f"{where}.{name}: missing")
+    value = data[name]
+    if isinstance(value, bool) and kind is not bool:
+        raise ProtocolError(f"{where}.{name}: expected {_kind_name(kind)}, got a boolean")
+    if not isinstance(value, kind):
+        raise ProtocolError(f"{where}.{name}: expected {_kind_name(kind)}, got {type(value).__name__}")
+    return value
+
+
+def _kind_name(kind: type | tuple[type, ...]) -> str:
+    kinds = kind if isinstance(kind, tuple) else (kind,)
+    return " or ".join(k.__name__ for k in kinds)
+
+
+def _int(data: dict, name: str, where: str, low: int = 0, high: int = MAX_ID) -> int:
+    value = _get(data, name, int, where)
+    if not low <= value <= high:
+        raise ProtocolError(f"{where}.{name}: {value} is outside [{low}, {high}]")
+    return value
+
+
+def _finite(data: dict, name: str, where: str) -> float:
+    value = float(_get(data, name, (int, float), where))
+    if not math.isfinite(value):
+        raise ProtocolError(f"{where}.{name}: must be finite, got {value}")
+    return value
+
+
+def _text(data: dict, name: str, where: str, limit: int = 200) -> str:
+    value = _get(data, name, str, where)
+    if len(value) > limit:
+        raise ProtocolError(f"{where}.{name}: longer than {limit} characters")
+    return value
+
+
+def _array(data: dict, name: str, where: str, dtype: str, count: int | None = None) -> np.ndarray:
+    raw = _get(data, name, bytes, where)
+    size = np.dtype(dtype).itemsize
+    if len(raw) % size:
+        raise ProtocolError(f"{where}.{name}: {len(raw)} bytes is not a whole number of {dtype} values")
+    values = np.frombuffer(raw, dtype=dtype)
+    if count is not None and len(values) != count:
+        raise ProtocolError(f"{where}.{name}: expected {count} values, got {len(values)}")
+    return values
+
+
+def _list(data: dict, name: str, where: str, limit: int = 100_000) -> list:
+    value = _get(data, name, list, where)
+    if len(value) > limit:
+        raise ProtocolError(f"{where}.{name}: more than {limit} entries")
+    return value
+
+
+def _map(value: Any, where: str) -> dict:
+    if not isinstance(value, dict):
+        raise ProtocolError(f"{where}: expected a map, got {type(value).__name__}")
+    return value
+
+
+# ---------------------------------------------------------------- messages
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """The coordinator's answer to ``info``: what a worker must match."""
+
+    noise_seed: int
+    noise_size: int
+    noise_checksum: str
+    epoch: str
+    protocol: int = PROTOCOL_VERSION
+
+    TYPE = "run_info"
+
+    def fields(self) -> dict:
+        return {"protocol": self.protocol, "noise_seed": self.noise_seed, "noise_size": self.noise_size,
+                "noise_checksum": self.noise_checksum, "epoch": self.epoch}
+
+    @classmethod
+    def parse(cls, data: dict) -> RunInfo:
+        w = cls.TYPE
+        return cls(_int(data, "noise_seed", w, 0, 2**64 - 1), _int(data, "noise_size", w, PARAMETER_COUNT),
+                   _text(data, "noise_checksum", w), _text(data, "epoch", w), _int(data, "protocol", w))
+
+
+@dataclass(frozen=True)
+class Hello:
+    """A worker process introducing itself."""
+
+    worker_id: str
+    package: str
+    noise_checksum: str
+    processes: int
+    protocol: int = PROTOCOL_VERSION
+
+    TYPE = "hello"
+
+    def fields(self) -> dict:
+        return {"worker_id": self.worker_id, "protocol": self.protocol, "package": self.package,
+                "noise_checksum": self.noise_checksum, "processes": self.processes}
+
+    @classmethod
+    def parse(cls, data: dict) -> Hello:
+        w = cls.TYPE
+        worker_id = _text(data, "worker_id", w, 100)
+        if not worker_id or "/" in worker_id or "*" in worker_id:
+            raise ProtocolError(f"hello.worker_id: {worker_id!r} must be non-empty without '/' or '*'")
+        return cls(worker_id, _text(data, "package", w), _text(data, "noise_checksum", w),
+                   _int(data, "processes", w, 1, 4096), _int(data, "protocol", w))
+
+
+@dataclass(frozen=True)
+class HelloReply:
+    """Accepted, or refused with the reason (what differs)."""
+
+    accepted: bool
+    reason: str
+    epoch: str
+
+    TYPE = "hello_reply"
+
+    def fields(self) -> dict:
+        return {"accepted": self.accepted, "reason": self.reason, "epoch": self.epoch}
+
+    @classmethod
+    def parse(cls, data: dict) -> HelloReply:
+        w = cls.TYPE
+        return cls(_get(data, "accepted", bool, w), _text(data, "reason", w, 2000), _text(data, "epoch", w))
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """An environment's identity: its encoding and seed."""
+
+    encoding: EnvEncoding
+    seed: int
+
+    def fields(self) -> dict:
+        return {"encoding": self.encoding.to_dict(), "seed": self.seed}
+
+    @classmethod
+    def parse(cls, data: Any, where: str) -> EnvSpec:
+        data = _map(data, where)
+        try:
+            encoding = EnvEncoding.from_dict(_get(data, "encoding", dict, where))
+        except EncodingError as error:
+            raise ProtocolError(f"{where}.encoding: {error}") from None
+        return cls(encoding, _int(data, "seed", where))
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of work: rollouts of one parameter vector (perturbed or not) on one env."""
+
+    job_id: int
+    kind: str
+    params: str
+    env: EnvSpec
+    max_steps: int
+    sigma: float = 0.0
+    offsets: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="<i8"))
+
+    @property
+    def rollouts(self) -> int:
+        """How many episodes the job runs (its results' length)."""
+        return 2 * len(self.offsets) if self.kind == "mirrored" else 1
+
+    def fields(self) -> dict:
+        return {"id": self.job_id, "kind": self.kind, "params": self.params, "env": self.env.fields(),
+                "max_steps": self.max_steps, "sigma": self.sigma,
+                "offsets": np.asarray(self.offsets, dtype="<i8").tobytes()}
+
+    @classmethod
+    def parse(cls, data: Any, where: str) -> Job:
+        data = _map(data, where)
+        kind = _text(data, "kind", where)
+        if kind not in KINDS:
+            raise ProtocolError(f"{where}.kind: {kind!r} is not one of {', '.join(KINDS)}")
+        env = EnvSpec.parse(data.get("env"), f"{where}.env")
+        job = cls(_int(data, "id", where), kind, _text(data, "params", where, 64), env,
+                  _int(data, "max_steps", where, 1, MAX_STEPS_LIMIT), _finite(data, "sigma", where),
+                  _array(data, "offsets", where, "<i8"))
+        if kind == "mirrored" and (job.sigma <= 0 or len(job.offsets) == 0):
+            raise ProtocolError(f"{where}: a mirrored job needs sigma > 0 and at least one offset")
+        if kind == "eval" and len(job.offsets):
+            raise ProtocolError(f"{where}.offsets: an eval job has no offsets")
+        return job
+
+
+@dataclass(frozen=True)
+class JobBatch:
+    """The coordinator's answer to ``work``: jobs (possibly none), or a refusal."""
+
+    epoch: str
+    jobs: tuple[Job, ...] = ()
+    refused: str = ""
+
+    TYPE = "jobs"
+
+    def fields(self) -> dict:
+        return {"epoch": self.epoch, "jobs": [job.fields() for job in self.jobs], "refused": self.refused}
+
+    @classmethod
+    def parse(cls, data: dict) -> JobBatch:
+        w = cls.TYPE
+        jobs = tuple(Job.parse(job, f"jobs.jobs[{i}]") for i, job in enumerate(_list(data, "jobs", w)))
+        return cls(_text(data, "epoch", w), jobs, _text(data, "refused", w, 2000))
+
+
+@dataclass(frozen=True)
+class JobResult:
+    """The outcome of one job: per rollout its reward, steps and whether it reached the end.
+
+    For a mirrored job, rollout ``2*i`` is theta + sigma*eps_i and ``2*i + 1`` is
+    theta - sigma*eps_i.
+    """
+
+    job_id: int
+    rewards: np.ndarray
+    steps: np.ndarray
+    reached_end: np.ndarray
+    elapsed: float
+
+    def fields(self) -> dict:
+        return {"id": self.job_id, "rewards": np.asarray(self.rewards, dtype="<f8").tobytes(),
+                "steps": np.asarray(self.steps, dtype="<i4").tobytes(),
+                "reached_end": np.asarray(self.reached_end, dtype="u1").tobytes(), "elapsed": self.elapsed}
+
+    @classmethod
+    def parse(cls, data: Any, where: str) -> JobResult:
+        data = _map(data, where)
+        rewards = _array(data, "rewards", where, "<f8")
+        count = len(rewards)
+        if not np.isfinite(rewards).all():
+            raise ProtocolError(f"{where}.rewards: non-finite reward")
+        steps = _array(data, "steps", where, "<i4", count)
+        if (steps < 0).any():
+            raise ProtocolError(f"{where}.steps: negative step count")
+        reached = _array(data, "reached_end", where, "u1", count)
+        if (reached > 1).any():
+            raise ProtocolError(f"{where}.reached_end: flags must be 0 or 1")
+        elapsed = _finite(data, "elapsed", where)
+        return cls(_int(data, "id", where), rewards, steps, reached.astype(bool), max(elapsed, 0.0))
+
+
+@dataclass(frozen=True)
+class WorkRequest:
+    """A worker's results for its last batch and how many jobs it wants next."""
+
+    worker_id: str
+    epoch: str
+    want: int
+    results: tuple[JobResult, ...] = ()
+
+    TYPE = "work"
+
+    def fields(self) -> dict:
+        return {"worker_id": self.worker_id, "epoch": self.epoch, "want": self.want,
+                "results": [result.fields() for result in self.results]}
+
+    @classmethod
+    def parse(cls, data: dict) -> WorkRequest:
+        w = cls.TYPE
+        results = tuple(
+            JobResult.parse(r, f"work.results[{i}]") for i, r in enumerate(_list(data, "results", w))
+        )
+        worker_id, epoch = _text(data, "worker_id", w, 100), _text(data, "epoch", w)
+        return cls(worker_id, epoch, _int(data, "want", w, 0, 10_000), results)
+
+
+@dataclass(frozen=True)
+class ParamsRequest:
+    """A worker asking for the parameter vector with a content hash."""
+
+    params: str
+
+    TYPE = "params"
+
+    def fields(self) -> dict:
+        return {"params": self.params}
+
+    @classmethod
+    def parse(cls, data: dict) -> ParamsRequest:
+        return cls(_text(data, "params", cls.TYPE, 64))
+
+
+@dataclass(frozen=True)
+class ParamsReply:
+    """A parameter vector (float64), or empty with a reason when the hash is unknown."""
+
+    params: str
+    values: np.ndarray | None
+    reason: str = ""
+
+    TYPE = "params_reply"
+
+    def fields(self) -> dict:
+        raw = b"" if self.values is None else np.asarray(self.values, dtype="<f8").tobytes()
+        return {"params": self.params, "values": raw, "reason": self.reason}
+
+    @classmethod
+    def parse(cls, data: dict) -> ParamsReply:
+        w = cls.TYPE
+        name = _text(data, "params", w, 64)
+        raw = _get(data, "values", bytes, w)
+        if not raw:
+            return cls(name, None, _text(data, "reason", w, 2000))
+        if len(raw) != _PARAMS_BYTES:
+            raise ProtocolError(f"{w}.values: expected {_PARAMS_BYTES} bytes, got {len(raw)}")
+        try:
+            values = check_parameters(np.frombuffer(raw, dtype="<f8"))
+        except ParameterError as error:
+            raise ProtocolError(f"{w}.values: {error}") from None
+        if params_hash(values) != name:
+            raise ProtocolError(f"{w}.values: content does not match hash {name}")
+        return cls(name, values)
+
+
+MESSAGE_TYPES = {cls.TYPE: cls for cls in (RunInfo, Hello, HelloReply, JobBatch, WorkRequest, ParamsRequest,
+                                           ParamsReply)}
+# The handshake stays readable across protocol versions, so that a mismatch can be
+# refused with a message saying what differs instead of failing to parse.
+HANDSHAKE_TYPES = (RunInfo, Hello, HelloReply)
+Message = RunInfo | Hello | HelloReply | JobBatch | WorkRequest | ParamsRequest | ParamsReply
+
+
+def encode(message: Message) -> bytes:
+    """The wire form of a message."""
+    return msgpack.packb({"v": PROTOCOL_VERSION, "type": message.TYPE, **message.fields()}, use_bin_type=True)
+
+
+def decode(data: bytes, expected: type | None = None) -> Message:
+    """Parse and check a message; ``expected`` restricts its type."""
+    try:
+        raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
+    except Exception as error:  # msgpack raises several unrelated types for bad input
+        raise ProtocolError(f"message: not valid msgpack ({type(error).__name__})") from None
+    raw = _map(raw, "message")
+    version = raw.get("v")
+    kind = raw.get("type")
+    cls = MESSAGE_TYPES.get(kind) if isinstance(kind, str) else None
+    if cls is None:
+        raise ProtocolError(f"message.type: unknown type {kind!r}")
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise ProtocolError(f"message.v: expected an integer protocol version, got {version!r}")
+    if version != PROTOCOL_VERSION and cls not in HANDSHAKE_TYPES:
+        raise ProtocolError(f"message.v: protocol version {version}, this side speaks {PROTOCOL_VERSION}")
+    if expected is not None and cls is not expected:
+        raise ProtocolError(f"message.type: expected {expected.TYPE!r}, got {kind!r}")
+    return cls.parse(raw)
