@@ -130,14 +130,24 @@ class RunInfo:
     TYPE = "run_info"
 
     def fields(self) -> dict:
-        return {"protocol": self.protocol, "noise_seed": self.noise_seed, "noise_size": self.noise_size,
-                "noise_checksum": self.noise_checksum, "epoch": self.epoch}
+        return {
+            "protocol": self.protocol,
+            "noise_seed": self.noise_seed,
+            "noise_size": self.noise_size,
+            "noise_checksum": self.noise_checksum,
+            "epoch": self.epoch,
+        }
 
     @classmethod
     def parse(cls, data: dict) -> RunInfo:
         w = cls.TYPE
-        return cls(_int(data, "noise_seed", w, 0, 2**64 - 1), _int(data, "noise_size", w, PARAMETER_COUNT),
-                   _text(data, "noise_checksum", w), _text(data, "epoch", w), _int(data, "protocol", w))
+        return cls(
+            _int(data, "noise_seed", w, 0, 2**64 - 1),
+            _int(data, "noise_size", w, PARAMETER_COUNT),
+            _text(data, "noise_checksum", w),
+            _text(data, "epoch", w),
+            _int(data, "protocol", w),
+        )
 
 
 @dataclass(frozen=True)
@@ -153,8 +163,13 @@ class Hello:
     TYPE = "hello"
 
     def fields(self) -> dict:
-        return {"worker_id": self.worker_id, "protocol": self.protocol, "package": self.package,
-                "noise_checksum": self.noise_checksum, "processes": self.processes}
+        return {
+            "worker_id": self.worker_id,
+            "protocol": self.protocol,
+            "package": self.package,
+            "noise_checksum": self.noise_checksum,
+            "processes": self.processes,
+        }
 
     @classmethod
     def parse(cls, data: dict) -> Hello:
@@ -162,8 +177,13 @@ class Hello:
         worker_id = _text(data, "worker_id", w, 100)
         if not worker_id or "/" in worker_id or "*" in worker_id:
             raise ProtocolError(f"hello.worker_id: {worker_id!r} must be non-empty without '/' or '*'")
-        return cls(worker_id, _text(data, "package", w), _text(data, "noise_checksum", w),
-                   _int(data, "processes", w, 1, 4096), _int(data, "protocol", w))
+        return cls(
+            worker_id,
+            _text(data, "package", w),
+            _text(data, "noise_checksum", w),
+            _int(data, "processes", w, 1, 4096),
+            _int(data, "protocol", w),
+        )
 
 
 @dataclass(frozen=True)
@@ -223,9 +243,15 @@ class Job:
         return 2 * len(self.offsets) if self.kind == "mirrored" else 1
 
     def fields(self) -> dict:
-        return {"id": self.job_id, "kind": self.kind, "params": self.params, "env": self.env.fields(),
-                "max_steps": self.max_steps, "sigma": self.sigma,
-                "offsets": np.asarray(self.offsets, dtype="<i8").tobytes()}
+        return {
+            "id": self.job_id,
+            "kind": self.kind,
+            "params": self.params,
+            "env": self.env.fields(),
+            "max_steps": self.max_steps,
+            "sigma": self.sigma,
+            "offsets": np.asarray(self.offsets, dtype="<i8").tobytes(),
+        }
 
     @classmethod
     def parse(cls, data: Any, where: str) -> Job:
@@ -234,9 +260,15 @@ class Job:
         if kind not in KINDS:
             raise ProtocolError(f"{where}.kind: {kind!r} is not one of {', '.join(KINDS)}")
         env = EnvSpec.parse(data.get("env"), f"{where}.env")
-        job = cls(_int(data, "id", where), kind, _text(data, "params", where, 64), env,
-                  _int(data, "max_steps", where, 1, MAX_STEPS_LIMIT), _finite(data, "sigma", where),
-                  _array(data, "offsets", where, "<i8"))
+        job = cls(
+            _int(data, "id", where),
+            kind,
+            _text(data, "params", where, 64),
+            env,
+            _int(data, "max_steps", where, 1, MAX_STEPS_LIMIT),
+            _finite(data, "sigma", where),
+            _array(data, "offsets", where, "<i8"),
+        )
         if kind == "mirrored" and (job.sigma <= 0 or len(job.offsets) == 0):
             raise ProtocolError(f"{where}: a mirrored job needs sigma > 0 and at least one offset")
         if kind == "eval" and len(job.offsets):
@@ -279,9 +311,13 @@ class JobResult:
     elapsed: float
 
     def fields(self) -> dict:
-        return {"id": self.job_id, "rewards": np.asarray(self.rewards, dtype="<f8").tobytes(),
-                "steps": np.asarray(self.steps, dtype="<i4").tobytes(),
-                "reached_end": np.asarray(self.reached_end, dtype="u1").tobytes(), "elapsed": self.elapsed}
+        return {
+            "id": self.job_id,
+            "rewards": np.asarray(self.rewards, dtype="<f8").tobytes(),
+            "steps": np.asarray(self.steps, dtype="<i4").tobytes(),
+            "reached_end": np.asarray(self.reached_end, dtype="u1").tobytes(),
+            "elapsed": self.elapsed,
+        }
 
     @classmethod
     def parse(cls, data: Any, where: str) -> JobResult:
@@ -312,8 +348,12 @@ class WorkRequest:
     TYPE = "work"
 
     def fields(self) -> dict:
-        return {"worker_id": self.worker_id, "epoch": self.epoch, "want": self.want,
-                "results": [result.fields() for result in self.results]}
+        return {
+            "worker_id": self.worker_id,
+            "epoch": self.epoch,
+            "want": self.want,
+            "results": [result.fields() for result in self.results],
+        }
 
     @classmethod
     def parse(cls, data: dict) -> WorkRequest:
@@ -373,8 +413,9 @@ class ParamsReply:
         return cls(name, values)
 
 
-MESSAGE_TYPES = {cls.TYPE: cls for cls in (RunInfo, Hello, HelloReply, JobBatch, WorkRequest, ParamsRequest,
-                                           ParamsReply)}
+MESSAGE_TYPES = {
+    cls.TYPE: cls for cls in (RunInfo, Hello, HelloReply, JobBatch, WorkRequest, ParamsRequest, ParamsReply)
+}
 # The handshake stays readable across protocol versions, so that a mismatch can be
 # refused with a message saying what differs instead of failing to parse.
 HANDSHAKE_TYPES = (RunInfo, Hello, HelloReply)

@@ -1,0 +1,96 @@
+"""A stand-in worker that speaks the real protocol but answers jobs instantly.
+
+Its "rollouts" are a cheap deterministic function of the job, so the coordinator's
+scheduling and transport can be tested and benchmarked without Box2D.  It trusts
+the coordinator's noise checksum instead of building the table.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.messages import (
+    Hello,
+    HelloReply,
+    Job,
+    JobBatch,
+    JobResult,
+    RunInfo,
+    WorkRequest,
+    decode,
+    encode,
+)
+from protocol.transport import client_config
+
+GET_TIMEOUT_S = 5.0
+
+
+def fake_rewards(job: Job) -> np.ndarray:
+    """A deterministic stand-in for a job's episode rewards."""
+    if job.kind == "eval":
+        return np.array([float(job.env.seed % 97) + len(job.params)])
+    plus = np.sin(job.offsets.astype(np.float64)) * 100.0
+    return np.stack([plus, -plus], axis=1).reshape(-1)
+
+
+def _ask(session: zenoh.Session, key: str, message=None):
+    payload = encode(message) if message is not None else None
+    for reply in session.get(key, payload=payload, timeout=GET_TIMEOUT_S):
+        if reply.ok is not None:
+            return decode(reply.ok.payload.to_bytes())
+    return None
+
+
+def run_standin(
+    connect: str,
+    namespace: str,
+    stop: threading.Event,
+    want: int = 16,
+    rewards: Callable[[Job], np.ndarray] = fake_rewards,
+    worker_id: str | None = None,
+) -> int:
+    """Serve jobs until ``stop`` is set; returns how many jobs it answered."""
+    worker_id = worker_id or f"standin-{os.getpid()}-{threading.get_ident() % 100000}"
+    answered = 0
+    with zenoh.open(client_config(connect)) as session:
+        info = None
+        while info is None and not stop.is_set():
+            info = _ask(session, keys.info_key(namespace))
+        if info is None:
+            return 0
+        assert isinstance(info, RunInfo)
+        reply = _ask(session, keys.hello_key(namespace), Hello(worker_id, _package(), info.noise_checksum, 1))
+        if not isinstance(reply, HelloReply) or not reply.accepted:
+            raise RuntimeError(f"stand-in worker refused: {reply}")
+        token = session.liveliness().declare_token(keys.worker_token_key(namespace, worker_id))
+        results: tuple[JobResult, ...] = ()
+        while not stop.is_set():
+            batch = _ask(
+                session, keys.work_key(namespace), WorkRequest(worker_id, reply.epoch, want, results)
+            )
+            if not isinstance(batch, JobBatch) or batch.refused:
+                results = ()
+                continue
+            results = tuple(_answer(job, rewards) for job in batch.jobs)
+            answered += len(results)
+        token.undeclare()
+    return answered
+
+
+def _answer(job: Job, rewards: Callable[[Job], np.ndarray]) -> JobResult:
+    values = rewards(job)
+    return JobResult(
+        job.job_id, values, np.ones(len(values), dtype=np.int32), np.zeros(len(values), bool), 0.0
+    )
+
+
+def _package() -> str:
+    from importlib.metadata import version
+
+    return version("poet-zenoh")

@@ -1,0 +1,132 @@
+"""The coordinator's job queue: pending jobs, leases, results; no network, no threads.
+
+Jobs are deterministic (an environment's seed fixes its course and push, and noise
+comes from the shared table), so any copy of a job's result is equal: a job whose
+worker vanished or whose lease expired is simply handed out again, the first result
+wins, and duplicates are dropped.  Pending jobs are handed out oldest first.  A
+ticket's results are returned in job order, so what the algorithm sees does not
+depend on the number of workers, their speed or their failures.
+"""
+
+from __future__ import annotations
+
+import heapq
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field, replace
+
+from protocol.messages import Job, JobResult
+
+
+@dataclass
+class Ticket:
+    """A group of jobs submitted together; done when every job has a result."""
+
+    job_ids: tuple[int, ...]
+    results: dict[int, JobResult] = field(default_factory=dict)
+
+    @property
+    def done(self) -> bool:
+        return len(self.results) == len(self.job_ids)
+
+    def ordered_results(self) -> list[JobResult]:
+        """Results in the order the jobs were submitted."""
+        return [self.results[job_id] for job_id in self.job_ids]
+
+
+@dataclass
+class _Lease:
+    worker_id: str
+    deadline: float
+
+
+class Scheduler:
+    """Pending jobs, leased jobs and their tickets; every method is O(jobs touched)."""
+
+    def __init__(self, lease_s: float) -> None:
+        if not lease_s > 0:
+            raise ValueError(f"lease_s must be > 0, got {lease_s!r}")
+        self.lease_s = lease_s
+        self._next_id = 0
+        self._jobs: dict[int, Job] = {}
+        self._ticket_of: dict[int, Ticket] = {}
+        self._pending: list[int] = []
+        self._leases: dict[int, _Lease] = {}
+        self.counters: Counter[str] = Counter()
+
+    def submit(self, jobs: Sequence[Job]) -> Ticket:
+        """Queue jobs (their ``job_id`` is assigned here) and return their ticket."""
+        numbered = [replace(job, job_id=self._next_id + i) for i, job in enumerate(jobs)]
+        self._next_id += len(numbered)
+        ticket = Ticket(tuple(job.job_id for job in numbered))
+        for job in numbered:
+            self._jobs[job.job_id] = job
+            self._ticket_of[job.job_id] = ticket
+            heapq.heappush(self._pending, job.job_id)
+        self.counters["jobs_submitted"] += len(numbered)
+        return ticket
+
+    @property
+    def pending(self) -> int:
+        return len(self._pending)
+
+    @property
+    def leased(self) -> int:
+        return len(self._leases)
+
+    def take(self, worker_id: str, want: int, now: float) -> list[Job]:
+        """Lease up to ``want`` of the oldest pending jobs to a worker."""
+        taken = []
+        while self._pending and len(taken) < want:
+            job_id = heapq.heappop(self._pending)
+            self._leases[job_id] = _Lease(worker_id, now + self.lease_s)
+            taken.append(self._jobs[job_id])
+        self.counters["jobs_leased"] += len(taken)
+        return taken
+
+    def complete(self, result: JobResult) -> str:
+        """Record a result; returns what happened to it (also counted in ``counters``).
+
+        ``accepted``: the first valid result of a live job.  ``duplicate``: the job
+        already has its result.  ``unknown``: no such job (never issued, or its ticket
+        is finished).  ``invalid``: the result does not fit the job; the job is
+        re-queued.
+        """
+        job = self._jobs.get(result.job_id)
+        if job is None:
+            # Ids are only ever retired by their first result, so an issued id that is
+            # no longer live has finished.
+            outcome = "duplicate" if 0 <= result.job_id < self._next_id else "unknown"
+        elif len(result.rewards) != job.rollouts:
+            outcome = "invalid"
+            self._requeue(result.job_id)
+        else:
+            outcome = "accepted"
+            ticket = self._ticket_of.pop(result.job_id)
+            ticket.results[result.job_id] = result
+            del self._jobs[result.job_id]
+            if self._leases.pop(result.job_id, None) is None:
+                self._pending.remove(result.job_id)
+                heapq.heapify(self._pending)
+        self.counters[f"results_{outcome}"] += 1
+        return outcome
+
+    def expire(self, now: float) -> list[int]:
+        """Re-queue jobs whose lease has run out; returns their ids."""
+        expired = [job_id for job_id, lease in self._leases.items() if lease.deadline <= now]
+        for job_id in expired:
+            self._requeue(job_id)
+        self.counters["leases_expired"] += len(expired)
+        return expired
+
+    def worker_lost(self, worker_id: str) -> list[int]:
+        """Re-queue every job leased to a worker that is gone; returns their ids."""
+        lost = [job_id for job_id, lease in self._leases.items() if lease.worker_id == worker_id]
+        for job_id in lost:
+            self._requeue(job_id)
+        self.counters["jobs_requeued_worker_lost"] += len(lost)
+        return lost
+
+    def _requeue(self, job_id: int) -> None:
+        if self._leases.pop(job_id, None) is not None:
+            heapq.heappush(self._pending, job_id)
