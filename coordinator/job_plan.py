@@ -91,9 +91,15 @@ class JobPlan:
         rewards = np.concatenate([result.rewards for result in self._results_of(handle)])
         return rewards.reshape(-1, 2)
 
-    def steps(self, handle: int) -> int:
-        """Total environment steps a request's rollouts took."""
-        return int(sum(int(result.steps.sum()) for result in self._results_of(handle)))
+    @property
+    def episodes(self) -> int:
+        """Episodes the plan ran (after ``run``)."""
+        return sum(len(result.rewards) for result in self._results or ())
+
+    @property
+    def env_steps(self) -> int:
+        """Environment steps the plan's episodes took (after ``run``)."""
+        return sum(int(result.steps.sum()) for result in self._results or ())
 
     def evaluation(self, handle: int) -> Evaluation:
         """An evaluation request's episode."""

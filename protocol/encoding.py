@@ -42,6 +42,9 @@ MAXIMA: dict[str, float] = {
     "step_number": 9,
 }
 DEFAULT_STEP_NUMBER = INITIAL_VALUES["step_number"]
+# The paper's success: an environment is solved when its agent reaches the far end
+# with a score of at least this.
+SOLVED_SCORE = 230.0
 
 # Names of the entries of the gene vector, in order.
 GENE_VECTOR_NAMES = (

@@ -48,6 +48,23 @@ class StableRandom:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         self._bits = np.random.PCG64(seed)
 
+    def get_state(self) -> dict:
+        """The generator's position, JSON-serializable, for saving a run."""
+        state = self._bits.state
+        return {"state": int(state["state"]["state"]), "inc": int(state["state"]["inc"])}
+
+    def set_state(self, state: dict) -> None:
+        """Continue from a position returned by ``get_state``."""
+        try:
+            self._bits.state = {
+                "bit_generator": "PCG64",
+                "state": {"state": int(state["state"]), "inc": int(state["inc"])},
+                "has_uint32": 0,
+                "uinteger": 0,
+            }
+        except (KeyError, TypeError, ValueError) as error:
+            raise ValueError(f"random state: malformed ({error})") from None
+
     def random(self) -> float:
         """One float uniform in [0, 1)."""
         return (int(self._bits.random_raw()) >> 11) * _TWO_POW_MINUS_53

@@ -9,11 +9,11 @@ the course backwards), and the episode ends at the far end of the course.
 
 from __future__ import annotations
 
+from protocol.encoding import SOLVED_SCORE
 from worker.course import FINISH_X, SCALE, Course
 from worker.walker_world import MOTORS_TORQUE, WalkerWorld
 
 FALL_REWARD = -100.0
-SOLVED_SCORE = 230.0
 TORQUE_COST = 0.00035 * MOTORS_TORQUE
 
 

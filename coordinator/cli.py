@@ -1,0 +1,185 @@
+"""``poet-coordinator``: runs (or resumes) a POET experiment stored in one SQLite file.
+
+    poet-coordinator --db run.sqlite [--local-workers N] [--iterations N] [--preset paper]
+
+On one machine it starts local workers itself; remote ``poet-worker`` processes may
+join at any time.  Started again with the same ``--db`` it continues from the last
+committed iteration.  Order of start-up: arguments, the existing database (read
+only), the noise table, the listening endpoint, then the database is written.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+from dataclasses import fields
+from pathlib import Path
+
+from coordinator.config import PRESETS, ConfigError, PoetConfig, build_config, load_toml
+from coordinator.local_workers import LocalWorkers
+from coordinator.poet import Poet
+from coordinator.progress import Progress
+from coordinator.service import DEFAULT_LEASE_S, RolloutService, ServiceError
+from coordinator.store import RunStore, StoreError
+from protocol.keys import DEFAULT_NAMESPACE, check_namespace
+from protocol.noise_table import NoiseTable
+from protocol.transport import EndpointError, check_endpoint
+
+log = logging.getLogger("poet.coordinator")
+
+_HELP = {
+    "seed": "the run's random seed",
+    "population": "ES population per step (mirrored: half as many noise vectors)",
+    "max_steps": "episode step limit",
+    "capacity": "maximum number of active environments",
+    "max_children": "children made per reproduction",
+    "max_admitted": "children admitted per reproduction",
+    "repro_threshold": "score an agent needs for its environment to reproduce",
+    "mc_lower": "minimal criterion: lowest admissible score on a child",
+    "mc_upper": "minimal criterion: highest admissible score on a child",
+    "mutate_interval": "iterations between reproductions (N_mutate)",
+    "transfer_interval": "iterations between transfer rounds (N_transfer)",
+    "novelty_k": "nearest neighbours in the novelty score",
+    "obstacles": "obstacle types that may appear: any of roughness,stump,gap,stairs",
+    "learning_rate": "ES (Adam) initial learning rate",
+    "learning_rate_decay": "learning-rate decay per step",
+    "learning_rate_floor": "lowest learning rate",
+    "sigma": "ES initial noise standard deviation",
+    "sigma_decay": "noise decay per step",
+    "sigma_floor": "lowest noise standard deviation",
+    "l2_coeff": "L2 weight decay",
+    "noise_seed": "seed of the shared noise table",
+    "noise_size": "values in the shared noise table",
+    "pairs_per_job": "mirrored pairs per job sent to a worker",
+    "snapshot_interval": "iterations between parameter snapshots",
+}
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="poet-coordinator", description=__doc__.splitlines()[0])
+    p.add_argument("--db", required=True, type=Path, help="the run's SQLite file (created or resumed)")
+    p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="Zenoh endpoint workers connect to")
+    p.add_argument(
+        "--local-workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="worker processes started on this machine (default: its core count; 0: none)",
+    )
+    p.add_argument("--namespace", default=DEFAULT_NAMESPACE, help="Zenoh key prefix of this run")
+    p.add_argument(
+        "--iterations", type=int, help="stop once this many iterations exist (default: run forever)"
+    )
+    p.add_argument(
+        "--preset", choices=sorted(PRESETS), help="'paper' = the paper's settings; default: 'default'"
+    )
+    p.add_argument("--config", type=Path, help="TOML file with settings (same names as the flags)")
+    p.add_argument(
+        "--override-config",
+        action="store_true",
+        help="resume an existing run with a different config (recorded in the database)",
+    )
+    p.add_argument(
+        "--lease-s", type=float, default=DEFAULT_LEASE_S, help="seconds before an unanswered job is re-issued"
+    )
+    p.add_argument(
+        "--cache-dir", type=Path, help="noise table cache (default: $POET_CACHE_DIR or ~/.cache/poet)"
+    )
+    p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    group = p.add_argument_group("POET and ES settings (defaults: the preset's)")
+    for f in fields(PoetConfig):
+        kind = {"int": int, "float": float}.get(str(f.type), str)
+        group.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, help=_HELP[f.name])
+    return p
+
+
+def _config(args: argparse.Namespace, stored: PoetConfig | None) -> PoetConfig:
+    flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
+    toml = load_toml(args.config) if args.config else {}
+    explicit = args.preset is not None or bool(toml) or any(v is not None for v in flags.values())
+    if stored is not None and not explicit:
+        return stored
+    config = build_config(args.preset, toml, flags)
+    if stored is not None and config != stored:
+        if not args.override_config:
+            raise ConfigError(
+                f"{args.db} was started with a different config: "
+                + "; ".join(stored.differences(config))
+                + ". Resume without settings to continue it, or add --override-config"
+            )
+        log.warning("config changed by --override-config: %s", "; ".join(stored.differences(config)))
+    return config
+
+
+def _check_args(args: argparse.Namespace) -> None:
+    check_endpoint(args.listen)
+    check_namespace(args.namespace)
+    if args.local_workers < 0:
+        raise ConfigError(f"--local-workers: must be >= 0, got {args.local_workers}")
+    if args.iterations is not None and args.iterations < 0:
+        raise ConfigError(f"--iterations: must be >= 0, got {args.iterations}")
+    if not args.lease_s > 0:
+        raise ConfigError(f"--lease-s: must be > 0, got {args.lease_s}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
+    logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        _check_args(args)
+        stored = RunStore.open(args.db, readonly=True).config if args.db.exists() else None
+        config = _config(args, stored)
+    except (ConfigError, StoreError, EndpointError, ValueError) as error:
+        print(f"poet-coordinator: {error}", file=sys.stderr)
+        return 2
+    table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
+    try:
+        service = RolloutService(args.listen, table, args.namespace, lease_s=args.lease_s).start()
+    except ServiceError as error:
+        print(f"poet-coordinator: {error}", file=sys.stderr)
+        return 1
+    try:
+        return _run(args, config, stored, service, table)
+    finally:
+        service.close()
+
+
+def _run(
+    args, config: PoetConfig, stored: PoetConfig | None, service: RolloutService, table: NoiseTable
+) -> int:
+    store = RunStore.open(args.db) if stored is not None else RunStore.create(args.db, config)
+    if stored is not None and config != stored:
+        store.replace_config(config)
+    workers = LocalWorkers(args.listen, args.namespace, args.local_workers, _worker_args(args)).start()
+    progress = Progress(service, args.iterations)
+
+    def on_iteration(summary) -> None:
+        store.set_live(service.worker_count, service.process_count, args.listen)
+        progress(summary)
+
+    try:
+        poet = Poet(config, store, service, table, on_iteration)
+        log.info(
+            "run %s: iteration %d, listening on %s (namespace %s)",
+            args.db,
+            poet.state.iteration,
+            args.listen,
+            args.namespace,
+        )
+        poet.run(args.iterations)
+        return 0
+    except KeyboardInterrupt:
+        log.info("interrupted; the last committed iteration is kept in %s", args.db)
+        return 130
+    finally:
+        workers.stop()
+        store.close()
+
+
+def _worker_args(args: argparse.Namespace) -> list[str]:
+    return ["--cache-dir", str(args.cache_dir)] if args.cache_dir else []
+
+
+if __name__ == "__main__":
+    sys.exit(main())

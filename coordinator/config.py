@@ -1,0 +1,167 @@
+"""A POET run's configuration: every number of the paper, with presets, TOML and flags.
+
+``--preset paper`` is exactly the paper (§4.1-4.2 and the supplement).  The default
+preset keeps the paper's algorithm and ES settings but shrinks the work per
+iteration so that one 2-core machine shows POET working within an hour (see
+README.md for what it changes and what a user sees).  Values come, in increasing
+priority, from the preset, a TOML file (``--config run.toml``, same names as the
+fields below, with ``-`` or ``_``) and command-line flags.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from protocol.noise_table import DEFAULT_SIZE
+
+OBSTACLE_NAMES = ("roughness", "stump", "gap", "stairs")
+
+
+class ConfigError(ValueError):
+    """A configuration value or file that is not valid; the message names it."""
+
+
+@dataclass(frozen=True)
+class PoetConfig:
+    """Everything that defines a run; two runs with equal configs compute the same."""
+
+    seed: int = 0
+    population: int = 512
+    max_steps: int = 2000
+    capacity: int = 20
+    max_children: int = 512
+    max_admitted: int = 1
+    repro_threshold: float = 200.0
+    mc_lower: float = 50.0
+    mc_upper: float = 300.0
+    mutate_interval: int = 200
+    transfer_interval: int = 25
+    novelty_k: int = 5
+    obstacles: str = "roughness,stump,gap,stairs"
+    learning_rate: float = 0.01
+    learning_rate_decay: float = 0.9999
+    learning_rate_floor: float = 0.001
+    sigma: float = 0.1
+    sigma_decay: float = 0.999
+    sigma_floor: float = 0.01
+    l2_coeff: float = 0.01
+    noise_seed: int = 0
+    noise_size: int = DEFAULT_SIZE
+    pairs_per_job: int = 4
+    snapshot_interval: int = 25
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            expected = int if f.type in ("int", int) else float if f.type in ("float", float) else str
+            if expected is float and isinstance(value, int) and not isinstance(value, bool):
+                object.__setattr__(self, f.name, float(value))
+                value = float(value)
+            if isinstance(value, bool) or not isinstance(value, expected):
+                raise ConfigError(f"{_flag(f.name)}: expected {expected.__name__}, got {value!r}")
+            if expected is float and not math.isfinite(value):
+                raise ConfigError(f"{_flag(f.name)}: must be finite, got {value!r}")
+        self._check_ranges()
+
+    def _check_ranges(self) -> None:
+        positive = (
+            "population",
+            "max_steps",
+            "capacity",
+            "max_admitted",
+            "mutate_interval",
+            "transfer_interval",
+            "novelty_k",
+            "pairs_per_job",
+            "snapshot_interval",
+            "learning_rate",
+            "sigma",
+        )
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise ConfigError(f"{_flag(name)}: must be > 0, got {getattr(self, name)!r}")
+        if self.population % 2:
+            raise ConfigError(f"--population: must be even (mirrored pairs), got {self.population}")
+        if self.max_children < 0 or self.seed < 0 or self.noise_seed < 0:
+            raise ConfigError("--max-children, --seed and --noise-seed must not be negative")
+        if self.mc_lower > self.mc_upper:
+            raise ConfigError(f"--mc-lower {self.mc_lower} is above --mc-upper {self.mc_upper}")
+        for name in ("learning_rate_decay", "sigma_decay"):
+            if not 0 < getattr(self, name) <= 1:
+                raise ConfigError(f"{_flag(name)}: must be in (0, 1], got {getattr(self, name)!r}")
+        if self.noise_size < 2 * 2804:
+            raise ConfigError(f"--noise-size: at least {2 * 2804} values, got {self.noise_size}")
+        names = [name.strip() for name in self.obstacles.split(",") if name.strip()]
+        unknown = [name for name in names if name not in OBSTACLE_NAMES]
+        if unknown or not names:
+            raise ConfigError(
+                f"--obstacles: {', '.join(unknown) or 'empty'} not among {', '.join(OBSTACLE_NAMES)}"
+            )
+
+    def to_json(self) -> str:
+        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, text: str) -> PoetConfig:
+        return cls(**json.loads(text))
+
+    def differences(self, other: PoetConfig) -> list[str]:
+        """Human-readable fields that differ between two configs."""
+        return [
+            f"{_flag(f.name)}: {getattr(self, f.name)!r} -> {getattr(other, f.name)!r}"
+            for f in fields(self)
+            if getattr(self, f.name) != getattr(other, f.name)
+        ]
+
+
+# The default preset: POET's algorithm and ES settings, less work per iteration.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "default": {
+        "population": 96,
+        "max_children": 16,
+        "mutate_interval": 25,
+        "transfer_interval": 25,
+        "capacity": 10,
+    },
+}
+
+FIELD_NAMES = tuple(f.name for f in fields(PoetConfig))
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def load_toml(path: Path) -> dict[str, Any]:
+    """Settings from a TOML file; unknown keys are an error naming them."""
+    try:
+        data = tomllib.loads(Path(path).read_text())
+    except OSError as error:
+        raise ConfigError(f"--config {path}: cannot read ({error.strerror})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"--config {path}: not valid TOML ({error})") from None
+    settings = {key.replace("-", "_"): value for key, value in data.items()}
+    unknown = sorted(set(settings) - set(FIELD_NAMES) - {"preset"})
+    if unknown:
+        raise ConfigError(f"--config {path}: unknown setting(s) {', '.join(unknown)}")
+    return settings
+
+
+def build_config(preset: str, toml: dict[str, Any], flags: dict[str, Any]) -> PoetConfig:
+    """The config from a preset, then TOML settings, then flags (None = not given)."""
+    preset = toml.pop("preset", preset) if preset is None else preset
+    preset = preset or "default"
+    if preset not in PRESETS:
+        raise ConfigError(f"--preset: {preset!r} is not one of {', '.join(PRESETS)}")
+    values = {**PRESETS[preset], **toml, **{k: v for k, v in flags.items() if v is not None}}
+    try:
+        return PoetConfig(**values)
+    except TypeError as error:
+        raise ConfigError(f"configuration: {error}") from None

@@ -1,0 +1,433 @@
+"""POET's main loop (paper Algorithms 2, 1 and 4) on top of the rollout service.
+
+Each iteration ``t``:
+
+1. if ``t > 0`` and ``t % mutate_interval == 0``: MUTATE_ENVS (Algorithm 1): agents
+   scoring at least the reproduction threshold on their own environment become
+   parents; ``max_children`` children are mutated from uniformly chosen parents, each
+   with a new seed; duplicates of any active, archived or earlier child environment
+   are dropped; the parent's agent must satisfy the minimal criterion on the child;
+   the rest are ranked by novelty; in that order each child gets the transfer test
+   (Algorithm 4 over all current agents) and must satisfy the MC again; at most
+   ``max_admitted`` are admitted; the oldest pairs beyond ``capacity`` are archived;
+2. one ES step for every active pair (and an evaluation of its current agent: the
+   score recorded for iteration ``t``);
+3. if there are several pairs and ``t % transfer_interval == 0``: transfers
+   (Algorithm 4): every other agent is tried on each target directly and as a
+   proposal (one ES step on the target with the target's optimizer settings); the
+   best replaces the target's agent only if it scores higher, and the target's
+   optimizer is reset.
+
+Each phase submits all of its rollouts at once, so workers stay busy across pairs.
+Every random draw comes from one seeded generator in a fixed order and every rollout
+is deterministic, so a run's outcome depends only on its config; the state after each
+iteration is committed in one transaction, so a killed run resumes exactly.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from coordinator import environments
+from coordinator.config import PoetConfig
+from coordinator.es import ESConfig, OptimizerState, es_update, fresh_state, propose
+from coordinator.job_plan import JobPlan
+from coordinator.service import RolloutService
+from coordinator.store import IterationRecord, Pair, RunState, RunStore, encoding_json
+from protocol.controller import initial_parameters
+from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
+from protocol.messages import EnvSpec
+from protocol.noise_table import NoiseTable, draw_offsets
+from protocol.stable_random import StableRandom
+
+log = logging.getLogger("poet.loop")
+
+SEED_RANGE = 2**31
+
+
+def es_config_of(config: PoetConfig) -> ESConfig:
+    """The ES settings of a run."""
+    return ESConfig(
+        population=config.population,
+        learning_rate=config.learning_rate,
+        learning_rate_decay=config.learning_rate_decay,
+        learning_rate_floor=config.learning_rate_floor,
+        sigma=config.sigma,
+        sigma_decay=config.sigma_decay,
+        sigma_floor=config.sigma_floor,
+        l2_coeff=config.l2_coeff,
+    )
+
+
+def initial_state(config: PoetConfig) -> RunState:
+    """A single flat environment with a randomly initialized agent (Algorithm 2's start)."""
+    rng = StableRandom(config.seed)
+    theta = initial_parameters(rng.integers(0, SEED_RANGE))
+    pair = Pair(0, FLAT, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(es_config_of(config)))
+    return RunState(0, rng.get_state(), 1, [pair])
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One agent tried on a target environment (Algorithm 4)."""
+
+    source_id: int
+    kind: str  # "direct" or "proposal"
+    theta: np.ndarray
+    score: float
+
+
+@dataclass(frozen=True)
+class IterationSummary:
+    """What the progress display shows after an iteration."""
+
+    iteration: int
+    scores: dict[int, tuple[float, bool]]  # env id -> (score, solved)
+    archived: int
+    seconds: float
+    episodes: int
+    env_steps: int
+
+
+def env_spec(pair: Pair) -> EnvSpec:
+    return EnvSpec(pair.encoding, pair.seed)
+
+
+class Poet:
+    """One run: its state, its store and the service that evaluates its rollouts."""
+
+    def __init__(
+        self,
+        config: PoetConfig,
+        store: RunStore,
+        service: RolloutService,
+        table: NoiseTable,
+        on_iteration: Callable[[IterationSummary], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.es = es_config_of(config)
+        self.store = store
+        self.service = service
+        self.table = table
+        self.allowed = environments.parse_obstacles(config.obstacles)
+        self.state = store.load_state() or initial_state(config)
+        self.rng = StableRandom(0)
+        self.rng.set_state(self.state.rng_state)
+        self.on_iteration = on_iteration
+        self._episodes = 0
+        self._env_steps = 0
+
+    # ------------------------------------------------------------ main loop
+
+    def run(self, iterations: int | None) -> None:
+        """Iterate until ``iterations`` iterations exist in total (forever if None)."""
+        while iterations is None or self.state.iteration < iterations:
+            self.iterate()
+
+    def iterate(self) -> None:
+        """Run and commit iteration ``self.state.iteration``."""
+        t = self.state.iteration
+        started = time.monotonic()
+        self._episodes = self._env_steps = 0
+        record = IterationRecord(t, self.state, changed_pairs=[])
+        if t > 0 and t % self.config.mutate_interval == 0:
+            self._mutate_envs(t, record)
+        active = self.state.active
+        scores = self._es_steps(t, active, record)
+        if len(active) > 1 and t % self.config.transfer_interval == 0:
+            self._transfers(t, active, record)
+        if t % self.config.snapshot_interval == 0:
+            record.snapshots = list(active)
+        record.changed_pairs = self._changed(record.changed_pairs, active)
+        self.state.iteration = t + 1
+        self.state.rng_state = self.rng.get_state()
+        seconds = time.monotonic() - started
+        record.log = {
+            "finished_at": time.time(),
+            "seconds": seconds,
+            "episodes": self._episodes,
+            "env_steps": self._env_steps,
+            "workers": self.service.worker_count,
+            "processes": self.service.process_count,
+        }
+        self.store.commit_iteration(record)
+        if self.on_iteration is not None:
+            archived = sum(1 for pair in self.state.pairs if pair.archived_iteration is not None)
+            self.on_iteration(IterationSummary(t, scores, archived, seconds, self._episodes, self._env_steps))
+
+    @staticmethod
+    def _changed(extra: list[Pair], active: list[Pair]) -> list[Pair]:
+        seen: dict[int, Pair] = {pair.env_id: pair for pair in extra}
+        seen.update({pair.env_id: pair for pair in active})
+        return list(seen.values())
+
+    def _run(self, plan: JobPlan) -> None:
+        plan.run()
+        self._episodes += plan.episodes
+        self._env_steps += plan.env_steps
+
+    # ------------------------------------------------------------ ES steps
+
+    def _es_steps(self, t: int, active: list[Pair], record: IterationRecord) -> dict[int, tuple[float, bool]]:
+        plan = JobPlan(self.service, self.config.pairs_per_job)
+        requests = []
+        for pair in active:
+            offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
+            mirrored = plan.mirrored(
+                pair.theta, pair.optimizer.sigma, offsets, env_spec(pair), self.config.max_steps
+            )
+            evaluation = plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps)
+            requests.append((pair, offsets, mirrored, evaluation))
+        self._run(plan)
+        scores = {}
+        for pair, offsets, mirrored, evaluation in requests:
+            outcome = plan.evaluation(evaluation)
+            solved = outcome.reached_end and outcome.reward >= SOLVED_SCORE
+            scores[pair.env_id] = (outcome.reward, solved)
+            record.scores.append(
+                {
+                    "iteration": t,
+                    "env_id": pair.env_id,
+                    "score": outcome.reward,
+                    "steps": outcome.steps,
+                    "reached_end": int(outcome.reached_end),
+                }
+            )
+            pair.theta, pair.optimizer = es_update(
+                pair.theta, pair.optimizer, offsets, plan.returns(mirrored), self.table, self.es
+            )
+        return scores
+
+    # ------------------------------------------------------------ Algorithm 4
+
+    def _evaluate_candidates(
+        self, targets: Sequence[tuple[EnvSpec, OptimizerState, int | None]], sources: Sequence[Pair]
+    ) -> list[list[Candidate]]:
+        """For each target (env, optimizer, own env id): every other source, direct and proposed.
+
+        Two rounds: direct evaluations and the proposals' ES rollouts together, then
+        the proposals' evaluations.  Candidates come in source order, direct first.
+        """
+        max_steps = self.config.max_steps
+        plan = JobPlan(self.service, self.config.pairs_per_job)
+        pending = []
+        for index, (env, optimizer, own_id) in enumerate(targets):
+            for source in sources:
+                if source.env_id != own_id:
+                    direct = plan.evaluate(source.theta, env, max_steps)
+                    offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
+                    mirrored = plan.mirrored(source.theta, optimizer.sigma, offsets, env, max_steps)
+                    pending.append((index, env, optimizer, source, direct, offsets, mirrored))
+        self._run(plan)
+        proposals = JobPlan(self.service, self.config.pairs_per_job)
+        proposed = []
+        for _, env, optimizer, source, _, offsets, mirrored in pending:
+            theta = propose(source.theta, optimizer, offsets, plan.returns(mirrored), self.table, self.es)
+            proposed.append((theta, proposals.evaluate(theta, env, max_steps)))
+        self._run(proposals)
+        results: list[list[Candidate]] = [[] for _ in targets]
+        for (index, _, _, source, direct, _, _), (theta, handle) in zip(pending, proposed):
+            results[index].append(
+                Candidate(source.env_id, "direct", source.theta, plan.evaluation(direct).reward)
+            )
+            results[index].append(
+                Candidate(source.env_id, "proposal", theta, proposals.evaluation(handle).reward)
+            )
+        return results
+
+    @staticmethod
+    def _best(candidates: Sequence[Candidate]) -> Candidate:
+        """The highest score; ties go to the earliest candidate (a fixed order)."""
+        return max(candidates, key=lambda c: c.score)
+
+    def _transfers(self, t: int, active: list[Pair], record: IterationRecord) -> None:
+        plan = JobPlan(self.service, self.config.pairs_per_job)
+        own = {
+            pair.env_id: plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps) for pair in active
+        }
+        self._run(plan)
+        own_scores = {env_id: plan.evaluation(handle).reward for env_id, handle in own.items()}
+        sources = [replace(pair, theta=pair.theta.copy()) for pair in active]  # every theta_{t+1}
+        targets = [(env_spec(pair), pair.optimizer, pair.env_id) for pair in active]
+        for pair, candidates in zip(active, self._evaluate_candidates(targets, sources)):
+            best = self._best(candidates)
+            accepted = best.score > own_scores[pair.env_id]
+            for candidate in candidates:
+                self._record_transfer(
+                    record,
+                    t,
+                    candidate,
+                    own_scores[pair.env_id],
+                    accepted and candidate is best,
+                    target_id=pair.env_id,
+                )
+            if accepted:
+                pair.theta = best.theta.copy()
+                pair.optimizer = fresh_state(self.es)
+                log.info(
+                    "iteration %d: env %d accepted a %s transfer from env %d (%.1f > %.1f)",
+                    t,
+                    pair.env_id,
+                    best.kind,
+                    best.source_id,
+                    best.score,
+                    own_scores[pair.env_id],
+                )
+
+    @staticmethod
+    def _record_transfer(
+        record: IterationRecord,
+        t: int,
+        candidate: Candidate,
+        target_score: float,
+        accepted: bool,
+        target_id: int | None = None,
+        child: int | None = None,
+    ) -> None:
+        """One transfer attempt: onto an active pair (``target_id``) or a child being tested."""
+        record.transfers.append(
+            {
+                "iteration": t,
+                "attempt": len(record.transfers),
+                "source_id": candidate.source_id,
+                "target_id": target_id,
+                "child": child,
+                "kind": candidate.kind,
+                "score": candidate.score,
+                "target_score": target_score,
+                "accepted": int(accepted),
+            }
+        )
+
+    # ------------------------------------------------------------ Algorithm 1
+
+    def _mutate_envs(self, t: int, record: IterationRecord) -> None:
+        active = self.state.active
+        plan = JobPlan(self.service, self.config.pairs_per_job)
+        handles = {
+            pair.env_id: plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps) for pair in active
+        }
+        self._run(plan)
+        scores = {env_id: plan.evaluation(handle).reward for env_id, handle in handles.items()}
+        parents = environments.eligible_parents(scores, self.config.repro_threshold)
+        if not parents:
+            log.info(
+                "iteration %d: no agent reached the reproduction threshold %.0f",
+                t,
+                self.config.repro_threshold,
+            )
+            return
+        by_id = {pair.env_id: pair for pair in active}
+        children = self._make_children(parents, by_id)
+        known = [pair.encoding for pair in self.state.pairs]
+        fates: list[str | None] = []
+        seen = set(known)
+        for _, encoding, _ in children:
+            fates.append("duplicate" if encoding in seen else None)
+            seen.add(encoding)
+        plan = JobPlan(self.service, self.config.pairs_per_job)
+        mc_handles = {
+            i: plan.evaluate(by_id[parent].theta, EnvSpec(encoding, seed), self.config.max_steps)
+            for i, (parent, encoding, seed) in enumerate(children)
+            if fates[i] is None
+        }
+        self._run(plan)
+        parent_scores = {i: plan.evaluation(handle).reward for i, handle in mc_handles.items()}
+        for i, score in parent_scores.items():
+            if not environments.minimal_criterion(score, self.config.mc_lower, self.config.mc_upper):
+                fates[i] = "failed_mc"
+        passing = [i for i in range(len(children)) if fates[i] is None]
+        novelties = {i: environments.novelty(children[i][1], known, self.config.novelty_k) for i in passing}
+        ranked = [
+            passing[j]
+            for j in environments.rank_by_novelty(
+                [children[i][1] for i in passing], known, self.config.novelty_k
+            )
+        ]
+        transfer_scores: dict[int, float] = {}
+        admitted = 0
+        for i in ranked:
+            if admitted >= self.config.max_admitted:
+                fates[i] = "over_cap"
+                continue
+            parent, encoding, seed = children[i]
+            child_optimizer = fresh_state(self.es)
+            (candidates,) = self._evaluate_candidates(
+                [(EnvSpec(encoding, seed), child_optimizer, None)], active
+            )
+            best = self._best(candidates)
+            transfer_scores[i] = best.score
+            passes = environments.minimal_criterion(best.score, self.config.mc_lower, self.config.mc_upper)
+            for candidate in candidates:
+                self._record_transfer(
+                    record, t, candidate, parent_scores[i], passes and candidate is best, child=i
+                )
+            if not passes:
+                fates[i] = "failed_mc_after_transfer"
+                continue
+            fates[i] = "admitted"
+            admitted += 1
+            child = Pair(
+                self.state.next_env_id,
+                encoding,
+                seed,
+                parent,
+                t,
+                best.theta.copy(),
+                child_optimizer,
+                novelty=novelties[i],
+            )
+            self.state.next_env_id += 1
+            self.state.pairs.append(child)
+            record.changed_pairs.append(child)
+            log.info(
+                "iteration %d: admitted env %d (child of %d, novelty %.2f, score %.1f)",
+                t,
+                child.env_id,
+                parent,
+                novelties[i],
+                best.score,
+            )
+        self._record_children(record, t, children, fates, parent_scores, novelties, transfer_scores)
+        self._archive_oldest(t, record)
+
+    def _make_children(
+        self, parents: list[int], by_id: dict[int, Pair]
+    ) -> list[tuple[int, EnvEncoding, int]]:
+        chosen = environments.choose_parents(parents, self.config.max_children, self.rng)
+        children = []
+        for parent in chosen:
+            encoding = environments.mutate(by_id[parent].encoding, self.rng, self.allowed)
+            children.append((parent, encoding, self.rng.integers(0, SEED_RANGE)))
+        return children
+
+    def _record_children(self, record, t, children, fates, parent_scores, novelties, transfer_scores) -> None:
+        admitted_ids = {pair.encoding: pair.env_id for pair in record.changed_pairs}
+        for i, (parent, encoding, seed) in enumerate(children):
+            record.children.append(
+                {
+                    "iteration": t,
+                    "child": i,
+                    "parent_id": parent,
+                    "encoding": encoding_json(encoding),
+                    "seed": seed,
+                    "fate": fates[i],
+                    "parent_score": parent_scores.get(i),
+                    "novelty": novelties.get(i),
+                    "transfer_score": transfer_scores.get(i),
+                    "env_id": admitted_ids.get(encoding) if fates[i] == "admitted" else None,
+                }
+            )
+
+    def _archive_oldest(self, t: int, record: IterationRecord) -> None:
+        active_ids = [pair.env_id for pair in self.state.active]
+        for env_id in environments.oldest_to_archive(active_ids, self.config.capacity):
+            pair = next(p for p in self.state.pairs if p.env_id == env_id)
+            pair.archived_iteration = t
+            record.changed_pairs.append(pair)
+            log.info("iteration %d: archived env %d", t, env_id)
