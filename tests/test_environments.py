@@ -1,0 +1,526 @@
+"""Environment generation: obstacle sets, mutation, novelty, the MC, admission, parents, archive."""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+
+import pytest
+
+from coordinator.environments import (
+    ADMITTED,
+    ALL_OBSTACLES,
+    CHILD_FATES,
+    DUPLICATE,
+    FAILED_MC,
+    FAILED_MC_AFTER_TRANSFER,
+    FATES,
+    NOT_ELIGIBLE,
+    OVER_CAP,
+    ObstacleSet,
+    choose_parents,
+    combine_fates,
+    difficulty,
+    difficulty_class,
+    duplicate_flags,
+    eligible_parents,
+    minimal_criterion,
+    mutate,
+    next_to_transfer,
+    novelties,
+    novelty,
+    oldest_to_archive,
+    parse_obstacles,
+    rank_by_novelty,
+    screen_children,
+    select_admitted,
+)
+from protocol.encoding import FLAT, GENE_KEYS, MAXIMA, MUTATION_STEPS, EnvEncoding
+from protocol.stable_random import StableRandom
+
+# random() values that StableRandom.integers(-1, 2) maps to -1, 0 and +1.
+DOWN, STAY, UP = 0.1, 0.5, 0.9
+PICK, SKIP = 0.1, 0.9  # a gene pick draw below / above 1/2
+PLUS, MINUS = 0.2, 0.7  # a sign draw: below 1/2 adds
+
+STUMP = parse_obstacles("stump")
+GAP = parse_obstacles("gap")
+ROUGH = parse_obstacles("roughness")
+STAIRS = parse_obstacles("stairs")
+
+# No gene of MIDDLE sits at a bound, so every picked gene visibly changes.
+MIDDLE = EnvEncoding(roughness=2.0, stump_height=(1.0, 2.0), gap_width=(2.0, 4.0), step_height=(1.0, 2.0),
+                     step_number=5)
+
+
+class ScriptedRandom:
+    """Hands out a fixed list of random() values, mapped to uniform/integers as StableRandom does."""
+
+    def __init__(self, values: list[float]) -> None:
+        self._values = list(values)
+
+    def random(self) -> float:
+        if not self._values:
+            raise AssertionError("mutation drew more random numbers than scripted")
+        return self._values.pop(0)
+
+    def uniform(self, low: float, high: float) -> float:
+        return low + (high - low) * self.random()
+
+    def integers(self, low: int, high: int) -> int:
+        return low + math.floor(self.random() * (high - low))
+
+    def assert_done(self) -> None:
+        assert self._values == [], f"unused scripted draws {self._values}"
+
+
+def scripted_mutate(parent: EnvEncoding, allowed: ObstacleSet, values: list[float]) -> EnvEncoding:
+    rng = ScriptedRandom(values)
+    child = mutate(parent, rng, allowed)  # type: ignore[arg-type]
+    rng.assert_done()
+    return child
+
+
+def changed_genes(parent: EnvEncoding, child: EnvEncoding) -> set[str]:
+    return {gene for gene in GENE_KEYS if getattr(parent, gene) != getattr(child, gene)}
+
+
+# --- obstacle sets ---------------------------------------------------------------------------------
+
+
+def test_default_obstacle_set_allows_every_gene() -> None:
+    assert ObstacleSet().genes == GENE_KEYS
+    assert ALL_OBSTACLES == parse_obstacles("roughness,stump,gap,stairs")
+
+
+def test_parse_obstacles_maps_names_to_genes_in_gene_order() -> None:
+    paper_second_experiment = parse_obstacles(" stump, gap ,roughness")
+    assert paper_second_experiment.genes == ("roughness", "stump_height", "gap_width")
+    assert STAIRS.genes == ("step_height", "step_number")
+    assert str(paper_second_experiment) == "roughness,stump,gap"
+    assert parse_obstacles(str(paper_second_experiment)) == paper_second_experiment
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("stump,wall,bumps", "unknown obstacle type(s) bumps, wall"),
+        ("Stump", "unknown obstacle type(s) Stump"),
+        ("", "empty"),
+        (" , ", "empty"),
+        ("stump,,gap", "empty name between commas"),
+    ],
+)
+def test_parse_obstacles_errors_name_the_problem(text: str, message: str) -> None:
+    with pytest.raises(ValueError) as info:
+        parse_obstacles(text)
+    assert message in str(info.value)
+    assert "roughness, stump, gap, stairs" in str(info.value) or "between commas" in str(info.value)
+
+
+def test_empty_obstacle_set_is_refused() -> None:
+    with pytest.raises(ValueError, match="empty"):
+        ObstacleSet(frozenset())
+
+
+# --- mutation: first mutations -----------------------------------------------------------------------
+
+
+def test_first_mutation_sets_table_1_initial_intervals() -> None:
+    assert scripted_mutate(FLAT, STUMP, [PICK]) == EnvEncoding(stump_height=(0.0, 0.4))
+    assert scripted_mutate(FLAT, GAP, [PICK]) == EnvEncoding(gap_width=(0.0, 0.8))
+    assert scripted_mutate(FLAT, STAIRS, [PICK, SKIP]) == EnvEncoding(step_height=(0.0, 0.4))
+
+
+def test_first_roughness_mutation_is_uniform_up_to_0_6() -> None:
+    assert scripted_mutate(FLAT, ROUGH, [PICK, 0.5]).roughness == pytest.approx(0.3)
+    values = [mutate(FLAT, StableRandom(seed), ROUGH).roughness for seed in range(300)]
+    assert all(0.0 <= value < 0.6 for value in values)
+    assert min(values) < 0.05 and max(values) > 0.55
+
+
+def test_step_number_alone_brings_the_initial_step_height() -> None:
+    child = scripted_mutate(FLAT, STAIRS, [SKIP, PICK])
+    assert child == EnvEncoding(step_height=(0.0, 0.4), step_number=1)
+
+
+def test_first_step_number_keeps_an_existing_step_height() -> None:
+    parent = EnvEncoding(step_height=(0.6, 1.0))
+    assert scripted_mutate(parent, STAIRS, [SKIP, PICK]) == EnvEncoding(step_height=(0.6, 1.0), step_number=1)
+
+
+# --- mutation: later mutations -------------------------------------------------------------------------
+
+
+def test_roughness_adds_or_subtracts_a_uniform_step() -> None:
+    parent = EnvEncoding(roughness=2.0)
+    assert scripted_mutate(parent, ROUGH, [PICK, PLUS, 0.5]).roughness == pytest.approx(2.3)
+    assert scripted_mutate(parent, ROUGH, [PICK, MINUS, 0.5]).roughness == pytest.approx(1.7)
+
+
+def test_roughness_is_clipped_to_0_and_10() -> None:
+    assert scripted_mutate(EnvEncoding(roughness=9.9), ROUGH, [PICK, PLUS, 0.5]).roughness == 10.0
+    assert scripted_mutate(EnvEncoding(roughness=0.1), ROUGH, [PICK, MINUS, 0.5]).roughness == 0.0
+
+
+def test_roughness_steps_stay_below_0_6_in_both_directions() -> None:
+    parent = EnvEncoding(roughness=5.0)
+    deltas = [mutate(parent, StableRandom(seed), ROUGH).roughness - 5.0 for seed in range(400)]
+    assert all(0.0 < abs(delta) < 0.6 for delta in deltas)
+    assert sum(delta > 0 for delta in deltas) > 150 and sum(delta < 0 for delta in deltas) > 150
+
+
+def test_interval_ends_move_by_exactly_one_step() -> None:
+    parent = EnvEncoding(stump_height=(0.4, 1.0), gap_width=(0.8, 2.0))
+    assert scripted_mutate(parent, STUMP, [PICK, UP, UP]).stump_height == (0.6, 1.2)
+    assert scripted_mutate(parent, STUMP, [PICK, DOWN, STAY]).stump_height == (0.2, 1.0)
+    assert scripted_mutate(parent, GAP, [PICK, STAY, UP]).gap_width == (0.8, 2.4)
+    assert scripted_mutate(parent, GAP, [PICK, UP, DOWN]).gap_width == (1.2, 1.6)
+
+
+def test_interval_moves_are_redrawn_while_both_stay() -> None:
+    parent = EnvEncoding(stump_height=(0.4, 1.0))
+    child = scripted_mutate(parent, STUMP, [PICK, STAY, STAY, STAY, STAY, DOWN, STAY])
+    assert child.stump_height == (0.2, 1.0)
+
+
+def test_interval_ends_are_clipped_at_the_maximum_and_at_0() -> None:
+    top = scripted_mutate(EnvEncoding(stump_height=(4.8, 5.0)), STUMP, [PICK, UP, UP])
+    assert top.stump_height == (5.0, 5.0)
+    top = scripted_mutate(EnvEncoding(gap_width=(9.6, 10.0)), GAP, [PICK, STAY, UP])
+    assert top.gap_width == (9.6, 10.0)
+    bottom = scripted_mutate(EnvEncoding(stump_height=(0.0, 0.4)), STUMP, [PICK, DOWN, DOWN])
+    assert bottom.stump_height == (0.0, 0.2)
+
+
+def test_crossing_ends_are_sorted_so_lo_stays_below_hi() -> None:
+    parent = EnvEncoding(step_height=(0.6, 0.6))
+    assert scripted_mutate(parent, STAIRS, [PICK, SKIP, UP, DOWN]).step_height == (0.4, 0.8)
+    parent = EnvEncoding(gap_width=(1.2, 1.2))
+    assert scripted_mutate(parent, GAP, [PICK, UP, STAY]).gap_width == (1.2, 1.6)
+
+
+def test_step_number_moves_by_one_within_1_and_9() -> None:
+    def stairs(number: int) -> EnvEncoding:
+        return EnvEncoding(step_height=(0.0, 0.4), step_number=number)
+
+    assert scripted_mutate(stairs(3), STAIRS, [SKIP, PICK, PLUS]).step_number == 4
+    assert scripted_mutate(stairs(3), STAIRS, [SKIP, PICK, MINUS]).step_number == 2
+    assert scripted_mutate(stairs(9), STAIRS, [SKIP, PICK, PLUS]).step_number == 9
+    assert scripted_mutate(stairs(1), STAIRS, [SKIP, PICK, MINUS]).step_number == 1
+
+
+def test_grid_values_do_not_drift_along_mutation_paths() -> None:
+    up_twelve = EnvEncoding(stump_height=(0.0, 0.4))
+    for _ in range(10):
+        up_twelve = scripted_mutate(up_twelve, STUMP, [PICK, STAY, UP])
+    assert up_twelve.stump_height == (0.0, 2.4)
+    back = scripted_mutate(scripted_mutate(up_twelve, STUMP, [PICK, UP, UP]), STUMP, [PICK, DOWN, DOWN])
+    assert back == up_twelve and hash(back) == hash(up_twelve)
+
+
+def test_random_walks_stay_valid_and_on_the_step_grid() -> None:
+    rng = StableRandom(11)
+    encoding = FLAT
+    for _ in range(3000):
+        child = mutate(encoding, rng)
+        for gene in ("stump_height", "gap_width", "step_height"):
+            interval, old = getattr(child, gene), getattr(encoding, gene)
+            if interval is None:
+                continue
+            step = MUTATION_STEPS[gene]
+            assert 0.0 <= interval[0] <= interval[1] <= MAXIMA[gene]
+            assert all(value == round(round(value / step) * step, 10) for value in interval)
+            if old is not None:
+                assert {round(abs(a - b) / step, 9) for a, b in zip(sorted(old), interval)} <= {0.0, 1.0}
+        if child.step_number is not None:
+            assert 1 <= child.step_number <= 9 and child.step_height is not None
+        encoding = child
+
+
+# --- mutation: which genes change -----------------------------------------------------------------------
+
+
+def test_disallowed_genes_never_change() -> None:
+    allowed = parse_obstacles("stump,gap")
+    for seed in range(300):
+        child = mutate(MIDDLE, StableRandom(seed), allowed)
+        assert changed_genes(MIDDLE, child) <= {"stump_height", "gap_width"}
+        assert changed_genes(MIDDLE, child)
+    no_stairs = parse_obstacles("roughness,stump,gap")
+    for seed in range(300):
+        child = mutate(FLAT, StableRandom(seed), no_stairs)
+        assert child.step_height is None and child.step_number is None
+
+
+def test_each_allowed_gene_is_picked_about_half_the_time_and_often_several() -> None:
+    counts: Counter[str] = Counter()
+    sizes: Counter[int] = Counter()
+    draws = 2000
+    rng = StableRandom(5)
+    for _ in range(draws):
+        changed = changed_genes(MIDDLE, mutate(MIDDLE, rng))
+        counts.update(changed)
+        sizes[len(changed)] += 1
+    # P(picked | at least one of five picked) = 0.5 / (1 - 1/32) = 0.516.
+    assert set(counts) == set(GENE_KEYS)
+    assert all(0.46 < counts[gene] / draws < 0.57 for gene in GENE_KEYS), counts
+    assert sizes[0] == 0 and sizes[1] > 200 and sizes[5] > 20 and sum(sizes[n] for n in (2, 3, 4)) > 1000
+
+
+def test_same_seed_gives_the_same_children() -> None:
+    def children(seed: int) -> list[EnvEncoding]:
+        rng = StableRandom(seed)
+        return [mutate(MIDDLE, rng) for _ in range(50)]
+
+    assert children(42) == children(42)
+    assert children(42) != children(43)
+
+
+# --- duplicates and the minimal criterion -----------------------------------------------------------
+
+
+def test_duplicates_against_existing_and_earlier_children() -> None:
+    a = EnvEncoding(stump_height=(0.0, 0.4))
+    b = EnvEncoding(gap_width=(0.0, 0.8))
+    same_as_a = EnvEncoding.from_dict({"stump_height": [0, 0.4]})
+    assert duplicate_flags([a, b, same_as_a, FLAT, b], [FLAT]) == [False, False, True, True, True]
+    assert duplicate_flags([], [FLAT]) == []
+
+
+def test_minimal_criterion_bounds_are_inclusive() -> None:
+    assert minimal_criterion(50.0) and minimal_criterion(300.0) and minimal_criterion(175.0)
+    assert not minimal_criterion(49.999) and not minimal_criterion(300.001)
+    assert not minimal_criterion(float("nan"))
+    assert minimal_criterion(25.0, lower=25.0, upper=340.0) and not minimal_criterion(341.0, 25.0, 340.0)
+
+
+def test_screen_children_in_the_papers_order() -> None:
+    duplicates = [True, False, False, False, False, True]
+    scores = [None, 49.0, 50.0, 300.5, 300.0, 150.0]
+    assert screen_children(duplicates, scores) == [DUPLICATE, FAILED_MC, None, FAILED_MC, None, DUPLICATE]
+    assert screen_children([False], [30.0], lower=25.0) == [None]
+
+
+def test_screen_children_refuses_missing_scores() -> None:
+    with pytest.raises(ValueError, match="child 1 is not a duplicate"):
+        screen_children([True, False], [None, None])
+    with pytest.raises(ValueError, match="2 duplicate flags but 1 scores"):
+        screen_children([True, False], [None])
+
+
+# --- novelty -------------------------------------------------------------------------------------------
+
+
+def test_novelty_is_the_mean_distance_to_the_k_nearest() -> None:
+    candidate = EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0))  # gene vector (3, 0, 4, 0, ...)
+    others = [
+        FLAT,  # distance 5
+        EnvEncoding(roughness=3.0),  # 4
+        EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0), gap_width=(0.0, 1.0)),  # 1
+        EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0), step_height=(2.0, 2.0), step_number=1),  # 3
+        EnvEncoding(roughness=9.0, stump_height=(0.0, 4.0), gap_width=(8.0, 8.0)),  # sqrt(36 + 128) = 12.8
+        EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0), gap_width=(0.0, 2.0)),  # 2
+    ]
+    assert novelty(candidate, others, k=1) == 1.0
+    assert novelty(candidate, others, k=3) == 2.0
+    assert novelty(candidate, others) == 3.0  # k = 5: (1 + 2 + 3 + 4 + 5) / 5
+    assert novelty(candidate, others, k=6) == pytest.approx((15 + math.sqrt(164)) / 6)
+
+
+def test_novelty_with_fewer_than_k_others_uses_all_of_them() -> None:
+    candidate = EnvEncoding(roughness=4.0)
+    assert novelty(candidate, [FLAT, EnvEncoding(roughness=2.0)], k=5) == 3.0
+
+
+def test_novelty_with_no_others_is_infinite() -> None:
+    assert novelty(FLAT, []) == math.inf
+    assert novelties([FLAT, MIDDLE], []) == [math.inf, math.inf]
+
+
+def test_novelty_refuses_k_below_1() -> None:
+    with pytest.raises(ValueError, match="k must be at least 1"):
+        novelty(FLAT, [FLAT], k=0)
+
+
+def test_novelty_counts_every_gene_unnormalized() -> None:
+    stairs = EnvEncoding(step_height=(1.0, 1.0), step_number=2)  # sqrt(1 + 1 + 4)
+    assert novelty(stairs, [FLAT]) == pytest.approx(math.sqrt(6.0))
+    assert novelty(EnvEncoding(gap_width=(3.0, 3.0)), [FLAT]) == pytest.approx(math.sqrt(18.0))
+
+
+def test_novelties_agree_with_novelty() -> None:
+    candidates = [FLAT, MIDDLE, EnvEncoding(roughness=1.0)]
+    others = [EnvEncoding(roughness=0.5), EnvEncoding(gap_width=(0.0, 0.8))]
+    assert novelties(candidates, others, 1) == [novelty(c, others, 1) for c in candidates]
+
+
+def test_rank_by_novelty_breaks_ties_by_creation_order() -> None:
+    others = [FLAT]
+    candidates = [
+        EnvEncoding(roughness=1.0),
+        EnvEncoding(roughness=2.0),
+        EnvEncoding(stump_height=(0.0, 1.0)),  # also 1.0 from FLAT
+        EnvEncoding(gap_width=(0.0, 2.0)),  # also 2.0
+        EnvEncoding(roughness=0.5),
+    ]
+    assert rank_by_novelty(candidates, others) == [1, 3, 0, 2, 4]
+    assert rank_by_novelty(candidates, []) == [0, 1, 2, 3, 4]
+    assert rank_by_novelty([], others) == []
+
+
+# --- admission after the transfer test ---------------------------------------------------------------
+
+
+def test_transfer_tests_go_in_novelty_order_until_the_cap() -> None:
+    ranked = [4, 1, 3, 0]
+    assert next_to_transfer(ranked, [], 1) == 4
+    assert next_to_transfer(ranked, [20.0], 1) == 1
+    assert next_to_transfer(ranked, [20.0, 100.0], 1) is None
+    assert select_admitted(ranked, [20.0, 100.0], 1) == [
+        (4, FAILED_MC_AFTER_TRANSFER),
+        (1, ADMITTED),
+        (3, OVER_CAP),
+        (0, OVER_CAP),
+    ]
+
+
+def test_several_admitted_and_the_mc_after_transfer() -> None:
+    ranked = [4, 1, 3, 0, 2]
+    scores = [20.0, 100.0, 400.0, 300.0]
+    assert next_to_transfer(ranked, scores, 2) is None
+    assert select_admitted(ranked, scores, 2) == [
+        (4, FAILED_MC_AFTER_TRANSFER),
+        (1, ADMITTED),
+        (3, FAILED_MC_AFTER_TRANSFER),
+        (0, ADMITTED),
+        (2, OVER_CAP),
+    ]
+    assert select_admitted([7], [30.0], 1, lower=25.0) == [(7, ADMITTED)]
+
+
+def test_all_tested_when_none_pass() -> None:
+    ranked = [2, 0, 1]
+    assert next_to_transfer(ranked, [10.0, 500.0], 1) == 1
+    assert next_to_transfer(ranked, [10.0, 500.0, 0.0], 1) is None
+    assert select_admitted(ranked, [10.0, 500.0, 0.0], 1) == [(c, FAILED_MC_AFTER_TRANSFER) for c in ranked]
+    assert select_admitted([], [], 1) == [] and next_to_transfer([], [], 1) is None
+
+
+def test_scores_beyond_the_cap_are_ignored() -> None:
+    fates = select_admitted([0, 1, 2], [100.0, 100.0, 100.0], 1)
+    assert fates == [(0, ADMITTED), (1, OVER_CAP), (2, OVER_CAP)]
+    assert select_admitted([0, 1], [], 0) == [(0, OVER_CAP), (1, OVER_CAP)]
+
+
+def test_select_admitted_refuses_undecided_or_inconsistent_input() -> None:
+    with pytest.raises(ValueError, match="child 1 needs its transfer test"):
+        select_admitted([0, 1], [10.0], 1)
+    with pytest.raises(ValueError, match="3 transfer scores for 2 ranked"):
+        select_admitted([0, 1], [10.0, 10.0, 10.0], 1)
+    with pytest.raises(ValueError, match="max_admitted"):
+        next_to_transfer([0], [], -1)
+
+
+def test_combine_fates_in_creation_order() -> None:
+    screened = [DUPLICATE, None, FAILED_MC, None]
+    decided = [(3, ADMITTED), (1, OVER_CAP)]
+    assert combine_fates(screened, decided) == [DUPLICATE, OVER_CAP, FAILED_MC, ADMITTED]
+    with pytest.raises(ValueError, match="child 1 needs exactly one fate"):
+        combine_fates(screened, [(3, ADMITTED)])
+    with pytest.raises(ValueError, match="child 0 needs exactly one fate"):
+        combine_fates(screened, [(0, ADMITTED), (1, ADMITTED), (3, ADMITTED)])
+    with pytest.raises(ValueError, match="unknown children"):
+        combine_fates(screened, [(1, ADMITTED), (3, ADMITTED), (9, ADMITTED)])
+
+
+def test_fate_constants() -> None:
+    assert NOT_ELIGIBLE in FATES and NOT_ELIGIBLE not in CHILD_FATES
+    assert set(CHILD_FATES) == {DUPLICATE, FAILED_MC, FAILED_MC_AFTER_TRANSFER, ADMITTED, OVER_CAP}
+
+
+def test_one_reproduction_composes_end_to_end() -> None:
+    """The composition of the module docstring, with made-up scores standing in for rollouts."""
+    rng = StableRandom(3)
+    stump, gap, both = (EnvEncoding(stump_height=(0.0, 0.4)), EnvEncoding(gap_width=(0.0, 0.8)),
+                        EnvEncoding(stump_height=(0.0, 0.4), gap_width=(0.0, 0.8)))
+    existing = {0: FLAT, 1: stump}
+    parents = choose_parents(eligible_parents({0: 260.0, 1: 120.0}), 12, rng)
+    assert parents == [0] * 12
+    children = [mutate(existing[p], rng, parse_obstacles("stump,gap")) for p in parents]
+    assert set(children) == {stump, gap, both}  # the only children flat ground can have
+    duplicates = duplicate_flags(children, existing.values())
+    # Stand-in for the parent's agent on each child: both obstacles at once are too hard.
+    parent_scores = [None if dup else (40.0 if c == both else 150.0) for c, dup in zip(children, duplicates)]
+    screened = screen_children(duplicates, parent_scores)
+    survivors = [i for i, fate in enumerate(screened) if fate is None]
+    order = rank_by_novelty([children[i] for i in survivors], list(existing.values()))
+    ranked = [survivors[j] for j in order]
+    transferred: list[float] = []
+    tested = []
+    while (child := next_to_transfer(ranked, transferred, 1)) is not None:
+        tested.append(child)
+        transferred.append(200.0)
+    fates = combine_fates(screened, select_admitted(ranked, transferred, 1))
+    first_gap, first_both = children.index(gap), children.index(both)
+    assert ranked == [first_gap] and tested == [first_gap]
+    assert fates[first_gap] == ADMITTED and fates[first_both] == FAILED_MC
+    others = [fate for i, fate in enumerate(fates) if i not in (first_gap, first_both)]
+    assert others == [DUPLICATE] * (len(children) - 2)
+
+
+# --- parents and the archive -------------------------------------------------------------------------
+
+
+def test_eligible_parents_reach_the_threshold_sorted() -> None:
+    assert eligible_parents({3: 200.0, 1: 250.0, 2: 199.99, 7: float("nan"), 5: 300.0}) == [1, 3, 5]
+    assert eligible_parents({3: 200.0, 1: 250.0}, threshold=100.0) == [1, 3]
+    assert eligible_parents({}) == []
+
+
+def test_choose_parents_uniformly_with_replacement() -> None:
+    chosen = choose_parents([4, 8, 15], 3000, StableRandom(9))
+    counts = Counter(chosen)
+    assert set(counts) == {4, 8, 15}
+    assert all(900 < count < 1100 for count in counts.values()), counts
+    assert choose_parents([4], 5, StableRandom(0)) == [4] * 5
+
+
+def test_choose_parents_is_deterministic_and_order_independent() -> None:
+    assert choose_parents([15, 4, 8], 20, StableRandom(2)) == choose_parents([4, 8, 15], 20, StableRandom(2))
+    assert choose_parents([], 0, StableRandom(2)) == []
+    with pytest.raises(ValueError, match="no eligible parents"):
+        choose_parents([], 1, StableRandom(2))
+
+
+def test_oldest_are_archived_when_over_capacity() -> None:
+    active = [5, 2, 9, 11]
+    assert oldest_to_archive(active, 3) == [5]
+    assert oldest_to_archive(active, 2) == [5, 2]
+    assert oldest_to_archive(active, 4) == [] and oldest_to_archive(active, 20) == []
+    with pytest.raises(ValueError, match="capacity"):
+        oldest_to_archive(active, 0)
+
+
+# --- difficulty ----------------------------------------------------------------------------------------
+
+
+def test_difficulty_classes_of_table_2() -> None:
+    assert difficulty(FLAT) == 0 and difficulty_class(FLAT) is None
+    assert difficulty(EnvEncoding(stump_height=(0.0, 2.2), gap_width=(0.0, 5.6), roughness=4.49)) == 0
+    challenging = EnvEncoding(stump_height=(1.0, 2.4))
+    assert difficulty(challenging) == 1 and difficulty_class(challenging) == "challenging"
+    very = EnvEncoding(gap_width=(0.0, 6.0), roughness=4.5)
+    assert difficulty(very) == 2 and difficulty_class(very) == "very challenging"
+    extremely = EnvEncoding(stump_height=(2.4, 3.0), gap_width=(6.0, 6.4), roughness=7.0)
+    assert difficulty(extremely) == 3 and difficulty_class(extremely) == "extremely challenging"
+    # Only the top of each range counts.
+    assert difficulty(EnvEncoding(stump_height=(2.4, 2.4))) == 1
+    assert difficulty(EnvEncoding(step_height=(5.0, 5.0), step_number=9)) == 0
+
+
+def test_mutated_grid_values_reach_the_difficulty_thresholds_exactly() -> None:
+    gap = EnvEncoding(gap_width=(0.0, 0.8))
+    for _ in range(13):
+        gap = scripted_mutate(gap, GAP, [PICK, STAY, UP])
+    assert gap.gap_width == (0.0, 6.0) and difficulty(gap) == 1
