@@ -1,0 +1,432 @@
+"""``python -m worker`` against a small fake coordinator on loopback.
+
+The fake is a Zenoh router session declaring the info/hello/work/params queryables
+and answering with real protocol messages (long-polling empty work requests briefly),
+so these tests exercise the worker program exactly as a coordinator would see it:
+refusal at hello, correct results, SIGTERM, starting before the coordinator, and a
+coordinator restart on the same port.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import psutil
+import pytest
+import zenoh
+
+from protocol import keys
+from protocol.controller import initial_parameters
+from protocol.encoding import FLAT, EnvEncoding
+from protocol.messages import (
+    EnvSpec,
+    Hello,
+    HelloReply,
+    Job,
+    JobBatch,
+    JobResult,
+    ParamsReply,
+    ParamsRequest,
+    RunInfo,
+    WorkRequest,
+    decode,
+    encode,
+    params_hash,
+)
+from protocol.noise_table import NoiseTable
+from protocol.transport import router_config
+from worker.client import REFUSED_EXIT
+from worker.perturbed import perturbed_rollouts
+from worker.rollout import rollout
+
+NAMESPACE = "poet/test-worker"
+NOISE_SEED, NOISE_SIZE = 0, 2**18
+STEPS = 50
+HOLD_S = 0.5
+HILLY = EnvEncoding.from_dict({"roughness": 2.0, "stump_height": [0.2, 0.6]})
+THETAS = [initial_parameters(seed) for seed in range(2)]
+PARAMS = {params_hash(theta): theta for theta in THETAS}
+HASHES = list(PARAMS)
+
+
+def free_endpoint() -> str:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
+
+
+def wait_until(condition: Callable[[], object], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+
+
+def has_exited(process: psutil.Process) -> bool:
+    """Gone or a zombie (an orphan that its new parent has not reaped yet)."""
+    try:
+        return process.status() == psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return True
+
+
+def mirrored(job_id: int, offsets: list[int], params: str = HASHES[0], max_steps: int = STEPS) -> Job:
+    return Job(job_id, "mirrored", params, EnvSpec(HILLY, 3), max_steps, 0.05, np.array(offsets, dtype="<i8"))
+
+
+def evaluation(job_id: int, params: str, env: EnvSpec) -> Job:
+    return Job(job_id, "eval", params, env, STEPS)
+
+
+class FakeCoordinator:
+    """Just enough coordinator: real messages on the four keys, answered on one thread.
+
+    Callbacks only queue the query (never block Zenoh's delivery); work requests that
+    find no job are held for HOLD_S, then answered with an empty batch.  ``canned``
+    holds, per key kind, replies given before the real ones: bytes as the payload,
+    text as an error reply.
+    """
+
+    def __init__(
+        self,
+        endpoint: str,
+        checksum: str,
+        epoch: str,
+        jobs: list[Job] = (),
+        canned: dict[str, list[bytes | str]] | None = None,
+    ) -> None:
+        self.checksum, self.epoch = checksum, epoch
+        self.canned = canned or {}
+        self.pending = list(jobs)
+        self.hellos: list[Hello] = []
+        self.results: dict[int, JobResult] = {}
+        self.handed: dict[str, int] = {}
+        self._inbox: queue.Queue = queue.Queue()
+        self._held: list[tuple[float, zenoh.Query]] = []
+        self._closed = threading.Event()
+        self.session = zenoh.open(router_config(endpoint))
+        handlers = {
+            "info": keys.info_key,
+            "hello": keys.hello_key,
+            "work": keys.work_key,
+            "params": keys.params_key,
+        }
+        self._queryables = [
+            self.session.declare_queryable(key(NAMESPACE), lambda q, kind=kind: self._inbox.put((kind, q)))
+            for kind, key in handlers.items()
+        ]
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        if self._closed.is_set():
+            return
+        self._closed.set()
+        self._thread.join(timeout=5)
+        for _, query in self._held:
+            query.drop()
+        self.session.close()
+
+    def _serve(self) -> None:
+        while not self._closed.is_set():
+            try:
+                kind, query = self._inbox.get(timeout=0.05)
+                if self.canned.get(kind):
+                    self._reply_canned(query, self.canned[kind].pop(0))
+                else:
+                    getattr(self, f"_on_{kind}")(query, query.payload.to_bytes() if query.payload else b"")
+            except queue.Empty:
+                pass
+            now = time.monotonic()
+            for entry in [entry for entry in self._held if entry[0] <= now]:
+                self._held.remove(entry)
+                self._reply(entry[1], encode(JobBatch(self.epoch)))
+
+    def _reply(self, query: zenoh.Query, payload: bytes) -> None:
+        query.reply(query.key_expr, payload)
+        query.drop()
+
+    def _reply_canned(self, query: zenoh.Query, reply: bytes | str) -> None:
+        if isinstance(reply, str):
+            query.reply_err(reply.encode())
+            query.drop()
+        else:
+            self._reply(query, reply)
+
+    def _on_info(self, query: zenoh.Query, payload: bytes) -> None:
+        self._reply(query, encode(RunInfo(NOISE_SEED, NOISE_SIZE, self.checksum, self.epoch)))
+
+    def _on_hello(self, query: zenoh.Query, payload: bytes) -> None:
+        hello = decode(payload, Hello)
+        self.hellos.append(hello)
+        accepted = hello.noise_checksum == self.checksum
+        reason = (
+            ""
+            if accepted
+            else f"noise table checksum: worker {hello.noise_checksum}, coordinator {self.checksum}"
+        )
+        self._reply(query, encode(HelloReply(accepted, reason, self.epoch)))
+
+    def _on_params(self, query: zenoh.Query, payload: bytes) -> None:
+        name = decode(payload, ParamsRequest).params
+        values = PARAMS.get(name)
+        self._reply(query, encode(ParamsReply(name, values, "" if values is not None else "unknown")))
+
+    def _on_work(self, query: zenoh.Query, payload: bytes) -> None:
+        request = decode(payload, WorkRequest)
+        if request.epoch != self.epoch or request.worker_id not in {h.worker_id for h in self.hellos}:
+            self._reply(query, encode(JobBatch(self.epoch, refused=f"stale epoch {request.epoch}")))
+            return
+        for result in request.results:
+            self.results.setdefault(result.job_id, result)
+        jobs, self.pending = self.pending[: request.want], self.pending[request.want :]
+        self.handed[request.worker_id] = self.handed.get(request.worker_id, 0) + len(jobs)
+        if jobs:
+            self._reply(query, encode(JobBatch(self.epoch, tuple(jobs))))
+        else:
+            self._held.append((time.monotonic() + HOLD_S, query))
+
+
+class WorkerProgram:
+    """``python -m worker`` in its own process group, its stderr collected line by line."""
+
+    def __init__(self, endpoint: str, cache_dir: Path, processes: int = 1) -> None:
+        command = [
+            sys.executable,
+            "-m",
+            "worker",
+            "--connect",
+            endpoint,
+            "--processes",
+            str(processes),
+            "--namespace",
+            NAMESPACE,
+            "--cache-dir",
+            str(cache_dir),
+        ]
+        self.proc = subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+        )
+        self.lines: list[str] = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stderr:
+            self.lines.append(line)
+
+    @property
+    def output(self) -> str:
+        return "".join(self.lines)
+
+    def wait_for_output(self, text: str, timeout: float = 20) -> None:
+        wait_until(lambda: text in self.output, timeout, f"{text!r} in the worker's output:\n{self.output}")
+
+    def finish(self, timeout: float) -> int:
+        code = self.proc.wait(timeout=timeout)
+        self._reader.join(timeout=5)
+        return code
+
+    def kill(self) -> None:
+        """Kill the whole process group (the main process and its workers), whatever state it is in."""
+        try:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        self.proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("noise")
+
+
+@pytest.fixture(scope="module")
+def table(cache_dir: Path) -> NoiseTable:
+    """The run's table, built here once; the workers then find it in the shared cache."""
+    return NoiseTable.open(NOISE_SEED, NOISE_SIZE, cache_dir)
+
+
+class Launcher:
+    """Starts fakes and worker programs and, at the end, closes or kills whatever it started."""
+
+    def __init__(self, cache_dir: Path) -> None:
+        self.cache_dir = cache_dir
+        self.fakes: list[FakeCoordinator] = []
+        self.programs: list[WorkerProgram] = []
+
+    def fake(self, *args: object, **kwargs: object) -> FakeCoordinator:
+        self.fakes.append(FakeCoordinator(*args, **kwargs))
+        return self.fakes[-1]
+
+    def worker(self, endpoint: str, processes: int = 1) -> WorkerProgram:
+        self.programs.append(WorkerProgram(endpoint, self.cache_dir, processes))
+        return self.programs[-1]
+
+    def cleanup(self) -> None:
+        for program in self.programs:
+            program.kill()
+        for fake in self.fakes:
+            fake.close()
+
+
+@pytest.fixture
+def start(cache_dir: Path, table: NoiseTable) -> Iterator[Launcher]:
+    launcher = Launcher(cache_dir)
+    try:
+        yield launcher
+    finally:
+        launcher.cleanup()
+
+
+def refused_by_version(epoch: str) -> bytes:
+    """A hello reply of a future protocol version, readable because the handshake is version-tolerant."""
+    return msgpack.packb(
+        {
+            "v": 2,
+            "type": "hello_reply",
+            "accepted": False,
+            "epoch": epoch,
+            "reason": "protocol version: worker 1, coordinator 2",
+        },
+        use_bin_type=True,
+    )
+
+
+@pytest.mark.parametrize("case", ["checksum", "version"])
+def test_a_refused_hello_ends_the_program_with_the_reason(
+    start: Launcher, table: NoiseTable, case: str
+) -> None:
+    endpoint = free_endpoint()
+    if case == "checksum":
+        fake = start.fake(endpoint, "f" * 64, "e1")
+        reason = f"noise table checksum: worker {table.checksum}, coordinator {'f' * 64}"
+    else:
+        fake = start.fake(endpoint, table.checksum, "e1", canned={"hello": [refused_by_version("e1")]})
+        reason = "protocol version: worker 1, coordinator 2"
+    program = start.worker(endpoint, processes=2)
+    assert program.finish(timeout=30) == REFUSED_EXIT
+    assert reason in program.output and "refused" in program.output
+    assert fake.results == {}
+
+
+def test_the_worker_runs_jobs_and_returns_correct_results(start: Launcher, table: NoiseTable) -> None:
+    endpoint = free_endpoint()
+    unknown = "0" * 32
+    jobs = [
+        mirrored(1, [0, 100]),
+        evaluation(2, HASHES[1], EnvSpec(FLAT, 0)),
+        evaluation(3, unknown, EnvSpec(FLAT, 1)),
+        evaluation(4, HASHES[0], EnvSpec(HILLY, 5)),
+        mirrored(5, [7], HASHES[1]),
+    ]
+    fake = start.fake(endpoint, table.checksum, "e1", jobs)
+    program = start.worker(endpoint)
+    wait_until(lambda: set(fake.results) == {1, 2, 4, 5}, 30, f"results; worker output:\n{program.output}")
+    program.wait_for_output("job 3 failed")
+    for job in jobs:
+        if job.job_id == 3:
+            continue
+        result, theta = fake.results[job.job_id], PARAMS[job.params]
+        if job.kind == "mirrored":
+            direct = perturbed_rollouts(
+                theta, job.sigma, job.offsets, table, job.env.encoding, job.env.seed, job.max_steps
+            )
+            np.testing.assert_array_equal(result.rewards, direct.rewards.reshape(-1))
+            np.testing.assert_array_equal(result.steps, direct.steps.reshape(-1))
+        else:
+            direct = rollout(theta, job.env.encoding, job.env.seed, job.max_steps)
+            assert (result.rewards[0], result.steps[0]) == (direct.reward, direct.steps)
+    (hello,) = fake.hellos
+    tokens = [
+        str(reply.ok.key_expr) for reply in fake.session.liveliness().get(keys.workers_pattern(NAMESPACE))
+    ]
+    assert tokens == [keys.worker_token_key(NAMESPACE, hello.worker_id)]
+
+
+def test_sigterm_stops_the_program_and_its_workers_within_two_seconds(
+    start: Launcher, table: NoiseTable
+) -> None:
+    endpoint = free_endpoint()
+    long_jobs = [mirrored(job_id, list(range(0, 3200, 100)), max_steps=2000) for job_id in range(20)]
+    fake = start.fake(endpoint, table.checksum, "e1", long_jobs)
+    program = start.worker(endpoint, processes=2)
+    wait_until(
+        lambda: len(fake.handed) == 2 and all(fake.handed.values()),
+        30,
+        f"both workers busy; output:\n{program.output}",
+    )
+    children = psutil.Process(program.proc.pid).children()  # the 2 workers and spawn's resource tracker
+    assert len(children) >= 2
+    began = time.monotonic()
+    program.proc.send_signal(signal.SIGTERM)
+    code = program.finish(timeout=5)
+    took = time.monotonic() - began
+    assert code == 0 and took < 2.0, program.output
+    wait_until(lambda: all(map(has_exited, children)), 2, "the worker processes to exit")
+    assert program.output.count(": stopping") == 3 and "killing" not in program.output  # a clean stop
+
+
+def test_a_worker_started_first_waits_for_the_coordinator(start: Launcher, table: NoiseTable) -> None:
+    endpoint = free_endpoint()
+    program = start.worker(endpoint)
+    program.wait_for_output(f"cannot reach the coordinator at {endpoint}")
+    fake = start.fake(endpoint, table.checksum, "e1", [mirrored(1, [3])])
+    wait_until(lambda: 1 in fake.results, 30, f"a result; output:\n{program.output}")
+    assert program.proc.poll() is None
+
+
+def test_the_worker_survives_a_coordinator_restart(start: Launcher, table: NoiseTable) -> None:
+    endpoint = free_endpoint()
+    first = start.fake(endpoint, table.checksum, "epoch-1", [mirrored(1, [3])])
+    program = start.worker(endpoint)
+    wait_until(lambda: 1 in first.results, 30, f"the first result; output:\n{program.output}")
+    first.close()
+    program.wait_for_output(f"the coordinator at {endpoint} is unreachable")
+    second = start.fake(endpoint, table.checksum, "epoch-2", [mirrored(2, [4])])
+    wait_until(lambda: 2 in second.results, 30, f"a result after the restart; output:\n{program.output}")
+    assert [h.worker_id for h in second.hellos] == [h.worker_id for h in first.hellos]
+    assert "reconnected" in program.output and program.proc.poll() is None
+
+
+def test_bad_replies_are_reported_and_retried(start: Launcher, table: NoiseTable) -> None:
+    endpoint = free_endpoint()
+    canned = {
+        "info": [b"\xc1 not msgpack"],
+        "hello": ["hello is closed today"],
+        "work": [encode(RunInfo(0, 2**18, "x", "e1"))],
+    }
+    fake = start.fake(endpoint, table.checksum, "e1", [mirrored(1, [3]), mirrored(2, [5])], canned=canned)
+    program = start.worker(endpoint)
+    wait_until(lambda: {1, 2} <= set(fake.results), 30, f"results; output:\n{program.output}")
+    for text in [
+        f"{NAMESPACE}/info: message: not valid msgpack",
+        f"rejected the query on {NAMESPACE}/hello: hello is closed today",
+        f"{NAMESPACE}/work: message.type: expected 'jobs', got 'run_info'",
+    ]:
+        assert text in program.output
+    assert program.proc.poll() is None
+
+
+def test_workers_exit_when_the_program_is_killed(start: Launcher, table: NoiseTable) -> None:
+    endpoint = free_endpoint()
+    long_jobs = [mirrored(job_id, list(range(0, 3200, 100)), max_steps=2000) for job_id in range(5)]
+    fake = start.fake(endpoint, table.checksum, "e1", long_jobs)
+    program = start.worker(endpoint)
+    wait_until(lambda: fake.handed, 30, f"a busy worker; output:\n{program.output}")
+    children = psutil.Process(program.proc.pid).children()
+    program.proc.kill()
+    program.finish(timeout=5)
+    wait_until(lambda: all(map(has_exited, children)), 2, "the orphaned workers to exit")

@@ -1,0 +1,453 @@
+"""One worker process: connect to the coordinator, hello, then pull and run job batches.
+
+Everything goes through blocking ``session.get()`` queries to the coordinator's
+queryables (``protocol.keys``), so no compute ever runs inside a Zenoh callback:
+
+1. ``info``: the run's noise table and epoch; the worker opens that table.
+2. ``hello``: accepted, or refused with a reason -- printed, and the process exits
+   with ``REFUSED_EXIT`` (retrying cannot fix a version or checksum mismatch).
+3. ``work`` in a loop: the last batch's results out, the next batch in.  A refusal
+   (the coordinator restarted, or this worker's epoch is stale) means: hello again and
+   drop the old epoch's results.  No reply at all (coordinator down or restarting)
+   means: keep the results, say so once, retry with backoff.
+
+SIGTERM and SIGINT raise ``StopRequested`` in the main thread, which interrupts even a
+long lockstep rollout at once; the session is closed in ``finally`` (an unclosed
+session can hang the interpreter's exit).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import multiprocessing
+import os
+import re
+import secrets
+import signal
+import socket
+import sys
+import time
+import traceback
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
+from types import FrameType
+from typing import NoReturn, TypeVar
+
+import numpy as np
+import zenoh
+
+from protocol import keys
+from protocol.messages import (
+    Hello,
+    HelloReply,
+    JobBatch,
+    JobResult,
+    Message,
+    ParamsReply,
+    ParamsRequest,
+    ProtocolError,
+    RunInfo,
+    WorkRequest,
+    decode,
+    encode,
+)
+from protocol.noise_table import NoiseTable, NoiseTableError
+from protocol.transport import client_config
+from worker.jobs import BatchSizer, ParamsCache, run_jobs
+
+PACKAGE = "poet-zenoh"
+QUERY_TIMEOUT_S = 5.0
+# The coordinator answers a held work query within its long-poll hold (2 s); the
+# margin covers a busy coordinator without mistaking a slow answer for an outage.
+WORK_TIMEOUT_S = 5.0
+BACKOFF_START_S = 0.25
+BACKOFF_MAX_S = 2.0
+REPORT_AFTER_MISSES = 2
+REFUSED_EXIT = 3
+# 2**31 float32 values are 8 GiB: a larger table is a misconfigured coordinator, not a
+# reason to fill this host's disk.
+MAX_NOISE_SIZE = 2**31
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+STOP_RETRY_S = 0.1
+_PR_SET_PDEATHSIG = 1
+
+Reply = TypeVar("Reply", bound=Message)
+
+
+@dataclass(frozen=True)
+class WorkerOptions:
+    """What a worker process needs; picklable, so it crosses the spawn boundary."""
+
+    connect: str
+    namespace: str = keys.DEFAULT_NAMESPACE
+    cache_dir: str | None = None
+
+
+class StopRequested(BaseException):
+    """SIGTERM or SIGINT; a BaseException so that no ``except Exception`` swallows it."""
+
+
+class Refused(Exception):
+    """The coordinator refused this worker at hello; the text says what differs."""
+
+
+class Transient(Exception):
+    """A problem that may go away: retried after a pause."""
+
+
+class NoAnswer(Transient):
+    """A query without a usable reply: coordinator down, restarting, or answering garbage."""
+
+
+class BadReply(NoAnswer):
+    """A reply that is not a valid message of the expected type."""
+
+
+class Rejected(NoAnswer):
+    """The coordinator answered with an error: it got the query and refuses its content,
+    so sending the same query again cannot help."""
+
+
+class StopSignals:
+    """Turns a stop signal into ``StopRequested`` in the main thread, until acknowledged.
+
+    An exception raised by a signal handler is lost when it lands in a ``__del__``
+    (Box2D frees objects all through a rollout: "Exception ignored in ..."), so each
+    raise arms a SIGALRM timer that raises it again after STOP_RETRY_S, until the
+    worker acknowledges the stop.  Inside ``deferred()`` the stop is only noted and
+    raised when the block ends, so that e.g. a freshly opened session is stored before
+    unwinding (and then closed).
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._deferring = False
+        self._acknowledged = False
+
+    def install(self) -> None:
+        for number in (*STOP_SIGNALS, signal.SIGALRM):
+            signal.signal(number, self._handle)
+
+    def _handle(self, number: int, frame: FrameType | None) -> None:
+        if self._acknowledged:
+            return
+        self.requested = True
+        if self._deferring:
+            return
+        signal.setitimer(signal.ITIMER_REAL, STOP_RETRY_S)
+        raise StopRequested(signal.Signals(number).name)
+
+    @contextmanager
+    def deferred(self) -> Iterator[None]:
+        self._deferring = True
+        try:
+            yield
+        finally:
+            self._deferring = False
+            if self.requested and not self._acknowledged:
+                raise StopRequested("stop requested")
+
+    def acknowledge(self) -> None:
+        """The worker is shutting down: stop re-raising, and ignore signals from now on."""
+        self._acknowledged = True
+        signal.setitimer(signal.ITIMER_REAL, 0)
+
+
+class Backoff:
+    """Pauses between retries: 0.25 s, doubling up to 2 s."""
+
+    def __init__(self) -> None:
+        self.delay = BACKOFF_START_S
+
+    def wait(self) -> None:
+        time.sleep(self.delay)
+        self.delay = min(2 * self.delay, BACKOFF_MAX_S)
+
+
+def new_worker_id() -> str:
+    """Unique per process: host, pid and random hex, without the key characters '/' and '*'."""
+    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:60] or "host"
+    return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
+
+
+def package_version() -> str:
+    """This installation's package version, which the coordinator compares at hello."""
+    try:
+        return version(PACKAGE)
+    except PackageNotFoundError:
+        return "unknown (package not installed)"
+
+
+def _zenoh_text(error: Exception) -> str:
+    """A Zenoh error without its Rust source location."""
+    return re.sub(r" at /\S+:\d+\.?$", "", str(error))
+
+
+def _parent_alive() -> bool:
+    parent = multiprocessing.parent_process()
+    return parent is None or parent.is_alive()
+
+
+def _die_with_parent() -> None:
+    """On Linux, have the kernel SIGTERM this process when its parent dies, even by SIGKILL.
+
+    Without it a killed ``poet-worker`` would leave orphans running jobs; elsewhere the
+    work loop's parent check catches it between batches.
+    """
+    parent = multiprocessing.parent_process()
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    if os.getppid() != parent.pid:
+        raise StopRequested("the parent process is gone")
+
+
+class Worker:
+    """The handshake and work loop of one worker process."""
+
+    def __init__(self, options: WorkerOptions, worker_id: str, stop: StopSignals) -> None:
+        self.options = options
+        self.worker_id = worker_id
+        self.stop = stop
+        self.session: zenoh.Session | None = None
+        self.token: zenoh.LivelinessToken | None = None
+        self.table: NoiseTable | None = None
+        self.epoch = ""
+        self.params = ParamsCache(self._fetch_params)
+        self.sizer = BatchSizer()
+        self.batches = 0
+
+    def say(self, text: str) -> None:
+        """One line on stderr, written at once so that sibling processes' lines never interleave."""
+        sys.stderr.write(f"poet-worker {self.worker_id}: {text}\n")
+        sys.stderr.flush()
+
+    def run(self) -> int:
+        """Work until stopped (exit code 0) or refused at hello (``REFUSED_EXIT``)."""
+        try:
+            self._connect()
+            self._serve()
+        except StopRequested:
+            self.stop.acknowledge()
+            self.say("stopping")
+            return 0
+        except Refused as refusal:
+            self.say(f"refused by the coordinator at {self.options.connect}: {refusal}")
+            return REFUSED_EXIT
+        finally:
+            self._close()
+
+    def _connect(self) -> None:
+        """Open the client session, retrying while no router listens at the endpoint."""
+        config = client_config(self.options.connect)
+        self.say(
+            f"connecting to the coordinator at {self.options.connect} (namespace {self.options.namespace})"
+        )
+        backoff, reported = Backoff(), False
+        while True:
+            try:
+                with self.stop.deferred():
+                    self.session = zenoh.open(config)
+                return
+            except zenoh.ZError as error:
+                if not reported:
+                    self.say(
+                        f"cannot reach the coordinator at {self.options.connect} "
+                        f"({_zenoh_text(error)}); retrying with backoff up to {BACKOFF_MAX_S:g} s "
+                        "(Ctrl-C to stop)"
+                    )
+                    reported = True
+                backoff.wait()
+
+    def _close(self) -> None:
+        self.stop.acknowledge()
+        if self.session is None:
+            return
+        try:
+            self.session.close()
+        except Exception as error:  # close() has been seen to time out; nothing left to save
+            self.say(f"closing the Zenoh session failed: {_zenoh_text(error)}")
+
+    def _serve(self) -> NoReturn:
+        """Handshake and work, again after every refusal; only Stop or Refused leave.
+
+        The backoff restarts only once a batch went through, so a problem that comes
+        back right after each handshake is retried ever more slowly, not in a hot loop.
+        """
+        backoff, batches = Backoff(), self.batches
+        while True:
+            try:
+                self._handshake()
+                self._work()
+                problem = ""
+            except Transient as error:
+                problem = str(error)
+            except Refused:
+                raise
+            except Exception:  # a bug must not kill the worker: say it and start over
+                problem = f"unexpected error:\n{traceback.format_exc()}"
+            if self.batches != batches:
+                backoff, batches = Backoff(), self.batches
+            if problem:
+                self.say(f"{problem}; starting over in {backoff.delay:g} s")
+            backoff.wait()
+
+    def _handshake(self) -> None:
+        """info, then hello; sets the epoch and the noise table, or raises Refused."""
+        namespace = self.options.namespace
+        info = self._ask_patiently(keys.info_key(namespace), None, RunInfo, QUERY_TIMEOUT_S)
+        table = self._open_table(info)
+        # Each process is a worker of its own (own id, token and pulls): it runs 1 process.
+        hello = Hello(self.worker_id, package_version(), table.checksum, processes=1)
+        reply = self._ask_patiently(keys.hello_key(namespace), hello, HelloReply, QUERY_TIMEOUT_S)
+        if not reply.accepted:
+            raise Refused(reply.reason or "no reason given")
+        if reply.epoch != info.epoch:
+            raise Transient(
+                f"the coordinator restarted during the handshake (epoch {info.epoch!r}, then {reply.epoch!r})"
+            )
+        verb = "reconnected" if self.epoch else "connected"
+        self.epoch = info.epoch
+        if self.token is None:
+            token_key = keys.worker_token_key(namespace, self.worker_id)
+            self.token = self.session.liveliness().declare_token(token_key)
+        self.say(f"{verb} to the coordinator at {self.options.connect} (epoch {self.epoch})")
+
+    def _open_table(self, info: RunInfo) -> NoiseTable:
+        """The run's noise table, built into the cache on first use, reused while unchanged."""
+        wanted = (info.noise_seed, info.noise_size)
+        if self.table is not None and (self.table.seed, self.table.size) == wanted:
+            return self.table
+        if info.noise_size > MAX_NOISE_SIZE:
+            raise Transient(
+                f"the coordinator asks for a noise table of {info.noise_size} values, more than "
+                f"this worker's limit of {MAX_NOISE_SIZE}"
+            )
+        try:
+            self.table = NoiseTable.open(info.noise_seed, info.noise_size, self.options.cache_dir)
+        except (OSError, NoiseTableError) as error:
+            raise Transient(
+                f"cannot open noise table (seed {info.noise_seed}, size {info.noise_size}) "
+                f"in {self.options.cache_dir or 'the default cache'}: {error}"
+            ) from None
+        return self.table
+
+    def _work(self) -> None:
+        """Pull and run batches; returns when the coordinator no longer knows this epoch."""
+        results: tuple[JobResult, ...] = ()
+        key = keys.work_key(self.options.namespace)
+        while _parent_alive():
+            request = WorkRequest(self.worker_id, self.epoch, self.sizer.want(), results)
+            try:
+                batch = self._ask_patiently(key, request, JobBatch, WORK_TIMEOUT_S)
+            except Rejected as rejection:
+                raise Transient(f"{rejection}; dropping {len(results)} results, saying hello again") from None
+            if batch.refused or batch.epoch != self.epoch:
+                why = batch.refused or f"its epoch is {batch.epoch!r}, this worker's {self.epoch!r}"
+                self.say(
+                    f"the coordinator at {self.options.connect} does not take this worker's work "
+                    f"({why}); reconnecting, dropping {len(results)} result(s) of the old epoch"
+                )
+                return
+            results = self._run(batch)
+            self.batches += 1
+        raise StopRequested("the parent process is gone")
+
+    def _run(self, batch: JobBatch) -> tuple[JobResult, ...]:
+        assert self.table is not None  # set by the handshake
+        outcome = run_jobs(batch.jobs, self.table, self.params)
+        for failure in outcome.failures:
+            self.say(f"job {failure.job_id} failed, skipped (the coordinator re-issues it): {failure.reason}")
+        self.sizer.record(result.elapsed for result in outcome.results)
+        return outcome.results
+
+    def _fetch_params(self, name: str) -> np.ndarray:
+        """The parameter vector with content hash ``name`` (ParamsReply.parse checks the hash)."""
+        reply = self._ask(
+            keys.params_key(self.options.namespace), ParamsRequest(name), ParamsReply, QUERY_TIMEOUT_S
+        )
+        if reply.params != name:
+            raise BadReply(f"asked for parameters {name}, the reply is for {reply.params}")
+        if reply.values is None:
+            raise LookupError(f"the coordinator does not know them ({reply.reason or 'no reason given'})")
+        return reply.values
+
+    def _ask(self, key: str, message: Message | None, expected: type[Reply], timeout: float) -> Reply:
+        """One query; the first reply that decodes as ``expected``, else NoAnswer saying why."""
+        assert self.session is not None  # opened by _connect
+        payload = None if message is None else encode(message)
+        problem: NoAnswer = NoAnswer(f"no reply on {key}")
+        try:
+            for reply in self.session.get(key, payload=payload, timeout=timeout):
+                if reply.ok is not None:
+                    try:
+                        return decode(reply.ok.payload.to_bytes(), expected)
+                    except ProtocolError as error:
+                        problem = BadReply(f"on {key}: {error}")
+                elif reply.replier_id is None:  # Zenoh's own timeout reply
+                    problem = NoAnswer(f"no reply on {key} within {timeout:g} s")
+                else:
+                    problem = Rejected(
+                        f"the coordinator rejected the query on {key}: {_error_text(reply.err)}"
+                    )
+        except zenoh.ZError as error:
+            problem = NoAnswer(f"query on {key} failed: {_zenoh_text(error)}")
+        raise problem
+
+    def _ask_patiently(
+        self, key: str, message: Message | None, expected: type[Reply], timeout: float
+    ) -> Reply:
+        """``_ask`` until it gets an answer, backing off; an outage is reported once.
+
+        A single miss without a reply goes unreported: right after (re)connecting, Zenoh
+        takes a moment to learn the coordinator's queryables.  A rejection is raised at once:
+        repeating the same query would be rejected again.
+        """
+        backoff, misses, reported = Backoff(), 0, False
+        while True:
+            try:
+                answer = self._ask(key, message, expected, timeout)
+            except Rejected:
+                raise
+            except NoAnswer as problem:
+                misses += 1
+                if not reported and (misses >= REPORT_AFTER_MISSES or isinstance(problem, BadReply)):
+                    what = "sent a bad reply" if isinstance(problem, BadReply) else "is unreachable"
+                    self.say(
+                        f"the coordinator at {self.options.connect} {what} ({problem}); "
+                        f"retrying with backoff up to {BACKOFF_MAX_S:g} s"
+                    )
+                    reported = True
+                backoff.wait()
+                continue
+            if reported:
+                self.say(f"the coordinator at {self.options.connect} answers again")
+            return answer
+
+
+def _error_text(error: zenoh.ReplyError | None) -> str:
+    if error is None:
+        return "unknown error"
+    return error.payload.to_bytes().decode("utf-8", "replace")[:200]
+
+
+def run_worker(options: WorkerOptions, worker_id: str | None = None) -> int:
+    """Run one worker in this process until stopped or refused; returns the exit code."""
+    stop = StopSignals()
+    stop.install()
+    try:
+        _die_with_parent()
+    except StopRequested:
+        return 0
+    return Worker(options, worker_id or new_worker_id(), stop).run()
+
+
+def process_main(options: WorkerOptions) -> None:
+    """Entry point of a spawned worker process: its exit code is run_worker's."""
+    try:
+        code = run_worker(options)
+    except StopRequested:  # a repeated stop signal that caught the worker while it was unwinding
+        code = 0
+    sys.exit(code)
