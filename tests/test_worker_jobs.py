@@ -81,7 +81,10 @@ def test_eval_jobs_run_in_lockstep_and_equal_direct_rollouts(
     for job, result in zip(batch, outcome.results):
         (direct,) = rollout_batch(STORE[job.params], [(job.env.encoding, job.env.seed)], job.max_steps)
         assert (result.rewards[0], result.steps[0], bool(result.reached_end[0])) == (
-            direct.reward, direct.steps, direct.reached_end)
+            direct.reward,
+            direct.steps,
+            direct.reached_end,
+        )
 
 
 def test_params_are_fetched_once_per_hash_and_the_cache_stays_bounded() -> None:
@@ -122,8 +125,10 @@ def test_an_eval_group_that_raises_fails_only_its_bad_job(
         if any(seed == 13 for _, seed in env_ids):
             raise RuntimeError("course 13 cannot be built")
         results = rollout_batch(params, env_ids, max_steps)
-        return [r if seed != 14 else type(r)(float("nan"), r.steps, r.reached_end)
-                for r, (_, seed) in zip(results, env_ids)]
+        return [
+            r if seed != 14 else type(r)(float("nan"), r.steps, r.reached_end)
+            for r, (_, seed) in zip(results, env_ids)
+        ]
 
     monkeypatch.setattr(jobs_module, "rollout_batch", fragile)
     seeds = {1: 12, 2: 13, 3: 14}

@@ -88,8 +88,10 @@ def run_jobs(jobs: Sequence[Job], table: NoiseTable, params: ParamsCache) -> Bat
     for group in _eval_groups([(index, job) for index, job in ready if job.kind == "eval"]):
         outcomes.update(_eval_group(group, thetas))
     ordered = [outcomes[index] for index in sorted(outcomes)]
-    return BatchOutcome(tuple(o for o in ordered if isinstance(o, JobResult)),
-                        tuple(o for o in ordered if isinstance(o, Failure)))
+    return BatchOutcome(
+        tuple(o for o in ordered if isinstance(o, JobResult)),
+        tuple(o for o in ordered if isinstance(o, Failure)),
+    )
 
 
 def _resolve_params(jobs: Sequence[Job], params: ParamsCache) -> tuple[dict[int, np.ndarray], Outcomes]:
@@ -111,11 +113,13 @@ def _resolve_params(jobs: Sequence[Job], params: ParamsCache) -> tuple[dict[int,
 def _mirrored(job: Job, theta: np.ndarray, table: NoiseTable) -> JobResult:
     """A mirrored job's rollouts, flattened as 2*i = theta + sigma*eps_i, 2*i + 1 = minus."""
     start = time.perf_counter()
-    outcome = perturbed_rollouts(theta, job.sigma, job.offsets, table, job.env.encoding, job.env.seed,
-                                 job.max_steps)
+    outcome = perturbed_rollouts(
+        theta, job.sigma, job.offsets, table, job.env.encoding, job.env.seed, job.max_steps
+    )
     elapsed = time.perf_counter() - start
-    return _result(job, outcome.rewards.reshape(-1), outcome.steps.reshape(-1),
-                   outcome.reached_end.reshape(-1), elapsed)
+    return _result(
+        job, outcome.rewards.reshape(-1), outcome.steps.reshape(-1), outcome.reached_end.reshape(-1), elapsed
+    )
 
 
 def _eval_groups(evals: list[tuple[int, Job]]) -> Iterable[list[tuple[int, Job]]]:
@@ -150,8 +154,10 @@ def _evals(group: list[tuple[int, Job]], thetas: dict[int, np.ndarray]) -> list[
     envs = [(job.env.encoding, job.env.seed) for _, job in group]
     rollouts = rollout_batch(params, envs, group[0][1].max_steps)
     elapsed = (time.perf_counter() - start) / len(group)
-    return [_result(job, np.array([r.reward]), np.array([r.steps]), np.array([r.reached_end]), elapsed)
-            for (_, job), r in zip(group, rollouts)]
+    return [
+        _result(job, np.array([r.reward]), np.array([r.steps]), np.array([r.reached_end]), elapsed)
+        for (_, job), r in zip(group, rollouts)
+    ]
 
 
 def _attempt(job: Job, run: Callable[[], JobResult]) -> JobResult | Failure:
@@ -169,13 +175,15 @@ def _checked(job: Job, result: JobResult) -> JobResult | Failure:
     return result
 
 
-def _result(job: Job, rewards: np.ndarray, steps: np.ndarray, reached: np.ndarray,
-            elapsed: float) -> JobResult:
+def _result(
+    job: Job, rewards: np.ndarray, steps: np.ndarray, reached: np.ndarray, elapsed: float
+) -> JobResult:
     """A JobResult in the wire dtypes, after checking it holds one entry per rollout."""
     if len(rewards) != job.rollouts:
         raise RuntimeError(f"expected {job.rollouts} rollouts, got {len(rewards)}")
-    return JobResult(job.job_id, rewards.astype(np.float64), steps.astype(np.int32), reached.astype(bool),
-                     elapsed)
+    return JobResult(
+        job.job_id, rewards.astype(np.float64), steps.astype(np.int32), reached.astype(bool), elapsed
+    )
 
 
 def _describe(error: Exception) -> str:
@@ -199,8 +207,9 @@ class BatchSizer:
         """Fold the seconds each finished job took into the average."""
         for seconds in elapsed:
             seconds = max(float(seconds), 0.0)
-            self.mean_s = seconds if self.mean_s is None else self.mean_s + self.smoothing * (
-                seconds - self.mean_s)
+            self.mean_s = (
+                seconds if self.mean_s is None else self.mean_s + self.smoothing * (seconds - self.mean_s)
+            )
 
     def want(self) -> int:
         """The batch size to ask for next, in [1, cap]."""
