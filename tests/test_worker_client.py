@@ -3,8 +3,9 @@
 The fake is a Zenoh router session declaring the info/hello/work/params queryables
 and answering with real protocol messages (long-polling empty work requests briefly),
 so these tests exercise the worker program exactly as a coordinator would see it:
-refusal at hello, correct results, SIGTERM, starting before the coordinator, and a
-coordinator restart on the same port.
+refusal at hello, correct results, SIGTERM, starting before the coordinator, a
+coordinator restart on the same port, bad replies, a killed program, Ctrl-C, and
+bad command lines.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import msgpack
@@ -46,6 +47,7 @@ from protocol.messages import (
 )
 from protocol.noise_table import NoiseTable
 from protocol.transport import router_config
+from worker.cli import parse_options
 from worker.client import REFUSED_EXIT
 from worker.perturbed import perturbed_rollouts
 from worker.rollout import rollout
@@ -104,7 +106,7 @@ class FakeCoordinator:
         endpoint: str,
         checksum: str,
         epoch: str,
-        jobs: list[Job] = (),
+        jobs: Sequence[Job] = (),
         canned: dict[str, list[bytes | str]] | None = None,
     ) -> None:
         self.checksum, self.epoch = checksum, epoch
@@ -284,6 +286,7 @@ class Launcher:
 
 @pytest.fixture
 def start(cache_dir: Path, table: NoiseTable) -> Iterator[Launcher]:
+    """A launcher for one test; the table is built first so that no worker waits on its build."""
     launcher = Launcher(cache_dir)
     try:
         yield launcher
@@ -430,3 +433,46 @@ def test_workers_exit_when_the_program_is_killed(start: Launcher, table: NoiseTa
     program.proc.kill()
     program.finish(timeout=5)
     wait_until(lambda: all(map(has_exited, children)), 2, "the orphaned workers to exit")
+
+
+def test_ctrl_c_interrupts_a_worker_that_cannot_reach_its_coordinator(start: Launcher) -> None:
+    endpoint = free_endpoint()
+    program = start.worker(endpoint, processes=2)
+    program.wait_for_output(f"cannot reach the coordinator at {endpoint}")
+    began = time.monotonic()
+    os.killpg(program.proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
+    assert program.finish(timeout=5) == 0
+    assert time.monotonic() - began < 2.0
+    assert "Traceback" not in program.output and "killing" not in program.output
+
+
+@pytest.mark.parametrize(
+    "arguments, message",
+    [
+        (["--connect", "localhost:7447"], "is not of the form tcp/HOST:PORT"),
+        (["--connect", "tcp/host:99999"], "is not of the form tcp/HOST:PORT"),
+        (["--connect", "tcp/host:7447", "--processes", "0"], "--processes: 0 is outside [1, 4096]"),
+        (["--connect", "tcp/host:7447", "--processes", "many"], "'many' is not a whole number"),
+        (["--connect", "tcp/host:7447", "--namespace", "run/*"], "segment '*' may only hold"),
+        ([], "the following arguments are required: --connect"),
+    ],
+)
+def test_bad_arguments_exit_with_code_2_before_anything_starts(
+    arguments: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        parse_options(arguments)
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_cache_dir_that_cannot_be_created_is_a_usage_error(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    with pytest.raises(SystemExit) as exit_info:
+        parse_options(["--connect", "tcp/host:7447", "--cache-dir", str(blocker / "cache")])
+    assert (
+        exit_info.value.code == 2
+        and f"--cache-dir {blocker / 'cache'}: cannot create it" in capsys.readouterr().err
+    )

@@ -2,7 +2,7 @@
 
 The main process only supervises: it checks the arguments (exit code 2 before
 anything starts), spawns the workers with the 'spawn' method (Zenoh sessions do not
-survive ``fork``), forwards SIGINT/SIGTERM to them and waits at most ``STOP_GRACE_S``
+survive ``fork``), turns SIGINT/SIGTERM into a SIGTERM to each and waits at most ``STOP_GRACE_S``
 before killing stragglers, so Ctrl-C always ends it within a second or two.  A worker
 refused at hello ends the whole command with ``REFUSED_EXIT``: every sibling would
 be refused for the same reason.
@@ -16,6 +16,8 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from multiprocessing.connection import wait
 from multiprocessing.process import BaseProcess
 from pathlib import Path
@@ -24,10 +26,11 @@ from types import FrameType
 from protocol.keys import DEFAULT_NAMESPACE, check_namespace
 from protocol.noise_table import CACHE_ENV_VAR, default_cache_dir
 from protocol.transport import EndpointError, check_endpoint
-from worker.client import REFUSED_EXIT, STOP_SIGNALS, WorkerOptions, process_main
+from worker.client import REFUSED_EXIT, WorkerOptions, process_main
 
 MAX_PROCESSES = 4096  # the hello message's limit
 STOP_GRACE_S = 1.5
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 POLL_S = 0.25
 
 
@@ -111,6 +114,20 @@ def _say(text: str) -> None:
     sys.stderr.flush()
 
 
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """A process started inside inherits "ignore SIGINT", so Ctrl-C cannot kill it mid-import.
+
+    Workers never act on SIGINT (the supervisor sends them SIGTERM); the window in
+    which the supervisor itself ignores Ctrl-C is one process start, a few milliseconds.
+    """
+    handler = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, handler)
+
+
 class Supervisor:
     """Starts the worker processes, forwards stop signals, and turns their exits into one code."""
 
@@ -140,7 +157,8 @@ class Supervisor:
                 process = context.Process(
                     target=process_main, args=(options,), name=f"poet-worker-{index}", daemon=True
                 )
-                process.start()
+                with _sigint_ignored():
+                    process.start()
                 self.processes.append(process)
             return self._watch()
         finally:

@@ -11,9 +11,10 @@ queryables (``protocol.keys``), so no compute ever runs inside a Zenoh callback:
    drop the old epoch's results.  No reply at all (coordinator down or restarting)
    means: keep the results, say so once, retry with backoff.
 
-SIGTERM and SIGINT raise ``StopRequested`` in the main thread, which interrupts even a
-long lockstep rollout at once; the session is closed in ``finally`` (an unclosed
-session can hang the interpreter's exit).
+SIGTERM raises ``StopRequested`` in the main thread, which interrupts even a long
+lockstep rollout at once; the session is closed in ``finally`` (an unclosed session
+can hang the interpreter's exit).  SIGINT is ignored: Ctrl-C reaches the whole process
+group, and the supervisor (``worker.cli``) turns it into one SIGTERM per worker.
 """
 
 from __future__ import annotations
@@ -69,8 +70,8 @@ REFUSED_EXIT = 3
 # 2**31 float32 values are 8 GiB: a larger table is a misconfigured coordinator, not a
 # reason to fill this host's disk.
 MAX_NOISE_SIZE = 2**31
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 STOP_RETRY_S = 0.1
+OPEN_TIMEOUT_MS = 1000
 _PR_SET_PDEATHSIG = 1
 
 Reply = TypeVar("Reply", bound=Message)
@@ -86,7 +87,7 @@ class WorkerOptions:
 
 
 class StopRequested(BaseException):
-    """SIGTERM or SIGINT; a BaseException so that no ``except Exception`` swallows it."""
+    """SIGTERM; a BaseException so that no ``except Exception`` swallows it."""
 
 
 class Refused(Exception):
@@ -111,7 +112,7 @@ class Rejected(NoAnswer):
 
 
 class StopSignals:
-    """Turns a stop signal into ``StopRequested`` in the main thread, until acknowledged.
+    """Turns SIGTERM into ``StopRequested`` in the main thread, until acknowledged.
 
     An exception raised by a signal handler is lost when it lands in a ``__del__``
     (Box2D frees objects all through a rollout: "Exception ignored in ..."), so each
@@ -127,8 +128,9 @@ class StopSignals:
         self._acknowledged = False
 
     def install(self) -> None:
-        for number in (*STOP_SIGNALS, signal.SIGALRM):
+        for number in (signal.SIGTERM, signal.SIGALRM):
             signal.signal(number, self._handle)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def _handle(self, number: int, frame: FrameType | None) -> None:
         if self._acknowledged:
@@ -242,6 +244,9 @@ class Worker:
     def _connect(self) -> None:
         """Open the client session, retrying while no router listens at the endpoint."""
         config = client_config(self.options.connect)
+        # open() blocks in native code, deaf to SIGTERM, for up to its timeout: keep it
+        # short so a stop while the coordinator is unreachable takes well under a second or two.
+        config.insert_json5("connect/timeout_ms", str(OPEN_TIMEOUT_MS))
         self.say(
             f"connecting to the coordinator at {self.options.connect} (namespace {self.options.namespace})"
         )
