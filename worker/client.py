@@ -244,8 +244,8 @@ class Worker:
     def _connect(self) -> None:
         """Open the client session, retrying while no router listens at the endpoint."""
         config = client_config(self.options.connect)
-        # open() blocks in native code, deaf to SIGTERM, for up to its timeout: keep it
-        # short so a stop while the coordinator is unreachable takes well under a second or two.
+        # open() blocks in native code, deaf to SIGTERM, for up to its timeout: keep it short
+        # so that a stop while the coordinator is unreachable waits about a second at most.
         config.insert_json5("connect/timeout_ms", str(OPEN_TIMEOUT_MS))
         self.say(
             f"connecting to the coordinator at {self.options.connect} (namespace {self.options.namespace})"
@@ -267,6 +267,7 @@ class Worker:
                 backoff.wait()
 
     def _close(self) -> None:
+        """Close the session (undeclaring the token); later signals no longer interrupt."""
         self.stop.acknowledge()
         if self.session is None:
             return
@@ -330,6 +331,10 @@ class Worker:
                 f"the coordinator asks for a noise table of {info.noise_size} values, more than "
                 f"this worker's limit of {MAX_NOISE_SIZE}"
             )
+        self.say(
+            f"opening the noise table (seed {info.noise_seed}, {info.noise_size} values) in "
+            f"{self.options.cache_dir or 'the default cache'}; its first use on a host builds it"
+        )
         try:
             self.table = NoiseTable.open(info.noise_seed, info.noise_size, self.options.cache_dir)
         except (OSError, NoiseTableError) as error:
