@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 from dataclasses import fields
 from pathlib import Path
@@ -94,6 +95,17 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
+def _stored_config(path: Path) -> PoetConfig | None:
+    """The config of an existing run (the file is only read), or None for a new run."""
+    if not path.exists():
+        return None
+    store = RunStore.open(path, readonly=True)
+    try:
+        return store.config
+    finally:
+        store.close()
+
+
 def _config(args: argparse.Namespace, stored: PoetConfig | None) -> PoetConfig:
     flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
     toml = load_toml(args.config) if args.config else {}
@@ -123,12 +135,22 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ConfigError(f"--lease-s: must be > 0, got {args.lease_s}")
 
 
+def _stop_on_sigterm() -> None:
+    """SIGTERM ends the run like Ctrl-C: local workers stopped, database closed."""
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
+    _stop_on_sigterm()
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
         _check_args(args)
-        stored = RunStore.open(args.db, readonly=True).config if args.db.exists() else None
+        stored = _stored_config(args.db)
         config = _config(args, stored)
     except (ConfigError, StoreError, EndpointError, ValueError) as error:
         print(f"poet-coordinator: {error}", file=sys.stderr)

@@ -7,6 +7,7 @@ The coordinator does not import the worker package: it only starts the program.
 
 from __future__ import annotations
 
+import ctypes
 import logging
 import os
 import signal
@@ -17,6 +18,14 @@ from collections.abc import Sequence
 log = logging.getLogger("poet.local_workers")
 
 STOP_TIMEOUT_S = 5.0
+
+
+def _die_with_parent() -> None:
+    """In the child before exec: get SIGTERM when the coordinator dies, even by SIGKILL (Linux)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: local workers then outlive a killed coordinator and keep retrying
 
 
 def loopback_endpoint(listen: str) -> str:
@@ -48,7 +57,7 @@ class LocalWorkers:
     def start(self) -> LocalWorkers:
         if self.processes > 0:
             log.info("starting %d local worker processes", self.processes)
-            self._proc = subprocess.Popen(self.command, env=os.environ.copy())
+            self._proc = subprocess.Popen(self.command, env=os.environ.copy(), preexec_fn=_die_with_parent)
         return self
 
     @property

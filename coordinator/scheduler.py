@@ -111,6 +111,16 @@ class Scheduler:
         self.counters[f"results_{outcome}"] += 1
         return outcome
 
+    def fail(self, job_id: int, worker_id: str) -> bool:
+        """A worker could not run a job it holds: re-queue it now; False if it holds no such job."""
+        lease = self._leases.get(job_id)
+        if lease is None or lease.worker_id != worker_id:
+            self.counters["failures_ignored"] += 1
+            return False
+        self._requeue(job_id)
+        self.counters["jobs_failed"] += 1
+        return True
+
     def expire(self, now: float) -> list[int]:
         """Re-queue jobs whose lease has run out; returns their ids."""
         expired = [job_id for job_id, lease in self._leases.items() if lease.deadline <= now]

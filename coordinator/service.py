@@ -340,6 +340,14 @@ class RolloutService:
                 worker.busy_s += result.elapsed
             elif outcome != "accepted":
                 log.info("result for job %d from %s: %s", result.job_id, request.worker_id, outcome)
+        for failure in request.failures:
+            if self.scheduler.fail(failure.job_id, request.worker_id):
+                log.warning(
+                    "worker %s could not run job %d (re-queued): %s",
+                    request.worker_id,
+                    failure.job_id,
+                    failure.reason,
+                )
         self._finish_submissions()
         if worker is None:
             self._reply(query, JobBatch(self.epoch, refused=f"unknown worker {request.worker_id}: say hello"))

@@ -120,7 +120,7 @@ class RunStore:
         db = sqlite_utils.Database(path)
         db.enable_wal()
         store = cls(path, db, readonly=False)
-        with db.conn:
+        with db.atomic():
             store._create_tables()
             db["meta"].insert_all(
                 [
@@ -161,9 +161,8 @@ class RunStore:
         if rows.get("magic") != MAGIC:
             raise StoreError(f"{path}: not a POET run database (no POET marker)")
         if rows.get("schema_version") != str(SCHEMA_VERSION):
-            raise StoreError(
-                f"{path}: schema version {rows.get('schema_version')}, this program reads version {SCHEMA_VERSION}"
-            )
+            found = rows.get("schema_version")
+            raise StoreError(f"{path}: schema version {found}, this program reads version {SCHEMA_VERSION}")
 
     def _create_tables(self) -> None:
         db = self.db
@@ -276,7 +275,7 @@ class RunStore:
         """Write one iteration's changes atomically."""
         db = self.db
         state = record.state
-        with db.conn:
+        with db.atomic():
             db["state"].upsert(
                 {
                     "id": 0,
@@ -323,7 +322,7 @@ class RunStore:
 
     def set_live(self, workers: int, processes: int, listen: str) -> None:
         """Record the coordinator's live status (not POET state; not in the digest)."""
-        with self.db.conn:
+        with self.db.atomic():
             self.db["live"].upsert(
                 {
                     "id": 0,
@@ -337,7 +336,7 @@ class RunStore:
 
     def replace_config(self, config: PoetConfig) -> None:
         """Record a changed config (an explicit override by the user)."""
-        with self.db.conn:
+        with self.db.atomic():
             self.db["meta"].upsert({"key": "config", "value": config.to_json()}, pk="key")
 
     def close(self) -> None:

@@ -337,13 +337,30 @@ class JobResult:
 
 
 @dataclass(frozen=True)
+class JobFailure:
+    """A job a worker could not run, and why; the coordinator re-queues it at once."""
+
+    job_id: int
+    reason: str
+
+    def fields(self) -> dict:
+        return {"id": self.job_id, "reason": self.reason[:2000]}
+
+    @classmethod
+    def parse(cls, data: Any, where: str) -> JobFailure:
+        data = _map(data, where)
+        return cls(_int(data, "id", where), _text(data, "reason", where, 2000))
+
+
+@dataclass(frozen=True)
 class WorkRequest:
-    """A worker's results for its last batch and how many jobs it wants next."""
+    """A worker's results (and failures) for its last batch and how many jobs it wants next."""
 
     worker_id: str
     epoch: str
     want: int
     results: tuple[JobResult, ...] = ()
+    failures: tuple[JobFailure, ...] = ()
 
     TYPE = "work"
 
@@ -353,6 +370,7 @@ class WorkRequest:
             "epoch": self.epoch,
             "want": self.want,
             "results": [result.fields() for result in self.results],
+            "failures": [failure.fields() for failure in self.failures],
         }
 
     @classmethod
@@ -361,8 +379,11 @@ class WorkRequest:
         results = tuple(
             JobResult.parse(r, f"work.results[{i}]") for i, r in enumerate(_list(data, "results", w))
         )
+        failures = tuple(
+            JobFailure.parse(f, f"work.failures[{i}]") for i, f in enumerate(_list(data, "failures", w))
+        )
         worker_id, epoch = _text(data, "worker_id", w, 100), _text(data, "epoch", w)
-        return cls(worker_id, epoch, _int(data, "want", w, 0, 10_000), results)
+        return cls(worker_id, epoch, _int(data, "want", w, 0, 10_000), results, failures)
 
 
 @dataclass(frozen=True)

@@ -86,3 +86,14 @@ def test_unknown_and_invalid_results() -> None:
 def test_bad_lease() -> None:
     with pytest.raises(ValueError, match="lease_s"):
         Scheduler(lease_s=0)
+
+
+def test_reported_failures_requeue_at_once_but_only_from_the_lease_holder() -> None:
+    scheduler = Scheduler(lease_s=100)
+    scheduler.submit(_jobs(2))
+    scheduler.take("a", 2, now=0)
+    assert not scheduler.fail(0, "b")  # b does not hold job 0
+    assert scheduler.fail(0, "a")
+    assert not scheduler.fail(0, "a")  # already back in the queue
+    assert [j.job_id for j in scheduler.take("b", 5, now=1)] == [0]
+    assert scheduler.counters["jobs_failed"] == 1 and scheduler.counters["failures_ignored"] == 2

@@ -1,0 +1,129 @@
+"""``poet status``: a run's state read from its database, coordinator running or not.
+
+The database is opened read-only, so this never blocks or disturbs a running
+coordinator (WAL readers see the last committed iteration).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from coordinator.store import RunStore
+from protocol.encoding import SOLVED_SCORE
+
+LIVE_WITHIN_S = 120.0
+
+
+def _latest_scores(store: RunStore) -> dict[int, dict[str, Any]]:
+    rows = store.db.query(
+        "SELECT s.* FROM scores s JOIN (SELECT env_id, MAX(iteration) AS last FROM scores GROUP BY env_id) m "
+        "ON s.env_id = m.env_id AND s.iteration = m.last"
+    )
+    return {row["env_id"]: row for row in rows}
+
+
+def _environments(store: RunStore) -> list[dict[str, Any]]:
+    scores = _latest_scores(store)
+    environments = []
+    for env in store.db.query("SELECT * FROM environments ORDER BY env_id"):
+        score = scores.get(env["env_id"])
+        environments.append(
+            {
+                "env_id": env["env_id"],
+                "status": "active" if env["archived_iteration"] is None else "archived",
+                "encoding": json.loads(env["encoding"]),
+                "seed": env["seed"],
+                "parent_id": env["parent_id"],
+                "created_iteration": env["created_iteration"],
+                "archived_iteration": env["archived_iteration"],
+                "novelty": env["novelty"],
+                "score": None if score is None else score["score"],
+                "score_iteration": None if score is None else score["iteration"],
+                "reached_end": bool(score and score["reached_end"]),
+                "solved": bool(score and score["reached_end"] and score["score"] >= SOLVED_SCORE),
+            }
+        )
+    return environments
+
+
+def _transfer_stats(store: RunStore) -> dict[str, Any]:
+    stats: dict[str, Any] = {"attempts": 0, "accepted": 0, "direct_accepted": 0, "proposal_accepted": 0}
+    for row in store.db.query(
+        "SELECT kind, COUNT(*) AS n, SUM(accepted) AS accepted FROM transfers WHERE target_id IS NOT NULL "
+        "GROUP BY kind"
+    ):
+        stats["attempts"] += row["n"]
+        stats["accepted"] += row["accepted"] or 0
+        stats[f"{row['kind']}_accepted"] = row["accepted"] or 0
+    return stats
+
+
+def _children_stats(store: RunStore) -> dict[str, int]:
+    rows = store.db.query("SELECT fate, COUNT(*) AS n FROM children GROUP BY fate")
+    return {row["fate"]: row["n"] for row in rows}
+
+
+def _live(store: RunStore) -> dict[str, Any] | None:
+    rows = list(store.db.query("SELECT * FROM live WHERE id = 0"))
+    if not rows or time.time() - rows[0]["updated_at"] > LIVE_WITHIN_S:
+        return None
+    row = rows[0]
+    return {
+        "workers": row["workers"],
+        "processes": row["processes"],
+        "listen": row["listen"],
+        "updated_at": row["updated_at"],
+    }
+
+
+def status(path: Path) -> dict[str, Any]:
+    """Everything ``poet status`` shows, as a JSON-ready dict."""
+    store = RunStore.open(path, readonly=True)
+    try:
+        return {
+            "db": str(path),
+            "iteration": store.last_iteration(),
+            "config": json.loads(store.config.to_json()),
+            "environments": _environments(store),
+            "transfers": _transfer_stats(store),
+            "children": _children_stats(store),
+            "live": _live(store),
+            "state_digest": store.state_digest(),
+        }
+    finally:
+        store.close()
+
+
+def format_status(report: dict[str, Any]) -> str:
+    """The human-readable form of ``status``."""
+    iteration = report["iteration"]
+    progress = "no iteration committed yet" if iteration is None else f"iteration {iteration}"
+    lines = [f"{report['db']}: {progress}"]
+    live = report["live"]
+    lines.append(
+        f"coordinator: running on {live['listen']}, {live['workers']} workers ({live['processes']} processes)"
+        if live
+        else "coordinator: not running (no live update in the last 2 minutes)"
+    )
+    lines.append("environments:")
+    for env in report["environments"]:
+        score = "   -   " if env["score"] is None else f"{env['score']:7.1f}"
+        genes = ", ".join(f"{k}={v}" for k, v in env["encoding"].items() if v not in (None, 0.0))
+        solved = "solved" if env["solved"] else "      "
+        lines.append(
+            f"  {env['env_id']:4d} {env['status']:8s} score {score} {solved} "
+            f"seed {env['seed']} parent {env['parent_id']} created {env['created_iteration']}  "
+            f"{genes or 'flat'}"
+        )
+    t = report["transfers"]
+    lines.append(
+        f"transfers: {t['attempts']} attempts, {t['accepted']} accepted "
+        f"({t['direct_accepted']} direct, {t['proposal_accepted']} proposal)"
+    )
+    children = ", ".join(f"{n} {fate}" for fate, n in sorted(report["children"].items())) or "none yet"
+    lines.append(f"children: {children}")
+    lines.append(f"state_digest: {report['state_digest']}")
+    return "\n".join(lines)

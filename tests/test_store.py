@@ -1,0 +1,134 @@
+"""The SQLite run store: round trips, atomic iterations, refusals, the state digest."""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.config import PoetConfig
+from coordinator.es import ESConfig, fresh_state
+from coordinator.poet import initial_state
+from coordinator.store import IterationRecord, RunStore, StoreError
+from protocol.encoding import EnvEncoding
+
+CONFIG = PoetConfig(population=8, noise_size=2**18)
+
+
+def _record(store_state, iteration: int, score: float = 1.0) -> IterationRecord:
+    return IterationRecord(
+        iteration,
+        store_state,
+        changed_pairs=list(store_state.pairs),
+        scores=[{"iteration": iteration, "env_id": 0, "score": score, "steps": 10, "reached_end": 0}],
+        snapshots=list(store_state.pairs),
+        log={
+            "finished_at": 1.0 + iteration,
+            "seconds": 0.5,
+            "episodes": 3,
+            "env_steps": 30,
+            "workers": 1,
+            "processes": 1,
+        },
+    )
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> RunStore:
+    store = RunStore.create(tmp_path / "run.sqlite", CONFIG)
+    yield store
+    store.close()
+
+
+def test_state_round_trips(store: RunStore) -> None:
+    state = initial_state(CONFIG)
+    state.pairs[0].encoding = EnvEncoding.from_dict({"stump_height": [0.2, 0.6], "roughness": 0.123456789})
+    state.iteration = 1
+    store.commit_iteration(_record(state, 0))
+    loaded = store.load_state()
+    assert loaded.iteration == 1 and loaded.next_env_id == state.next_env_id
+    assert loaded.rng_state == state.rng_state
+    (pair,) = loaded.pairs
+    original = state.pairs[0]
+    np.testing.assert_array_equal(pair.theta, original.theta)
+    assert pair.encoding == original.encoding and pair.seed == original.seed
+    assert pair.optimizer.to_bytes() == original.optimizer.to_bytes()
+    assert store.config == CONFIG and store.last_iteration() == 0
+
+
+def test_an_iteration_is_all_or_nothing(store: RunStore) -> None:
+    state = initial_state(CONFIG)
+    store.commit_iteration(_record(state, 0))
+    digest = store.state_digest()
+    broken = _record(state, 1, score=2.0)
+    broken.children = [{"iteration": 1, "child": 0, "no_such_column": 1}]  # fails after other writes
+    with pytest.raises(sqlite3.OperationalError):
+        store.commit_iteration(broken)
+    assert store.last_iteration() == 0
+    assert store.state_digest() == digest
+    assert [r["iteration"] for r in store.db.query("SELECT iteration FROM scores")] == [0]
+
+
+def test_digest_covers_poet_state_but_not_wall_clock(tmp_path: Path) -> None:
+    digests = []
+    for name, score, finished in [("a", 1.0, 5.0), ("b", 1.0, 99.0), ("c", 1.5, 5.0)]:
+        store = RunStore.create(tmp_path / f"{name}.sqlite", CONFIG)
+        record = _record(initial_state(CONFIG), 0, score)
+        record.log["finished_at"] = finished
+        store.commit_iteration(record)
+        store.set_live(3, 6, "tcp/127.0.0.1:1")
+        digests.append(store.state_digest())
+        store.close()
+    assert digests[0] == digests[1] != digests[2]
+
+
+def test_readonly_open_sees_committed_iterations(store: RunStore) -> None:
+    state = initial_state(CONFIG)
+    store.commit_iteration(_record(state, 0))
+    reader = RunStore.open(store.path, readonly=True)
+    try:
+        assert reader.last_iteration() == 0
+        store.commit_iteration(_record(state, 1))
+        assert reader.last_iteration() == 1
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            reader.db.execute("DELETE FROM scores")
+    finally:
+        reader.close()
+
+
+def test_refusals_leave_files_untouched(tmp_path: Path) -> None:
+    text = tmp_path / "notes.txt"
+    text.write_bytes(b"hello, not a database" * 50)
+    other = tmp_path / "other.sqlite"
+    conn = sqlite3.connect(other)
+    conn.execute("CREATE TABLE things (x)")
+    conn.commit()
+    conn.close()
+    before = {path: path.read_bytes() for path in (text, other)}
+    with pytest.raises(StoreError, match="not a POET run database"):
+        RunStore.open(text)
+    with pytest.raises(StoreError, match="not a POET run database"):
+        RunStore.open(other)
+    with pytest.raises(StoreError, match="no such database"):
+        RunStore.open(tmp_path / "missing.sqlite")
+    assert {path: path.read_bytes() for path in before} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt", "other.sqlite"]
+
+
+def test_other_schema_version_is_refused(store: RunStore) -> None:
+    with store.db.atomic():
+        store.db["meta"].upsert({"key": "schema_version", "value": "99"}, pk="key")
+    with pytest.raises(StoreError, match="schema version 99"):
+        RunStore.open(store.path)
+
+
+def test_create_refuses_an_existing_file(store: RunStore) -> None:
+    with pytest.raises(StoreError, match="already exists"):
+        RunStore.create(store.path, CONFIG)
+
+
+def test_fresh_state_bytes_are_stable() -> None:
+    config = ESConfig(population=8)
+    assert fresh_state(config).to_bytes() == fresh_state(config).to_bytes()
