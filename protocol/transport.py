@@ -13,7 +13,8 @@ import re
 import zenoh
 
 LINK_LEASE_MS = 3000
-CONNECT_TIMEOUT_MS = 2000
+# Short: open() blocks in native code, deaf to SIGTERM, for up to this long.
+CONNECT_TIMEOUT_MS = 1000
 _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]+):(\d{1,5})$")
 
 

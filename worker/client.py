@@ -44,6 +44,7 @@ from protocol.messages import (
     Hello,
     HelloReply,
     JobBatch,
+    JobFailure,
     JobResult,
     Message,
     ParamsReply,
@@ -71,7 +72,6 @@ REFUSED_EXIT = 3
 # reason to fill this host's disk.
 MAX_NOISE_SIZE = 2**31
 STOP_RETRY_S = 0.1
-OPEN_TIMEOUT_MS = 1000
 _PR_SET_PDEATHSIG = 1
 
 Reply = TypeVar("Reply", bound=Message)
@@ -243,10 +243,9 @@ class Worker:
 
     def _connect(self) -> None:
         """Open the client session, retrying while no router listens at the endpoint."""
+        # client_config keeps open()'s timeout short: it blocks in native code, deaf to
+        # SIGTERM, so a stop while the coordinator is unreachable waits a second at most.
         config = client_config(self.options.connect)
-        # open() blocks in native code, deaf to SIGTERM, for up to its timeout: keep it short
-        # so that a stop while the coordinator is unreachable waits about a second at most.
-        config.insert_json5("connect/timeout_ms", str(OPEN_TIMEOUT_MS))
         self.say(
             f"connecting to the coordinator at {self.options.connect} (namespace {self.options.namespace})"
         )
@@ -347,9 +346,10 @@ class Worker:
     def _work(self) -> None:
         """Pull and run batches; returns when the coordinator no longer knows this epoch."""
         results: tuple[JobResult, ...] = ()
+        failures: tuple[JobFailure, ...] = ()
         key = keys.work_key(self.options.namespace)
         while _parent_alive():
-            request = WorkRequest(self.worker_id, self.epoch, self.sizer.want(), results)
+            request = WorkRequest(self.worker_id, self.epoch, self.sizer.want(), results, failures)
             try:
                 batch = self._ask_patiently(key, request, JobBatch, WORK_TIMEOUT_S)
             except Rejected as rejection:
@@ -361,17 +361,18 @@ class Worker:
                     f"({why}); reconnecting, dropping {len(results)} result(s) of the old epoch"
                 )
                 return
-            results = self._run(batch)
+            results, failures = self._run(batch)
             self.batches += 1
         raise StopRequested("the parent process is gone")
 
-    def _run(self, batch: JobBatch) -> tuple[JobResult, ...]:
+    def _run(self, batch: JobBatch) -> tuple[tuple[JobResult, ...], tuple[JobFailure, ...]]:
+        """Run a batch: its results, and the jobs that failed (reported so they are re-queued)."""
         assert self.table is not None  # set by the handshake
         outcome = run_jobs(batch.jobs, self.table, self.params)
         for failure in outcome.failures:
-            self.say(f"job {failure.job_id} failed, skipped (the coordinator re-issues it): {failure.reason}")
+            self.say(f"job {failure.job_id} failed (reported to the coordinator): {failure.reason}")
         self.sizer.record(result.elapsed for result in outcome.results)
-        return outcome.results
+        return outcome.results, outcome.failures
 
     def _fetch_params(self, name: str) -> np.ndarray:
         """The parameter vector with content hash ``name`` (ParamsReply.parse checks the hash)."""

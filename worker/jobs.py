@@ -3,7 +3,7 @@
 Parameters arrive by content hash; ``ParamsCache`` fetches each hash once (the fetch
 function is injected, so this module is testable offline) and keeps a bounded LRU.
 A job that fails (unknown parameters, a bad offset, a non-finite reward) is skipped
-and reported as a ``Failure``: the coordinator re-issues it after its lease, so one
+and reported as a ``JobFailure``: the coordinator re-queues it at once, so one
 bad job never costs the batch's other results or the worker itself.
 
 Eval jobs of a batch run together in lockstep groups (one ``rollout_batch`` call per
@@ -21,7 +21,7 @@ from functools import partial
 
 import numpy as np
 
-from protocol.messages import Job, JobResult
+from protocol.messages import Job, JobFailure, JobResult
 from protocol.noise_table import NoiseTable
 from worker.perturbed import LOCKSTEP_WIDTH, perturbed_rollouts
 from worker.rollout import rollout_batch
@@ -60,22 +60,14 @@ class ParamsCache:
 
 
 @dataclass(frozen=True)
-class Failure:
-    """A job that produced no result, and why (for the worker's log)."""
-
-    job_id: int
-    reason: str
-
-
-@dataclass(frozen=True)
 class BatchOutcome:
     """The results of a batch's successful jobs in job order, and its failed jobs."""
 
     results: tuple[JobResult, ...]
-    failures: tuple[Failure, ...]
+    failures: tuple[JobFailure, ...]
 
 
-Outcomes = dict[int, JobResult | Failure]  # by the job's index in its batch
+Outcomes = dict[int, JobResult | JobFailure]  # by the job's index in its batch
 
 
 def run_jobs(jobs: Sequence[Job], table: NoiseTable, params: ParamsCache) -> BatchOutcome:
@@ -90,7 +82,7 @@ def run_jobs(jobs: Sequence[Job], table: NoiseTable, params: ParamsCache) -> Bat
     ordered = [outcomes[index] for index in sorted(outcomes)]
     return BatchOutcome(
         tuple(o for o in ordered if isinstance(o, JobResult)),
-        tuple(o for o in ordered if isinstance(o, Failure)),
+        tuple(o for o in ordered if isinstance(o, JobFailure)),
     )
 
 
@@ -106,7 +98,7 @@ def _resolve_params(jobs: Sequence[Job], params: ParamsCache) -> tuple[dict[int,
                 continue
             except Exception as error:  # any fetch problem fails the job, never the worker
                 unavailable[job.params] = f"parameters {job.params} unavailable: {_describe(error)}"
-        failures[index] = Failure(job.job_id, unavailable[job.params])
+        failures[index] = JobFailure(job.job_id, unavailable[job.params])
     return thetas, failures
 
 
@@ -160,18 +152,18 @@ def _evals(group: list[tuple[int, Job]], thetas: dict[int, np.ndarray]) -> list[
     ]
 
 
-def _attempt(job: Job, run: Callable[[], JobResult]) -> JobResult | Failure:
+def _attempt(job: Job, run: Callable[[], JobResult]) -> JobResult | JobFailure:
     """``run()``'s checked result, or the job's failure if it raises."""
     try:
         return _checked(job, run())
     except Exception as error:  # a bad job is skipped; the coordinator re-issues it
-        return Failure(job.job_id, _describe(error))
+        return JobFailure(job.job_id, _describe(error))
 
 
-def _checked(job: Job, result: JobResult) -> JobResult | Failure:
+def _checked(job: Job, result: JobResult) -> JobResult | JobFailure:
     """The coordinator rejects a whole message holding a non-finite reward, so fail the job here."""
     if not np.isfinite(result.rewards).all():
-        return Failure(job.job_id, "rollout produced a non-finite reward")
+        return JobFailure(job.job_id, "rollout produced a non-finite reward")
     return result
 
 
