@@ -141,8 +141,6 @@ class Poet:
         scores = self._es_steps(t, active, record)
         if len(active) > 1 and t % self.config.transfer_interval == 0:
             self._transfers(t, active, record)
-        if t % self.config.snapshot_interval == 0:
-            record.snapshots = list(active)
         record.changed_pairs = self._changed(record.changed_pairs, active)
         self.state.iteration = t + 1
         self.state.rng_state = self.rng.get_state()
@@ -184,6 +182,8 @@ class Poet:
             evaluation = plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps)
             requests.append((pair, offsets, mirrored, evaluation))
         self._run(plan)
+        if t % self.config.snapshot_interval == 0:  # the agents whose scores are recorded at t
+            record.snapshots = [replace(pair, theta=pair.theta.copy()) for pair in active]
         scores = {}
         for pair, offsets, mirrored, evaluation in requests:
             outcome = plan.evaluation(evaluation)

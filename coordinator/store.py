@@ -5,9 +5,10 @@ environment ever admitted (encoding, seed, parent, iterations created and archiv
 novelty at admission), every pair's current parameters and optimizer state, every
 active pair's score at every iteration, every child considered with its fate, every
 transfer attempt, the coordinator's random generator, the iteration counter, and
-parameter snapshots.  ``commit_iteration`` writes one iteration atomically, so a
-coordinator killed at any moment resumes from the last committed iteration and
-computes exactly what the uninterrupted run would have.
+parameter snapshots (each the agent whose score is recorded at that iteration).
+``commit_iteration`` writes one iteration atomically, so a coordinator killed at any
+moment resumes from the last committed iteration and computes exactly what the
+uninterrupted run would have.
 
 Readers (``poet status``, reports) open the file read-only; WAL keeps them from ever
 blocking the coordinator's writes.  Wall-clock data (``iteration_log``, ``live``) is
@@ -89,7 +90,7 @@ class IterationRecord:
     scores: list[dict[str, Any]] = field(default_factory=list)
     children: list[dict[str, Any]] = field(default_factory=list)
     transfers: list[dict[str, Any]] = field(default_factory=list)
-    snapshots: list[Pair] = field(default_factory=list)
+    snapshots: list[Pair] = field(default_factory=list)  # agents at the start of the iteration
     log: dict[str, Any] = field(default_factory=dict)
 
 
