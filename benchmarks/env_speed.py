@@ -13,7 +13,11 @@ most 2,000 steps with their resets included:
 The course is the Hardcore course's obstacle mix in this project's genes: stumps
 1-2 steps high, gaps 2-3 steps wide, stairs of 4 steps 1 step high, roughness 1.
 ``worker_rss_mib`` is the resident memory of a fresh process holding one
-environment and a controller after 200 steps.
+environment and a controller after 200 steps.  ``*_box2d_step_us`` is the time spent
+inside ``b2World.Step`` per step (measured in a separate, instrumented pass): the
+physics both environments share, so ``physics_bound_vs_gymnasium`` (gymnasium's time
+per step over its physics time) is the most any speed-up of the Python around the
+physics could reach.
 
     python -m benchmarks.env_speed [--seconds 20] [--lockstep 32]
 """
@@ -25,7 +29,9 @@ import json
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
+import Box2D
 import gymnasium as gym
 import numpy as np
 
@@ -47,7 +53,7 @@ def _episodes_per_env(env: gym.Env, controllers: list[BatchedPolicy], seconds: f
     steps, start, episode = 0, time.perf_counter(), 0
     while time.perf_counter() - start < seconds:
         policy = controllers[episode % len(controllers)]
-        observation, _ = env.reset(seed=episode)
+        observation, _ = env.reset()
         for _ in range(MAX_STEPS):
             observation, _, terminated, truncated, _ = env.step(policy.act(observation[None])[0])
             steps += 1
@@ -87,6 +93,25 @@ def worker_rss_mib() -> float:
     return int(kib.stdout.strip()) / 1024
 
 
+def box2d_step_us(run: Callable[[], float]) -> float:
+    """Mean time inside ``b2World.Step`` while ``run()`` steps environments."""
+    original = Box2D.b2World.Step
+    spent = [0.0, 0]
+
+    def timed(world: Box2D.b2World, *args: float) -> None:
+        start = time.perf_counter()
+        original(world, *args)
+        spent[0] += time.perf_counter() - start
+        spent[1] += 1
+
+    Box2D.b2World.Step = timed
+    try:
+        run()
+    finally:
+        Box2D.b2World.Step = original
+    return spent[0] / max(spent[1], 1) * 1e6
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="time per measurement")
@@ -99,6 +124,9 @@ def main() -> None:
     single = _episodes_per_env(ours, controllers, args.seconds)
     reference = _episodes_per_env(hardcore, controllers, args.seconds)
     lockstep = _lockstep(params, args.seconds)
+    physics_seconds = max(2.0, args.seconds / 4)
+    ours_physics = box2d_step_us(lambda: _lockstep(params, physics_seconds))
+    reference_physics = box2d_step_us(lambda: _episodes_per_env(hardcore, controllers, physics_seconds))
     print(json.dumps({
         "benchmark": "env_speed",
         "single_steps_per_s": round(single),
@@ -107,6 +135,9 @@ def main() -> None:
         "gymnasium_hardcore_steps_per_s": round(reference),
         "single_vs_gymnasium": round(single / reference, 2),
         "lockstep_vs_gymnasium": round(lockstep / reference, 2),
+        "ours_box2d_step_us": round(ours_physics, 1),
+        "gymnasium_box2d_step_us": round(reference_physics, 1),
+        "physics_bound_vs_gymnasium": round(1e6 / reference / reference_physics, 2),
         "worker_rss_mib": round(worker_rss_mib(), 1),
     }))
 

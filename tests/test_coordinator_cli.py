@@ -1,0 +1,104 @@
+"""``poet-coordinator`` start-up: configuration, refusals, and the listen endpoint."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
+
+
+def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "POET_CACHE_DIR": str(cwd / "cache")}
+    return subprocess.run(
+        [sys.executable, "-m", "coordinator", *args],
+        capture_output=True,
+        text=True,
+        cwd=cwd,
+        env=env,
+        timeout=120,
+    )
+
+
+def test_paper_preset_is_the_paper() -> None:
+    paper = build_config("paper", {}, {})
+    assert paper == PoetConfig()
+    assert (paper.population, paper.capacity, paper.max_children, paper.max_admitted) == (512, 20, 512, 1)
+    assert (paper.repro_threshold, paper.mc_lower, paper.mc_upper) == (200, 50, 300)
+    assert (paper.mutate_interval, paper.transfer_interval, paper.novelty_k) == (200, 25, 5)
+    assert (paper.learning_rate, paper.sigma, paper.l2_coeff) == (0.01, 0.1, 0.01)
+
+
+def test_flags_override_toml_override_preset(tmp_path: Path) -> None:
+    toml = tmp_path / "run.toml"
+    toml.write_text('preset = "paper"\npopulation = 64\nmc-lower = 25\n')
+    config = build_config(None, load_toml(toml), {"population": 32, "capacity": None})
+    assert (config.population, config.mc_lower, config.capacity) == (32, 25.0, 20)
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"population": 7}, "--population: must be even"),
+        ({"obstacles": "stump,lava"}, "lava"),
+        ({"mc_lower": 300.0, "mc_upper": 50.0}, "--mc-lower"),
+        ({"capacity": 0}, "--capacity"),
+        ({"sigma_decay": 1.5}, "--sigma-decay"),
+        ({"population": "many"}, "--population: expected int"),
+    ],
+)
+def test_bad_settings_name_the_flag(settings: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        build_config("default", {}, settings)
+
+
+def test_bad_toml_is_refused(tmp_path: Path) -> None:
+    toml = tmp_path / "run.toml"
+    toml.write_text("populaton = 5\n")
+    with pytest.raises(ConfigError, match="unknown setting.*populaton"):
+        load_toml(toml)
+    toml.write_text("population = [\n")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_toml(toml)
+
+
+def test_taken_endpoint_exits_before_touching_the_database(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        result = _run(
+            "--db",
+            "run.sqlite",
+            "--listen",
+            f"tcp/127.0.0.1:{port}",
+            "--local-workers",
+            "0",
+            "--noise-size",
+            "65536",
+            cwd=tmp_path,
+        )
+    assert result.returncode == 1
+    assert f"cannot listen on tcp/127.0.0.1:{port}" in result.stderr
+    assert not (tmp_path / "run.sqlite").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--listen", "tcp/127.0.0.1"], "not of the form tcp/HOST:PORT"),
+        (["--listen", "tcp/127.0.0.1:7447", "--local-workers", "-1"], "--local-workers"),
+        (["--listen", "tcp/127.0.0.1:7447", "--namespace", "a b"], "namespace"),
+        (["--listen", "tcp/127.0.0.1:7447", "--population", "9"], "--population: must be even"),
+    ],
+)
+def test_bad_arguments_exit_2_without_a_database(tmp_path: Path, args: list[str], message: str) -> None:
+    result = _run("--db", "run.sqlite", *args, cwd=tmp_path)
+    assert result.returncode == 2
+    assert message in result.stderr
+    assert not (tmp_path / "run.sqlite").exists()
