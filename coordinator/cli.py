@@ -25,7 +25,7 @@ from coordinator.progress import Progress
 from coordinator.service import DEFAULT_LEASE_S, RolloutService, ServiceError
 from coordinator.store import RunStore, StoreError
 from protocol.keys import DEFAULT_NAMESPACE, check_namespace
-from protocol.noise_table import NoiseTable
+from protocol.noise_table import NoiseTable, NoiseTableError
 from protocol.transport import EndpointError, check_endpoint
 
 log = logging.getLogger("poet.coordinator")
@@ -112,7 +112,7 @@ def _config(args: argparse.Namespace, stored: PoetConfig | None) -> PoetConfig:
     explicit = args.preset is not None or bool(toml) or any(v is not None for v in flags.values())
     if stored is not None and not explicit:
         return stored
-    config = build_config(args.preset, toml, flags)
+    config = build_config(args.preset, toml, flags, base=stored)
     if stored is not None and config != stored:
         if not args.override_config:
             raise ConfigError(
@@ -155,10 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, StoreError, EndpointError, ValueError) as error:
         print(f"poet-coordinator: {error}", file=sys.stderr)
         return 2
-    table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
     try:
+        table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
         service = RolloutService(args.listen, table, args.namespace, lease_s=args.lease_s).start()
-    except ServiceError as error:
+    except (ServiceError, NoiseTableError, OSError) as error:
         print(f"poet-coordinator: {error}", file=sys.stderr)
         return 1
     try:

@@ -18,9 +18,9 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from protocol.noise_table import DEFAULT_SIZE
-
-OBSTACLE_NAMES = ("roughness", "stump", "gap", "stairs")
+from coordinator.environments import parse_obstacles
+from coordinator.es import ESConfig
+from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 
 
 class ConfigError(ValueError):
@@ -95,14 +95,30 @@ class PoetConfig:
         for name in ("learning_rate_decay", "sigma_decay"):
             if not 0 < getattr(self, name) <= 1:
                 raise ConfigError(f"{_flag(name)}: must be in (0, 1], got {getattr(self, name)!r}")
-        if self.noise_size < 2 * 2804:
-            raise ConfigError(f"--noise-size: at least {2 * 2804} values, got {self.noise_size}")
-        names = [name.strip() for name in self.obstacles.split(",") if name.strip()]
-        unknown = [name for name in names if name not in OBSTACLE_NAMES]
-        if unknown or not names:
-            raise ConfigError(
-                f"--obstacles: {', '.join(unknown) or 'empty'} not among {', '.join(OBSTACLE_NAMES)}"
-            )
+        if not 2 * 2804 <= self.noise_size <= MAX_SIZE:
+            raise ConfigError(f"--noise-size: must be in [{2 * 2804}, 2**31], got {self.noise_size}")
+        try:
+            # Canonical order, so that "gap,stump" and "stump,gap" are the same run.
+            object.__setattr__(self, "obstacles", str(parse_obstacles(self.obstacles)))
+        except ValueError as error:
+            raise ConfigError(f"--obstacles: {error}") from None
+        try:
+            self.es_config()
+        except ValueError as error:
+            raise ConfigError(f"ES settings: {error}") from None
+
+    def es_config(self) -> ESConfig:
+        """The ES settings of the run."""
+        return ESConfig(
+            population=self.population,
+            learning_rate=self.learning_rate,
+            learning_rate_decay=self.learning_rate_decay,
+            learning_rate_floor=self.learning_rate_floor,
+            sigma=self.sigma,
+            sigma_decay=self.sigma_decay,
+            sigma_floor=self.sigma_floor,
+            l2_coeff=self.l2_coeff,
+        )
 
     def to_json(self) -> str:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
@@ -154,13 +170,24 @@ def load_toml(path: Path) -> dict[str, Any]:
     return settings
 
 
-def build_config(preset: str, toml: dict[str, Any], flags: dict[str, Any]) -> PoetConfig:
-    """The config from a preset, then TOML settings, then flags (None = not given)."""
-    preset = toml.pop("preset", preset) if preset is None else preset
-    preset = preset or "default"
-    if preset not in PRESETS:
+def build_config(
+    preset: str | None, toml: dict[str, Any], flags: dict[str, Any], base: PoetConfig | None = None
+) -> PoetConfig:
+    """The config from a preset (or ``base``), then TOML settings, then flags (None = not given).
+
+    The preset is ``--preset``, else the TOML file's ``preset``; without either, a
+    resumed run starts from its stored config (``base``) and a new one from "default".
+    """
+    toml = dict(toml)
+    toml_preset = toml.pop("preset", None)
+    preset = preset or toml_preset
+    if preset is not None and preset not in PRESETS:
         raise ConfigError(f"--preset: {preset!r} is not one of {', '.join(PRESETS)}")
-    values = {**PRESETS[preset], **toml, **{k: v for k, v in flags.items() if v is not None}}
+    if preset is None and base is not None:
+        start = dataclasses.asdict(base)
+    else:
+        start = PRESETS[preset or "default"]
+    values = {**start, **toml, **{k: v for k, v in flags.items() if v is not None}}
     try:
         return PoetConfig(**values)
     except TypeError as error:

@@ -35,7 +35,7 @@ import numpy as np
 
 from coordinator import environments
 from coordinator.config import PoetConfig
-from coordinator.es import ESConfig, OptimizerState, es_update, fresh_state, propose
+from coordinator.es import OptimizerState, es_update, fresh_state, propose
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService
 from coordinator.store import IterationRecord, Pair, RunState, RunStore, encoding_json
@@ -50,25 +50,11 @@ log = logging.getLogger("poet.loop")
 SEED_RANGE = 2**31
 
 
-def es_config_of(config: PoetConfig) -> ESConfig:
-    """The ES settings of a run."""
-    return ESConfig(
-        population=config.population,
-        learning_rate=config.learning_rate,
-        learning_rate_decay=config.learning_rate_decay,
-        learning_rate_floor=config.learning_rate_floor,
-        sigma=config.sigma,
-        sigma_decay=config.sigma_decay,
-        sigma_floor=config.sigma_floor,
-        l2_coeff=config.l2_coeff,
-    )
-
-
 def initial_state(config: PoetConfig) -> RunState:
     """A single flat environment with a randomly initialized agent (Algorithm 2's start)."""
     rng = StableRandom(config.seed)
     theta = initial_parameters(rng.integers(0, SEED_RANGE))
-    pair = Pair(0, FLAT, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(es_config_of(config)))
+    pair = Pair(0, FLAT, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es_config()))
     return RunState(0, rng.get_state(), 1, [pair])
 
 
@@ -110,7 +96,7 @@ class Poet:
         on_iteration: Callable[[IterationSummary], None] | None = None,
     ) -> None:
         self.config = config
-        self.es = es_config_of(config)
+        self.es = config.es_config()
         self.store = store
         self.service = service
         self.table = table

@@ -17,17 +17,24 @@ from dataclasses import dataclass, field, replace
 
 from protocol.messages import Job, JobResult
 
+MAX_FAILURES = 3
+
 
 @dataclass
 class Ticket:
-    """A group of jobs submitted together; done when every job has a result."""
+    """A group of jobs submitted together; done when every job has a result, or one failed.
+
+    ``error`` is set when a job failed ``MAX_FAILURES`` times: a deterministic job that
+    fails that often will fail forever, so the caller is told instead of waiting.
+    """
 
     job_ids: tuple[int, ...]
     results: dict[int, JobResult] = field(default_factory=dict)
+    error: str = ""
 
     @property
     def done(self) -> bool:
-        return len(self.results) == len(self.job_ids)
+        return bool(self.error) or len(self.results) == len(self.job_ids)
 
     def ordered_results(self) -> list[JobResult]:
         """Results in the order the jobs were submitted."""
@@ -41,7 +48,11 @@ class _Lease:
 
 
 class Scheduler:
-    """Pending jobs, leased jobs and their tickets; every method is O(jobs touched)."""
+    """Pending jobs, leased jobs and their tickets.
+
+    Each method touches only the jobs concerned, except ``expire`` (all leases; the
+    service calls it on a timer, not per message).
+    """
 
     def __init__(self, lease_s: float) -> None:
         if not lease_s > 0:
@@ -52,6 +63,7 @@ class Scheduler:
         self._ticket_of: dict[int, Ticket] = {}
         self._pending: list[int] = []
         self._leases: dict[int, _Lease] = {}
+        self._failures: dict[int, list[str]] = {}
         self.counters: Counter[str] = Counter()
 
     def submit(self, jobs: Sequence[Job]) -> Ticket:
@@ -84,13 +96,13 @@ class Scheduler:
         self.counters["jobs_leased"] += len(taken)
         return taken
 
-    def complete(self, result: JobResult) -> str:
+    def complete(self, result: JobResult, worker_id: str) -> str:
         """Record a result; returns what happened to it (also counted in ``counters``).
 
         ``accepted``: the first valid result of a live job.  ``duplicate``: the job
         already has its result.  ``unknown``: no such job (never issued, or its ticket
-        is finished).  ``invalid``: the result does not fit the job; the job is
-        re-queued.
+        is finished).  ``invalid``: the result does not fit the job; if the sender
+        holds the job, that counts as a failure of the job.
         """
         job = self._jobs.get(result.job_id)
         if job is None:
@@ -99,27 +111,66 @@ class Scheduler:
             outcome = "duplicate" if 0 <= result.job_id < self._next_id else "unknown"
         elif len(result.rewards) != job.rollouts:
             outcome = "invalid"
-            self._requeue(result.job_id)
+            self.fail(
+                result.job_id,
+                worker_id,
+                f"{len(result.rewards)} rollouts in the result, {job.rollouts} in the job",
+            )
         else:
             outcome = "accepted"
             ticket = self._ticket_of.pop(result.job_id)
             ticket.results[result.job_id] = result
             del self._jobs[result.job_id]
+            self._failures.pop(result.job_id, None)
             if self._leases.pop(result.job_id, None) is None:
                 self._pending.remove(result.job_id)
                 heapq.heapify(self._pending)
         self.counters[f"results_{outcome}"] += 1
         return outcome
 
-    def fail(self, job_id: int, worker_id: str) -> bool:
-        """A worker could not run a job it holds: re-queue it now; False if it holds no such job."""
+    def fail(self, job_id: int, worker_id: str, reason: str) -> bool:
+        """A worker could not run a job it holds: re-queue it now, or after ``MAX_FAILURES``
+        fail its ticket.  Returns False (and changes nothing) if the worker holds no such job."""
         lease = self._leases.get(job_id)
         if lease is None or lease.worker_id != worker_id:
             self.counters["failures_ignored"] += 1
             return False
-        self._requeue(job_id)
         self.counters["jobs_failed"] += 1
+        reasons = self._failures.setdefault(job_id, [])
+        reasons.append(f"{worker_id}: {reason}")
+        if len(reasons) < MAX_FAILURES:
+            self._requeue(job_id)
+            return True
+        job, ticket = self._jobs[job_id], self._ticket_of[job_id]
+        ticket.error = (
+            f"job {job_id} ({job.kind} on {job.env.encoding.to_dict()} seed {job.env.seed}) failed "
+            f"{len(reasons)} times: " + "; ".join(reasons)
+        )
+        self._cancel(ticket)
         return True
+
+    def _cancel(self, ticket: Ticket) -> None:
+        """Forget a failed ticket's unfinished jobs; their late results count as unknown."""
+        for job_id in ticket.job_ids:
+            if job_id in self._jobs:
+                del self._jobs[job_id], self._ticket_of[job_id]
+                self._failures.pop(job_id, None)
+                if self._leases.pop(job_id, None) is None:
+                    self._pending.remove(job_id)
+        heapq.heapify(self._pending)
+
+    def abandoned(self, worker_id: str, keep: set[int]) -> list[int]:
+        """Re-queue jobs leased to a worker that no longer holds them (all but ``keep``).
+
+        A worker runs one batch at a time, so when it asks for more work every job still
+        leased to it that its request does not answer was lost (a reply that never
+        reached it) and can be handed out again at once instead of after its lease.
+        """
+        lost = [j for j, lease in self._leases.items() if lease.worker_id == worker_id and j not in keep]
+        for job_id in lost:
+            self._requeue(job_id)
+        self.counters["jobs_requeued_reply_lost"] += len(lost)
+        return lost
 
     def expire(self, now: float) -> list[int]:
         """Re-queue jobs whose lease has run out; returns their ids."""

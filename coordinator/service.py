@@ -55,6 +55,7 @@ log = logging.getLogger("poet.service")
 POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers wait longer
 DEFAULT_LEASE_S = 60.0
 WAITING_NOTICE_S = 10.0
+EXPIRY_PERIOD_S = 0.1
 PACKAGE = "poet-zenoh"
 
 
@@ -66,8 +67,6 @@ class ServiceError(RuntimeError):
 class _Worker:
     processes: int
     package: str
-    jobs_done: int = 0
-    busy_s: float = 0.0
 
 
 @dataclass
@@ -116,6 +115,7 @@ class RolloutService:
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
         self._last_notice = 0.0
+        self._last_expiry = 0.0
 
     # ------------------------------------------------------------ lifecycle
 
@@ -192,10 +192,13 @@ class RolloutService:
         self._events.put(("submit", submission))
         while not submission.done.wait(timeout=0.5):
             if self._stopping.is_set():
-                raise ServiceError("the rollout service was closed while jobs were running")
-        if submission.ticket is None:
+                break
+        ticket = submission.ticket
+        if ticket is not None and ticket.error:
+            raise ServiceError(ticket.error)
+        if ticket is None or not ticket.done:
             raise ServiceError("the rollout service was closed while jobs were running")
-        return submission.ticket.ordered_results()
+        return ticket.ordered_results()
 
     @property
     def worker_count(self) -> int:
@@ -237,8 +240,10 @@ class RolloutService:
 
     def _housekeeping(self) -> None:
         now = self._clock()
-        if self.scheduler.expire(now):
-            log.info("leases expired: jobs re-queued")
+        if now - self._last_expiry >= EXPIRY_PERIOD_S:
+            self._last_expiry = now
+            if self.scheduler.expire(now):
+                log.info("leases expired: jobs re-queued")
         still_held = []
         for poll in self._held:
             if poll.deadline <= now:
@@ -334,20 +339,17 @@ class RolloutService:
             return
         worker = self.workers.get(request.worker_id)
         for result in request.results:
-            outcome = self.scheduler.complete(result)
-            if outcome == "accepted" and worker is not None:
-                worker.jobs_done += 1
-                worker.busy_s += result.elapsed
-            elif outcome != "accepted":
+            outcome = self.scheduler.complete(result, request.worker_id)
+            if outcome != "accepted":
                 log.info("result for job %d from %s: %s", result.job_id, request.worker_id, outcome)
         for failure in request.failures:
-            if self.scheduler.fail(failure.job_id, request.worker_id):
+            if self.scheduler.fail(failure.job_id, request.worker_id, failure.reason):
                 log.warning(
-                    "worker %s could not run job %d (re-queued): %s",
-                    request.worker_id,
-                    failure.job_id,
-                    failure.reason,
+                    "worker %s could not run job %d: %s", request.worker_id, failure.job_id, failure.reason
                 )
+        answered = {r.job_id for r in request.results} | {f.job_id for f in request.failures}
+        if self.scheduler.abandoned(request.worker_id, answered):
+            log.info("worker %s lost a batch (a reply that did not reach it); re-queued", request.worker_id)
         self._finish_submissions()
         if worker is None:
             self._reply(query, JobBatch(self.epoch, refused=f"unknown worker {request.worker_id}: say hello"))

@@ -94,7 +94,7 @@ def _check_maximum(field: str, value: float, maximum: float) -> None:
 def _interval(field: str, value: Any) -> Interval | None:
     if value is None:
         return None
-    if isinstance(value, (str, bytes)) or not hasattr(value, "__len__") or len(value) != 2:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
         raise EncodingError(f"{field}: expected [lo, hi] or null, got {value!r}")
     lo = _finite_number(f"{field}[0] (lo)", value[0])
     hi = _finite_number(f"{field}[1] (hi)", value[1])
@@ -137,6 +137,10 @@ class EnvEncoding:
         object.__setattr__(self, "step_number", _step_number(self.step_number))
         if self.step_number is not None and self.step_height is None:
             raise EncodingError("step_number: given without a step_height")
+        if self.step_height is not None and self.step_number is None:
+            # Stairs with no step number have its initial value; making it explicit keeps
+            # two encodings of the same course equal (duplicates, novelty).
+            object.__setattr__(self, "step_number", DEFAULT_STEP_NUMBER)
 
     @classmethod
     def from_dict(cls, data: Any) -> EnvEncoding:
@@ -170,9 +174,10 @@ class EnvEncoding:
         """The obstacle types that appear on the course, in a fixed order."""
         return tuple(field for field in INTERVAL_GENES if getattr(self, field) is not None)
 
+
     @property
     def stairs_step_number(self) -> int:
-        """Steps per staircase: the gene, or its initial value while only the height is set."""
+        """Steps per staircase (meaningful when stairs are present)."""
         return self.step_number if self.step_number is not None else DEFAULT_STEP_NUMBER
 
     def gene_vector(self) -> np.ndarray:

@@ -33,6 +33,7 @@ import numpy as np
 
 from protocol.controller import PARAMETER_COUNT, ParameterError, check_parameters
 from protocol.encoding import EncodingError, EnvEncoding
+from protocol.noise_table import MAX_SIZE as NOISE_MAX_SIZE
 
 PROTOCOL_VERSION = 1
 MAX_STEPS_LIMIT = 100_000
@@ -143,7 +144,7 @@ class RunInfo:
         w = cls.TYPE
         return cls(
             _int(data, "noise_seed", w, 0, 2**64 - 1),
-            _int(data, "noise_size", w, PARAMETER_COUNT),
+            _int(data, "noise_size", w, PARAMETER_COUNT, NOISE_MAX_SIZE),
             _text(data, "noise_checksum", w),
             _text(data, "epoch", w),
             _int(data, "protocol", w),

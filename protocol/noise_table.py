@@ -46,6 +46,9 @@ from protocol.stable_random import StableRandom
 
 CHUNK = 2**20
 DEFAULT_SIZE = 2**25
+# 2**31 float32 values are 8 GiB: a larger table is a misconfiguration, not a reason
+# to fill every worker host's disk.
+MAX_SIZE = 2**31
 CACHE_ENV_VAR = "POET_CACHE_DIR"
 
 _FORMAT_VERSION = 1
@@ -77,8 +80,8 @@ def _check_definition(seed: int, size: int) -> None:
             raise NoiseTableError(f"noise table {name} must be an integer, got {value!r}")
     if not 0 <= seed <= _MAX_SEED:
         raise NoiseTableError(f"noise table seed must be in [0, 2**64), got {seed}")
-    if size < PARAMETER_COUNT:
-        raise NoiseTableError(f"noise table size must be at least {PARAMETER_COUNT}, got {size}")
+    if not PARAMETER_COUNT <= size <= MAX_SIZE:
+        raise NoiseTableError(f"noise table size must be in [{PARAMETER_COUNT}, 2**31], got {size}")
 
 
 def table_chunks(seed: int, size: int) -> Iterator[np.ndarray]:

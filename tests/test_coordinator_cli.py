@@ -102,3 +102,26 @@ def test_bad_arguments_exit_2_without_a_database(tmp_path: Path, args: list[str]
     assert result.returncode == 2
     assert message in result.stderr
     assert not (tmp_path / "run.sqlite").exists()
+
+
+def test_resumed_settings_layer_on_the_stored_config_not_on_a_preset() -> None:
+    stored = build_config("paper", {}, {})
+    resumed = build_config(None, {}, {"transfer_interval": 10}, base=stored)
+    assert resumed.population == 512 and resumed.transfer_interval == 10
+    assert build_config("default", {}, {}, base=stored).population == 96
+
+
+def test_obstacle_order_is_canonical_and_es_settings_are_checked_up_front() -> None:
+    assert build_config("default", {}, {"obstacles": "gap, stump"}).obstacles == "stump,gap"
+    with pytest.raises(ConfigError, match="--obstacles"):
+        build_config("default", {}, {"obstacles": "stump,,gap"})
+    with pytest.raises(ConfigError, match="ES settings"):
+        build_config("default", {}, {"sigma_floor": 0.0})
+    with pytest.raises(ConfigError, match="--noise-size"):
+        build_config("default", {}, {"noise_size": 2**33})
+
+
+def test_preset_in_toml_and_on_the_command_line(tmp_path: Path) -> None:
+    toml = tmp_path / "run.toml"
+    toml.write_text('preset = "default"\n')
+    assert build_config("paper", load_toml(toml), {}).population == 512

@@ -9,8 +9,13 @@ import pytest
 
 from protocol.encoding import FLAT, GENE_VECTOR_MAXIMA, EncodingError, EnvEncoding
 
-FULL = {"roughness": 1.5, "stump_height": [0.2, 0.6], "gap_width": [1.0, 2.0], "step_height": [0.4, 0.8],
-        "step_number": 3}
+FULL = {
+    "roughness": 1.5,
+    "stump_height": [0.2, 0.6],
+    "gap_width": [1.0, 2.0],
+    "step_height": [0.4, 0.8],
+    "step_number": 3,
+}
 
 
 def test_dict_round_trip() -> None:
@@ -48,6 +53,8 @@ def test_missing_keys_mean_absent_and_flat() -> None:
         ({"stump_height": [0.1, 0.2, 0.3]}, "stump_height"),
         ({"step_number": 2}, "step_number"),
         ({"roughness": True}, "roughness"),
+        ({"stump_height": {"a": 1, "b": 2}}, "stump_height"),
+        ({"stump_height": "01"}, "stump_height"),
     ],
 )
 def test_bad_encodings_name_the_field(data: dict, field: str) -> None:
@@ -66,10 +73,24 @@ def test_gene_vector_and_normalization() -> None:
     np.testing.assert_array_equal(encoding.gene_vector(), [1.5, 0.2, 0.6, 1.0, 2.0, 0.4, 0.8, 3.0])
     np.testing.assert_allclose(encoding.normalized_gene_vector(), encoding.gene_vector() / GENE_VECTOR_MAXIMA)
     np.testing.assert_array_equal(FLAT.gene_vector(), np.zeros(8))
-    top = EnvEncoding.from_dict({"roughness": 10, "stump_height": [5, 5], "gap_width": [10, 10],
-                                 "step_height": [5, 5], "step_number": 9})
+    top = EnvEncoding.from_dict(
+        {
+            "roughness": 10,
+            "stump_height": [5, 5],
+            "gap_width": [10, 10],
+            "step_height": [5, 5],
+            "step_number": 9,
+        }
+    )
     np.testing.assert_array_equal(top.normalized_gene_vector(), np.ones(8))
 
 
 def test_encodings_are_hashable_values() -> None:
     assert len({EnvEncoding.from_dict(FULL), EnvEncoding.from_dict(dict(FULL)), FLAT}) == 2
+
+
+def test_stairs_always_carry_their_step_number() -> None:
+    implicit = EnvEncoding.from_dict({"step_height": [0.2, 0.4]})
+    assert implicit.step_number == 1
+    assert implicit == EnvEncoding.from_dict({"step_height": [0.2, 0.4], "step_number": 1})
+    assert implicit.to_dict()["step_number"] == 1

@@ -49,8 +49,9 @@ ROUGH = parse_obstacles("roughness")
 STAIRS = parse_obstacles("stairs")
 
 # No gene of MIDDLE sits at a bound, so every picked gene visibly changes.
-MIDDLE = EnvEncoding(roughness=2.0, stump_height=(1.0, 2.0), gap_width=(2.0, 4.0), step_height=(1.0, 2.0),
-                     step_number=5)
+MIDDLE = EnvEncoding(
+    roughness=2.0, stump_height=(1.0, 2.0), gap_width=(2.0, 4.0), step_height=(1.0, 2.0), step_number=5
+)
 
 
 class ScriptedRandom:
@@ -144,9 +145,13 @@ def test_step_number_alone_brings_the_initial_step_height() -> None:
     assert child == EnvEncoding(step_height=(0.0, 0.4), step_number=1)
 
 
-def test_first_step_number_keeps_an_existing_step_height() -> None:
+def test_stairs_without_a_step_number_have_the_initial_one_and_move_from_it() -> None:
     parent = EnvEncoding(step_height=(0.6, 1.0))
-    assert scripted_mutate(parent, STAIRS, [SKIP, PICK]) == EnvEncoding(step_height=(0.6, 1.0), step_number=1)
+    assert parent == EnvEncoding(step_height=(0.6, 1.0), step_number=1)
+    assert scripted_mutate(parent, STAIRS, [SKIP, PICK, PLUS]) == EnvEncoding(
+        step_height=(0.6, 1.0), step_number=2
+    )
+    assert scripted_mutate(parent, STAIRS, [SKIP, PICK, MINUS]) == parent  # clipped at 1: a duplicate
 
 
 # --- mutation: later mutations -------------------------------------------------------------------------
@@ -442,8 +447,11 @@ def test_fate_constants() -> None:
 def test_one_reproduction_composes_end_to_end() -> None:
     """The composition of the module docstring, with made-up scores standing in for rollouts."""
     rng = StableRandom(3)
-    stump, gap, both = (EnvEncoding(stump_height=(0.0, 0.4)), EnvEncoding(gap_width=(0.0, 0.8)),
-                        EnvEncoding(stump_height=(0.0, 0.4), gap_width=(0.0, 0.8)))
+    stump, gap, both = (
+        EnvEncoding(stump_height=(0.0, 0.4)),
+        EnvEncoding(gap_width=(0.0, 0.8)),
+        EnvEncoding(stump_height=(0.0, 0.4), gap_width=(0.0, 0.8)),
+    )
     existing = {0: FLAT, 1: stump}
     parents = choose_parents(eligible_parents({0: 260.0, 1: 120.0}), 12, rng)
     assert parents == [0] * 12

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator.scheduler import Scheduler
+from coordinator.scheduler import MAX_FAILURES, Scheduler
 from protocol.encoding import FLAT
 from protocol.messages import EnvSpec, Job, JobResult
 
@@ -29,7 +29,7 @@ def test_jobs_are_handed_out_oldest_first_and_results_come_back_in_job_order() -
     second = scheduler.take("b", 10, now=0)
     assert [j.job_id for j in first] == [0, 1] and [j.job_id for j in second] == [2, 3, 4]
     for job_id, reward in [(3, 3.0), (0, 0.0), (4, 4.0), (1, 1.0), (2, 2.0)]:
-        assert scheduler.complete(_result(job_id, reward=reward)) == "accepted"
+        assert scheduler.complete(_result(job_id, reward=reward), "a" if job_id < 2 else "b") == "accepted"
     assert ticket.done
     assert [r.rewards[0] for r in ticket.ordered_results()] == [0.0, 1.0, 2.0, 3.0, 4.0]
 
@@ -42,9 +42,9 @@ def test_expired_leases_are_reissued_and_the_first_result_wins() -> None:
     assert scheduler.expire(now=5.0) == [0, 1]
     again = scheduler.take("fast", 2, now=5)
     assert [j.job_id for j in again] == [0, 1]
-    assert scheduler.complete(_result(0, reward=7.0)) == "accepted"
-    assert scheduler.complete(_result(0, reward=8.0)) == "duplicate"
-    assert scheduler.complete(_result(1)) == "accepted"
+    assert scheduler.complete(_result(0, reward=7.0), "fast") == "accepted"
+    assert scheduler.complete(_result(0, reward=8.0), "slow") == "duplicate"
+    assert scheduler.complete(_result(1), "fast") == "accepted"
     assert ticket.ordered_results()[0].rewards[0] == 7.0
     assert scheduler.counters["results_duplicate"] == 1
 
@@ -55,7 +55,7 @@ def test_a_late_result_for_a_requeued_job_is_accepted_and_the_job_leaves_the_que
     scheduler.take("a", 1, now=0)
     scheduler.expire(now=2)
     assert scheduler.pending == 1
-    assert scheduler.complete(_result(0)) == "accepted"
+    assert scheduler.complete(_result(0), "a") == "accepted"
     assert scheduler.pending == 0 and ticket.done
     assert scheduler.take("b", 1, now=3) == []
 
@@ -74,13 +74,15 @@ def test_unknown_and_invalid_results() -> None:
     scheduler = Scheduler(lease_s=100)
     ticket = scheduler.submit(_jobs(1, pairs=3))
     scheduler.take("a", 1, now=0)
-    assert scheduler.complete(_result(99, rollouts=6)) == "unknown"
-    assert scheduler.complete(_result(0, rollouts=2)) == "invalid"  # the job has 6 rollouts
+    assert scheduler.complete(_result(99, rollouts=6), "a") == "unknown"
+    assert scheduler.complete(_result(0, rollouts=2), "intruder") == "invalid"  # the job has 6 rollouts
+    assert scheduler.leased == 1  # a non-holder's bad result does not cancel a's lease
+    assert scheduler.complete(_result(0, rollouts=2), "a") == "invalid"
     assert scheduler.pending == 1 and not ticket.done  # re-queued for another try
     scheduler.take("b", 1, now=1)
-    assert scheduler.complete(_result(0, rollouts=6)) == "accepted"
+    assert scheduler.complete(_result(0, rollouts=6), "b") == "accepted"
     assert ticket.done
-    assert scheduler.counters["results_unknown"] == scheduler.counters["results_invalid"] == 1
+    assert scheduler.counters["results_unknown"] == 1 and scheduler.counters["results_invalid"] == 2
 
 
 def test_bad_lease() -> None:
@@ -92,8 +94,31 @@ def test_reported_failures_requeue_at_once_but_only_from_the_lease_holder() -> N
     scheduler = Scheduler(lease_s=100)
     scheduler.submit(_jobs(2))
     scheduler.take("a", 2, now=0)
-    assert not scheduler.fail(0, "b")  # b does not hold job 0
-    assert scheduler.fail(0, "a")
-    assert not scheduler.fail(0, "a")  # already back in the queue
+    assert not scheduler.fail(0, "b", "no")  # b does not hold job 0
+    assert scheduler.fail(0, "a", "boom")
+    assert not scheduler.fail(0, "a", "boom")  # already back in the queue
     assert [j.job_id for j in scheduler.take("b", 5, now=1)] == [0]
     assert scheduler.counters["jobs_failed"] == 1 and scheduler.counters["failures_ignored"] == 2
+
+
+def test_a_job_failing_again_and_again_fails_its_ticket_and_cancels_the_rest() -> None:
+    scheduler = Scheduler(lease_s=100)
+    ticket = scheduler.submit(_jobs(3))
+    for attempt in range(MAX_FAILURES):
+        (job,) = scheduler.take(f"w{attempt}", 1, now=attempt)
+        assert job.job_id == 0 and not ticket.done
+        scheduler.fail(0, f"w{attempt}", "Box2D exploded")
+    assert ticket.done and "job 0" in ticket.error and "failed 3 times" in ticket.error
+    assert "w2: Box2D exploded" in ticket.error
+    assert scheduler.pending == 0 and scheduler.leased == 0
+    assert scheduler.complete(_result(1), "w9") == "duplicate"
+
+
+def test_jobs_a_worker_no_longer_holds_are_requeued_when_it_asks_again() -> None:
+    scheduler = Scheduler(lease_s=100)
+    scheduler.submit(_jobs(4))
+    scheduler.take("a", 3, now=0)
+    scheduler.take("b", 1, now=0)
+    assert scheduler.abandoned("a", keep={1}) == [0, 2]
+    assert scheduler.leased == 2 and scheduler.pending == 2
+    assert scheduler.counters["jobs_requeued_reply_lost"] == 2

@@ -68,9 +68,6 @@ BACKOFF_START_S = 0.25
 BACKOFF_MAX_S = 2.0
 REPORT_AFTER_MISSES = 2
 REFUSED_EXIT = 3
-# 2**31 float32 values are 8 GiB: a larger table is a misconfigured coordinator, not a
-# reason to fill this host's disk.
-MAX_NOISE_SIZE = 2**31
 STOP_RETRY_S = 0.1
 _PR_SET_PDEATHSIG = 1
 
@@ -325,11 +322,6 @@ class Worker:
         wanted = (info.noise_seed, info.noise_size)
         if self.table is not None and (self.table.seed, self.table.size) == wanted:
             return self.table
-        if info.noise_size > MAX_NOISE_SIZE:
-            raise Transient(
-                f"the coordinator asks for a noise table of {info.noise_size} values, more than "
-                f"this worker's limit of {MAX_NOISE_SIZE}"
-            )
         self.say(
             f"opening the noise table (seed {info.noise_seed}, {info.noise_size} values) in "
             f"{self.options.cache_dir or 'the default cache'}; its first use on a host builds it"
