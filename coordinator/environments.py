@@ -5,7 +5,7 @@ Everything here is a deterministic function of its arguments (randomness comes o
 exactly the same decisions.  Nothing here runs rollouts: the loop evaluates agents and hands
 the scores to these functions.
 
-One reproduction step (Algorithm 1 of the paper, supplement) composes as::
+One reproduction step (MUTATE_ENVS, paper supplement) composes as::
 
     parents = choose_parents(eligible_parents(scores), max_children, rng)
     children = [mutate(encoding_of[p], rng, obstacles) for p in parents]
@@ -16,7 +16,7 @@ One reproduction step (Algorithm 1 of the paper, supplement) composes as::
     ranked = [survivors[j] for j in rank_by_novelty([children[i] for i in survivors], existing)]
     transferred = []
     while (child := next_to_transfer(ranked, transferred, max_admitted)) is not None:
-        transferred.append(best_score_of_transfer_test(child))      # Algorithm 4
+        transferred.append(best_score_of_transfer_test(child))      # EVALUATE_CANDIDATES
     fates = combine_fates(screened, select_admitted(ranked, transferred, max_admitted))
     archive(oldest_to_archive(active_ids_after_admission, capacity))
 """
@@ -40,7 +40,7 @@ from protocol.encoding import (
 )
 from protocol.stable_random import StableRandom
 
-# The paper's defaults (Algorithm 1 and §4.2); the run configuration may override them.
+# The paper's defaults (MUTATE_ENVS and §4.2); the run configuration may override them.
 DEFAULT_MC_LOWER = 50.0
 DEFAULT_MC_UPPER = 300.0
 DEFAULT_REPRO_THRESHOLD = 200.0
@@ -291,7 +291,7 @@ def rank_by_novelty(
     return sorted(range(len(values)), key=lambda index: -values[index])
 
 
-# --- admission after the transfer test (Algorithm 1, lines 15-21) --------------------------------
+# --- admission after the transfer test (MUTATE_ENVS, its loop over ranked children) ---
 
 
 def next_to_transfer(
@@ -304,7 +304,7 @@ def next_to_transfer(
     """The child whose transfer test is needed next, or None when admission is decided.
 
     ``transferred_scores[i]`` is the best score of the transfer test on ``ranked[i]``; tests
-    stop once ``max_admitted`` children passed the MC again (Algorithm 1's break).
+    stop once ``max_admitted`` children passed the MC again (MUTATE_ENVS's break).
     """
     return _walk_ranked(ranked, transferred_scores, max_admitted, lower, upper)[1]
 
@@ -320,7 +320,7 @@ def select_admitted(
 
     In order each tested child is ``ADMITTED`` if its best transferred score passes the MC,
     else ``FAILED_MC_AFTER_TRANSFER``; once ``max_admitted`` are admitted the rest are
-    ``OVER_CAP`` (scores given for them are ignored, as Algorithm 1 would not test them).
+    ``OVER_CAP`` (scores given for them are ignored, as MUTATE_ENVS would not test them).
     """
     decided, needed = _walk_ranked(ranked, transferred_scores, max_admitted, lower, upper)
     if needed is not None:

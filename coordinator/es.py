@@ -1,4 +1,4 @@
-"""The coordinator's half of POET's ES step (paper §2.3, Algorithm 3; settings from §4.1).
+"""The coordinator's half of POET's ES step (paper §2.3, ES_STEP; settings from §4.1).
 
 Workers evaluate mirrored perturbations ``theta + sigma*eps_i`` and ``theta - sigma*eps_i``
 with ``eps_i`` read from the shared noise table at offset ``i``; the coordinator turns
@@ -353,7 +353,7 @@ def propose(
     table: NoiseTable,
     config: ESConfig,
 ) -> np.ndarray:
-    """Algorithm 4's ``theta + ES_STEP``: a source's theta stepped with a target's optimizer.
+    """EVALUATE_CANDIDATES' ``theta + ES_STEP``: a source's theta stepped with a target's optimizer.
 
     ``returns`` come from rollouts of ``theta`` on the target's environment with the
     target's sigma.  The result is exactly the theta ``es_update`` would give; the

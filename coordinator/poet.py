@@ -1,22 +1,25 @@
-"""POET's main loop (paper Algorithms 2, 1 and 4) on top of the rollout service.
+"""POET's main loop (the paper's main loop, MUTATE_ENVS and EVALUATE_CANDIDATES) over the service.
 
 Each iteration ``t``:
 
-1. if ``t > 0`` and ``t % mutate_interval == 0``: MUTATE_ENVS (Algorithm 1): agents
+1. if ``t > 0`` and ``t % mutate_interval == 0``: MUTATE_ENVS: agents
    scoring at least the reproduction threshold on their own environment become
    parents; ``max_children`` children are mutated from uniformly chosen parents, each
    with a new seed; duplicates of any active, archived or earlier child environment
    are dropped; the parent's agent must satisfy the minimal criterion on the child;
    the rest are ranked by novelty; in that order each child gets the transfer test
-   (Algorithm 4 over all current agents) and must satisfy the MC again; at most
+   (EVALUATE_CANDIDATES over all current agents) and must satisfy the MC again; at most
    ``max_admitted`` are admitted; the oldest pairs beyond ``capacity`` are archived;
 2. one ES step for every active pair (and an evaluation of its current agent: the
    score recorded for iteration ``t``);
 3. if there are several pairs and ``t % transfer_interval == 0``: transfers
-   (Algorithm 4): every other agent is tried on each target directly and as a
-   proposal (one ES step on the target with the target's optimizer settings); the
+   (EVALUATE_CANDIDATES): every other agent is tried on each target directly and as
+   a proposal (one ES step on the target with the target's optimizer settings); the
    best replaces the target's agent only if it scores higher, and the target's
-   optimizer is reset.
+   optimizer is reset.  All targets are tried against the same agents (every
+   theta_{t+1} before any replacement), so the round runs in parallel; the
+   pseudocode's in-place loop would let a later target see an earlier target's
+   newly transferred agent.
 
 Each phase submits all of its rollouts at once, so workers stay busy across pairs.
 Every random draw comes from one seeded generator in a fixed order and every rollout
@@ -51,7 +54,7 @@ SEED_RANGE = 2**31
 
 
 def initial_state(config: PoetConfig) -> RunState:
-    """A single flat environment with a randomly initialized agent (Algorithm 2's start)."""
+    """A single flat environment with a randomly initialized agent (the main loop's start)."""
     rng = StableRandom(config.seed)
     theta = initial_parameters(rng.integers(0, SEED_RANGE))
     pair = Pair(0, FLAT, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es_config()))
@@ -60,7 +63,7 @@ def initial_state(config: PoetConfig) -> RunState:
 
 @dataclass(frozen=True)
 class Candidate:
-    """One agent tried on a target environment (Algorithm 4)."""
+    """One agent tried on a target environment (EVALUATE_CANDIDATES)."""
 
     source_id: int
     kind: str  # "direct" or "proposal"
@@ -78,6 +81,24 @@ class IterationSummary:
     seconds: float
     episodes: int
     env_steps: int
+
+
+@dataclass
+class _Child:
+    """A child environment through MUTATE_ENVS: what is known of it so far."""
+
+    parent_id: int
+    encoding: EnvEncoding
+    seed: int
+    optimizer: OptimizerState  # fresh: a new pair's optimizer (and its proposals' settings)
+    parent_score: float | None = None
+    novelty: float | None = None
+    best: Candidate | None = None
+    env_id: int | None = None
+
+    @property
+    def env(self) -> EnvSpec:
+        return EnvSpec(self.encoding, self.seed)
 
 
 def env_spec(pair: Pair) -> EnvSpec:
@@ -189,7 +210,7 @@ class Poet:
             )
         return scores
 
-    # ------------------------------------------------------------ Algorithm 4
+    # ------------------------------------------------------------ EVALUATE_CANDIDATES
 
     def _evaluate_candidates(
         self, targets: Sequence[tuple[EnvSpec, OptimizerState, int | None]], sources: Sequence[Pair]
@@ -290,16 +311,12 @@ class Poet:
             }
         )
 
-    # ------------------------------------------------------------ Algorithm 1
+    # ------------------------------------------------------------ MUTATE_ENVS
 
     def _mutate_envs(self, t: int, record: IterationRecord) -> None:
+        """MUTATE_ENVS: screen, rank, test and admit children of the eligible pairs."""
         active = self.state.active
-        plan = JobPlan(self.service, self.config.pairs_per_job)
-        handles = {
-            pair.env_id: plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps) for pair in active
-        }
-        self._run(plan)
-        scores = {env_id: plan.evaluation(handle).reward for env_id, handle in handles.items()}
+        scores = self._evaluate_own(active)
         parents = environments.eligible_parents(scores, self.config.repro_threshold)
         if not parents:
             log.info(
@@ -311,102 +328,110 @@ class Poet:
         by_id = {pair.env_id: pair for pair in active}
         children = self._make_children(parents, by_id)
         known = [pair.encoding for pair in self.state.pairs]
-        fates: list[str | None] = []
-        seen = set(known)
-        for _, encoding, _ in children:
-            fates.append("duplicate" if encoding in seen else None)
-            seen.add(encoding)
+        duplicates = environments.duplicate_flags([c.encoding for c in children], known)
         plan = JobPlan(self.service, self.config.pairs_per_job)
-        mc_handles = {
-            i: plan.evaluate(by_id[parent].theta, EnvSpec(encoding, seed), self.config.max_steps)
-            for i, (parent, encoding, seed) in enumerate(children)
-            if fates[i] is None
+        handles = {
+            i: plan.evaluate(by_id[child.parent_id].theta, child.env, self.config.max_steps)
+            for i, child in enumerate(children)
+            if not duplicates[i]
         }
         self._run(plan)
-        parent_scores = {i: plan.evaluation(handle).reward for i, handle in mc_handles.items()}
-        for i, score in parent_scores.items():
-            if not environments.minimal_criterion(score, self.config.mc_lower, self.config.mc_upper):
-                fates[i] = "failed_mc"
-        passing = [i for i in range(len(children)) if fates[i] is None]
-        novelties = {i: environments.novelty(children[i][1], known, self.config.novelty_k) for i in passing}
-        ranked = [
-            passing[j]
-            for j in environments.rank_by_novelty(
-                [children[i][1] for i in passing], known, self.config.novelty_k
-            )
-        ]
-        transfer_scores: dict[int, float] = {}
-        admitted = 0
-        for i in ranked:
-            if admitted >= self.config.max_admitted:
-                fates[i] = "over_cap"
-                continue
-            parent, encoding, seed = children[i]
-            child_optimizer = fresh_state(self.es)
-            (candidates,) = self._evaluate_candidates(
-                [(EnvSpec(encoding, seed), child_optimizer, None)], active
-            )
-            best = self._best(candidates)
-            transfer_scores[i] = best.score
-            passes = environments.minimal_criterion(best.score, self.config.mc_lower, self.config.mc_upper)
-            for candidate in candidates:
-                self._record_transfer(
-                    record, t, candidate, parent_scores[i], passes and candidate is best, child=i
-                )
-            if not passes:
-                fates[i] = "failed_mc_after_transfer"
-                continue
-            fates[i] = "admitted"
-            admitted += 1
-            child = Pair(
-                self.state.next_env_id,
-                encoding,
-                seed,
-                parent,
-                t,
-                best.theta.copy(),
-                child_optimizer,
-                novelty=novelties[i],
-            )
-            self.state.next_env_id += 1
-            self.state.pairs.append(child)
-            record.changed_pairs.append(child)
-            log.info(
-                "iteration %d: admitted env %d (child of %d, novelty %.2f, score %.1f)",
-                t,
-                child.env_id,
-                parent,
-                novelties[i],
-                best.score,
-            )
-        self._record_children(record, t, children, fates, parent_scores, novelties, transfer_scores)
+        for i, handle in handles.items():
+            children[i].parent_score = plan.evaluation(handle).reward
+        lower, upper = self.config.mc_lower, self.config.mc_upper
+        screened = environments.screen_children(duplicates, [c.parent_score for c in children], lower, upper)
+        survivors = [i for i, fate in enumerate(screened) if fate is None]
+        values = environments.novelties(
+            [children[i].encoding for i in survivors], known, self.config.novelty_k
+        )
+        for i, value in zip(survivors, values):
+            children[i].novelty = value
+        ranked = [survivors[j] for j in sorted(range(len(values)), key=lambda j: -values[j])]
+        decided = self._admission_tests(t, record, active, children, ranked)
+        fates = environments.combine_fates(screened, decided)
+        for i, fate in enumerate(fates):
+            if fate == environments.ADMITTED:
+                self._admit(t, record, children[i])
+        self._record_children(record, t, children, fates)
         self._archive_oldest(t, record)
 
-    def _make_children(
-        self, parents: list[int], by_id: dict[int, Pair]
-    ) -> list[tuple[int, EnvEncoding, int]]:
-        chosen = environments.choose_parents(parents, self.config.max_children, self.rng)
+    def _evaluate_own(self, active: list[Pair]) -> dict[int, float]:
+        """Each active agent's score on its own environment (reproduction eligibility)."""
+        plan = JobPlan(self.service, self.config.pairs_per_job)
+        handles = {
+            pair.env_id: plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps) for pair in active
+        }
+        self._run(plan)
+        return {env_id: plan.evaluation(handle).reward for env_id, handle in handles.items()}
+
+    def _admission_tests(
+        self, t: int, record: IterationRecord, active: list[Pair], children: list[_Child], ranked: list[int]
+    ) -> list[tuple[int, str]]:
+        """In novelty order, the transfer test (EVALUATE_CANDIDATES) until enough are admitted."""
+        lower, upper = self.config.mc_lower, self.config.mc_upper
+        scores: list[float] = []
+        while (
+            i := environments.next_to_transfer(ranked, scores, self.config.max_admitted, lower, upper)
+        ) is not None:
+            child = children[i]
+            (candidates,) = self._evaluate_candidates([(child.env, child.optimizer, None)], active)
+            best = self._best(candidates)
+            child.best = best
+            scores.append(best.score)
+            passes = environments.minimal_criterion(best.score, lower, upper)
+            for candidate in candidates:
+                self._record_transfer(
+                    record, t, candidate, child.parent_score, passes and candidate is best, child=i
+                )
+        return environments.select_admitted(ranked, scores, self.config.max_admitted, lower, upper)
+
+    def _admit(self, t: int, record: IterationRecord, child: _Child) -> None:
+        pair = Pair(
+            self.state.next_env_id,
+            child.encoding,
+            child.seed,
+            child.parent_id,
+            t,
+            child.best.theta.copy(),
+            child.optimizer,
+            novelty=child.novelty,
+        )
+        self.state.next_env_id += 1
+        self.state.pairs.append(pair)
+        record.changed_pairs.append(pair)
+        child.env_id = pair.env_id
+        log.info(
+            "iteration %d: admitted env %d (child of %d, novelty %.2f, score %.1f)",
+            t,
+            pair.env_id,
+            child.parent_id,
+            child.novelty,
+            child.best.score,
+        )
+
+    def _make_children(self, parents: list[int], by_id: dict[int, Pair]) -> list[_Child]:
+        """``max_children`` mutants of uniformly chosen parents, each with a new seed."""
         children = []
-        for parent in chosen:
+        for parent in environments.choose_parents(parents, self.config.max_children, self.rng):
             encoding = environments.mutate(by_id[parent].encoding, self.rng, self.allowed)
-            children.append((parent, encoding, self.rng.integers(0, SEED_RANGE)))
+            children.append(_Child(parent, encoding, self.rng.integers(0, SEED_RANGE), fresh_state(self.es)))
         return children
 
-    def _record_children(self, record, t, children, fates, parent_scores, novelties, transfer_scores) -> None:
-        admitted_ids = {pair.encoding: pair.env_id for pair in record.changed_pairs}
-        for i, (parent, encoding, seed) in enumerate(children):
+    @staticmethod
+    def _record_children(record: IterationRecord, t: int, children: list[_Child], fates: list[str]) -> None:
+        for i, (child, fate) in enumerate(zip(children, fates)):
             record.children.append(
                 {
                     "iteration": t,
                     "child": i,
-                    "parent_id": parent,
-                    "encoding": encoding_json(encoding),
-                    "seed": seed,
-                    "fate": fates[i],
-                    "parent_score": parent_scores.get(i),
-                    "novelty": novelties.get(i),
-                    "transfer_score": transfer_scores.get(i),
-                    "env_id": admitted_ids.get(encoding) if fates[i] == "admitted" else None,
+                    "parent_id": child.parent_id,
+                    "encoding": encoding_json(child.encoding),
+                    "seed": child.seed,
+                    "fate": fate,
+                    "parent_score": child.parent_score,
+                    "novelty": child.novelty,
+                    "transfer_score": None if child.best is None else child.best.score,
+                    "env_id": child.env_id,
                 }
             )
 
