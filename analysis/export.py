@@ -1,0 +1,107 @@
+"""``poet export``: one agent with its environment, as a NumPy ``.npz`` file.
+
+The file holds ``theta`` (float64 controller parameters), ``encoding`` (the
+environment's genes as a JSON string), ``seed``, ``max_steps`` (the run's episode
+limit), ``env_id``, ``iteration``, ``moment`` ("start": the snapshot scored at the
+start of that iteration; "end": the pair's latest parameters, after it) and
+``score`` (the score recorded for exactly these parameters, NaN when none was).
+Every entry is a plain array, so ``np.load`` needs no pickle.  To run it:
+
+    import json, gymnasium, numpy as np
+    from worker.policy import BatchedPolicy  # importing worker registers the environment
+    agent = np.load("agent.npz")
+    env = gymnasium.make("poet/ObstacleCourse-v0", encoding=json.loads(str(agent["encoding"])),
+                         seed=int(agent["seed"]), max_steps=int(agent["max_steps"]))
+    policy, (obs, _), total, done = BatchedPolicy(agent["theta"]), env.reset(), 0.0, False
+    while not done:
+        obs, reward, terminated, truncated, info = env.step(policy.act(obs[None])[0])
+        total, done = total + reward, terminated or truncated
+    print(f"score {total:.2f} (recorded {float(agent['score']):.2f}), reached end: {info['reached_end']}")
+
+The episode is deterministic, so for a snapshot ``total`` equals the recorded score.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import textwrap
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from analysis.run import Agent, AnalysisError, agent_from_run, check_output, read_run, write_atomically
+from protocol.controller import check_parameters
+from protocol.encoding import EnvEncoding
+
+FORMAT = "poet-zenoh agent v1"
+_KEYS = ("format", "theta", "encoding", "seed", "max_steps", "env_id", "iteration", "moment", "score")
+
+
+def loader_snippet() -> str:
+    """The loader code from this module's docstring (printed by ``poet export --help``)."""
+    block = __doc__.split("To run it:\n\n", 1)[1].split("\n\n", 1)[0]
+    return textwrap.dedent(block)
+
+
+def _arrays(agent: Agent) -> dict[str, np.ndarray]:
+    return {
+        "format": np.array(FORMAT),
+        "theta": np.asarray(agent.theta, dtype=np.float64),
+        "encoding": np.array(json.dumps(agent.encoding.to_dict(), sort_keys=True)),
+        "seed": np.array(agent.seed, dtype=np.int64),
+        "max_steps": np.array(agent.max_steps, dtype=np.int64),
+        "env_id": np.array(-1 if agent.env_id is None else agent.env_id, dtype=np.int64),
+        "iteration": np.array(-1 if agent.iteration is None else agent.iteration, dtype=np.int64),
+        "moment": np.array(agent.moment),
+        "score": np.array(math.nan if agent.score is None else agent.score, dtype=np.float64),
+    }
+
+
+def save_agent(agent: Agent, out: Path) -> None:
+    """Write ``agent`` to ``out`` (a ``.npz`` path in an existing folder)."""
+    check_output(out, (".npz",), "an agent")
+    arrays = _arrays(agent)
+    write_atomically(out, lambda path: np.savez(path, **arrays))
+
+
+def load_agent(path: Path) -> Agent:
+    """An agent file written by ``save_agent``; refused with a reason if it is not one."""
+    if not path.is_file():
+        raise AnalysisError(f"{path}: no such agent file")
+    if not zipfile.is_zipfile(path):
+        raise AnalysisError(f"{path}: not a POET agent file (not an .npz archive)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            missing = [key for key in _KEYS if key not in data.files]
+            if missing or str(data["format"]) != FORMAT:
+                raise AnalysisError(
+                    f"{path}: not a POET agent file (missing {', '.join(missing) or 'format'})"
+                )
+            return _agent(data)
+    except (OSError, ValueError, zipfile.BadZipFile) as error:  # encoding and parameter errors too
+        raise AnalysisError(f"{path}: not a POET agent file ({error})") from None
+
+
+def _agent(data: np.lib.npyio.NpzFile) -> Agent:
+    env_id, iteration, score = int(data["env_id"]), int(data["iteration"]), float(data["score"])
+    return Agent(
+        theta=check_parameters(data["theta"].reshape(-1)),
+        encoding=EnvEncoding.from_dict(json.loads(str(data["encoding"]))),
+        seed=int(data["seed"]),
+        max_steps=int(data["max_steps"]),
+        env_id=None if env_id < 0 else env_id,
+        iteration=None if iteration < 0 else iteration,
+        moment=str(data["moment"]),
+        score=None if math.isnan(score) else score,
+    )
+
+
+def export(db: Path, env_id: int, iteration: int | None, out: Path) -> Agent:
+    """Export the agent of ``env_id`` (latest, or its snapshot at ``iteration``) to ``out``."""
+    check_output(out, (".npz",), "an agent")
+    with read_run(db) as store:
+        agent = agent_from_run(store, env_id, iteration)
+    save_agent(agent, out)
+    return agent
