@@ -1,0 +1,288 @@
+"""The report's figures, drawn with matplotlib's Agg canvas straight to PNG files.
+
+Figures are built as ``Figure`` objects on an explicit ``FigureCanvasAgg`` instead of
+through pyplot, so no display, GUI backend or global figure state is ever involved
+(a report can be made on a headless server, or twice in one process).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.patches import Polygon
+from matplotlib.ticker import MaxNLocator
+
+from analysis.summary import EnvSummary, PairTransfer
+from protocol.encoding import MAXIMA, SOLVED_SCORE, EnvEncoding
+from worker.course import build_course
+from worker.render import GROUND, OBSTACLE, OBSTACLE_EDGE, SKY
+
+DPI = 100
+COURSE_SAMPLE_M = 25.0
+MAX_ROSES = 36
+ROSE_COLUMNS = 6
+ROSE_AXES = (
+    ("Roughness", "roughness", 0, MAXIMA["roughness"]),
+    ("Gap_lower", "gap_width", 0, MAXIMA["gap_width"]),
+    ("Gap_upper", "gap_width", 1, MAXIMA["gap_width"]),
+    ("Stump_lower", "stump_height", 0, MAXIMA["stump_height"]),
+    ("Stump_upper", "stump_height", 1, MAXIMA["stump_height"]),
+)
+TRANSFER_COLORS = {"direct": "tab:orange", "proposal": "tab:purple"}
+
+
+def _rgb(color: tuple[int, int, int]) -> tuple[float, float, float]:
+    return (color[0] / 255, color[1] / 255, color[2] / 255)
+
+
+def _save(figure: Figure, path: Path) -> str:
+    FigureCanvasAgg(figure)
+    figure.savefig(path, dpi=DPI)
+    return path.name
+
+
+def _env_colors(envs: Sequence[EnvSummary]) -> dict[int, str]:
+    return {env.env_id: f"C{i % 10}" for i, env in enumerate(envs)}
+
+
+# ------------------------------------------------------------------ score curves
+
+
+def score_curves(envs: Sequence[EnvSummary], path: Path) -> str:
+    """Every pair's recorded score against iteration; archived pairs dashed."""
+    figure = Figure(figsize=(9, 4.5), layout="constrained")
+    ax = figure.add_subplot()
+    colors = _env_colors(envs)
+    for env in envs:
+        iterations, scores = zip(*env.scores)
+        style = "--" if env.archived is not None else "-"
+        marker = "." if len(iterations) < 30 else None
+        ax.plot(iterations, scores, style, marker=marker, color=colors[env.env_id], label=f"env {env.env_id}")
+    top = max(score for env in envs for _, score in env.scores)
+    if top >= SOLVED_SCORE / 2:
+        ax.axhline(
+            SOLVED_SCORE, color="gray", linewidth=0.8, linestyle=":", label=f"solved ({SOLVED_SCORE:g})"
+        )
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("score (agent at the start of the iteration)")
+    ax.grid(alpha=0.3)
+    if len(envs) <= 20:
+        ax.legend(fontsize="small", ncols=2, loc="best")
+    return _save(figure, path)
+
+
+# ------------------------------------------------------------------ environment tree
+
+
+def tree_rows(envs: Sequence[EnvSummary]) -> dict[int, int]:
+    """Each environment's row: depth-first from the roots, children after their parent."""
+    children: dict[int | None, list[int]] = {}
+    known = {env.env_id for env in envs}
+    for env in envs:
+        parent = env.parent_id if env.parent_id in known else None
+        children.setdefault(parent, []).append(env.env_id)
+    rows: dict[int, int] = {}
+    stack = list(reversed(children.get(None, [])))
+    while stack:
+        env_id = stack.pop()
+        rows[env_id] = len(rows)
+        stack.extend(reversed(children.get(env_id, [])))
+    return rows
+
+
+def environment_tree(
+    envs: Sequence[EnvSummary], transfers: Sequence[PairTransfer], last_iteration: int, path: Path
+) -> str:
+    """Lifelines of the environments, parent -> child edges and accepted transfers as arrows."""
+    rows = tree_rows(envs)
+    figure = Figure(figsize=(10, min(1.8 + 0.32 * len(envs), 120)), layout="constrained")
+    ax = figure.add_subplot()
+    for env in envs:
+        _lifeline(ax, env, rows, last_iteration)
+    for transfer in transfers:
+        _arrow(
+            ax,
+            (transfer.iteration, rows[transfer.source_id]),
+            (transfer.iteration, rows[transfer.target_id]),
+            color=TRANSFER_COLORS[transfer.kind],
+            style="--",
+            bend=0.35,
+        )
+    ax.set_yticks(range(len(rows)), [f"env {env_id}" for env_id in rows])
+    ax.set_ylim(len(rows) - 0.4, -0.6)
+    ax.set_xlim(-0.5, max(last_iteration, 1) + 0.5)
+    ax.set_xlabel("iteration")
+    ax.grid(axis="x", alpha=0.3)
+    ax.legend(handles=_tree_legend(), fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(figure, path)
+
+
+def _lifeline(ax, env: EnvSummary, rows: dict[int, int], last_iteration: int) -> None:
+    row = rows[env.env_id]
+    archived = env.archived is not None
+    end = env.archived if archived else last_iteration
+    color = "0.6" if archived else "tab:blue"
+    ax.plot([env.created, end], [row, row], "--" if archived else "-", color=color, linewidth=2.5)
+    ax.plot([env.created], [row], "o", color=color, markersize=6)
+    if archived:
+        ax.plot([end], [row], "x", color="0.3", markersize=8, markeredgewidth=2)
+    if env.first_solved is not None:
+        ax.plot([env.first_solved], [row], "*", color="gold", markeredgecolor="black", markersize=13)
+    if env.parent_id in rows:
+        _arrow(ax, (env.created, rows[env.parent_id]), (env.created, row), color="0.25", style="-", bend=0.0)
+
+
+def _arrow(
+    ax, start: tuple[float, float], end: tuple[float, float], color: str, style: str, bend: float
+) -> None:
+    ax.annotate(
+        "",
+        xy=end,
+        xytext=start,
+        arrowprops={
+            "arrowstyle": "-|>",
+            "color": color,
+            "linestyle": style,
+            "linewidth": 1.3,
+            "shrinkA": 4,
+            "shrinkB": 4,
+            "connectionstyle": f"arc3,rad={bend}",
+        },
+    )
+
+
+def _tree_legend() -> list[Line2D]:
+    return [
+        Line2D([], [], color="tab:blue", linewidth=2.5, marker="o", label="active pair (created at o)"),
+        Line2D(
+            [],
+            [],
+            color="0.6",
+            linewidth=2.5,
+            linestyle="--",
+            marker="x",
+            markeredgecolor="0.3",
+            label="archived pair (archived at x)",
+        ),
+        Line2D([], [], color="0.25", marker=">", label="parent -> child"),
+        Line2D(
+            [],
+            [],
+            color=TRANSFER_COLORS["direct"],
+            linestyle="--",
+            marker=">",
+            label="accepted direct transfer",
+        ),
+        Line2D(
+            [],
+            [],
+            color=TRANSFER_COLORS["proposal"],
+            linestyle="--",
+            marker=">",
+            label="accepted proposal transfer",
+        ),
+        Line2D(
+            [],
+            [],
+            color="gold",
+            linestyle="",
+            marker="*",
+            markeredgecolor="black",
+            markersize=12,
+            label="first solved",
+        ),
+    ]
+
+
+# ------------------------------------------------------------------ rose plots
+
+
+def _gene_value(encoding: EnvEncoding, gene: str, end: int) -> float:
+    if gene == "roughness":
+        return encoding.roughness
+    interval = getattr(encoding, gene)
+    return interval[end] if interval else 0.0
+
+
+def rose_values(env: EnvSummary) -> np.ndarray:
+    """The five Figure 5 vertices of an environment, each divided by its Table 1 maximum."""
+    return np.array([_gene_value(env.encoding, gene, end) / maximum for _, gene, end, maximum in ROSE_AXES])
+
+
+def rose_plots(envs: Sequence[EnvSummary], path: Path) -> str:
+    """One pentagon per solved environment (the first ``MAX_ROSES`` given), as in Figure 5."""
+    shown = envs[:MAX_ROSES]
+    columns = min(ROSE_COLUMNS, len(shown))
+    lines = math.ceil(len(shown) / columns)
+    figure = Figure(figsize=(2.3 * columns, 2.5 * lines + 0.4), layout="constrained")
+    angles = np.linspace(0.0, 2 * np.pi, len(ROSE_AXES), endpoint=False)
+    for i, env in enumerate(shown):
+        ax = figure.add_subplot(lines, columns, i + 1, projection="polar")
+        values = rose_values(env)
+        ax.fill(np.append(angles, angles[0]), np.append(values, values[0]), color="tab:red", alpha=0.35)
+        ax.plot(np.append(angles, angles[0]), np.append(values, values[0]), color="tab:red", linewidth=1.5)
+        ax.set_ylim(0, 1)
+        ax.set_yticks([0.25, 0.5, 0.75, 1.0], [])
+        ax.set_xticks(angles, [name for name, *_ in ROSE_AXES], fontsize=6)
+        ax.set_title(f"env {env.env_id}\n{env.difficulty_class or 'below challenging'}", fontsize=8, pad=10)
+    maxima = ", ".join(f"{name} MAX {maximum:g}" for name, _, _, maximum in ROSE_AXES)
+    figure.suptitle(f"outer circle: {maxima}", fontsize=8)
+    return _save(figure, path)
+
+
+# ------------------------------------------------------------------ course samples
+
+
+def course_sample(env: EnvSummary, path: Path) -> str:
+    """The first ``COURSE_SAMPLE_M`` metres of an environment's course geometry."""
+    course = build_course(env.encoding, env.seed)
+    ground = [(x, y) for x, y in course.ground if x <= COURSE_SAMPLE_M + 1.0]
+    obstacles = [
+        shape.vertices
+        for shape in course.shapes
+        if shape.kind != "ground" and min(x for x, _ in shape.vertices) < COURSE_SAMPLE_M
+    ]
+    heights = [y for _, y in ground] + [y for vertices in obstacles for _, y in vertices]
+    bottom, top = min(heights) - 0.5, max(heights) + 1.0
+    width = 7.0  # inches; the height keeps metres square
+    figure = Figure(figsize=(width, 0.6 + width * (top - bottom) / COURSE_SAMPLE_M), layout="constrained")
+    ax = figure.add_subplot(facecolor=_rgb(SKY))
+    xs, ys = zip(*ground)
+    ax.fill_between(xs, ys, bottom, color=_rgb(GROUND))
+    for vertices in obstacles:
+        ax.add_patch(Polygon(vertices, facecolor=_rgb(OBSTACLE), edgecolor=_rgb(OBSTACLE_EDGE)))
+    ax.set_xlim(0, COURSE_SAMPLE_M)
+    ax.set_ylim(bottom, top)
+    ax.set_aspect("equal")
+    ax.tick_params(labelsize=7)
+    ax.set_xlabel("metres", fontsize=7)
+    return _save(figure, path)
+
+
+# ------------------------------------------------------------------ throughput
+
+
+def throughput(log: Sequence[dict], path: Path) -> str:
+    """Environment steps per second and connected worker processes, per iteration."""
+    figure = Figure(figsize=(9, 3.2), layout="constrained")
+    ax = figure.add_subplot()
+    iterations = [row["iteration"] for row in log]
+    rates = [row["env_steps"] / row["seconds"] if row["seconds"] > 0 else 0.0 for row in log]
+    ax.plot(iterations, rates, ".-", color="tab:green", label="environment steps / s")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("environment steps / s")
+    ax.grid(alpha=0.3)
+    processes = ax.twinx()
+    processes.step(iterations, [row["processes"] for row in log], where="mid", color="0.4", label="processes")
+    processes.set_ylabel("worker processes")
+    processes.set_ylim(bottom=0)
+    processes.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylim(bottom=0)
+    figure.legend(loc="outside upper center", ncols=2, fontsize="small")
+    return _save(figure, path)
