@@ -1,33 +1,192 @@
-"""``poet``: look at a run, running or finished (read-only access to its database)."""
+"""``poet``: look at a run, running or finished (read-only access to its database).
+
+    poet status --db run.sqlite [--json]
+    poet report --db run.sqlite --out report/
+    poet render --db run.sqlite --env ID [--iteration N] --out walk.gif
+    poet render --agent agent.npz --out walk.gif
+    poet export --db run.sqlite --env ID [--iteration N] --out agent.npz
+
+Bad inputs (a missing or foreign database, an unknown environment, an unusable
+output path) are reported in one line on stderr with exit status 2.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
-from coordinator.status import format_status, status
+from analysis.run import AnalysisError
 from coordinator.store import StoreError
+
+DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
+
+
+def _int_at_least(minimum: int) -> Callable[[str], int]:
+    """An argparse type: an integer no smaller than ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        return value
+
+    return parse
+
+
+def _db(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--db", required=required, type=Path, help="the run's SQLite file")
+
+
+def _agent_choice(p: argparse.ArgumentParser, env_required: bool) -> None:
+    p.add_argument(
+        "--env",
+        required=env_required,
+        type=_int_at_least(0),
+        metavar="ID",
+        help="environment id (see poet status)",
+    )
+    p.add_argument(
+        "--iteration",
+        type=_int_at_least(0),
+        metavar="N",
+        help="the snapshot of iteration N (the agent scored at its start) instead of the latest agent; "
+        "snapshots exist every --snapshot-interval iterations",
+    )
+
+
+def _status_parser(commands) -> None:
+    p = commands.add_parser("status", help="iteration, environments, scores, transfers, state digest")
+    _db(p)
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+
+
+def _report_parser(commands) -> None:
+    p = commands.add_parser(
+        "report",
+        help="an HTML page with plots (opens from disk, no server)",
+        description="Writes OUT/index.html and its PNG plots: score curves, the environment tree with "
+        "transfers, rose plots of solved environments (Figure 5), Table 2 difficulty counts, transfer "
+        "statistics (4.3), a picture of the start of every course, config and throughput.",
+    )
+    _db(p)
+    p.add_argument("--out", required=True, type=Path, help="folder for index.html and its PNG plots")
+
+
+def _render_parser(commands) -> None:
+    p = commands.add_parser(
+        "render",
+        help="a GIF of an agent walking its course (only .gif is supported)",
+        description="Renders the agent of --env (its latest parameters, or its snapshot at --iteration), "
+        "or an exported --agent file, walking its course, to an animated GIF with no display. Only .gif "
+        "is supported (no maintained MP4 encoder is among the dependencies).",
+    )
+    _db(p, required=False)
+    _agent_choice(p, env_required=False)
+    p.add_argument("--agent", type=Path, help="an agent file from poet export (instead of --db and --env)")
+    p.add_argument("--out", required=True, type=Path, help="the .gif to write (only GIF is supported)")
+    p.add_argument("--max-steps", type=_int_at_least(1), help="episode step limit (default: the run's)")
+    p.add_argument(
+        "--every",
+        type=_int_at_least(1),
+        default=DEFAULT_EVERY,
+        help=f"one frame every N steps (default {DEFAULT_EVERY})",
+    )
+    p.add_argument(
+        "--fps", type=_int_at_least(1), help="frames per second (default: real time, 50 / --every)"
+    )
+
+
+def _export_parser(commands) -> None:
+    from analysis import export
+
+    p = commands.add_parser(
+        "export",
+        help="an agent with its environment, as .npz",
+        description=export.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _db(p)
+    _agent_choice(p, env_required=True)
+    p.add_argument("--out", required=True, type=Path, help="the .npz file to write")
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="poet", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="poet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     commands = p.add_subparsers(dest="command", required=True)
-    show = commands.add_parser("status", help="iteration, environments, scores, transfers, state digest")
-    show.add_argument("--db", required=True, type=Path, help="the run's SQLite file")
-    show.add_argument("--json", action="store_true", help="print JSON instead of text")
+    for add in (_status_parser, _report_parser, _render_parser, _export_parser):
+        add(commands)
     return p
+
+
+def _status(args: argparse.Namespace) -> str:
+    from coordinator.status import format_status, status
+
+    report = status(args.db)
+    return json.dumps(report, indent=2) if args.json else format_status(report)
+
+
+def _report(args: argparse.Namespace) -> str:
+    from analysis.report import write_report
+
+    return f"wrote {write_report(args.db, args.out)}"
+
+
+def _check_agent_source(args: argparse.Namespace) -> None:
+    if args.agent is not None:
+        if args.db is not None or args.env is not None or args.iteration is not None:
+            raise AnalysisError("give either --agent or --db with --env, not both")
+    elif args.db is None or args.env is None:
+        raise AnalysisError("give --db and --env (or --agent with an exported agent file)")
+
+
+def _render(args: argparse.Namespace) -> str:
+    from analysis.export import load_agent
+    from analysis.render import render, render_from_run
+
+    _check_agent_source(args)
+    options = {"max_steps": args.max_steps, "every": args.every, "fps": args.fps}
+    if args.agent is not None:
+        agent = load_agent(args.agent)
+        walk = render(agent, args.out, **options)
+    else:
+        walk = render_from_run(args.db, args.env, args.iteration, args.out, **options)
+    recorded = (
+        ""
+        if walk.agent.score is None or walk.max_steps != walk.agent.max_steps
+        else (f" (recorded {walk.agent.score:.2f})")
+    )
+    return (
+        f"wrote {args.out}: {walk.agent.describe()}, {walk.steps} steps, score {walk.score:.2f}{recorded}, "
+        f"reached end: {walk.reached_end}"
+    )
+
+
+def _export(args: argparse.Namespace) -> str:
+    from analysis.export import export
+
+    agent = export(args.db, args.env, args.iteration, args.out)
+    score = "" if agent.score is None else f", recorded score {agent.score:.2f}"
+    return f"wrote {args.out}: {agent.describe()}{score}"
+
+
+COMMANDS = {"status": _status, "report": _report, "render": _render, "export": _export}
 
 
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
-        report = status(args.db)
-    except StoreError as error:
+        print(COMMANDS[args.command](args))
+    except (StoreError, AnalysisError) as error:
         print(f"poet {args.command}: {error}", file=sys.stderr)
         return 2
-    print(json.dumps(report, indent=2) if args.json else format_status(report))
     return 0
 
 
