@@ -1,0 +1,510 @@
+"""``poet report``, ``poet render`` and ``poet export`` on a small real run.
+
+One run per module (coordinator and 2 local workers, short episodes, thresholds low
+enough that children are admitted, pairs archived and transfers accepted).  While it
+is still going, a report and an export are made from its database; the finished run
+is then reported, rendered and exported, and the exported agent is run with the
+loader snippet documented in ``analysis.export``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import math
+import os
+import re
+import shutil
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+from dataclasses import dataclass
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image, ImageSequence
+
+from analysis import plots
+from analysis.cli import main
+from analysis.export import loader_snippet
+from analysis.render import expected_frames
+from analysis.run import read_run
+from analysis.summary import EnvSummary, summarize
+from coordinator.config import PoetConfig
+from coordinator.store import RunStore
+from protocol.encoding import EnvEncoding
+
+LIVE_AFTER_ITERATION = 3
+SMALL_RUN = [
+    "--iterations", "7", "--population", "8", "--max-steps", "60", "--capacity", "3",
+    "--max-children", "6", "--max-admitted", "2", "--repro-threshold", "-200",
+    "--mc-lower", "-2.15", "--mc-upper", "50", "--mutate-interval", "2", "--transfer-interval", "2",
+    "--noise-size", "262144", "--seed", "3", "--snapshot-interval", "3",
+]  # fmt: skip
+
+
+@dataclass
+class Run:
+    """The finished run's database, and what was made from it while it was running."""
+
+    root: Path
+    db: Path
+    live_report: Path
+    live_agent: Path
+
+
+def _endpoint() -> str:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+
+
+def _start_coordinator(db: Path, cache: Path) -> subprocess.Popen:
+    command = [
+        sys.executable, "-m", "coordinator", "--db", str(db), "--listen", _endpoint(),
+        "--local-workers", "2", "--namespace", f"poet/test-analysis-{os.getpid()}", *SMALL_RUN,
+    ]  # fmt: skip
+    env = {**os.environ, "POET_CACHE_DIR": str(cache)}
+    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _read_until_iteration(proc: subprocess.Popen, iteration: int) -> list[str]:
+    """Coordinator output up to its progress line for ``iteration`` (printed after the commit)."""
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith(f"iteration {iteration} |"):
+            return lines
+    tail = "".join(lines)[-3000:]
+    pytest.fail(f"coordinator ended before iteration {iteration}:\n{tail}")
+
+
+def poet(*args: object) -> tuple[int, str, str]:
+    """``poet ARGS`` in this process: (exit status, stdout, stderr)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main([str(arg) for arg in args])
+        except SystemExit as exit:  # argparse's usage errors
+            code = exit.code
+    return code, out.getvalue(), err.getvalue()
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    root = tmp_path_factory.mktemp("analysis")
+    db = root / "run.sqlite"
+    proc = _start_coordinator(db, root / "cache")
+    try:
+        output = _read_until_iteration(proc, LIVE_AFTER_ITERATION)
+        made = Run(root, db, root / "live-report", root / "live-agent.npz")
+        assert poet("report", "--db", db, "--out", made.live_report)[0] == 0
+        code, _, err = poet(
+            "export", "--db", db, "--env", 0, "--iteration", LIVE_AFTER_ITERATION, "--out", made.live_agent
+        )
+        assert code == 0, err
+        rest, _ = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, ("".join(output) + rest)[-3000:]
+    return made
+
+
+class _Images(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.sources: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag == "img":
+            self.sources.append(dict(attrs)["src"])
+
+
+def image_sources(page: str) -> list[str]:
+    parser = _Images()
+    parser.feed(page)
+    return parser.sources
+
+
+def assert_real_png(path: Path) -> None:
+    """``path`` decodes as a PNG with more than a few colours (not a blank canvas)."""
+    with Image.open(path) as image:
+        assert image.format == "PNG", path
+        colours = image.convert("RGB").getcolors(maxcolors=1 << 24)
+    assert len(colours) > 8, f"{path.name}: only {len(colours)} colours"
+
+
+def _query(db: Path, sql: str, *params: object) -> list[tuple]:
+    with read_run(db) as store:
+        return [tuple(row) for row in store.db.execute(sql, params).fetchall()]
+
+
+def _last_snapshot(db: Path) -> tuple[int, int, float, int]:
+    """(env_id, iteration, recorded score, steps) of the latest snapshot with the lowest env id."""
+    return _query(
+        db,
+        "SELECT s.env_id, s.iteration, c.score, c.steps FROM snapshots s JOIN scores c "
+        "ON c.env_id = s.env_id AND c.iteration = s.iteration ORDER BY s.iteration DESC, s.env_id LIMIT 1",
+    )[0]
+
+
+# ------------------------------------------------------------------ report
+
+
+def test_report_page_links_only_real_plots(run: Run, tmp_path: Path) -> None:
+    code, out, err = poet("report", "--db", run.db, "--out", tmp_path / "report")
+    assert code == 0, err
+    index = tmp_path / "report" / "index.html"
+    assert str(index) in out
+    page = index.read_text(encoding="utf-8")
+    sources = image_sources(page)
+    env_ids = [row[0] for row in _query(run.db, "SELECT env_id FROM environments")]
+    expected = {"scores.png", "tree.png", "throughput.png", *(f"course-{i}.png" for i in env_ids)}
+    assert set(sources) == expected
+    for name in sources:
+        assert_real_png(index.parent / name)
+    assert "No environment solved yet" in page
+    for heading in ("Score curves", "Environment tree", "Difficulty (Table 2)", "Transfers", "Environments"):
+        assert f"<h2>{heading}" in page
+
+
+def test_report_counts_match_the_database(run: Run) -> None:
+    rows = _query(
+        run.db, "SELECT iteration, target_id, kind, accepted FROM transfers WHERE target_id IS NOT NULL"
+    )
+    rounds: dict[tuple[int, int], int] = {}
+    for iteration, target, _, accepted in rows:
+        rounds[iteration, target] = max(rounds.get((iteration, target), 0), accepted)
+    with read_run(run.db) as store:
+        summary = summarize(store)
+    stats = summary.transfers
+    assert stats.replacement_attempts == len(rounds) > 0
+    assert stats.replacements == sum(rounds.values()) > 0
+    for kind in ("direct", "proposal"):
+        assert stats.accepted_by_kind[kind] == sum(1 for r in rows if r[2] == kind and r[3])
+    assert len(summary.accepted_transfers) == sum(r[3] for r in rows)
+    assert any(env.archived is not None for env in summary.environments)
+    assert stats.child_tests > 0 and summary.fates["admitted"] == stats.children_given_an_agent
+
+
+def test_report_made_while_the_run_was_going(run: Run) -> None:
+    page = (run.live_report / "index.html").read_text(encoding="utf-8")
+    committed = int(re.search(r"last committed iteration (\d+)", page)[1])
+    assert LIVE_AFTER_ITERATION <= committed and "coordinator running" in page
+    for name in image_sources(page):
+        assert_real_png(run.live_report / name)
+
+
+def _copy_run(db: Path, copy: Path, change: str | None = None) -> Path:
+    """A consistent copy of the run (SQLite's backup), with ``change`` applied to it."""
+    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as source:
+        with contextlib.closing(sqlite3.connect(copy)) as target:
+            source.backup(target)
+            if change:
+                target.execute(change)
+                target.commit()
+    return copy
+
+
+def test_report_of_a_run_with_a_solved_environment(run: Run, tmp_path: Path) -> None:
+    copy = _copy_run(
+        run.db,
+        tmp_path / "solved.sqlite",
+        "UPDATE scores SET score = 300.0, reached_end = 1 WHERE env_id = 2",
+    )
+    code, _, err = poet("report", "--db", copy, "--out", tmp_path / "report")
+    assert code == 0, err
+    page = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
+    assert "roses.png" in image_sources(page)
+    assert_real_png(tmp_path / "report" / "roses.png")
+    assert '<td>below challenging</td><td class="n">1</td>' in page
+
+
+def test_report_of_a_run_with_no_iteration_yet(tmp_path: Path) -> None:
+    RunStore.create(tmp_path / "new.sqlite", PoetConfig()).close()
+    code, _, err = poet("report", "--db", tmp_path / "new.sqlite", "--out", tmp_path / "report")
+    assert code == 0, err
+    page = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
+    assert "no iteration committed yet" in page and "No scores recorded yet" in page
+    assert image_sources(page) == []
+
+
+def test_rose_plot_vertices_are_normalised_by_table_1_maxima(tmp_path: Path) -> None:
+    encodings = [
+        EnvEncoding(roughness=5.0, gap_width=(2.0, 7.0), stump_height=(1.0, 3.0)),
+        EnvEncoding(stump_height=(0.4, 2.6)),
+    ]
+    envs = [EnvSummary(i, e, 1, None, 0, None, None, [(0, 300.0)], 0) for i, e in enumerate(encodings)]
+    np.testing.assert_allclose(plots.rose_values(envs[0]), [0.5, 0.2, 0.7, 0.2, 0.6])
+    np.testing.assert_allclose(plots.rose_values(envs[1]), [0.0, 0.0, 0.0, 0.08, 0.52])
+    assert_real_png(tmp_path / plots.rose_plots(envs, tmp_path / "roses.png"))
+
+
+def test_html_escapes_text_from_the_database(run: Run, tmp_path: Path) -> None:
+    hostile = _copy_run(run.db, tmp_path / "<b>&run.sqlite")
+    assert poet("report", "--db", hostile, "--out", tmp_path / "report")[0] == 0
+    page = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
+    assert "<b>" not in page and "&lt;b&gt;&amp;run.sqlite" in page
+
+
+# ------------------------------------------------------------------ render
+
+
+def _frames(path: Path) -> list[np.ndarray]:
+    with Image.open(path) as gif:
+        return [np.asarray(frame.convert("RGB")) for frame in ImageSequence.Iterator(gif)]
+
+
+def test_render_a_snapshot_walk(run: Run, tmp_path: Path) -> None:
+    env_id, iteration, score, steps = _last_snapshot(run.db)
+    gif = tmp_path / "walk.gif"
+    code, out, err = poet(
+        "render", "--db", run.db, "--env", env_id, "--iteration", iteration, "--out", gif, "--every", 3
+    )
+    assert code == 0, err
+    assert f"score {score:.2f} (recorded {score:.2f})" in out
+    frames = _frames(gif)
+    assert len(frames) == expected_frames(steps, 3) == 1 + math.ceil(steps / 3)
+    assert frames[0].shape == (400, 600, 3)
+    assert all((a != b).any() for a, b in zip(frames, frames[1:])), "consecutive frames are identical"
+
+
+def test_render_latest_agent_and_exported_agent_alike(run: Run, tmp_path: Path) -> None:
+    assert poet("export", "--db", run.db, "--env", 1, "--out", tmp_path / "agent.npz")[0] == 0
+    assert poet("render", "--db", run.db, "--env", 1, "--out", tmp_path / "db.gif", "--max-steps", 20)[0] == 0
+    code, out, err = poet(
+        "render", "--agent", tmp_path / "agent.npz", "--out", tmp_path / "file.gif", "--max-steps", 20
+    )
+    assert code == 0, err
+    steps = int(re.search(r"(\d+) steps", out)[1])
+    assert steps <= 20 and len(_frames(tmp_path / "file.gif")) == expected_frames(steps, 2)
+    assert (tmp_path / "db.gif").read_bytes() == (tmp_path / "file.gif").read_bytes()
+
+
+# ------------------------------------------------------------------ export
+
+
+def test_exported_snapshot_replays_its_recorded_score_with_the_documented_snippet(
+    run: Run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    env_id, iteration, score, steps = _last_snapshot(run.db)
+    code, _, err = poet(
+        "export", "--db", run.db, "--env", env_id, "--iteration", iteration, "--out", tmp_path / "agent.npz"
+    )
+    assert code == 0, err
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    exec(loader_snippet(), namespace)
+    assert namespace["total"] == score
+    assert namespace["info"]["steps"] == steps
+    agent = namespace["agent"]
+    encoding, seed = _query(run.db, "SELECT encoding, seed FROM environments WHERE env_id = ?", env_id)[0]
+    assert json.loads(str(agent["encoding"])) == json.loads(encoding) and int(agent["seed"]) == seed
+    assert int(agent["max_steps"]) == 60 and int(agent["iteration"]) == iteration
+    assert str(agent["moment"]) == "start" and float(agent["score"]) == score
+
+
+def test_export_latest_agent(run: Run, tmp_path: Path) -> None:
+    assert poet("export", "--db", run.db, "--env", 2, "--out", tmp_path / "agent.npz")[0] == 0
+    ((theta, updated),) = _query(run.db, "SELECT theta, updated_iteration FROM pairs WHERE env_id = 2")
+    with np.load(tmp_path / "agent.npz") as agent:
+        np.testing.assert_array_equal(agent["theta"], np.frombuffer(theta, dtype="<f8"))
+        assert str(agent["moment"]) == "end" and int(agent["iteration"]) == updated
+        assert math.isnan(float(agent["score"]))
+
+
+def test_export_made_while_the_run_was_going_matches_the_finished_snapshot(run: Run) -> None:
+    ((theta,),) = _query(
+        run.db, "SELECT theta FROM snapshots WHERE env_id = 0 AND iteration = ?", LIVE_AFTER_ITERATION
+    )
+    with np.load(run.live_agent) as agent:
+        np.testing.assert_array_equal(agent["theta"], np.frombuffer(theta, dtype="<f8"))
+
+
+def test_export_help_prints_the_loader_snippet() -> None:
+    code, out, _ = poet("export", "--help")
+    assert code == 0
+    assert loader_snippet().strip().splitlines()[0] in out
+    assert 'gymnasium.make("poet/ObstacleCourse-v0"' in loader_snippet()
+
+
+# ------------------------------------------------------------------ bad inputs
+
+
+@pytest.fixture(scope="module")
+def bad_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Files that are not what a command expects: text, a foreign .npz, a folder named .gif."""
+    root = tmp_path_factory.mktemp("bad")
+    (root / "notes.sqlite").write_text("not a database\n")
+    np.savez(root / "foreign.npz", x=np.zeros(3))
+    (root / "folder.gif").mkdir()
+    return {"not_a_run": root / "notes.sqlite", "foreign": root / "foreign.npz", "bad": root}
+
+
+BAD_INPUTS = {
+    "missing db": (("report", "--db", "{root}/missing.sqlite", "--out", "{tmp}/r"), "no such database"),
+    "not a POET db": (
+        ("export", "--db", "{not_a_run}", "--env", "0", "--out", "{tmp}/a.npz"),
+        "not a POET run",
+    ),
+    "unknown env": (("export", "--db", "{db}", "--env", "99", "--out", "{tmp}/a.npz"), "no environment 99 ("),
+    "no such snapshot": (
+        ("render", "--db", "{db}", "--env", "0", "--iteration", "1", "--out", "{tmp}/w.gif"),
+        "no snapshot at iteration 1 (snapshot iterations of env 0: 0, 3;",
+    ),
+    "mp4": (
+        ("render", "--db", "{db}", "--env", "0", "--out", "{tmp}/w.mp4"),
+        "a video is written as .gif only (got .mp4)",
+    ),
+    "export suffix": (
+        ("export", "--db", "{db}", "--env", "0", "--out", "{tmp}/a.txt"),
+        "an agent is written as .npz only (got .txt)",
+    ),
+    "render into a missing folder": (
+        ("render", "--db", "{db}", "--env", "0", "--out", "{tmp}/nowhere/w.gif"),
+        "is not an existing folder",
+    ),
+    "report onto a file": (("report", "--db", "{db}", "--out", "{not_a_run}"), "exists and is not a folder"),
+    "report under a file": (("report", "--db", "{db}", "--out", "{not_a_run}/r"), "cannot create the folder"),
+    "export under a file": (
+        ("export", "--db", "{db}", "--env", "0", "--out", "{not_a_run}/a.npz"),
+        "is not an existing folder",
+    ),
+    "agent and db": (
+        ("render", "--agent", "{not_a_run}", "--db", "{db}", "--env", "0", "--out", "{tmp}/w.gif"),
+        "either --agent or --db",
+    ),
+    "not an agent file": (
+        ("render", "--agent", "{not_a_run}", "--out", "{tmp}/w.gif"),
+        "not a POET agent file",
+    ),
+    "foreign npz": (
+        ("render", "--agent", "{foreign}", "--out", "{tmp}/w.gif"),
+        "not a POET agent file (missing",
+    ),
+    "render onto a folder": (
+        ("render", "--db", "{db}", "--env", "0", "--out", "{bad}/folder.gif"),
+        "is a folder",
+    ),
+    "render without env": (("render", "--db", "{db}", "--out", "{tmp}/w.gif"), "give --db and --env"),
+    "bad env id": (("export", "--db", "{db}", "--env", "x", "--out", "{tmp}/a.npz"), "expected an integer"),
+}
+
+
+@pytest.mark.parametrize("case", BAD_INPUTS, ids=list(BAD_INPUTS))
+def test_bad_inputs_exit_2_with_a_clear_message(
+    run: Run, bad_files: dict[str, Path], tmp_path: Path, case: str
+) -> None:
+    template, message = BAD_INPUTS[case]
+    places = {"root": run.root, "db": run.db, "tmp": tmp_path, **bad_files}
+    code, out, err = poet(*(arg.format(**places) for arg in template))
+    assert code == 2 and message in err, err
+    assert "Traceback" not in err and out == ""
+    assert not list(tmp_path.glob("**/*.tmp*")), "a temporary file was left behind"
+
+
+def test_the_poet_program_exits_2_with_one_line_on_bad_input(run: Run, tmp_path: Path) -> None:
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "analysis.cli",
+            "export",
+            "--db",
+            run.db,
+            "--env",
+            "99",
+            "--out",
+            tmp_path / "a.npz",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert result.returncode == 2
+    assert result.stderr.startswith("poet export: ") and result.stderr.count("\n") == 1, result.stderr
+
+
+# ------------------------------------------------------------------ in a browser
+
+CONSOLE_LINE = re.compile(r":(?P<level>[A-Z]+):CONSOLE[(:]")
+
+
+def console_errors(stderr: str) -> list[str]:
+    """Chromium's logged console messages that are errors (its own unrelated logging is ignored)."""
+    errors = []
+    for line in stderr.splitlines():
+        match = CONSOLE_LINE.search(line)
+        if "Uncaught" in line or (
+            match and (match["level"] in ("ERROR", "FATAL") or "Failed to load resource" in line)
+        ):
+            errors.append(line)
+    return errors
+
+
+def test_console_error_detection() -> None:
+    stderr = "\n".join(
+        [
+            '[1:1:1212/120000.0:INFO:CONSOLE:3] "hello", source: file:///r/index.html (3)',
+            "[1:1:1212/120000.0:ERROR:gpu_init.cc(1)] unrelated",
+            '[1:1:1212/120000.0:ERROR:CONSOLE(4)] "Uncaught ReferenceError: x", source: index.html (4)',
+            '[1:1:1212/120000.0:INFO:CONSOLE:0] "Failed to load resource: net::ERR_FILE_NOT_FOUND"',
+        ]
+    )
+    assert len(console_errors(stderr)) == 2
+
+
+def _chromium() -> str | None:
+    return shutil.which("chromium") or (
+        "/usr/bin/chromium" if os.access("/usr/bin/chromium", os.X_OK) else None
+    )
+
+
+def _run_chromium(args: list[str], timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run Chromium in its own process group and kill whatever of the group is left afterwards."""
+    proc = subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        pytest.fail("Chromium did not finish")
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.communicate()
+    return subprocess.CompletedProcess(args, proc.returncode, out, err)
+
+
+def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
+    chromium = _chromium()
+    if chromium is None:
+        pytest.skip(
+            "Chromium is not installed (Debian package 'chromium'): the page was not opened in a browser"
+        )
+    report = tmp_path / "report"
+    assert poet("report", "--db", run.db, "--out", report)[0] == 0
+    index = report / "index.html"
+    result = _run_chromium(
+        [
+            chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            "--disable-crash-reporter", f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr",
+            "--v=0", "--dump-dom", index.as_uri(),
+        ]
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    dom_images = image_sources(result.stdout)
+    assert dom_images and sorted(dom_images) == sorted(image_sources(index.read_text(encoding="utf-8")))
+    for name in dom_images:
+        assert (report / name).stat().st_size > 0
+    assert console_errors(result.stderr) == []
