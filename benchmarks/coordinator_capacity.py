@@ -15,13 +15,13 @@ import argparse
 import json
 import multiprocessing
 import os
-import socket
 import tempfile
 import threading
 import time
 
 import numpy as np
 
+from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_standin
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService
@@ -32,16 +32,12 @@ from protocol.noise_table import NoiseTable
 PLAN_JOBS = 2000
 
 
-def _free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
 def _standin_process(connect: str, namespace: str, sessions: int, want: int, stop) -> None:
     local_stop = threading.Event()
-    threads = [threading.Thread(target=run_standin, args=(connect, namespace, local_stop, want))
-               for _ in range(sessions)]
+    threads = [
+        threading.Thread(target=run_standin, args=(connect, namespace, local_stop, want))
+        for _ in range(sessions)
+    ]
     for thread in threads:
         thread.start()
     stop.wait()
@@ -60,11 +56,15 @@ def main() -> None:
     context = multiprocessing.get_context("spawn")
     with tempfile.TemporaryDirectory() as cache:
         table = NoiseTable.open(seed=0, size=2**16, cache_dir=cache)
-        with RolloutService(_free_endpoint(), table, namespace=f"poet/capacity-{os.getpid()}") as service:
+        with RolloutService(free_endpoint(), table, namespace=f"poet/capacity-{os.getpid()}") as service:
             stop = context.Event()
-            procs = [context.Process(target=_standin_process,
-                                     args=(service.listen, service.namespace, args.sessions, args.want, stop))
-                     for _ in range(args.processes)]
+            procs = [
+                context.Process(
+                    target=_standin_process,
+                    args=(service.listen, service.namespace, args.sessions, args.want, stop),
+                )
+                for _ in range(args.processes)
+            ]
             for proc in procs:
                 proc.start()
             try:
@@ -88,13 +88,17 @@ def main() -> None:
                     proc.join(timeout=15)
                     if proc.is_alive():
                         proc.kill()
-    print(json.dumps({
-        "benchmark": "coordinator_capacity",
-        "jobs_per_s": round(jobs / seconds),
-        "standin_workers": workers,
-        "want": args.want,
-        "seconds": round(seconds, 1),
-    }))
+    print(
+        json.dumps(
+            {
+                "benchmark": "coordinator_capacity",
+                "jobs_per_s": round(jobs / seconds),
+                "standin_workers": workers,
+                "want": args.want,
+                "seconds": round(seconds, 1),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.env_speed import HARDCORE_LIKE
+from benchmarks.loopback import free_endpoint
 from coordinator.job_plan import JobPlan
 from coordinator.local_workers import LocalWorkers
 from coordinator.service import RolloutService
@@ -34,12 +34,6 @@ from worker.jobs import ParamsCache, run_jobs
 
 PAIRS_PER_JOB = 4
 WORKERS = 2
-
-
-def _free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 def _plan(service: RolloutService, theta: np.ndarray, offsets: np.ndarray, max_steps: int) -> JobPlan:
@@ -61,10 +55,11 @@ def single_process(theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, ma
     return episodes / (time.perf_counter() - start)
 
 
-def through_service(theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, max_steps: int,
-                    cache_dir: Path) -> tuple[float, int]:
+def through_service(
+    theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, max_steps: int, cache_dir: Path
+) -> tuple[float, int]:
     """Episodes/s of the same jobs through a coordinator and 2 local worker processes."""
-    with RolloutService(_free_endpoint(), table, namespace=f"poet/bench-{os.getpid()}") as service:
+    with RolloutService(free_endpoint(), table, namespace=f"poet/bench-{os.getpid()}") as service:
         with LocalWorkers(service.listen, service.namespace, WORKERS, ["--cache-dir", str(cache_dir)]):
             warmup = _plan(service, theta, offsets[: WORKERS * PAIRS_PER_JOB], 20)
             warmup.run()  # both workers connected, table loaded
@@ -86,16 +81,20 @@ def main() -> None:
         offsets = draw_offsets(StableRandom(1), args.jobs * PAIRS_PER_JOB, table.size)
         alone = single_process(theta, offsets, table, args.max_steps)
         distributed, workers = through_service(theta, offsets, table, args.max_steps, Path(cache_dir))
-    print(json.dumps({
-        "benchmark": "service_efficiency",
-        "jobs": args.jobs,
-        "episodes": args.jobs * PAIRS_PER_JOB * 2,
-        "max_steps": args.max_steps,
-        "single_process_episodes_per_s": round(alone, 1),
-        "service_episodes_per_s": round(distributed, 1),
-        "workers": workers,
-        "efficiency": round(distributed / (WORKERS * alone), 3),
-    }))
+    print(
+        json.dumps(
+            {
+                "benchmark": "service_efficiency",
+                "jobs": args.jobs,
+                "episodes": args.jobs * PAIRS_PER_JOB * 2,
+                "max_steps": args.max_steps,
+                "single_process_episodes_per_s": round(alone, 1),
+                "service_episodes_per_s": round(distributed, 1),
+                "workers": workers,
+                "efficiency": round(distributed / (WORKERS * alone), 3),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

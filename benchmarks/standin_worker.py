@@ -26,6 +26,7 @@ from protocol.messages import (
     decode,
     encode,
 )
+from protocol.processes import package_version
 from protocol.transport import client_config
 
 GET_TIMEOUT_S = 5.0
@@ -65,7 +66,8 @@ def run_standin(
         if info is None:
             return 0
         assert isinstance(info, RunInfo)
-        reply = _ask(session, keys.hello_key(namespace), Hello(worker_id, _package(), info.noise_checksum, 1))
+        hello = Hello(worker_id, package_version(), info.noise_checksum, 1)
+        reply = _ask(session, keys.hello_key(namespace), hello)
         if not isinstance(reply, HelloReply) or not reply.accepted:
             raise RuntimeError(f"stand-in worker refused: {reply}")
         token = session.liveliness().declare_token(keys.worker_token_key(namespace, worker_id))
@@ -88,9 +90,3 @@ def _answer(job: Job, rewards: Callable[[Job], np.ndarray]) -> JobResult:
     return JobResult(
         job.job_id, values, np.ones(len(values), dtype=np.int32), np.zeros(len(values), bool), 0.0
     )
-
-
-def _package() -> str:
-    from importlib.metadata import version
-
-    return version("poet-zenoh")

@@ -30,6 +30,8 @@ from protocol.transport import EndpointError, check_endpoint
 
 log = logging.getLogger("poet.coordinator")
 
+MAX_LOCAL_WORKERS = 4096  # poet-worker's own limit
+
 _HELP = {
     "seed": "the run's random seed",
     "population": "ES population per step (mirrored: half as many noise vectors)",
@@ -127,8 +129,8 @@ def _config(args: argparse.Namespace, stored: PoetConfig | None) -> PoetConfig:
 def _check_args(args: argparse.Namespace) -> None:
     check_endpoint(args.listen)
     check_namespace(args.namespace)
-    if args.local_workers < 0:
-        raise ConfigError(f"--local-workers: must be >= 0, got {args.local_workers}")
+    if not 0 <= args.local_workers <= MAX_LOCAL_WORKERS:
+        raise ConfigError(f"--local-workers: must be in [0, {MAX_LOCAL_WORKERS}], got {args.local_workers}")
     if args.iterations is not None and args.iterations < 0:
         raise ConfigError(f"--iterations: must be >= 0, got {args.iterations}")
     if not args.lease_s > 0:

@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import struct
 import zlib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -217,23 +217,6 @@ def check_returns(returns: np.ndarray, pairs: int) -> np.ndarray:
         pair, side = (int(x) for x in bad[0])
         raise ReturnsError(f"returns: non-finite value {array[pair, side]} for pair {pair} ({'+-'[side]})")
     return array
-
-
-def collect_returns(results: Mapping[int, Sequence[float]], pairs: int) -> np.ndarray:
-    """Arrange results keyed by pair index into the (pairs, 2) array, in index order.
-
-    The order results arrived in (the mapping's insertion order) is ignored, so the
-    update is the same whatever order workers answered in.
-    """
-    keys = set(results)
-    expected = set(range(pairs))
-    if keys != expected:
-        missing = sorted(expected - keys)[:5]
-        extra = sorted(repr(k) for k in keys - expected)[:5]
-        raise ReturnsError(
-            f"returns: results must cover pair indices 0..{pairs - 1}; missing {missing}, extra {extra}"
-        )
-    return check_returns([results[index] for index in range(pairs)], pairs)
 
 
 def centered_ranks(returns: np.ndarray) -> np.ndarray:

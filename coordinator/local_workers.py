@@ -7,25 +7,19 @@ The coordinator does not import the worker package: it only starts the program.
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import os
 import signal
 import subprocess
 import sys
+import threading
 from collections.abc import Sequence
+
+from protocol.processes import die_with_parent
 
 log = logging.getLogger("poet.local_workers")
 
 STOP_TIMEOUT_S = 5.0
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: get SIGTERM when the coordinator dies, even by SIGKILL (Linux)."""
-    try:
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass  # not Linux: local workers then outlive a killed coordinator and keep retrying
 
 
 def loopback_endpoint(listen: str) -> str:
@@ -53,20 +47,26 @@ class LocalWorkers:
         ]
         self.processes = processes
         self._proc: subprocess.Popen | None = None
+        self._stopping = threading.Event()
 
     def start(self) -> LocalWorkers:
         if self.processes > 0:
             log.info("starting %d local worker processes", self.processes)
-            self._proc = subprocess.Popen(self.command, env=os.environ.copy(), preexec_fn=_die_with_parent)
+            self._proc = subprocess.Popen(self.command, env=os.environ.copy(), preexec_fn=die_with_parent)
+            threading.Thread(
+                target=self._watch, args=(self._proc,), name="poet-local-workers", daemon=True
+            ).start()
         return self
 
-    @property
-    def exit_code(self) -> int | None:
-        """The worker program's exit code, or None while it runs (or was never started)."""
-        return None if self._proc is None else self._proc.poll()
+    def _watch(self, proc: subprocess.Popen) -> None:
+        """Say so if the local workers end by themselves: the run then waits for remote ones."""
+        code = proc.wait()
+        if not self._stopping.is_set():
+            log.error("the local worker program exited with code %d; waiting for other workers", code)
 
     def stop(self) -> None:
         """SIGTERM, then SIGKILL if the workers have not stopped within a few seconds."""
+        self._stopping.set()
         if self._proc is None or self._proc.poll() is not None:
             return
         self._proc.send_signal(signal.SIGTERM)

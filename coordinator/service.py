@@ -24,7 +24,6 @@ import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from importlib.metadata import version
 
 import numpy as np
 import zenoh
@@ -48,6 +47,7 @@ from protocol.messages import (
     params_hash,
 )
 from protocol.noise_table import NoiseTable
+from protocol.processes import package_version
 from protocol.transport import router_config
 
 log = logging.getLogger("poet.service")
@@ -56,7 +56,6 @@ POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers
 DEFAULT_LEASE_S = 60.0
 WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
-PACKAGE = "poet-zenoh"
 
 
 class ServiceError(RuntimeError):
@@ -99,7 +98,7 @@ class RolloutService:
         self.namespace = keys.check_namespace(namespace)
         self.table = table
         self.epoch = secrets.token_hex(6)
-        self.package = version(PACKAGE)
+        self.package = package_version()
         self.scheduler = Scheduler(lease_s)
         self.counters: Counter[str] = Counter()
         self.workers: dict[str, _Worker] = {}

@@ -17,13 +17,14 @@ kept apart so that ``state_digest`` covers exactly the POET state.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import sqlite3
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 import sqlite_utils
@@ -105,10 +106,22 @@ def _theta_blob(theta: np.ndarray) -> bytes:
 class RunStore:
     """Read and write one run's database."""
 
-    def __init__(self, path: Path, db: sqlite_utils.Database, readonly: bool) -> None:
+    def __init__(self, path: Path, db: sqlite_utils.Database, readonly: bool, lock: IO | None = None) -> None:
         self.path = path
         self.db = db
         self.readonly = readonly
+        self._lock = lock
+
+    @staticmethod
+    def _writer_lock(path: Path) -> IO:
+        """Exclusive use of a database by one coordinator (a second is refused, not corrupting it)."""
+        lock = open(path.with_name(path.name + ".lock"), "a")
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            lock.close()
+            raise StoreError(f"{path}: another coordinator is running this run") from None
+        return lock
 
     # ------------------------------------------------------------ opening
 
@@ -118,9 +131,10 @@ class RunStore:
         path = Path(path)
         if path.exists():
             raise StoreError(f"{path}: already exists")
+        lock = cls._writer_lock(path)
         db = sqlite_utils.Database(path)
         db.enable_wal()
-        store = cls(path, db, readonly=False)
+        store = cls(path, db, readonly=False, lock=lock)
         with db.atomic():
             store._create_tables()
             db["meta"].insert_all(
@@ -143,9 +157,10 @@ class RunStore:
         if readonly:
             conn = sqlite3.connect(f"file:{path}?mode=ro", uri=True, check_same_thread=False)
             return cls(path, sqlite_utils.Database(conn), readonly=True)
+        lock = cls._writer_lock(path)
         db = sqlite_utils.Database(path)
         db.enable_wal()
-        return cls(path, db, readonly=False)
+        return cls(path, db, readonly=False, lock=lock)
 
     @staticmethod
     def _check(path: Path) -> None:
@@ -342,6 +357,9 @@ class RunStore:
 
     def close(self) -> None:
         self.db.close()
+        if self._lock is not None:
+            self._lock.close()  # releases the writer lock
+            self._lock = None
 
     # ------------------------------------------------------------ digest
 

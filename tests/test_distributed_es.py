@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -17,6 +16,7 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.loopback import free_endpoint
 from coordinator.es import ESConfig, es_update, fresh_state
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService
@@ -30,12 +30,6 @@ ENV = EnvSpec(EnvEncoding.from_dict({"stump_height": [0.2, 0.5], "roughness": 0.
 ES = ESConfig(population=16)
 STEPS = 6
 MAX_STEPS = 80
-
-
-def _endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +72,7 @@ def _es_run(service: RolloutService, table: NoiseTable, between_steps: Callable[
 
 def _with_workers(cache: Path, count: int, between_steps: Callable[[int, RolloutService, list], None]):
     table = NoiseTable.open(seed=2, size=2**18, cache_dir=cache)
-    with RolloutService(_endpoint(), table, namespace=f"poet/es-{os.getpid()}-{count}") as service:
+    with RolloutService(free_endpoint(), table, namespace=f"poet/es-{os.getpid()}-{count}") as service:
         workers = [_worker(service, cache) for _ in range(count)]
         try:
             return _es_run(service, table, lambda step: between_steps(step, service, workers)), service

@@ -19,13 +19,15 @@ from coordinator.es import (
     OptimizerStateError,
     ReturnsError,
     centered_ranks,
-    collect_returns,
     es_gradient,
     es_update,
     fresh_state,
     propose,
 )
+from coordinator.scheduler import Scheduler
 from protocol.controller import PARAMETER_COUNT, ParameterError, initial_parameters
+from protocol.encoding import EnvEncoding
+from protocol.messages import EnvSpec, Job, JobResult
 from protocol.noise_table import NoiseTable, OffsetError, draw_offsets
 from protocol.stable_random import StableRandom
 
@@ -214,35 +216,28 @@ def test_same_seeds_give_a_bit_identical_sequence(table: NoiseTable) -> None:
 
 
 def test_arrival_order_changes_nothing(table: NoiseTable) -> None:
+    """Results arrive in any order; the scheduler hands them back in job order."""
     theta, state = initial_parameters(1), fresh_state(CONFIG)
     offsets = draw_offsets(StableRandom(2), CONFIG.pairs, table.size)
     returns = mirrored_returns(theta, offsets, state.sigma, table)
     in_order = es_update(theta, state, offsets, returns, table, CONFIG)
+    env = EnvSpec(EnvEncoding(), 0)
     for seed in range(3):
+        scheduler = Scheduler(lease_s=10)
+        jobs = [
+            Job(-1, "mirrored", "h", env, 10, state.sigma, offsets[i : i + 1]) for i in range(CONFIG.pairs)
+        ]
+        ticket = scheduler.submit(jobs)
+        scheduler.take("w", len(jobs), now=0)
         arrival = list(range(CONFIG.pairs))
         random.Random(seed).shuffle(arrival)
-        results = {index: tuple(returns[index]) for index in arrival}
-        assert list(results) == arrival
-        collected = collect_returns(results, CONFIG.pairs)
-        assert np.array_equal(collected, returns)
+        for index in arrival:
+            result = JobResult(index, returns[index], np.ones(2, np.int32), np.zeros(2, bool), 0.0)
+            assert scheduler.complete(result, "w") == "accepted"
+        collected = np.stack([result.rewards for result in ticket.ordered_results()])
         shuffled = es_update(theta, state, offsets, collected, table, CONFIG)
         assert shuffled.theta.tobytes() == in_order.theta.tobytes()
         assert shuffled.state.to_bytes() == in_order.state.to_bytes()
-
-
-@pytest.mark.parametrize(
-    ("results", "message"),
-    [
-        ({0: (1.0, 2.0)}, r"missing \[1, 2\]"),
-        ({0: (1.0, 2.0), 1: (1.0, 2.0), 2: (1.0, 2.0), 3: (0.0, 0.0)}, r"extra \['3'\]"),
-        ({0: (1.0, 2.0), 1: (1.0, 2.0), "2": (1.0, 2.0)}, r"missing \[2\], extra \[\"'2'\"\]"),
-        ({0: (1.0, 2.0), 1: (1.0,), 2: (1.0, 2.0)}, "not a rectangular array"),
-        ({0: (0.0, 1.0, 2.0), 1: (1.0, 2.0, 3.0), 2: (4.0, 5.0, 6.0)}, r"expected shape \(3, 2\)"),
-    ],
-)
-def test_incomplete_results_are_rejected(results: dict, message: str) -> None:
-    with pytest.raises(ReturnsError, match=message):
-        collect_returns(results, 3)
 
 
 # --- schedules and resets --------------------------------------------------------------------

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,6 +12,7 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.loopback import free_endpoint
 from coordinator.status import status
 from coordinator.store import STATE_TABLES, RunStore
 
@@ -49,12 +49,6 @@ SMALL_RUN = [
 ITERATIONS = 9
 
 
-def _endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
 def _coordinator(db: Path, cache: Path, *extra: str) -> subprocess.Popen:
     command = [
         sys.executable,
@@ -63,7 +57,7 @@ def _coordinator(db: Path, cache: Path, *extra: str) -> subprocess.Popen:
         "--db",
         str(db),
         "--listen",
-        _endpoint(),
+        free_endpoint(),
         "--local-workers",
         "2",
         "--namespace",

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import logging
 import random
-import socket
 import threading
 import time
 from collections.abc import Iterator
@@ -14,6 +13,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import fake_rewards, run_standin
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
@@ -36,12 +36,6 @@ from protocol.transport import client_config
 
 NS = "poet/test-service"
 ENV = EnvEncoding.from_dict({"stump_height": [0.2, 0.4]})
-
-
-def free_endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
 
 
 @pytest.fixture(scope="module")

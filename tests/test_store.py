@@ -132,3 +132,12 @@ def test_create_refuses_an_existing_file(store: RunStore) -> None:
 def test_fresh_state_bytes_are_stable() -> None:
     config = ESConfig(population=8)
     assert fresh_state(config).to_bytes() == fresh_state(config).to_bytes()
+
+
+def test_a_second_writer_is_refused_while_readers_are_welcome(store: RunStore) -> None:
+    with pytest.raises(StoreError, match="another coordinator"):
+        RunStore.open(store.path)
+    reader = RunStore.open(store.path, readonly=True)
+    reader.close()
+    store.close()
+    RunStore.open(store.path).close()  # the lock went with the first writer

@@ -19,7 +19,6 @@ group, and the supervisor (``worker.cli``) turns it into one SIGTERM per worker.
 
 from __future__ import annotations
 
-import ctypes
 import multiprocessing
 import os
 import re
@@ -32,7 +31,6 @@ import traceback
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
-from importlib.metadata import PackageNotFoundError, version
 from types import FrameType
 from typing import NoReturn, TypeVar
 
@@ -56,10 +54,10 @@ from protocol.messages import (
     encode,
 )
 from protocol.noise_table import NoiseTable, NoiseTableError
+from protocol.processes import die_with_parent, package_version
 from protocol.transport import client_config
 from worker.jobs import BatchSizer, ParamsCache, run_jobs
 
-PACKAGE = "poet-zenoh"
 QUERY_TIMEOUT_S = 5.0
 # The coordinator answers a held work query within its long-poll hold (2 s); the
 # margin covers a busy coordinator without mistaking a slow answer for an outage.
@@ -69,7 +67,6 @@ BACKOFF_MAX_S = 2.0
 REPORT_AFTER_MISSES = 2
 REFUSED_EXIT = 3
 STOP_RETRY_S = 0.1
-_PR_SET_PDEATHSIG = 1
 
 Reply = TypeVar("Reply", bound=Message)
 
@@ -171,14 +168,6 @@ def new_worker_id() -> str:
     return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
 
 
-def package_version() -> str:
-    """This installation's package version, which the coordinator compares at hello."""
-    try:
-        return version(PACKAGE)
-    except PackageNotFoundError:
-        return "unknown (package not installed)"
-
-
 def _zenoh_text(error: Exception) -> str:
     """A Zenoh error without its Rust source location."""
     return re.sub(r" at /\S+:\d+\.?$", "", str(error))
@@ -190,15 +179,15 @@ def _parent_alive() -> bool:
 
 
 def _die_with_parent() -> None:
-    """On Linux, have the kernel SIGTERM this process when its parent dies, even by SIGKILL.
+    """SIGTERM from the kernel when the ``poet-worker`` main process dies, even by SIGKILL.
 
-    Without it a killed ``poet-worker`` would leave orphans running jobs; elsewhere the
-    work loop's parent check catches it between batches.
+    Without it a killed ``poet-worker`` would leave orphans running jobs; the work
+    loop's parent check catches a parent that died before this took effect.
     """
     parent = multiprocessing.parent_process()
-    if parent is None or not sys.platform.startswith("linux"):
+    if parent is None:
         return
-    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    die_with_parent()
     if os.getppid() != parent.pid:
         raise StopRequested("the parent process is gone")
 
@@ -301,6 +290,9 @@ class Worker:
         namespace = self.options.namespace
         info = self._ask_patiently(keys.info_key(namespace), None, RunInfo, QUERY_TIMEOUT_S)
         table = self._open_table(info)
+        if self.token is None:  # before hello: a worker that dies after it is always noticed
+            token_key = keys.worker_token_key(namespace, self.worker_id)
+            self.token = self.session.liveliness().declare_token(token_key)
         # Each process is a worker of its own (own id, token and pulls): it runs 1 process.
         hello = Hello(self.worker_id, package_version(), table.checksum, processes=1)
         reply = self._ask_patiently(keys.hello_key(namespace), hello, HelloReply, QUERY_TIMEOUT_S)
@@ -312,9 +304,6 @@ class Worker:
             )
         verb = "reconnected" if self.epoch else "connected"
         self.epoch = info.epoch
-        if self.token is None:
-            token_key = keys.worker_token_key(namespace, self.worker_id)
-            self.token = self.session.liveliness().declare_token(token_key)
         self.say(f"{verb} to the coordinator at {self.options.connect} (epoch {self.epoch})")
 
     def _open_table(self, info: RunInfo) -> NoiseTable:
