@@ -99,6 +99,7 @@ class RolloutService:
         self.table = table
         self.epoch = secrets.token_hex(6)
         self.package = package_version()
+        self.fingerprint = ""  # set by the first accepted worker; later ones must match it
         self.scheduler = Scheduler(lease_s)
         self.counters: Counter[str] = Counter()
         self.workers: dict[str, _Worker] = {}
@@ -306,6 +307,7 @@ class RolloutService:
             log.warning("refused worker %s: %s", hello.worker_id, reason)
             self._reply(query, HelloReply(False, reason, self.epoch))
             return
+        self.fingerprint = self.fingerprint or hello.fingerprint  # the first worker sets the run's
         self.workers[hello.worker_id] = _Worker(hello.processes, hello.package)
         self.counters["hellos_accepted"] += 1
         log.info(
@@ -319,6 +321,11 @@ class RolloutService:
             differences.append(f"protocol version: worker {hello.protocol}, coordinator {PROTOCOL_VERSION}")
         if hello.package != self.package:
             differences.append(f"package version: worker {hello.package}, coordinator {self.package}")
+        if self.fingerprint and hello.fingerprint != self.fingerprint:
+            differences.append(
+                f"rollout fingerprint: worker {hello.fingerprint}, this run's workers {self.fingerprint} "
+                "(this host computes episodes differently: another CPU kind, NumPy or Box2D build)"
+            )
         if hello.noise_checksum != self.table.checksum:
             differences.append(
                 f"noise table checksum: worker {hello.noise_checksum}, coordinator {self.table.checksum} "

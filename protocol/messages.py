@@ -153,12 +153,18 @@ class RunInfo:
 
 @dataclass(frozen=True)
 class Hello:
-    """A worker process introducing itself."""
+    """A worker process introducing itself.
+
+    ``fingerprint`` hashes a few fixed rollouts computed by this host: two hosts whose
+    CPU, NumPy or Box2D build compute episodes differently have different ones, and
+    mixing them would make a run depend on which host ran which job.
+    """
 
     worker_id: str
     package: str
     noise_checksum: str
     processes: int
+    fingerprint: str = ""
     protocol: int = PROTOCOL_VERSION
 
     TYPE = "hello"
@@ -170,6 +176,7 @@ class Hello:
             "package": self.package,
             "noise_checksum": self.noise_checksum,
             "processes": self.processes,
+            "fingerprint": self.fingerprint,
         }
 
     @classmethod
@@ -183,6 +190,7 @@ class Hello:
             _text(data, "package", w),
             _text(data, "noise_checksum", w),
             _int(data, "processes", w, 1, 4096),
+            _text(data, "fingerprint", w, 64),
             _int(data, "protocol", w),
         )
 

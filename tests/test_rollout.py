@@ -29,8 +29,9 @@ def test_batched_forward_rows_do_not_depend_on_the_batch() -> None:
     batch = BatchedPolicy(params).act(observations)
     for k in range(7):
         np.testing.assert_array_equal(BatchedPolicy(params[k]).act(observations[k : k + 1])[0], batch[k])
-    np.testing.assert_array_equal(BatchedPolicy(params).rows(np.array([2, 5])).act(observations[[2, 5]]),
-                                  batch[[2, 5]])
+    np.testing.assert_array_equal(
+        BatchedPolicy(params).rows(np.array([2, 5])).act(observations[[2, 5]]), batch[[2, 5]]
+    )
     assert np.all(np.abs(batch) < 1.0)
 
 
@@ -92,3 +93,12 @@ def test_wrong_parameter_shape_and_arguments() -> None:
         rollout(initial_parameters(0), COURSE, 0, max_steps=0)
     with pytest.raises(ValueError, match="2 parameter vectors but 3 environments"):
         rollout_batch(np.zeros((2, PARAMETER_COUNT)), [(COURSE, 0)] * 3)
+
+
+def test_rollout_fingerprint_is_stable_and_reflects_the_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    from worker import rollout as rollout_module
+
+    first = rollout_module.rollout_fingerprint()
+    assert first == rollout_module.rollout_fingerprint() and len(first) == 32
+    monkeypatch.setattr(rollout_module, "FINGERPRINT_COURSE", EnvEncoding.from_dict({"stump_height": [1, 2]}))
+    assert rollout_module.rollout_fingerprint() != first

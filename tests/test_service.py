@@ -263,3 +263,11 @@ def test_fake_rewards_are_deterministic() -> None:
 
     job = Job(1, "mirrored", "h", EnvSpec(ENV, 0), 10, 0.1, np.array([3, 4]))
     np.testing.assert_array_equal(fake_rewards(job), fake_rewards(job))
+
+
+def test_a_worker_computing_episodes_differently_is_refused(service: RolloutService) -> None:
+    with _client(service) as session:
+        assert _hello(session, service, "w-first", fingerprint="a" * 32).accepted
+        refused = _hello(session, service, "w-other-cpu", fingerprint="b" * 32)
+        assert not refused.accepted and "rollout fingerprint: worker bbbb" in refused.reason
+        assert _hello(session, service, "w-same", fingerprint="a" * 32).accepted

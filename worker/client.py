@@ -57,6 +57,7 @@ from protocol.noise_table import NoiseTable, NoiseTableError
 from protocol.processes import die_with_parent, package_version
 from protocol.transport import client_config
 from worker.jobs import BatchSizer, ParamsCache, run_jobs
+from worker.rollout import rollout_fingerprint
 
 QUERY_TIMEOUT_S = 5.0
 # The coordinator answers a held work query within its long-poll hold (2 s); the
@@ -202,6 +203,7 @@ class Worker:
         self.session: zenoh.Session | None = None
         self.token: zenoh.LivelinessToken | None = None
         self.table: NoiseTable | None = None
+        self.fingerprint: str | None = None  # computed once, at the first handshake
         self.epoch = ""
         self.params = ParamsCache(self._fetch_params)
         self.sizer = BatchSizer()
@@ -294,7 +296,9 @@ class Worker:
             token_key = keys.worker_token_key(namespace, self.worker_id)
             self.token = self.session.liveliness().declare_token(token_key)
         # Each process is a worker of its own (own id, token and pulls): it runs 1 process.
-        hello = Hello(self.worker_id, package_version(), table.checksum, processes=1)
+        if self.fingerprint is None:
+            self.fingerprint = rollout_fingerprint()
+        hello = Hello(self.worker_id, package_version(), table.checksum, 1, self.fingerprint)
         reply = self._ask_patiently(keys.hello_key(namespace), hello, HelloReply, QUERY_TIMEOUT_S)
         if not reply.accepted:
             raise Refused(reply.reason or "no reason given")

@@ -9,6 +9,7 @@ ran in: every walker has its own world, and the batched computations are row-wis
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -96,3 +97,30 @@ def rollout_batch(
     while len(lockstep.alive):
         lockstep.step(max_steps)
     return [RolloutResult(ep.score, ep.steps, ep.reached_end) for ep in lockstep.episodes]
+
+
+FINGERPRINT_COURSE = EnvEncoding.from_dict(
+    {
+        "roughness": 1.0,
+        "stump_height": [0.5, 1.0],
+        "gap_width": [1.0, 2.0],
+        "step_height": [0.4, 0.8],
+        "step_number": 2,
+    }
+)
+
+
+def rollout_fingerprint() -> str:
+    """A hash of a few fixed rollouts: equal on hosts that compute episodes bit for bit alike.
+
+    Episodes run in a fresh world each, so the only way two hosts can disagree is in
+    floating point (BLAS kernels, SIMD code paths, another Box2D build); this catches it.
+    """
+    from protocol.controller import initial_parameters
+
+    params = np.stack([initial_parameters(seed) for seed in range(4)])
+    results = rollout_batch(params, [(FINGERPRINT_COURSE, seed) for seed in range(4)], 300)
+    digest = hashlib.sha256()
+    for result in results:
+        digest.update(np.array([result.reward, result.steps], dtype="<f8").tobytes())
+    return digest.hexdigest()[:32]
