@@ -61,6 +61,9 @@ def through_service(
     """Episodes/s of the same jobs through a coordinator and 2 local worker processes."""
     with RolloutService(free_endpoint(), table, namespace=f"poet/bench-{os.getpid()}") as service:
         with LocalWorkers(service.listen, service.namespace, WORKERS, ["--cache-dir", str(cache_dir)]):
+            deadline = time.monotonic() + 60
+            while service.worker_count < WORKERS and time.monotonic() < deadline:
+                time.sleep(0.05)  # a benchmark waiting for its workers to start, not a test
             warmup = _plan(service, theta, offsets[: WORKERS * PAIRS_PER_JOB], 20)
             warmup.run()  # both workers connected, table loaded
             plan = _plan(service, theta, offsets, max_steps)
