@@ -196,6 +196,11 @@ def _run(
     except KeyboardInterrupt:
         log.info("interrupted; the last committed iteration is kept in %s", args.db)
         return 130
+    except ServiceError as error:
+        print(
+            f"poet-coordinator: {error}; the last committed iteration is kept in {args.db}", file=sys.stderr
+        )
+        return 1
     finally:
         workers.stop()
         store.close()
