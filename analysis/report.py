@@ -250,7 +250,8 @@ def _environment_row(env: EnvSummary, out: Path) -> tuple[object, ...]:
 
 
 def _config(run: RunSummary, out: Path) -> str:
-    config = _table(("setting", "value"), sorted(run.config.items()))
+    # Settings shown exactly as stored (0.9999 is not 1.0), not as rounded table numbers.
+    config = _table(("setting", "value"), sorted((key, str(value)) for key, value in run.config.items()))
     if not run.log:
         return _section("Config and throughput", config, _note("No iteration timed yet."))
     seconds = sum(row["seconds"] for row in run.log)

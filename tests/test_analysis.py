@@ -173,6 +173,7 @@ def test_report_page_links_only_real_plots(run: Run, tmp_path: Path) -> None:
     assert "No environment solved yet" in page
     for heading in ("Score curves", "Environment tree", "Difficulty (Table 2)", "Transfers", "Environments"):
         assert f"<h2>{heading}" in page
+    assert "<td>learning_rate_decay</td><td>0.9999</td>" in page  # settings exact, not rounded
 
 
 def test_report_counts_match_the_database(run: Run) -> None:
