@@ -115,7 +115,7 @@ class ObstacleCourseEnv(gym.Env):
         if values.shape != (4,) or not np.isfinite(values).all():
             raise ValueError(f"action: expected 4 finite numbers, got {action!r}")
         x, y, state = self.episode.advance(tuple(values.tolist()))
-        fractions = self._lidar.cast(np.zeros(1, dtype=np.int64), np.array([x]), np.array([y]))[0]
+        fractions = self._lidar.cast_one(x, y)
         reward, terminated = self.episode.settle(x, state[0])
         truncated = not terminated and self.episode.steps >= self.max_steps
         self._last_lidar = fractions

@@ -123,9 +123,19 @@ class Lidar:
     def cast(self, course_index: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Fractions (K, 10) for hulls at positions (x, y) on the given courses."""
         cells = np.minimum((np.maximum(x, 0.0) / TERRAIN_STEP).astype(np.int64), self.last_cell[course_index])
-        at, bt, ct, a_s, bs, cs = self.table[:, course_index * self.cells + cells]
-        px, py = x[:, None, None], y[:, None, None]
-        t = at + px * bt + py * ct
-        s = a_s + px * bs + py * cs
-        hit = np.maximum(np.abs(t), np.abs(s)) <= 0.5
-        return np.where(hit, t, 0.5).min(axis=2) + 0.5
+        coefficients = self.table[:, course_index * self.cells + cells]
+        return _fractions(coefficients, x[:, None, None], y[:, None, None])
+
+    def cast_one(self, x: float, y: float) -> np.ndarray:
+        """Fractions (10,) for one hull on the first course: no gathering, scalar broadcasts."""
+        cell = min(int(max(x, 0.0) / TERRAIN_STEP), int(self.last_cell[0]))
+        return _fractions(self.table[:, cell], x, y)
+
+
+def _fractions(coefficients: np.ndarray, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
+    """The nearest hit along each ray (1.0 for none) from the window's hit coefficients."""
+    at, bt, ct, a_s, bs, cs = coefficients
+    t = at + x * bt + y * ct
+    s = a_s + x * bs + y * cs
+    hit = np.maximum(np.abs(t), np.abs(s)) <= 0.5
+    return np.where(hit, t, 0.5).min(axis=-1) + 0.5
