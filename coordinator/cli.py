@@ -141,6 +141,7 @@ def _stop_on_sigterm() -> None:
     """SIGTERM ends the run like Ctrl-C: local workers stopped, database closed."""
 
     def interrupt(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the shutdown finish
         raise KeyboardInterrupt
 
     signal.signal(signal.SIGTERM, interrupt)
