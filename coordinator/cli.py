@@ -152,6 +152,14 @@ def main(argv: list[str] | None = None) -> int:
     _stop_on_sigterm()
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
+        return _start(args)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM before the run loop (or while shutting down)
+        return 130
+
+
+def _start(args: argparse.Namespace) -> int:
+    """Check everything, open the table and the endpoint, then run; see the module docstring."""
+    try:
         _check_args(args)
         stored = _stored_config(args.db)
         config = _config(args, stored)
