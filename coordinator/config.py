@@ -32,7 +32,7 @@ class PoetConfig:
     """Everything that defines a run; two runs with equal configs compute the same."""
 
     seed: int = 0
-    population: int = 512
+    population: int = ESConfig.population
     max_steps: int = 2000
     capacity: int = 20
     max_children: int = 512
@@ -44,13 +44,14 @@ class PoetConfig:
     transfer_interval: int = 25
     novelty_k: int = 5
     obstacles: str = "roughness,stump,gap,stairs"
-    learning_rate: float = 0.01
-    learning_rate_decay: float = 0.9999
-    learning_rate_floor: float = 0.001
-    sigma: float = 0.1
-    sigma_decay: float = 0.999
-    sigma_floor: float = 0.01
-    l2_coeff: float = 0.01
+    # The ES settings' defaults are ESConfig's (the paper's), stated once there.
+    learning_rate: float = ESConfig.learning_rate
+    learning_rate_decay: float = ESConfig.learning_rate_decay
+    learning_rate_floor: float = ESConfig.learning_rate_floor
+    sigma: float = ESConfig.sigma
+    sigma_decay: float = ESConfig.sigma_decay
+    sigma_floor: float = ESConfig.sigma_floor
+    l2_coeff: float = ESConfig.l2_coeff
     noise_seed: int = 0
     noise_size: int = DEFAULT_SIZE
     pairs_per_job: int = 4
