@@ -4,8 +4,10 @@ Prints one JSON line.  The same mirrored jobs (Hardcore-like course, fresh contr
 4 pairs per job) run (a) in this process through ``worker.jobs.run_jobs`` with no
 network, and (b) through a coordinator (``RolloutService``) with one ``poet-worker``
 program of 2 processes on loopback.  ``efficiency`` = service episodes/s divided by 2x
-the single-process episodes/s; the target is >= 0.9.  Both are measured in the same
-run, after the workers have connected and loaded the noise table.
+the single-process episodes/s; the target is >= 0.9.  The single-process figure is
+measured right before and right after the service run and averaged, because this
+machine's speed drifts; the service is timed after its workers have connected and
+loaded the noise table.
 
     python -m benchmarks.service_efficiency [--jobs 96] [--max-steps 400]
 """
@@ -82,8 +84,10 @@ def main() -> None:
         table = NoiseTable.open(seed=0, size=2**22, cache_dir=cache_dir)
         theta = initial_parameters(0)
         offsets = draw_offsets(StableRandom(1), args.jobs * PAIRS_PER_JOB, table.size)
-        alone = single_process(theta, offsets, table, args.max_steps)
+        before = single_process(theta, offsets, table, args.max_steps)
         distributed, workers = through_service(theta, offsets, table, args.max_steps, Path(cache_dir))
+        after = single_process(theta, offsets, table, args.max_steps)
+    alone = (before + after) / 2
     print(
         json.dumps(
             {
@@ -92,6 +96,7 @@ def main() -> None:
                 "episodes": args.jobs * PAIRS_PER_JOB * 2,
                 "max_steps": args.max_steps,
                 "single_process_episodes_per_s": round(alone, 1),
+        "single_process_before_after": [round(before, 1), round(after, 1)],
                 "service_episodes_per_s": round(distributed, 1),
                 "workers": workers,
                 "efficiency": round(distributed / (WORKERS * alone), 3),
