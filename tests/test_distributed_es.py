@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -52,6 +53,15 @@ def _worker(service: RolloutService, cache: Path) -> subprocess.Popen:
         str(cache),
     ]
     return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _wait_for(condition: Callable[[], bool], timeout: float) -> None:
+    """Poll a condition until it holds (fails the test after ``timeout`` seconds)."""
+    deadline = time.monotonic() + timeout
+    pause = threading.Event()
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met in time"
+        pause.wait(0.02)
 
 
 def _es_run(service: RolloutService, table: NoiseTable, between_steps: Callable[[int], None]) -> list[str]:
@@ -100,20 +110,24 @@ def test_two_workers_give_the_same_run(one_worker: list[str], cache: Path) -> No
 
 
 def test_a_killed_and_replaced_worker_changes_nothing(one_worker: list[str], cache: Path) -> None:
-    killed = threading.Event()
+    killed, step_two_over = threading.Event(), threading.Event()
 
     def kill_then_replace(step: int, service: RolloutService, workers: list) -> None:
         if step == 1:  # SIGKILL one worker while the next step's jobs are running
 
             def kill_soon() -> None:
-                while service.scheduler.leased == 0:
+                while service.scheduler.leased == 0 and not step_two_over.is_set():
                     killed.wait(0.01)
                 workers[0].kill()
                 killed.set()
 
             threading.Thread(target=kill_soon, daemon=True).start()
-        if step == 3:
+        if step == 2:
+            step_two_over.set()
+        if step == 3:  # the replacement joins before the next step's jobs go out
+            _wait_for(killed.is_set, timeout=60)
             workers.append(_worker(service, cache))
+            _wait_for(lambda: service.counters["hellos_accepted"] >= 3, timeout=60)
 
     hashes, service = _with_workers(cache, 2, kill_then_replace)
     assert killed.is_set()
