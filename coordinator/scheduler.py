@@ -63,6 +63,7 @@ class Scheduler:
         self._ticket_of: dict[int, Ticket] = {}
         self._pending: list[int] = []
         self._leases: dict[int, _Lease] = {}
+        self._held_by: dict[str, set[int]] = {}  # worker -> its leased jobs, for O(own) lookups
         self._failures: dict[int, list[str]] = {}
         self.counters: Counter[str] = Counter()
 
@@ -92,6 +93,7 @@ class Scheduler:
         while self._pending and len(taken) < want:
             job_id = heapq.heappop(self._pending)
             self._leases[job_id] = _Lease(worker_id, now + self.lease_s)
+            self._held_by.setdefault(worker_id, set()).add(job_id)
             taken.append(self._jobs[job_id])
         self.counters["jobs_leased"] += len(taken)
         return taken
@@ -122,7 +124,7 @@ class Scheduler:
             ticket.results[result.job_id] = result
             del self._jobs[result.job_id]
             self._failures.pop(result.job_id, None)
-            if self._leases.pop(result.job_id, None) is None:
+            if self._drop_lease(result.job_id) is None:
                 self._pending.remove(result.job_id)
                 heapq.heapify(self._pending)
         self.counters[f"results_{outcome}"] += 1
@@ -155,7 +157,7 @@ class Scheduler:
             if job_id in self._jobs:
                 del self._jobs[job_id], self._ticket_of[job_id]
                 self._failures.pop(job_id, None)
-                if self._leases.pop(job_id, None) is None:
+                if self._drop_lease(job_id) is None:
                     self._pending.remove(job_id)
         heapq.heapify(self._pending)
 
@@ -166,7 +168,7 @@ class Scheduler:
         leased to it that its request does not answer was lost (a reply that never
         reached it) and can be handed out again at once instead of after its lease.
         """
-        lost = [j for j, lease in self._leases.items() if lease.worker_id == worker_id and j not in keep]
+        lost = sorted(self._held_by.get(worker_id, set()) - keep)
         for job_id in lost:
             self._requeue(job_id)
         self.counters["jobs_requeued_reply_lost"] += len(lost)
@@ -182,12 +184,21 @@ class Scheduler:
 
     def worker_lost(self, worker_id: str) -> list[int]:
         """Re-queue every job leased to a worker that is gone; returns their ids."""
-        lost = [job_id for job_id, lease in self._leases.items() if lease.worker_id == worker_id]
+        lost = sorted(self._held_by.get(worker_id, ()))
         for job_id in lost:
             self._requeue(job_id)
         self.counters["jobs_requeued_worker_lost"] += len(lost)
         return lost
 
     def _requeue(self, job_id: int) -> None:
-        if self._leases.pop(job_id, None) is not None:
+        if self._drop_lease(job_id) is not None:
             heapq.heappush(self._pending, job_id)
+
+    def _drop_lease(self, job_id: int) -> _Lease | None:
+        lease = self._leases.pop(job_id, None)
+        if lease is not None:
+            held = self._held_by[lease.worker_id]
+            held.discard(job_id)
+            if not held:
+                del self._held_by[lease.worker_id]
+        return lease
