@@ -17,7 +17,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -35,6 +34,7 @@ from analysis.export import loader_snippet
 from analysis.render import expected_frames
 from analysis.run import read_run
 from analysis.summary import EnvSummary, summarize
+from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.store import RunStore
 from protocol.encoding import EnvEncoding
@@ -58,15 +58,9 @@ class Run:
     live_agent: Path
 
 
-def _endpoint() -> str:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
 def _start_coordinator(db: Path, cache: Path) -> subprocess.Popen:
     command = [
-        sys.executable, "-m", "coordinator", "--db", str(db), "--listen", _endpoint(),
+        sys.executable, "-m", "coordinator", "--db", str(db), "--listen", free_endpoint(),
         "--local-workers", "2", "--namespace", f"poet/test-analysis-{os.getpid()}", *SMALL_RUN,
     ]  # fmt: skip
     env = {**os.environ, "POET_CACHE_DIR": str(cache)}

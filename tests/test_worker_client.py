@@ -13,7 +13,6 @@ from __future__ import annotations
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -27,6 +26,7 @@ import psutil
 import pytest
 import zenoh
 
+from benchmarks.loopback import free_endpoint
 from protocol import keys
 from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, EnvEncoding
@@ -60,12 +60,6 @@ HILLY = EnvEncoding.from_dict({"roughness": 2.0, "stump_height": [0.2, 0.6]})
 THETAS = [initial_parameters(seed) for seed in range(2)]
 PARAMS = {params_hash(theta): theta for theta in THETAS}
 HASHES = list(PARAMS)
-
-
-def free_endpoint() -> str:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{probe.getsockname()[1]}"
 
 
 def wait_until(condition: Callable[[], object], timeout: float, what: str) -> None:
