@@ -67,8 +67,12 @@ def _children_stats(store: RunStore) -> dict[str, int]:
 
 
 def _live(store: RunStore) -> dict[str, Any] | None:
+    """The coordinator's last live update, if recent: it writes one per iteration, so an
+    update counts as live for 2 minutes or 3 times the last iteration's duration."""
     rows = list(store.db.query("SELECT * FROM live WHERE id = 0"))
-    if not rows or time.time() - rows[0]["updated_at"] > LIVE_WITHIN_S:
+    last = list(store.db.query("SELECT seconds FROM iteration_log ORDER BY iteration DESC LIMIT 1"))
+    within = max(LIVE_WITHIN_S, 3 * last[0]["seconds"]) if last else LIVE_WITHIN_S
+    if not rows or time.time() - rows[0]["updated_at"] > within:
         return None
     row = rows[0]
     return {
@@ -106,7 +110,7 @@ def format_status(report: dict[str, Any]) -> str:
     lines.append(
         f"coordinator: running on {live['listen']}, {live['workers']} workers ({live['processes']} processes)"
         if live
-        else "coordinator: not running (no live update in the last 2 minutes)"
+        else "coordinator: not running (no recent live update)"
     )
     lines.append("environments:")
     for env in report["environments"]:
