@@ -45,7 +45,7 @@ def _plan(service: RolloutService, theta: np.ndarray, offsets: np.ndarray, max_s
 
 
 def single_process(theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, max_steps: int) -> float:
-    """Episodes/s of the jobs run one after another in this process."""
+    """Episodes/s of the jobs run in this process as one batch (the widest lockstep)."""
     name = params_hash(theta)
     jobs = [
         Job(i, "mirrored", name, EnvSpec(HARDCORE_LIKE, 0), max_steps, 0.1, offsets[s : s + PAIRS_PER_JOB])
@@ -53,7 +53,7 @@ def single_process(theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, ma
     ]
     cache = ParamsCache(lambda _: theta)
     start = time.perf_counter()
-    episodes = sum(len(r.rewards) for job in jobs for r in run_jobs([job], table, cache).results)
+    episodes = sum(len(r.rewards) for r in run_jobs(jobs, table, cache).results)  # all in lockstep
     return episodes / (time.perf_counter() - start)
 
 

@@ -10,7 +10,7 @@ from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.noise_table import NoiseTable, OffsetError, draw_offsets
 from protocol.stable_random import StableRandom
-from worker import perturbed
+from worker import rollout as rollout_module
 from worker.perturbed import perturbed_rollouts
 from worker.rollout import rollout
 
@@ -42,7 +42,7 @@ def test_results_do_not_depend_on_lockstep_grouping(
     theta = initial_parameters(2)
     offsets = draw_offsets(StableRandom(0), 5, TABLE_SIZE)
     wide = perturbed_rollouts(theta, 0.1, offsets, table, FLAT, 0, 120)
-    monkeypatch.setattr(perturbed, "LOCKSTEP_WIDTH", 3)
+    monkeypatch.setattr(rollout_module, "LOCKSTEP_WIDTH", 3)
     narrow = perturbed_rollouts(theta, 0.1, offsets, table, FLAT, 0, 120)
     np.testing.assert_array_equal(wide.rewards, narrow.rewards)
     np.testing.assert_array_equal(wide.steps, narrow.steps)

@@ -12,7 +12,7 @@ from protocol.noise_table import NoiseTable
 from worker import jobs as jobs_module
 from worker.jobs import BatchSizer, ParamsCache, run_jobs
 from worker.perturbed import perturbed_rollouts
-from worker.rollout import rollout_batch
+from worker.rollout import rollout_batch, rollout_rows
 
 TABLE_SIZE = 2**18
 STEPS = 50
@@ -70,11 +70,11 @@ def test_eval_jobs_run_in_lockstep_and_equal_direct_rollouts(
     batch.append(evaluation(20, HASHES[0], envs[1], max_steps=30))
     calls: list[int] = []
 
-    def counting_rollout_batch(params: np.ndarray, env_ids: list, max_steps: int) -> list:
+    def counting_rollout_rows(params: np.ndarray, env_ids: list, max_steps: int) -> list:
         calls.append(len(params))
-        return rollout_batch(params, env_ids, max_steps)
+        return rollout_rows(params, env_ids, max_steps)
 
-    monkeypatch.setattr(jobs_module, "rollout_batch", counting_rollout_batch)
+    monkeypatch.setattr(jobs_module, "rollout_rows", counting_rollout_rows)
     outcome = run_jobs(batch, table, ParamsCache(CountingFetch()))
     assert outcome.failures == () and sorted(calls) == [1, 3]  # one lockstep call per step limit
     assert [r.job_id for r in outcome.results] == [10, 11, 12, 20]
@@ -124,13 +124,13 @@ def test_an_eval_group_that_raises_fails_only_its_bad_job(
     def fragile(params: np.ndarray, env_ids: list, max_steps: int) -> list:
         if any(seed == 13 for _, seed in env_ids):
             raise RuntimeError("course 13 cannot be built")
-        results = rollout_batch(params, env_ids, max_steps)
+        results = rollout_rows(params, env_ids, max_steps)
         return [
             r if seed != 14 else type(r)(float("nan"), r.steps, r.reached_end)
             for r, (_, seed) in zip(results, env_ids)
         ]
 
-    monkeypatch.setattr(jobs_module, "rollout_batch", fragile)
+    monkeypatch.setattr(jobs_module, "rollout_rows", fragile)
     seeds = {1: 12, 2: 13, 3: 14}
     batch = [evaluation(job_id, HASHES[0], EnvSpec(FLAT, seed)) for job_id, seed in seeds.items()]
     outcome = run_jobs(batch, table, ParamsCache(CountingFetch()))
@@ -163,3 +163,27 @@ def test_batch_sizer_aims_at_half_a_second_per_batch() -> None:
     slow = BatchSizer()
     slow.record([3.0])
     assert slow.want() == 1
+
+
+def test_mirrored_and_eval_jobs_share_one_lockstep_run(
+    table: NoiseTable, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    batch = [
+        mirrored(1, HASHES[0], [3, 9]),
+        evaluation(2, HASHES[1], EnvSpec(HILLY, 3)),
+        mirrored(3, HASHES[2], [4]),
+    ]
+    alone = [run_jobs([job], table, ParamsCache(CountingFetch())).results[0] for job in batch]
+    calls: list[int] = []
+
+    def counting_rollout_rows(params: np.ndarray, env_ids: list, max_steps: int) -> list:
+        calls.append(len(params))
+        return rollout_rows(params, env_ids, max_steps)
+
+    monkeypatch.setattr(jobs_module, "rollout_rows", counting_rollout_rows)
+    together = run_jobs(batch, table, ParamsCache(CountingFetch())).results
+    assert calls == [4 + 1 + 2]
+    for a, b in zip(alone, together):
+        assert a.job_id == b.job_id
+        np.testing.assert_array_equal(a.rewards, b.rewards)
+        np.testing.assert_array_equal(a.steps, b.steps)

@@ -6,9 +6,10 @@ A job that fails (unknown parameters, a bad offset, a non-finite reward) is skip
 and reported as a ``JobFailure``: the coordinator re-queues it at once, so one
 bad job never costs the batch's other results or the worker itself.
 
-Eval jobs of a batch run together in lockstep groups (one ``rollout_batch`` call per
-step limit, rows on different environments), which is much faster than one by one;
-since each rollout's result is independent of its group, grouping never changes them.
+All rollouts of a batch's jobs with the same step limit (mirrored and eval, on any
+environments) run together in lockstep groups, which is much faster than one job at a
+time; since each rollout's result is independent of its group, grouping never changes
+them.
 """
 
 from __future__ import annotations
@@ -17,14 +18,13 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from functools import partial
 
 import numpy as np
 
 from protocol.messages import Job, JobFailure, JobResult
 from protocol.noise_table import NoiseTable
-from worker.perturbed import LOCKSTEP_WIDTH, perturbed_rollouts
-from worker.rollout import rollout_batch
+from worker.perturbed import mirrored_params
+from worker.rollout import rollout_rows
 
 PARAMS_CACHE_SIZE = 64
 Fetch = Callable[[str], np.ndarray]
@@ -74,11 +74,8 @@ def run_jobs(jobs: Sequence[Job], table: NoiseTable, params: ParamsCache) -> Bat
     """Run every job of a batch; failed jobs are left out of the results and listed."""
     thetas, outcomes = _resolve_params(jobs, params)
     ready = [(index, job) for index, job in enumerate(jobs) if index in thetas]
-    for index, job in ready:
-        if job.kind == "mirrored":
-            outcomes[index] = _attempt(job, partial(_mirrored, job, thetas[index], table))
-    for group in _eval_groups([(index, job) for index, job in ready if job.kind == "eval"]):
-        outcomes.update(_eval_group(group, thetas))
+    for group in _groups(ready):
+        outcomes.update(_run_group(group, thetas, table))
     ordered = [outcomes[index] for index in sorted(outcomes)]
     return BatchOutcome(
         tuple(o for o in ordered if isinstance(o, JobResult)),
@@ -102,54 +99,63 @@ def _resolve_params(jobs: Sequence[Job], params: ParamsCache) -> tuple[dict[int,
     return thetas, failures
 
 
-def _mirrored(job: Job, theta: np.ndarray, table: NoiseTable) -> JobResult:
-    """A mirrored job's rollouts, flattened as 2*i = theta + sigma*eps_i, 2*i + 1 = minus."""
-    start = time.perf_counter()
-    outcome = perturbed_rollouts(
-        theta, job.sigma, job.offsets, table, job.env.encoding, job.env.seed, job.max_steps
-    )
-    elapsed = time.perf_counter() - start
-    return _result(
-        job, outcome.rewards.reshape(-1), outcome.steps.reshape(-1), outcome.reached_end.reshape(-1), elapsed
-    )
-
-
-def _eval_groups(evals: list[tuple[int, Job]]) -> Iterable[list[tuple[int, Job]]]:
-    """Eval jobs split into lockstep groups: same step limit, at most LOCKSTEP_WIDTH rows."""
+def _groups(ready: list[tuple[int, Job]]) -> Iterable[list[tuple[int, Job]]]:
+    """Jobs with the same step limit, run together: all their rollouts share lockstep batches."""
     by_limit: dict[int, list[tuple[int, Job]]] = {}
-    for entry in evals:
+    for entry in ready:
         by_limit.setdefault(entry[1].max_steps, []).append(entry)
-    for entries in by_limit.values():
-        for start in range(0, len(entries), LOCKSTEP_WIDTH):
-            yield entries[start : start + LOCKSTEP_WIDTH]
+    return by_limit.values()
 
 
-def _eval_group(group: list[tuple[int, Job]], thetas: dict[int, np.ndarray]) -> Outcomes:
-    """One lockstep rollout for the group; if it raises, each job alone, so only the bad one fails."""
+def _rows(job: Job, theta: np.ndarray, table: NoiseTable) -> np.ndarray:
+    """A job's controllers, one row per rollout, in its result's order."""
+    if job.kind == "mirrored":
+        return mirrored_params(theta, job.sigma, job.offsets, table)
+    return theta[None]
+
+
+def _run_group(group: list[tuple[int, Job]], thetas: dict[int, np.ndarray], table: NoiseTable) -> Outcomes:
+    """The group's rollouts in lockstep; if that raises, each job alone, so only the bad one fails."""
     if len(group) == 1:
         index, job = group[0]
-        return {index: _attempt(job, lambda: _evals(group, thetas)[0])}
+        return {index: _attempt(job, lambda: _group_results(group, thetas, table)[0])}
     try:
-        grouped = _evals(group, thetas)
+        grouped = _group_results(group, thetas, table)
     except Exception:  # find the culprit by running the jobs one by one
         outcomes: Outcomes = {}
         for entry in group:
-            outcomes.update(_eval_group([entry], thetas))
+            outcomes.update(_run_group([entry], thetas, table))
         return outcomes
     return {index: _checked(job, result) for (index, job), result in zip(group, grouped)}
 
 
-def _evals(group: list[tuple[int, Job]], thetas: dict[int, np.ndarray]) -> list[JobResult]:
-    """The group's eval rollouts in one lockstep batch; elapsed time divided evenly."""
+def _group_results(
+    group: list[tuple[int, Job]], thetas: dict[int, np.ndarray], table: NoiseTable
+) -> list[JobResult]:
+    """Every rollout of the group's jobs in one lockstep run, split back per job.
+
+    Each rollout's result is independent of the rows beside it, so grouping never
+    changes a result; elapsed time is shared out by rollouts.
+    """
     start = time.perf_counter()
-    params = np.stack([thetas[index] for index, _ in group])
-    envs = [(job.env.encoding, job.env.seed) for _, job in group]
-    rollouts = rollout_batch(params, envs, group[0][1].max_steps)
-    elapsed = (time.perf_counter() - start) / len(group)
-    return [
-        _result(job, np.array([r.reward]), np.array([r.steps]), np.array([r.reached_end]), elapsed)
-        for (_, job), r in zip(group, rollouts)
-    ]
+    rows = [_rows(job, thetas[index], table) for index, job in group]
+    envs = [(job.env.encoding, job.env.seed) for (_, job), r in zip(group, rows) for _ in range(len(r))]
+    rollouts = rollout_rows(np.concatenate(rows), envs, group[0][1].max_steps)
+    per_rollout = (time.perf_counter() - start) / len(rollouts)
+    results, first = [], 0
+    for (_, job), job_rows in zip(group, rows):
+        mine = rollouts[first : first + len(job_rows)]
+        first += len(job_rows)
+        results.append(
+            _result(
+                job,
+                np.array([r.reward for r in mine]),
+                np.array([r.steps for r in mine]),
+                np.array([r.reached_end for r in mine]),
+                per_rollout * len(mine),
+            )
+        )
+    return results
 
 
 def _attempt(job: Job, run: Callable[[], JobResult]) -> JobResult | JobFailure:

@@ -15,9 +15,7 @@ import numpy as np
 from protocol.controller import check_parameters
 from protocol.encoding import EnvEncoding
 from protocol.noise_table import NoiseTable
-from worker.rollout import rollout_batch
-
-LOCKSTEP_WIDTH = 64
+from worker.rollout import rollout_rows
 
 
 @dataclass(frozen=True)
@@ -27,6 +25,18 @@ class MirroredResults:
     rewards: np.ndarray  # (n, 2) float64
     steps: np.ndarray  # (n, 2) int64
     reached_end: np.ndarray  # (n, 2) bool
+
+
+def mirrored_params(theta: np.ndarray, sigma: float, offsets: np.ndarray, table: NoiseTable) -> np.ndarray:
+    """Rows (2n, 2804): row 2*i is theta + sigma * eps_i, row 2*i + 1 is theta - sigma * eps_i."""
+    theta = check_parameters(theta)
+    if not (isinstance(sigma, float | int) and np.isfinite(sigma) and sigma > 0):
+        raise ValueError(f"sigma must be a finite number > 0, got {sigma!r}")
+    noise = sigma * table.perturbations(offsets)
+    params = np.empty((2 * len(noise), theta.shape[-1]))
+    params[0::2] = theta + noise
+    params[1::2] = theta - noise
+    return params
 
 
 def perturbed_rollouts(
@@ -39,16 +49,9 @@ def perturbed_rollouts(
     max_steps: int,
 ) -> MirroredResults:
     """Rollouts of theta +- sigma * eps_i for every offset, on the environment (encoding, seed)."""
-    theta = check_parameters(theta)
-    if not (isinstance(sigma, float | int) and np.isfinite(sigma) and sigma > 0):
-        raise ValueError(f"sigma must be a finite number > 0, got {sigma!r}")
-    noise = table.perturbations(offsets)
-    count = len(noise)
-    params = np.concatenate([theta + sigma * noise, theta - sigma * noise])
-    results = []
-    for start in range(0, len(params), LOCKSTEP_WIDTH):
-        results += rollout_batch(params[start : start + LOCKSTEP_WIDTH], [(encoding, seed)], max_steps)
-    rewards = np.array([r.reward for r in results]).reshape(2, count).T
-    steps = np.array([r.steps for r in results], dtype=np.int64).reshape(2, count).T
-    reached = np.array([r.reached_end for r in results]).reshape(2, count).T
+    params = mirrored_params(theta, sigma, offsets, table)
+    results = rollout_rows(params, [(encoding, seed)] * len(params), max_steps)
+    rewards = np.array([r.reward for r in results]).reshape(-1, 2)
+    steps = np.array([r.steps for r in results], dtype=np.int64).reshape(-1, 2)
+    reached = np.array([r.reached_end for r in results]).reshape(-1, 2)
     return MirroredResults(rewards, steps, reached)

@@ -22,6 +22,9 @@ from worker.lidar import Lidar
 from worker.policy import BatchedPolicy
 
 EnvId = tuple[EnvEncoding, int]
+# Walkers stepped together: wide enough to amortize the batched lidar and controller,
+# small enough that one episode's end does not leave most of the batch idle.
+LOCKSTEP_WIDTH = 64
 
 
 @dataclass(frozen=True)
@@ -97,6 +100,15 @@ def rollout_batch(
     while len(lockstep.alive):
         lockstep.step(max_steps)
     return [RolloutResult(ep.score, ep.steps, ep.reached_end) for ep in lockstep.episodes]
+
+
+def rollout_rows(params: np.ndarray, envs: Sequence[EnvId], max_steps: int) -> list[RolloutResult]:
+    """Episodes of every row (row k on ``envs[k]``), in lockstep groups of ``LOCKSTEP_WIDTH``."""
+    results: list[RolloutResult] = []
+    for start in range(0, len(params), LOCKSTEP_WIDTH):
+        end = start + LOCKSTEP_WIDTH
+        results += rollout_batch(params[start:end], envs[start:end], max_steps)
+    return results
 
 
 FINGERPRINT_COURSE = EnvEncoding.from_dict(
