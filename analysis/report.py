@@ -85,7 +85,7 @@ def genes_text(env: EnvSummary) -> str:
         if interval:
             parts.append(f"{name} {interval[0]:.1f}-{interval[1]:.1f}")
     if encoding.step_height is not None:
-        parts[-1] += f" x{encoding.stairs_step_number} steps"
+        parts[-1] += f" x{encoding.step_number} steps"
     return ", ".join(parts) or "flat"
 
 

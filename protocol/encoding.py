@@ -175,11 +175,6 @@ class EnvEncoding:
         return tuple(field for field in INTERVAL_GENES if getattr(self, field) is not None)
 
 
-    @property
-    def stairs_step_number(self) -> int:
-        """Steps per staircase (meaningful when stairs are present)."""
-        return self.step_number if self.step_number is not None else DEFAULT_STEP_NUMBER
-
     def gene_vector(self) -> np.ndarray:
         """The genes as a vector for novelty's L2 distance; absent genes count as 0."""
         values = [self.roughness]

@@ -122,7 +122,7 @@ class _CourseBuilder:
         elif kind == "gap_width":
             longest = math.ceil(1.0 + self.encoding.gap_width[1]) + 2
         else:
-            longest = self.encoding.stairs_step_number * STAIR_DEPTH + 1
+            longest = self.encoding.step_number * STAIR_DEPTH + 1
         return self.index + longest <= TERRAIN_LENGTH - TERRAIN_GRASS
 
     def _stump(self, x0: float, size: float) -> list[float]:
@@ -143,7 +143,7 @@ class _CourseBuilder:
         return [top] + [bottom] * low_points + [top]
 
     def _stairs(self, x0: float, size: float) -> list[float]:
-        steps = self.encoding.stairs_step_number
+        steps = self.encoding.step_number
         direction = 1.0 if self.rng.random() > 0.5 else -1.0
         rise = direction * size * TERRAIN_STEP
         start, end = self.y, self.y + steps * rise
