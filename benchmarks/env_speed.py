@@ -14,12 +14,14 @@ The course is the Hardcore course's obstacle mix in this project's genes: stumps
 1-2 steps high, gaps 2-3 steps wide, stairs of 4 steps 1 step high, roughness 1.
 ``worker_rss_mib`` is the resident memory of a fresh process holding one
 environment and a controller after 200 steps.  ``*_box2d_step_us`` is the time spent
-inside ``b2World.Step`` per step (measured in a separate, instrumented pass): the
-physics both environments share, so ``physics_bound_vs_gymnasium`` (gymnasium's time
-per step over its physics time) is the most any speed-up of the Python around the
-physics could reach.
+inside ``b2World.Step`` per step (measured in a separate, instrumented pass): the same
+physics in both, plus the contact-listener callbacks Box2D makes into Python from
+inside the step (gymnasium's cost several microseconds; ours almost nothing).
+``physics_bound_vs_gymnasium`` (gymnasium's time per step over ours inside
+``b2World.Step``) is what this environment would reach with no Python around its
+physics at all.
 
-    python -m benchmarks.env_speed [--seconds 20] [--lockstep 32]
+    python -m benchmarks.env_speed [--seconds 20] [--lockstep 64]
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
 from worker.policy import BatchedPolicy
-from worker.rollout import rollout_batch
+from worker.rollout import LOCKSTEP_WIDTH, rollout_batch
 
 HARDCORE_LIKE = EnvEncoding.from_dict(
     {"roughness": 1.0, "stump_height": [1.0, 2.0], "gap_width": [2.0, 3.0], "step_height": [1.0, 1.0],
@@ -115,7 +117,9 @@ def box2d_step_us(run: Callable[[], float]) -> float:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="time per measurement")
-    parser.add_argument("--lockstep", type=int, default=32, help="walkers stepped together (K)")
+    parser.add_argument(
+        "--lockstep", type=int, default=LOCKSTEP_WIDTH, help="walkers stepped together (K; default: the worker's)"
+    )
     args = parser.parse_args()
     params = np.stack([initial_parameters(seed) for seed in range(args.lockstep)])
     controllers = [BatchedPolicy(p) for p in params]
@@ -137,7 +141,7 @@ def main() -> None:
         "lockstep_vs_gymnasium": round(lockstep / reference, 2),
         "ours_box2d_step_us": round(ours_physics, 1),
         "gymnasium_box2d_step_us": round(reference_physics, 1),
-        "physics_bound_vs_gymnasium": round(1e6 / reference / reference_physics, 2),
+        "physics_bound_vs_gymnasium": round(1e6 / reference / ours_physics, 2),
         "worker_rss_mib": round(worker_rss_mib(), 1),
     }))
 

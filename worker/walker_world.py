@@ -11,6 +11,9 @@ computed from the static course geometry, see ``worker.lidar``).
 
 from __future__ import annotations
 
+import operator
+from functools import lru_cache
+
 import Box2D
 from Box2D.b2 import contactListener, edgeShape, fixtureDef, polygonShape, revoluteJointDef
 
@@ -67,7 +70,16 @@ HULL_TAG = -1
 
 
 class _ContactFlags(contactListener):
-    """Records hull contact (a fall) and the lower legs' ground contact."""
+    """Records hull contact (a fall) and the lower legs' ground contact.
+
+    Box2D calls PreSolve and PostSolve for every touching contact on every step.  A
+    Python subclass inherits no-op versions of both that still cost a Python call each
+    (about 8 us a step, a seventh of the physics); a C builtin that takes the same two
+    arguments and has no effect is called instead.  Begin and End events, the only ones
+    the flags depend on, arrive exactly as in gymnasium.
+    """
+
+    PreSolve = PostSolve = staticmethod(operator.is_)
 
     def __init__(self) -> None:
         contactListener.__init__(self)
@@ -89,7 +101,17 @@ class _ContactFlags(contactListener):
         self._mark(contact, 0.0)
 
 
-def _create_terrain(world: Box2D.b2World, course: Course) -> None:
+_STATIC_BODY = Box2D.b2BodyDef(type=Box2D.b2_staticBody)
+
+
+@lru_cache(maxsize=64)
+def _terrain_fixtures(course: Course) -> tuple[fixtureDef, ...]:
+    """The course's fixture definitions, built once and shared by every world of it.
+
+    Box2D copies a definition (and clones its shape) into each fixture it creates, so
+    sharing them between worlds is safe; building them is most of a world's set-up.
+    """
+    fixtures = []
     for shape in course.shapes:
         if shape.kind == "ground":
             fixture = fixtureDef(
@@ -99,7 +121,14 @@ def _create_terrain(world: Box2D.b2World, course: Course) -> None:
             )
         else:
             fixture = fixtureDef(shape=polygonShape(vertices=list(shape.vertices)), friction=FRICTION)
-        world.CreateStaticBody(fixtures=fixture)
+        fixtures.append(fixture)
+    return tuple(fixtures)
+
+
+def _create_terrain(world: Box2D.b2World, course: Course) -> None:
+    """One static body per course shape, in the course's order (as gymnasium does)."""
+    for fixture in _terrain_fixtures(course):
+        world.CreateBody(_STATIC_BODY).CreateFixture(fixture)
 
 
 class WalkerWorld:
