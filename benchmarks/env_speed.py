@@ -1,12 +1,14 @@
 """Environment steps per second on one core, against gymnasium's Hardcore walker.
 
-Prints one JSON line.  All three figures come from the same run, with the same
-controllers (N(0, 0.1^2) parameters, 24-40-40-4 tanh, NumPy) and episodes of at
-most 2,000 steps with their resets included:
+Prints one JSON line.  All three figures come from the same run, measured in
+interleaved rounds (each as long as one lockstep batch), with the same controllers
+(N(0, 0.1^2) parameters, 24-40-40-4 tanh, NumPy) and episodes of at most 2,000 steps
+with their resets included:
 
 * ``single_steps_per_s``: ``gymnasium.make("poet/ObstacleCourse-v0")`` stepped one
   course at a time through the gymnasium API;
-* ``lockstep_steps_per_s``: K walkers stepped in lockstep (``rollout_batch``);
+* ``lockstep_steps_per_s``: K walkers stepped in lockstep (``rollout_batch``, as a
+  worker runs them; K = 64 by default, the worker's width), each round on a new course;
 * ``gymnasium_hardcore_steps_per_s``: gymnasium's ``BipedalWalkerHardcore-v3``
   (unwrapped).
 
@@ -21,7 +23,7 @@ inside the step (gymnasium's cost several microseconds; ours almost nothing).
 ``b2World.Step``) is what this environment would reach with no Python around its
 physics at all.
 
-    python -m benchmarks.env_speed [--seconds 20] [--lockstep 64]
+    python -m benchmarks.env_speed [--rounds 6] [--lockstep 64]
 """
 
 from __future__ import annotations
@@ -50,28 +52,43 @@ HARDCORE_LIKE = EnvEncoding.from_dict(
 MAX_STEPS = 2000
 
 
-def _episodes_per_env(env: gym.Env, controllers: list[BatchedPolicy], seconds: float) -> float:
-    """Steps/s of whole episodes through the gymnasium API, cycling through controllers."""
-    steps, start, episode = 0, time.perf_counter(), 0
+class _Tally:
+    """Steps and seconds accumulated by one kind of measurement over the rounds."""
+
+    def __init__(self) -> None:
+        self.steps = 0
+        self.seconds = 0.0
+        self.episodes = 0
+
+    @property
+    def rate(self) -> float:
+        return self.steps / self.seconds
+
+
+def _episodes(env: gym.Env, controllers: list[BatchedPolicy], seconds: float, tally: _Tally) -> None:
+    """Whole episodes through the gymnasium API for ``seconds``, cycling through controllers."""
+    start = time.perf_counter()
     while time.perf_counter() - start < seconds:
-        policy = controllers[episode % len(controllers)]
+        policy = controllers[tally.episodes % len(controllers)]
         observation, _ = env.reset()
         for _ in range(MAX_STEPS):
             observation, _, terminated, truncated, _ = env.step(policy.act(observation[None])[0])
-            steps += 1
+            tally.steps += 1
             if terminated or truncated:
                 break
-        episode += 1
-    return steps / (time.perf_counter() - start)
+        tally.episodes += 1
+    tally.seconds += time.perf_counter() - start
 
 
-def _lockstep(params: np.ndarray, seconds: float) -> float:
-    steps, start, batch = 0, time.perf_counter(), 0
-    while time.perf_counter() - start < seconds:
-        results = rollout_batch(params, [(HARDCORE_LIKE, batch)], MAX_STEPS)
-        steps += sum(r.steps for r in results)
-        batch += 1
-    return steps / (time.perf_counter() - start)
+def _lockstep_batch(params: np.ndarray, tally: _Tally) -> float:
+    """One lockstep batch of every controller on a new course; returns its duration."""
+    start = time.perf_counter()
+    results = rollout_batch(params, [(HARDCORE_LIKE, tally.episodes)], MAX_STEPS)
+    duration = time.perf_counter() - start
+    tally.steps += sum(r.steps for r in results)
+    tally.seconds += duration
+    tally.episodes += 1
+    return duration
 
 
 _RSS_PROBE = """
@@ -95,8 +112,11 @@ def worker_rss_mib() -> float:
     return int(kib.stdout.strip()) / 1024
 
 
-def box2d_step_us(run: Callable[[], float]) -> float:
+def box2d_step_us(run: Callable[[], object]) -> float:
     """Mean time inside ``b2World.Step`` while ``run()`` steps environments."""
+    # The class holds a binding wrapper; reading it through the class gives the plain
+    # function, which is what we call, and the wrapper is what we put back.
+    descriptor = vars(Box2D.b2World)["Step"]
     original = Box2D.b2World.Step
     spent = [0.0, 0]
 
@@ -110,38 +130,41 @@ def box2d_step_us(run: Callable[[], float]) -> float:
     try:
         run()
     finally:
-        Box2D.b2World.Step = original
+        Box2D.b2World.Step = descriptor
     return spent[0] / max(spent[1], 1) * 1e6
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=20.0, help="time per measurement")
+    parser.add_argument("--rounds", type=int, default=6, help="interleaved rounds of the three measurements")
     parser.add_argument(
-        "--lockstep", type=int, default=LOCKSTEP_WIDTH, help="walkers stepped together (K; default: the worker's)"
+        "--lockstep", type=int, default=LOCKSTEP_WIDTH, help="walkers stepped together (the worker's)"
     )
     args = parser.parse_args()
     params = np.stack([initial_parameters(seed) for seed in range(args.lockstep)])
     controllers = [BatchedPolicy(p) for p in params]
     ours = gym.make("poet/ObstacleCourse-v0", encoding=HARDCORE_LIKE, seed=0, max_steps=MAX_STEPS)
     hardcore = gym.make("BipedalWalkerHardcore-v3").unwrapped
-    single = _episodes_per_env(ours, controllers, args.seconds)
-    reference = _episodes_per_env(hardcore, controllers, args.seconds)
-    lockstep = _lockstep(params, args.seconds)
-    physics_seconds = max(2.0, args.seconds / 4)
-    ours_physics = box2d_step_us(lambda: _lockstep(params, physics_seconds))
-    reference_physics = box2d_step_us(lambda: _episodes_per_env(hardcore, controllers, physics_seconds))
+    single, reference, lockstep = _Tally(), _Tally(), _Tally()
+    for _ in range(args.rounds):
+        # Interleaved, each for as long as one lockstep batch took: slow drifts of this
+        # shared machine's speed then affect all three alike, and the ratios hold.
+        duration = _lockstep_batch(params, lockstep)
+        _episodes(ours, controllers, duration, single)
+        _episodes(hardcore, controllers, duration, reference)
+    ours_physics = box2d_step_us(lambda: _lockstep_batch(params, _Tally()))
+    reference_physics = box2d_step_us(lambda: _episodes(hardcore, controllers, 2.0, _Tally()))
     print(json.dumps({
         "benchmark": "env_speed",
-        "single_steps_per_s": round(single),
-        "lockstep_steps_per_s": round(lockstep),
+        "single_steps_per_s": round(single.rate),
+        "lockstep_steps_per_s": round(lockstep.rate),
         "lockstep_k": args.lockstep,
-        "gymnasium_hardcore_steps_per_s": round(reference),
-        "single_vs_gymnasium": round(single / reference, 2),
-        "lockstep_vs_gymnasium": round(lockstep / reference, 2),
+        "gymnasium_hardcore_steps_per_s": round(reference.rate),
+        "single_vs_gymnasium": round(single.rate / reference.rate, 2),
+        "lockstep_vs_gymnasium": round(lockstep.rate / reference.rate, 2),
         "ours_box2d_step_us": round(ours_physics, 1),
         "gymnasium_box2d_step_us": round(reference_physics, 1),
-        "physics_bound_vs_gymnasium": round(1e6 / reference / ours_physics, 2),
+        "physics_bound_vs_gymnasium": round(1e6 / reference.rate / ours_physics, 2),
         "worker_rss_mib": round(worker_rss_mib(), 1),
     }))
 

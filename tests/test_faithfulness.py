@@ -21,6 +21,10 @@ COURSES = {
 }
 
 
+def _body_state(body) -> tuple[float, ...]:
+    return (*body.position, body.angle, *body.linearVelocity, body.angularVelocity)
+
+
 def _heuristic() -> BipedalWalkerHeuristics:
     controller = BipedalWalkerHeuristics()
     controller.a = np.zeros(4)  # the class shares one mutable action array between instances
@@ -44,6 +48,8 @@ def test_same_observations_and_rewards_as_gymnasium(name: str) -> None:
         np.testing.assert_allclose(obs_ours, obs_ref, atol=1e-5, err_msg=f"step {step}")
         assert r_ours == pytest.approx(r_ref, abs=1e-5), f"step {step}"
         assert done_ours == done_ref, f"step {step}"
+        # Same physics, bit for bit, although our terrain is one static body.
+        assert _body_state(ours.episode.world.hull) == _body_state(reference.hull), f"step {step}"
         if done_ours:
             break
     assert step >= 150, "the episode is too short to compare anything"

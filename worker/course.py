@@ -45,7 +45,7 @@ Point = tuple[float, float]
 
 @dataclass(frozen=True)
 class TerrainShape:
-    """One static Box2D body of the course: an edge (2 vertices) or a convex polygon."""
+    """One static shape of the course: an edge (2 vertices) or a convex polygon."""
 
     kind: str  # "ground" (edge), "stump", "gap" (pit wall) or "stair"
     vertices: tuple[Point, ...]

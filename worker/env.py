@@ -88,7 +88,7 @@ class ObstacleCourseEnv(gym.Env):
 
     @property
     def terrain_shapes(self) -> tuple[TerrainShape, ...]:
-        """The course's static bodies in creation order, for rebuilding it elsewhere."""
+        """The course's static shapes in creation order, for rebuilding it elsewhere."""
         return self.course.shapes
 
     @property
@@ -114,9 +114,8 @@ class ObstacleCourseEnv(gym.Env):
         values = np.asarray(action, dtype=np.float64).reshape(-1)
         if values.shape != (4,) or not np.isfinite(values).all():
             raise ValueError(f"action: expected 4 finite numbers, got {action!r}")
-        x, y, state = self.episode.advance(tuple(values.tolist()))
+        x, y, state, reward, terminated = self.episode.step(tuple(values.tolist()))
         fractions = self._lidar.cast_one(x, y)
-        reward, terminated = self.episode.settle(x, state[0])
         truncated = not terminated and self.episode.steps >= self.max_steps
         self._last_lidar = fractions
         observation = np.array(state + fractions.tolist(), dtype=np.float32)

@@ -13,6 +13,7 @@ from protocol.encoding import SOLVED_SCORE
 from worker.course import FINISH_X, SCALE, Course
 from worker.walker_world import MOTORS_TORQUE, WalkerWorld
 
+Action = tuple[float, float, float, float]
 FALL_REWARD = -100.0
 TORQUE_COST = 0.00035 * MOTORS_TORQUE
 
@@ -33,25 +34,22 @@ class Episode:
         self.score = 0.0
         self.reached_end = False
         self.done = False
-        self._effort = 0.0
 
-    def advance(self, action: tuple[float, float, float, float]) -> tuple[float, float, list[float]]:
-        """Apply an action and step the physics; return hull x, y and the 14 body observations."""
-        self._effort, x, y, state = self.world.step(action)
-        return x, y, state
+    def start(self, action: Action) -> tuple[float, float, list[float]]:
+        """Gymnasium's reset step: advance once and take the reward baseline, scoring nothing.
 
-    def start(self, action: tuple[float, float, float, float]) -> tuple[float, float, list[float]]:
-        """Gymnasium's reset step: advance once and take the reward baseline, scoring nothing."""
-        x, y, state = self.advance(action)
+        Returns hull x, y and the 14 body observations.
+        """
+        _, x, y, state = self.world.step(action)
         self.prev_shaping = _shaping(x, state[0])
         return x, y, state
 
-    def settle(self, x: float, hull_angle: float) -> tuple[float, bool]:
-        """Account for the step just advanced: its reward and whether the episode ended."""
-        shaping = _shaping(x, hull_angle)
-        reward = shaping - self.prev_shaping
+    def step(self, action: Action) -> tuple[float, float, list[float], float, bool]:
+        """One step: hull x, y, the 14 body observations, the reward, whether it ended."""
+        effort, x, y, state = self.world.step(action)
+        shaping = _shaping(x, state[0])
+        reward = shaping - self.prev_shaping - TORQUE_COST * effort
         self.prev_shaping = shaping
-        reward -= TORQUE_COST * self._effort
         terminated = False
         if self.world.fallen or x < 0:
             reward = FALL_REWARD
@@ -62,7 +60,7 @@ class Episode:
         self.steps += 1
         self.score += reward
         self.done = terminated
-        return reward, terminated
+        return x, y, state, reward, terminated
 
     @property
     def solved(self) -> bool:

@@ -51,33 +51,28 @@ class _Lockstep:
         built = [course_and_windows(encoding, seed) for encoding, seed in unique]
         self.lidar = Lidar([windows for _, windows in built])
         self.episodes = [Episode(built[unique.index(env)][0]) for env in envs]
+        self.live = list(self.episodes)
         self.course_index = np.array([unique.index(env) for env in envs], dtype=np.int64)
         self.policy = BatchedPolicy(params)
-        self.alive = np.arange(len(envs))
         self.observations = np.stack(
             [first_observation(ep, self.lidar, c) for ep, c in zip(self.episodes, self.course_index)]
         )
 
     def step(self, max_steps: int) -> None:
         """Advance every live episode by one step and drop those that ended."""
-        actions = self.policy.act(self.observations).tolist()
-        live = [self.episodes[k] for k in self.alive]
-        xs, ys, states = [], [], []
-        for episode, action in zip(live, actions):
-            x, y, state = episode.advance(action)
-            xs.append(x)
-            ys.append(y)
+        positions, states, ended = [], [], []
+        for episode, action in zip(self.live, self.policy.act(self.observations).tolist()):
+            x, y, state, _, terminated = episode.step(action)
+            positions.append((x, y))
             states.append(state)
-        fractions = self.lidar.cast(self.course_index[self.alive], np.array(xs), np.array(ys))
+            ended.append(terminated or episode.steps >= max_steps)
+        xy = np.array(positions)
         self.observations[:, :14] = states
-        self.observations[:, 14:] = fractions
-        ended = [
-            episode.settle(x, state[0])[1] or episode.steps >= max_steps
-            for episode, x, state in zip(live, xs, states)
-        ]
-        if any(ended):
+        self.observations[:, 14:] = self.lidar.cast(self.course_index, xy[:, 0], xy[:, 1])
+        if True in ended:
             keep = np.flatnonzero(~np.array(ended))
-            self.alive = self.alive[keep]
+            self.live = [self.live[k] for k in keep]
+            self.course_index = self.course_index[keep]
             self.observations = self.observations[keep]
             self.policy = self.policy.rows(keep)
 
@@ -97,7 +92,7 @@ def rollout_batch(
     if len(envs) != len(params):
         raise ValueError(f"rollout_batch: {len(params)} parameter vectors but {len(envs)} environments")
     lockstep = _Lockstep(params, envs)
-    while len(lockstep.alive):
+    while lockstep.live:
         lockstep.step(max_steps)
     return [RolloutResult(ep.score, ep.steps, ep.reached_end) for ep in lockstep.episodes]
 

@@ -3,10 +3,11 @@
 The walker's bodies, fixtures, joints and motors use exactly the definitions of
 gymnasium's BipedalWalker, created in the same order, and the world is stepped with
 the same solver iterations, so that episodes compare with the paper's and with
-published BipedalWalker results.  What is different is only the Python around the
+published BipedalWalker results.  What is different is only what surrounds the
 physics: a fresh world per episode (so that every reset of an environment replays the
-same episode), lean state reads, and no per-step ray-cast callbacks (the lidar is
-computed from the static course geometry, see ``worker.lidar``).
+same episode), the terrain as one static body, lean state reads, and no per-step
+ray-cast callbacks (the lidar is computed from the static course geometry, see
+``worker.lidar``).
 """
 
 from __future__ import annotations
@@ -126,9 +127,19 @@ def _terrain_fixtures(course: Course) -> tuple[fixtureDef, ...]:
 
 
 def _create_terrain(world: Box2D.b2World, course: Course) -> None:
-    """One static body per course shape, in the course's order (as gymnasium does)."""
+    """The course's shapes as fixtures of one static body at the origin, in course order.
+
+    Gymnasium makes a static body per shape.  The physics is the same either way: a
+    static body never moves and all of these sit at the origin; contacts are made per
+    fixture, in the order of the fixtures' broad-phase proxies (their creation order,
+    kept), and a static body adds nothing to the solver's arithmetic.  But Box2D walks
+    every body of the world a few times per step, and with hundreds of terrain bodies
+    in each of the 64 worlds a worker steps, that walk costs about 5 us a step.  The
+    faithfulness tests compare against gymnasium's one-body-per-shape world.
+    """
+    body = world.CreateBody(_STATIC_BODY)
     for fixture in _terrain_fixtures(course):
-        world.CreateBody(_STATIC_BODY).CreateFixture(fixture)
+        body.CreateFixture(fixture)
 
 
 class WalkerWorld:
