@@ -148,11 +148,14 @@ class Scheduler:
             f"job {job_id} ({job.kind} on {job.env.encoding.to_dict()} seed {job.env.seed}) failed "
             f"{len(reasons)} times: " + "; ".join(reasons)
         )
-        self._cancel(ticket)
+        self.cancel(ticket)
         return True
 
-    def _cancel(self, ticket: Ticket) -> None:
-        """Forget a failed ticket's unfinished jobs; their late results count as unknown."""
+    def cancel(self, ticket: Ticket) -> None:
+        """Forget a ticket's unfinished jobs (it failed, or its submitter gave up on it).
+
+        Their late results count as unknown.
+        """
         for job_id in ticket.job_ids:
             if job_id in self._jobs:
                 del self._jobs[job_id], self._ticket_of[job_id]

@@ -76,7 +76,7 @@ class _HeldPoll:
     deadline: float
 
 
-@dataclass
+@dataclass(eq=False)  # compared by identity
 class _Submission:
     jobs: Sequence[Job]
     done: threading.Event = field(default_factory=threading.Event)
@@ -190,9 +190,13 @@ class RolloutService:
             return []
         submission = _Submission(jobs)
         self._events.put(("submit", submission))
-        while not submission.done.wait(timeout=0.5):
-            if self._stopping.is_set():
-                break
+        try:
+            while not submission.done.wait(timeout=0.5):
+                if self._stopping.is_set():
+                    break
+        except BaseException:  # Ctrl-C or SIGTERM while waiting: nobody wants these jobs now
+            self._events.put(("withdraw", submission))
+            raise
         ticket = submission.ticket
         if ticket is not None and ticket.error:
             raise ServiceError(ticket.error)
@@ -217,6 +221,7 @@ class RolloutService:
             "work": self._on_work,
             "liveliness": self._on_liveliness,
             "submit": self._on_submit,
+            "withdraw": self._on_withdraw,
         }
         while True:
             try:
@@ -280,6 +285,13 @@ class RolloutService:
     def _on_submit(self, submission: _Submission) -> None:
         submission.ticket = self.scheduler.submit(submission.jobs)
         self._submissions.append(submission)
+
+    def _on_withdraw(self, submission: _Submission) -> None:
+        """Drop an interrupted submission's unfinished jobs (workers' late results are unknown)."""
+        if submission in self._submissions:
+            self._submissions.remove(submission)
+            if submission.ticket is not None and not submission.ticket.done:
+                self.scheduler.cancel(submission.ticket)
 
     def _payload(self, query: zenoh.Query, expected: type):
         if query.payload is None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import _thread
 import logging
 import random
 import threading
@@ -249,6 +250,25 @@ def test_no_workers_means_waiting_and_saying_so(
     standins.add(1)
     runner.join(timeout=30)
     np.testing.assert_array_equal(plan.returns(mirrored), _expected_returns())
+
+
+def test_an_interrupted_run_withdraws_its_jobs(service: RolloutService) -> None:
+    """Ctrl-C while jobs are out: they leave the queue instead of waiting for workers."""
+    plan, _, _ = _plan(service)
+
+    def interrupt_once_queued() -> None:
+        deadline = time.monotonic() + 10
+        while not service.scheduler.pending and time.monotonic() < deadline:
+            time.sleep(0.01)  # polling the condition, not timing the test
+        _thread.interrupt_main()
+
+    threading.Thread(target=interrupt_once_queued, daemon=True).start()
+    with pytest.raises(KeyboardInterrupt):
+        plan.run()
+    deadline = time.monotonic() + 10
+    while service.scheduler.pending and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert service.scheduler.pending == 0 and service.scheduler.leased == 0
 
 
 def test_listen_endpoint_taken_or_malformed(service: RolloutService, table: NoiseTable) -> None:
