@@ -18,7 +18,7 @@ The course is the Hardcore course's obstacle mix in this project's genes: stumps
 environment and a controller after 200 steps.  ``*_box2d_step_us`` is the time spent
 inside ``b2World.Step`` per step (measured in a separate, instrumented pass): the same
 physics in both, plus the contact-listener callbacks Box2D makes into Python from
-inside the step (gymnasium's cost several microseconds; ours almost nothing).
+inside the step (gymnasium's cost a few microseconds a step; ours next to nothing).
 ``physics_bound_vs_gymnasium`` (gymnasium's time per step over ours inside
 ``b2World.Step``) is what this environment would reach with no Python around its
 physics at all.

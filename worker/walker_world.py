@@ -75,8 +75,8 @@ class _ContactFlags(contactListener):
 
     Box2D calls PreSolve and PostSolve for every touching contact on every step.  A
     Python subclass inherits no-op versions of both that still cost a Python call each
-    (about 8 us a step, a seventh of the physics); a C builtin that takes the same two
-    arguments and has no effect is called instead.  Begin and End events, the only ones
+    (a few microseconds a step); a C builtin that takes the same two arguments and has
+    no effect is called instead.  Begin and End events, the only ones
     the flags depend on, arrive exactly as in gymnasium.
     """
 
