@@ -212,6 +212,7 @@ def _run(
         return 1
     finally:
         workers.stop()
+        store.clear_live()
         store.close()
 
 

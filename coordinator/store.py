@@ -350,6 +350,11 @@ class RunStore:
                 pk="id",
             )
 
+    def clear_live(self) -> None:
+        """Say that no coordinator is running this run any more (on a clean shutdown)."""
+        with self.db.atomic():
+            self.db.execute("DELETE FROM live")
+
     def replace_config(self, config: PoetConfig) -> None:
         """Record a changed config (an explicit override by the user)."""
         with self.db.atomic():

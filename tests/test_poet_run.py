@@ -141,6 +141,7 @@ def test_status_command(full_run: tuple[Path, str]) -> None:
     assert report["iteration"] == ITERATIONS - 1
     assert report["state_digest"] == status(db)["state_digest"]
     assert {"env_id", "encoding", "seed", "score", "solved", "status"} <= set(report["environments"][0])
+    assert report["live"] is None, "a coordinator that has exited is not shown as running"
     text = subprocess.run(
         [sys.executable, "-m", "analysis.cli", "status", "--db", str(db)],
         capture_output=True,
