@@ -96,7 +96,7 @@ def main() -> None:
                 "episodes": args.jobs * PAIRS_PER_JOB * 2,
                 "max_steps": args.max_steps,
                 "single_process_episodes_per_s": round(alone, 1),
-        "single_process_before_after": [round(before, 1), round(after, 1)],
+                "single_process_before_after": [round(before, 1), round(after, 1)],
                 "service_episodes_per_s": round(distributed, 1),
                 "workers": workers,
                 "efficiency": round(distributed / (WORKERS * alone), 3),

@@ -69,6 +69,15 @@ class Course:
     ground: tuple[Point, ...]
     initial_force: float
 
+    def __hash__(self) -> int:
+        # Every world of a course looks its fixture definitions up by the course: hash
+        # the hundreds of shapes once, not once per world.
+        cached = self.__dict__.get("_hash")
+        if cached is None:
+            cached = hash((self.shapes, self.obstacles, self.ground, self.initial_force))
+            object.__setattr__(self, "_hash", cached)
+        return cached
+
 
 def _box(x0: float, x1: float, y0: float, y1: float) -> tuple[Point, ...]:
     """A counter-clockwise rectangle."""

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
 from worker.env import DEFAULT_MAX_STEPS, course_and_windows, first_observation
 from worker.episode import Episode
@@ -50,9 +51,9 @@ class _Lockstep:
         unique = list(dict.fromkeys(envs))
         built = [course_and_windows(encoding, seed) for encoding, seed in unique]
         self.lidar = Lidar([windows for _, windows in built])
-        self.episodes = [Episode(built[unique.index(env)][0]) for env in envs]
-        self.live = list(self.episodes)
         self.course_index = np.array([unique.index(env) for env in envs], dtype=np.int64)
+        self.episodes = [Episode(built[index][0]) for index in self.course_index]
+        self.live = list(self.episodes)
         self.policy = BatchedPolicy(params)
         self.observations = np.stack(
             [first_observation(ep, self.lidar, c) for ep, c in zip(self.episodes, self.course_index)]
@@ -123,8 +124,6 @@ def rollout_fingerprint() -> str:
     Episodes run in a fresh world each, so the only way two hosts can disagree is in
     floating point (BLAS kernels, SIMD code paths, another Box2D build); this catches it.
     """
-    from protocol.controller import initial_parameters
-
     params = np.stack([initial_parameters(seed) for seed in range(4)])
     results = rollout_batch(params, [(FINGERPRINT_COURSE, seed) for seed in range(4)], 300)
     digest = hashlib.sha256()
