@@ -5,19 +5,19 @@ gymnasium's BipedalWalker, created in the same order, and the world is stepped w
 the same solver iterations, so that episodes compare with the paper's and with
 published BipedalWalker results.  What is different is only what surrounds the
 physics: a fresh world per episode (so that every reset of an environment replays the
-same episode), the terrain as one static body, lean state reads, and no per-step
+same episode), the terrain as one static body, lean state reads, no per-step
 ray-cast callbacks (the lidar is computed from the static course geometry, see
-``worker.lidar``).
+``worker.lidar``) and no solver callbacks into Python (see ``worker.contact_flags``).
 """
 
 from __future__ import annotations
 
-import operator
 from functools import lru_cache
 
 import Box2D
-from Box2D.b2 import contactListener, edgeShape, fixtureDef, polygonShape, revoluteJointDef
+from Box2D.b2 import edgeShape, fixtureDef, polygonShape, revoluteJointDef
 
+from worker.contact_flags import HULL_TAG, ContactFlags
 from worker.course import SCALE, TERRAIN_HEIGHT, TERRAIN_STARTPAD, TERRAIN_STEP, Course
 
 FPS = 50
@@ -67,41 +67,6 @@ ANGULAR_VELOCITY_SCALE = 2.0 / FPS
 VELOCITY_X_SCALE = 0.3 * (VIEWPORT_W / SCALE) / FPS
 VELOCITY_Y_SCALE = 0.3 * (VIEWPORT_H / SCALE) / FPS
 
-HULL_TAG = -1
-
-
-class _ContactFlags(contactListener):
-    """Records hull contact (a fall) and the lower legs' ground contact.
-
-    Box2D calls PreSolve and PostSolve for every touching contact on every step.  A
-    Python subclass inherits no-op versions of both that still cost a Python call each
-    (a few microseconds a step); a C builtin that takes the same two arguments and has
-    no effect is called instead.  Begin and End events, the only ones
-    the flags depend on, arrive exactly as in gymnasium.
-    """
-
-    PreSolve = PostSolve = staticmethod(operator.is_)
-
-    def __init__(self) -> None:
-        contactListener.__init__(self)
-        self.hull_touched = False
-        self.leg_contact = [0.0, 0.0]
-
-    def _mark(self, contact: Box2D.b2Contact, touching: float) -> None:
-        for tag in (contact.fixtureA.body.userData, contact.fixtureB.body.userData):
-            if tag == HULL_TAG:
-                if touching:
-                    self.hull_touched = True
-            elif tag is not None:
-                self.leg_contact[tag] = touching
-
-    def BeginContact(self, contact: Box2D.b2Contact) -> None:  # noqa: N802 (Box2D's name)
-        self._mark(contact, 1.0)
-
-    def EndContact(self, contact: Box2D.b2Contact) -> None:  # noqa: N802 (Box2D's name)
-        self._mark(contact, 0.0)
-
-
 _STATIC_BODY = Box2D.b2BodyDef(type=Box2D.b2_staticBody)
 
 
@@ -146,7 +111,7 @@ class WalkerWorld:
     """One episode's physics: build it with a course, then ``step`` it."""
 
     def __init__(self, course: Course) -> None:
-        self.contacts = _ContactFlags()
+        self.contacts = ContactFlags()
         self.world = Box2D.b2World(contactListener=self.contacts)
         _create_terrain(self.world, course)
         self.hull = self.world.CreateDynamicBody(position=(INIT_X, INIT_Y), fixtures=HULL_FD)
