@@ -15,6 +15,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import Box2D
+from Box2D import _Box2D
 from Box2D.b2 import edgeShape, fixtureDef, polygonShape, revoluteJointDef
 
 from worker.contact_flags import HULL_TAG, ContactFlags
@@ -69,6 +70,21 @@ VELOCITY_Y_SCALE = 0.3 * (VIEWPORT_H / SCALE) / FPS
 
 _STATIC_BODY = Box2D.b2BodyDef(type=Box2D.b2_staticBody)
 
+# The binding's own functions behind the attributes the step reads and writes.  Called
+# on an object's raw SWIG pointer (its ``this``), they skip the property and the
+# proxy's pointer lookup: about 22 ns a read instead of 70-80 (measured), and ~1 us of
+# a walker-step in all.  They run the same C++ as gymnasium's attribute accesses.
+_set_motor_speed = _Box2D.b2RevoluteJoint___SetMotorSpeed
+_set_max_motor_torque = _Box2D.b2RevoluteJoint___SetMaxMotorTorque
+_joint_angle = _Box2D.b2RevoluteJoint___GetJointAngle
+_joint_speed = _Box2D.b2RevoluteJoint___GetJointSpeed
+_position = _Box2D.b2Body___GetPosition
+_linear_velocity = _Box2D.b2Body___GetLinearVelocity
+_angle = _Box2D.b2Body___GetAngle
+_angular_velocity = _Box2D.b2Body___GetAngularVelocity
+_x = _Box2D.b2Vec2_x_get
+_y = _Box2D.b2Vec2_y_get
+
 
 @lru_cache(maxsize=64)
 def _terrain_fixtures(course: Course) -> tuple[fixtureDef, ...]:
@@ -121,6 +137,7 @@ class WalkerWorld:
         self.joints: list[Box2D.b2RevoluteJoint] = []
         for side in (-1, +1):
             self._create_leg(side)
+        self.pointers = (self.hull.this, *(joint.this for joint in self.joints))
 
     def _create_leg(self, side: int) -> None:
         upper = self.world.CreateDynamicBody(
@@ -150,39 +167,41 @@ class WalkerWorld:
 
         Returns the summed |action| (for the torque cost), the hull position and the 14
         non-lidar observations in gymnasium's order.  Unrolled: this is the hot path.
+        The calls are those behind gymnasium's attribute reads and writes, made on the
+        raw pointers (see the functions' definitions).
         """
-        j0, j1, j2, j3 = self.joints
+        hull, j0, j1, j2, j3 = self.pointers
         a0, a1, a2, a3 = action
         m0, m1, m2, m3 = min(abs(a0), 1.0), min(abs(a1), 1.0), min(abs(a2), 1.0), min(abs(a3), 1.0)
-        j0.motorSpeed = SPEED_HIP if a0 > 0 else (-SPEED_HIP if a0 < 0 else 0.0)
-        j0.maxMotorTorque = MOTORS_TORQUE * m0
-        j1.motorSpeed = SPEED_KNEE if a1 > 0 else (-SPEED_KNEE if a1 < 0 else 0.0)
-        j1.maxMotorTorque = MOTORS_TORQUE * m1
-        j2.motorSpeed = SPEED_HIP if a2 > 0 else (-SPEED_HIP if a2 < 0 else 0.0)
-        j2.maxMotorTorque = MOTORS_TORQUE * m2
-        j3.motorSpeed = SPEED_KNEE if a3 > 0 else (-SPEED_KNEE if a3 < 0 else 0.0)
-        j3.maxMotorTorque = MOTORS_TORQUE * m3
+        _set_motor_speed(j0, SPEED_HIP if a0 > 0 else (-SPEED_HIP if a0 < 0 else 0.0))
+        _set_max_motor_torque(j0, MOTORS_TORQUE * m0)
+        _set_motor_speed(j1, SPEED_KNEE if a1 > 0 else (-SPEED_KNEE if a1 < 0 else 0.0))
+        _set_max_motor_torque(j1, MOTORS_TORQUE * m1)
+        _set_motor_speed(j2, SPEED_HIP if a2 > 0 else (-SPEED_HIP if a2 < 0 else 0.0))
+        _set_max_motor_torque(j2, MOTORS_TORQUE * m2)
+        _set_motor_speed(j3, SPEED_KNEE if a3 > 0 else (-SPEED_KNEE if a3 < 0 else 0.0))
+        _set_max_motor_torque(j3, MOTORS_TORQUE * m3)
         self.world.Step(TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
-        hull, contact = self.hull, self.contacts.leg_contact
-        position = hull.position
-        velocity = hull.linearVelocity
+        contact = self.contacts.leg_contact
+        position = _position(hull)
+        velocity = _linear_velocity(hull)
         state = [
-            hull.angle,
-            ANGULAR_VELOCITY_SCALE * hull.angularVelocity,
-            VELOCITY_X_SCALE * velocity.x,
-            VELOCITY_Y_SCALE * velocity.y,
-            j0.angle,
-            j0.speed / SPEED_HIP,
-            j1.angle + 1.0,
-            j1.speed / SPEED_KNEE,
+            _angle(hull),
+            ANGULAR_VELOCITY_SCALE * _angular_velocity(hull),
+            VELOCITY_X_SCALE * _x(velocity),
+            VELOCITY_Y_SCALE * _y(velocity),
+            _joint_angle(j0),
+            _joint_speed(j0) / SPEED_HIP,
+            _joint_angle(j1) + 1.0,
+            _joint_speed(j1) / SPEED_KNEE,
             contact[0],
-            j2.angle,
-            j2.speed / SPEED_HIP,
-            j3.angle + 1.0,
-            j3.speed / SPEED_KNEE,
+            _joint_angle(j2),
+            _joint_speed(j2) / SPEED_HIP,
+            _joint_angle(j3) + 1.0,
+            _joint_speed(j3) / SPEED_KNEE,
             contact[1],
         ]
-        return m0 + m1 + m2 + m3, position.x, position.y, state
+        return m0 + m1 + m2 + m3, _x(position), _y(position), state
 
     @property
     def fallen(self) -> bool:
