@@ -2,7 +2,7 @@
 
 Each row is computed independently of the others and of K (stacked matrix-vector
 products, no cross-row reductions), so a rollout's actions do not depend on which
-batch it ran in; ``tests/test_policy.py`` guards that bit for bit.
+batch it ran in; ``tests/test_rollout.py`` guards that bit for bit.
 """
 
 from __future__ import annotations
