@@ -76,10 +76,10 @@ def _word(address: int) -> int:
     return ctypes.c_ssize_t.from_address(address).value
 
 
-def _vtable_words(listener: contactListener, entries: int) -> list[int]:
-    """The header and the first ``entries`` entries of the listener's C++ virtual table."""
+def _vtable_words(listener: contactListener, count: int) -> list[int]:
+    """``count`` words of the listener's C++ virtual table, its two header words first."""
     vptr = _word(int(listener.this))
-    return [_word(vptr + (i - _HEADER) * _WORD) for i in range(_HEADER + entries + _HEADER)]
+    return [_word(vptr + (i - _HEADER) * _WORD) for i in range(count)]
 
 
 def _set_vtable(listener: contactListener, table: ctypes.Array) -> None:
@@ -122,15 +122,16 @@ def _table_without_solve_callbacks() -> ctypes.Array | None:
     """The director's virtual table with C++ no-ops for PreSolve and PostSolve, or None."""
     if os.name == "nt":  # another C++ ABI: different table layout
         return None
-    base = _vtable_words(contactListener(), _BASE_ENTRIES)
-    director = _vtable_words(_Probe(), _DIRECTOR_ENTRIES)
+    size = _HEADER + _DIRECTOR_ENTRIES
+    base = _vtable_words(contactListener(), _HEADER + _BASE_ENTRIES)
+    # One word more: the director's table is followed by the one of its second base
+    # (SWIG's Director), whose first word, its offset to top, is minus one word.
+    director = _vtable_words(_Probe(), size + 1)
     overridden = all(director[_HEADER + i] != base[_HEADER + i] for i in range(2, _BASE_ENTRIES))
-    # Both tables start at offset 0 of their object; the director's is followed by the
-    # table of its second base (SWIG's Director), whose offset to top is one word back.
-    layout_as_expected = base[0] == 0 and director[0] == 0 and director[-_HEADER] == -_WORD
+    layout_as_expected = base[0] == 0 and director[0] == 0 and director[size] == -_WORD
     if not (overridden and layout_as_expected):
         return None
-    table = (ctypes.c_ssize_t * (_HEADER + _DIRECTOR_ENTRIES))(*director[: _HEADER + _DIRECTOR_ENTRIES])
+    table = (ctypes.c_ssize_t * size)(*director[:size])
     for entry in (_PRE_SOLVE, _POST_SOLVE):
         table[_HEADER + entry] = base[_HEADER + entry]
     before, after = _probe_calls(None), _probe_calls(table)
