@@ -137,6 +137,8 @@ class WalkerWorld:
         self.joints: list[Box2D.b2RevoluteJoint] = []
         for side in (-1, +1):
             self._create_leg(side)
+        # The hull's and the joints' raw SWIG pointers, for the binding calls in ``step``;
+        # valid as long as ``self.world`` lives.
         self.pointers = (self.hull.this, *(joint.this for joint in self.joints))
 
     def _create_leg(self, side: int) -> None:
