@@ -11,9 +11,8 @@ from __future__ import annotations
 
 from protocol.encoding import SOLVED_SCORE
 from worker.course import FINISH_X, SCALE, Course
-from worker.walker_world import MOTORS_TORQUE, WalkerWorld
+from worker.walker_world import MOTORS_TORQUE, Action, WalkerWorld
 
-Action = tuple[float, float, float, float]
 FALL_REWARD = -100.0
 TORQUE_COST = 0.00035 * MOTORS_TORQUE
 

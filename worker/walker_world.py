@@ -31,6 +31,8 @@ VELOCITY_ITERATIONS = 6 * 30
 POSITION_ITERATIONS = 2 * 30
 TIME_STEP = 1.0 / FPS
 
+Action = tuple[float, float, float, float]
+
 HULL_POLY = [(-30, +9), (+6, +9), (+34, +1), (+34, -8), (-30, -8)]
 LEG_DOWN = -8 / SCALE
 LEG_W, LEG_H = 8 / SCALE, 34 / SCALE
@@ -164,7 +166,7 @@ class WalkerWorld:
         self.legs.append(lower)
         self.joints.append(self.world.CreateJoint(knee))
 
-    def step(self, action: tuple[float, float, float, float]) -> tuple[float, float, float, list[float]]:
+    def step(self, action: Action) -> tuple[float, float, float, list[float]]:
         """Set the motors from actions in [-1, 1] and advance the physics one step.
 
         Returns the summed |action| (for the torque cost), the hull position and the 14
