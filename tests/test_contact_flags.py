@@ -59,7 +59,7 @@ def test_solve_callbacks_never_enter_python_but_begin_and_end_do() -> None:
     _bounce(listener)
     assert listener.calls["begin"] >= 1 and listener.calls["end"] >= 1
     assert listener.calls["pre"] == listener.calls["post"] == 0
-    assert listener.leg_contact[0] == 0.0, "the box bounced off: its last event was an End"
+    assert listener.flags[0] == 0.0, "the box bounced off: its last event was an End"
 
 
 def test_unpatched_listener_calls_python_and_gives_the_same_episodes(monkeypatch: pytest.MonkeyPatch) -> None:

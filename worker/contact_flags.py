@@ -23,9 +23,12 @@ import os
 from functools import cache
 
 import Box2D
+import numpy as np
 from Box2D.b2 import contactListener
 
 HULL_TAG = -1
+# The columns of a listener's ``flags``: each lower leg's ground contact, then the hull's.
+LEG_FLAGS, HULL_FLAG = (0, 1), 2
 
 _WORD = ctypes.sizeof(ctypes.c_void_p)
 # A vtable pointer points past two words (offset to top, type info); then come the
@@ -42,17 +45,18 @@ class ContactFlags(contactListener):
 
     Bodies are told apart by ``userData``: HULL_TAG for the hull, 0 and 1 for the lower
     legs, None for everything else.  A leg's flag is set by its last Begin or End event
-    (gymnasium's semantics: with two touching fixtures, the end of one clears it).
+    (gymnasium's semantics: with two touching fixtures, the end of one clears it).  The
+    flags are three floats (LEG_FLAGS, HULL_FLAG), written where they are read: a
+    lockstep passes each listener a row of one array for all its walkers.
     """
 
     # Only called where the virtual table could not be patched (see the module's docstring):
     # a C builtin with the same two arguments and no effect costs less than a Python no-op.
     PreSolve = PostSolve = staticmethod(operator.is_)
 
-    def __init__(self) -> None:
+    def __init__(self, flags: np.ndarray | None = None) -> None:
         contactListener.__init__(self)
-        self.hull_touched = False
-        self.leg_contact = [0.0, 0.0]
+        self.flags = np.zeros(3) if flags is None else flags
         table = _table_without_solve_callbacks()
         if table is not None:
             _set_vtable(self, table)
@@ -61,9 +65,9 @@ class ContactFlags(contactListener):
         for tag in (contact.fixtureA.body.userData, contact.fixtureB.body.userData):
             if tag == HULL_TAG:
                 if touching:
-                    self.hull_touched = True
+                    self.flags[HULL_FLAG] = 1.0
             elif tag is not None:
-                self.leg_contact[tag] = touching
+                self.flags[tag] = touching
 
     def BeginContact(self, contact: Box2D.b2Contact) -> None:  # noqa: N802 (Box2D's name)
         self._mark(contact, 1.0)

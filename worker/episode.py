@@ -17,8 +17,11 @@ FALL_REWARD = -100.0
 TORQUE_COST = 0.00035 * MOTORS_TORQUE
 
 
-def _shaping(x: float, hull_angle: float) -> float:
-    """Progress minus hull tilt; the reward is its change (gymnasium's shaping)."""
+def shaping(x: float, hull_angle: float) -> float:
+    """Progress minus hull tilt; the reward is its change (gymnasium's shaping).
+
+    For floats or float64 arrays alike (``worker.lockstep`` passes arrays).
+    """
     return 130.0 * x / SCALE - 5.0 * abs(hull_angle)
 
 
@@ -40,15 +43,15 @@ class Episode:
         Returns hull x, y and the 14 body observations.
         """
         _, x, y, state = self.world.step(action)
-        self.prev_shaping = _shaping(x, state[0])
+        self.prev_shaping = shaping(x, state[0])
         return x, y, state
 
     def step(self, action: Action) -> tuple[float, float, list[float], float, bool]:
         """One step: hull x, y, the 14 body observations, the reward, whether it ended."""
         effort, x, y, state = self.world.step(action)
-        shaping = _shaping(x, state[0])
-        reward = shaping - self.prev_shaping - TORQUE_COST * effort
-        self.prev_shaping = shaping
+        now = shaping(x, state[0])
+        reward = now - self.prev_shaping - TORQUE_COST * effort
+        self.prev_shaping = now
         terminated = False
         if self.world.fallen or x < 0:
             reward = FALL_REWARD

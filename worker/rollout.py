@@ -17,12 +17,9 @@ import numpy as np
 
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker.env import DEFAULT_MAX_STEPS, course_and_windows, first_observation
-from worker.episode import Episode
-from worker.lidar import Lidar
-from worker.policy import BatchedPolicy
+from worker.env import DEFAULT_MAX_STEPS
+from worker.lockstep import EnvId, Lockstep
 
-EnvId = tuple[EnvEncoding, int]
 # Walkers stepped together: wide enough to amortize the batched lidar and controller,
 # small enough that one episode's end does not leave most of the batch idle.
 LOCKSTEP_WIDTH = 64
@@ -44,40 +41,6 @@ def rollout(
     return rollout_batch(np.atleast_2d(params), [(EnvEncoding.from_dict(encoding), seed)], max_steps)[0]
 
 
-class _Lockstep:
-    """K episodes advanced together until every one has ended."""
-
-    def __init__(self, params: np.ndarray, envs: Sequence[EnvId]) -> None:
-        unique = list(dict.fromkeys(envs))
-        built = [course_and_windows(encoding, seed) for encoding, seed in unique]
-        self.lidar = Lidar([windows for _, windows in built])
-        self.course_index = np.array([unique.index(env) for env in envs], dtype=np.int64)
-        self.episodes = [Episode(built[index][0]) for index in self.course_index]
-        self.live = list(self.episodes)
-        self.policy = BatchedPolicy(params)
-        self.observations = np.stack(
-            [first_observation(ep, self.lidar, c) for ep, c in zip(self.episodes, self.course_index)]
-        )
-
-    def step(self, max_steps: int) -> None:
-        """Advance every live episode by one step and drop those that ended."""
-        positions, states, ended = [], [], []
-        for episode, action in zip(self.live, self.policy.act(self.observations).tolist()):
-            x, y, state, _, terminated = episode.step(action)
-            positions.append((x, y))
-            states.append(state)
-            ended.append(terminated or episode.steps >= max_steps)
-        xy = np.array(positions)
-        self.observations[:, :14] = states
-        self.observations[:, 14:] = self.lidar.cast(self.course_index, xy[:, 0], xy[:, 1])
-        if True in ended:
-            keep = np.flatnonzero(~np.array(ended))
-            self.live = [self.live[k] for k in keep]
-            self.course_index = self.course_index[keep]
-            self.observations = self.observations[keep]
-            self.policy = self.policy.rows(keep)
-
-
 def rollout_batch(
     params: np.ndarray, envs: Sequence[EnvId], max_steps: int = DEFAULT_MAX_STEPS
 ) -> list[RolloutResult]:
@@ -92,10 +55,14 @@ def rollout_batch(
         envs = list(envs) * len(params)
     if len(envs) != len(params):
         raise ValueError(f"rollout_batch: {len(params)} parameter vectors but {len(envs)} environments")
-    lockstep = _Lockstep(params, envs)
-    while lockstep.live:
-        lockstep.step(max_steps)
-    return [RolloutResult(ep.score, ep.steps, ep.reached_end) for ep in lockstep.episodes]
+    lockstep = Lockstep(params, envs, max_steps)
+    lockstep.run()
+    return [
+        RolloutResult(score, steps, reached_end)
+        for score, steps, reached_end in zip(
+            lockstep.score.tolist(), lockstep.steps.tolist(), lockstep.reached_end.tolist()
+        )
+    ]
 
 
 def rollout_rows(params: np.ndarray, envs: Sequence[EnvId], max_steps: int) -> list[RolloutResult]:

@@ -12,13 +12,15 @@ ray-cast callbacks (the lidar is computed from the static course geometry, see
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from functools import lru_cache
 
 import Box2D
+import numpy as np
 from Box2D import _Box2D
 from Box2D.b2 import edgeShape, fixtureDef, polygonShape, revoluteJointDef
 
-from worker.contact_flags import HULL_TAG, ContactFlags
+from worker.contact_flags import HULL_FLAG, HULL_TAG, ContactFlags
 from worker.course import SCALE, TERRAIN_HEIGHT, TERRAIN_STARTPAD, TERRAIN_STEP, Course
 
 FPS = 50
@@ -126,10 +128,13 @@ def _create_terrain(world: Box2D.b2World, course: Course) -> None:
 
 
 class WalkerWorld:
-    """One episode's physics: build it with a course, then ``step`` it."""
+    """One episode's physics: build it with a course, then ``step`` it.
 
-    def __init__(self, course: Course) -> None:
-        self.contacts = ContactFlags()
+    ``contact_flags`` is where the contact listener records (see ``ContactFlags``).
+    """
+
+    def __init__(self, course: Course, contact_flags: np.ndarray | None = None) -> None:
+        self.contacts = ContactFlags(contact_flags)
         self.world = Box2D.b2World(contactListener=self.contacts)
         _create_terrain(self.world, course)
         self.hull = self.world.CreateDynamicBody(position=(INIT_X, INIT_Y), fixtures=HULL_FD)
@@ -139,8 +144,8 @@ class WalkerWorld:
         self.joints: list[Box2D.b2RevoluteJoint] = []
         for side in (-1, +1):
             self._create_leg(side)
-        # The hull's and the joints' raw SWIG pointers, for the binding calls in ``step``;
-        # valid as long as ``self.world`` lives.
+        # The hull's and the joints' raw SWIG pointers, for the binding calls in ``drive``
+        # and ``observe``; valid as long as ``self.world`` lives.
         self.pointers = (self.hull.this, *(joint.this for joint in self.joints))
 
     def _create_leg(self, side: int) -> None:
@@ -166,48 +171,79 @@ class WalkerWorld:
         self.legs.append(lower)
         self.joints.append(self.world.CreateJoint(knee))
 
+    def drive(self, speeds: Sequence[float], torques: Sequence[float]) -> None:
+        """Set the four motors' speeds and maximal torques (which also wakes the walker)."""
+        _, j0, j1, j2, j3 = self.pointers
+        _set_motor_speed(j0, speeds[0])
+        _set_max_motor_torque(j0, torques[0])
+        _set_motor_speed(j1, speeds[1])
+        _set_max_motor_torque(j1, torques[1])
+        _set_motor_speed(j2, speeds[2])
+        _set_max_motor_torque(j2, torques[2])
+        _set_motor_speed(j3, speeds[3])
+        _set_max_motor_torque(j3, torques[3])
+
+    def observe(self) -> tuple[float, ...]:
+        """Box2D's 14 numbers behind an observation, unscaled.
+
+        The hull's angle, angular velocity, velocity (x, y) and position (x, y), then
+        the joints' angles and then their speeds (left hip, left knee, right hip, right
+        knee).  The binding's C++ getters compute them in float32.
+        """
+        hull, j0, j1, j2, j3 = self.pointers
+        position = _position(hull)
+        velocity = _linear_velocity(hull)
+        return (
+            _angle(hull), _angular_velocity(hull), _x(velocity), _y(velocity), _x(position), _y(position),
+            _joint_angle(j0), _joint_angle(j1), _joint_angle(j2), _joint_angle(j3),
+            _joint_speed(j0), _joint_speed(j1), _joint_speed(j2), _joint_speed(j3),
+        )
+
+    def wake(self) -> None:
+        """Wake the walker's bodies, as setting a motor does (see ``worker.world_arrays``)."""
+        for body in (self.hull, *self.legs):
+            body.awake = True
+
     def step(self, action: Action) -> tuple[float, float, float, list[float]]:
         """Set the motors from actions in [-1, 1] and advance the physics one step.
 
         Returns the summed |action| (for the torque cost), the hull position and the 14
-        non-lidar observations in gymnasium's order.  Unrolled: this is the hot path.
-        The calls are those behind gymnasium's attribute reads and writes, made on the
-        raw pointers (see the functions' definitions).
+        non-lidar observations in gymnasium's order.  ``worker.lockstep`` computes the
+        same for many walkers at once, as arrays.
         """
-        hull, j0, j1, j2, j3 = self.pointers
         a0, a1, a2, a3 = action
         m0, m1, m2, m3 = min(abs(a0), 1.0), min(abs(a1), 1.0), min(abs(a2), 1.0), min(abs(a3), 1.0)
-        _set_motor_speed(j0, SPEED_HIP if a0 > 0 else (-SPEED_HIP if a0 < 0 else 0.0))
-        _set_max_motor_torque(j0, MOTORS_TORQUE * m0)
-        _set_motor_speed(j1, SPEED_KNEE if a1 > 0 else (-SPEED_KNEE if a1 < 0 else 0.0))
-        _set_max_motor_torque(j1, MOTORS_TORQUE * m1)
-        _set_motor_speed(j2, SPEED_HIP if a2 > 0 else (-SPEED_HIP if a2 < 0 else 0.0))
-        _set_max_motor_torque(j2, MOTORS_TORQUE * m2)
-        _set_motor_speed(j3, SPEED_KNEE if a3 > 0 else (-SPEED_KNEE if a3 < 0 else 0.0))
-        _set_max_motor_torque(j3, MOTORS_TORQUE * m3)
+        self.drive(
+            (
+                SPEED_HIP if a0 > 0 else (-SPEED_HIP if a0 < 0 else 0.0),
+                SPEED_KNEE if a1 > 0 else (-SPEED_KNEE if a1 < 0 else 0.0),
+                SPEED_HIP if a2 > 0 else (-SPEED_HIP if a2 < 0 else 0.0),
+                SPEED_KNEE if a3 > 0 else (-SPEED_KNEE if a3 < 0 else 0.0),
+            ),
+            (MOTORS_TORQUE * m0, MOTORS_TORQUE * m1, MOTORS_TORQUE * m2, MOTORS_TORQUE * m3),
+        )
         self.world.Step(TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
-        contact = self.contacts.leg_contact
-        position = _position(hull)
-        velocity = _linear_velocity(hull)
+        angle, spin, vx, vy, x, y, hip0, knee0, hip1, knee1, hip0_v, knee0_v, hip1_v, knee1_v = self.observe()
+        flags = self.contacts.flags
         state = [
-            _angle(hull),
-            ANGULAR_VELOCITY_SCALE * _angular_velocity(hull),
-            VELOCITY_X_SCALE * _x(velocity),
-            VELOCITY_Y_SCALE * _y(velocity),
-            _joint_angle(j0),
-            _joint_speed(j0) / SPEED_HIP,
-            _joint_angle(j1) + 1.0,
-            _joint_speed(j1) / SPEED_KNEE,
-            contact[0],
-            _joint_angle(j2),
-            _joint_speed(j2) / SPEED_HIP,
-            _joint_angle(j3) + 1.0,
-            _joint_speed(j3) / SPEED_KNEE,
-            contact[1],
+            angle,
+            ANGULAR_VELOCITY_SCALE * spin,
+            VELOCITY_X_SCALE * vx,
+            VELOCITY_Y_SCALE * vy,
+            hip0,
+            hip0_v / SPEED_HIP,
+            knee0 + 1.0,
+            knee0_v / SPEED_KNEE,
+            flags[0],
+            hip1,
+            hip1_v / SPEED_HIP,
+            knee1 + 1.0,
+            knee1_v / SPEED_KNEE,
+            flags[1],
         ]
-        return m0 + m1 + m2 + m3, _x(position), _y(position), state
+        return m0 + m1 + m2 + m3, x, y, state
 
     @property
     def fallen(self) -> bool:
         """Whether the hull has touched the ground (gymnasium's game over)."""
-        return self.contacts.hull_touched
+        return bool(self.contacts.flags[HULL_FLAG])

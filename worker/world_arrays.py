@@ -1,0 +1,134 @@
+"""K walker worlds driven and observed as arrays: motor commands in, Box2D's numbers out.
+
+Two ways to do it, with the same results bit for bit:
+
+* ``MemoryWorlds`` reads the bodies' state and writes the joints' motors straight in
+  the C++ objects' memory, with one NumPy gather and one scatter for all worlds, at
+  the offsets ``worker.box2d_memory`` found.  It computes the joints' angles and
+  speeds from their bodies as Box2D's getters do (in float32: bodyB's minus bodyA's,
+  minus the reference angle).  Setting a motor through Box2D also wakes the walker's
+  bodies; a raw write does not.  A walker's bodies are one island (joined), which
+  Box2D puts to sleep as a whole, zeroing its velocities; so a walker whose hull has
+  exactly zero velocity after a step is woken through the binding (a no-op when it
+  was awake), before it can miss a step.
+* ``BindingWorlds`` makes the binding's calls, world by world: the fallback, and the
+  reference ``MemoryWorlds`` is checked against once per process before it is used.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable, Sequence
+from functools import cache
+
+import Box2D
+import numpy as np
+
+from protocol.encoding import EnvEncoding
+from worker.box2d_memory import Layout, address, find_layout, memory_view, probe_actions
+from worker.course import build_course
+from worker.walker_world import POSITION_ITERATIONS, TIME_STEP, VELOCITY_ITERATIONS, WalkerWorld
+
+# Columns of the (n, 14) float32 arrays ``step`` returns (see ``WalkerWorld.observe``):
+# the hull's six numbers, then the joints' angles and speeds.
+HULL_ANGLE, HULL_SPIN, HULL_VX, HULL_VY, HULL_X, HULL_Y = range(6)
+_VERIFY_STEPS = 60
+
+
+def _addresses(
+    worlds: Sequence[WalkerWorld], objects_of: Callable[[WalkerWorld], Sequence[object]]
+) -> np.ndarray:
+    """(worlds, objects) addresses of the C++ objects ``objects_of`` picks in each world."""
+    return np.array([[address(o) for o in objects_of(w)] for w in worlds], dtype=np.int64)
+
+
+class BindingWorlds:
+    """The worlds stepped one by one through the binding."""
+
+    def __init__(self, worlds: Sequence[WalkerWorld]) -> None:
+        self.worlds = list(worlds)
+
+    def step(self, rows: np.ndarray, speeds: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        """Set the motors of the worlds ``rows``, step each once, and return their (n, 14) state."""
+        state = np.empty((len(rows), 14), dtype=np.float32)
+        box2d_step = Box2D.b2World.Step  # looked up per call: benchmarks.env_speed times it
+        for i, (row, speed, torque) in enumerate(zip(rows.tolist(), speeds.tolist(), torques.tolist())):
+            walker = self.worlds[row]
+            walker.drive(speed, torque)
+            box2d_step(walker.world, TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
+            state[i] = walker.observe()
+        return state
+
+
+class MemoryWorlds:
+    """The worlds read and driven through their C++ objects' memory (see the module's docstring)."""
+
+    def __init__(self, worlds: Sequence[WalkerWorld], layout: Layout) -> None:
+        self.worlds = list(worlds)  # kept alive: the memory below is theirs
+        hulls = _addresses(self.worlds, lambda w: [w.hull])
+        ends = _addresses(self.worlds, lambda w: [j.bodyB for j in w.joints])
+        starts = _addresses(self.worlds, lambda w: [j.bodyA for j in w.joints])
+        joints = _addresses(self.worlds, lambda w: w.joints)
+        every = np.concatenate([hulls, ends, starts, joints], axis=1)
+        base = int(every.min())
+        if np.any((every - base) % 4):
+            raise ValueError("Box2D objects not aligned on 32-bit words")
+        last_word = int(every.max()) - base + max(dataclasses.astuple(layout))
+        self._memory = memory_view(base, last_word // 4 + 1)
+        hull_fields = [layout.body_angle, layout.body_angular_velocity, layout.body_velocity_x,
+                       layout.body_velocity_y, layout.body_position_x, layout.body_position_y]
+        # Gathered: the hull's six fields, then the joints' end bodies' angles and spins,
+        # then their start bodies' (so that ends minus starts is angles, then speeds).
+        self._reads = (np.concatenate([
+            hulls + np.array(hull_fields),
+            ends + layout.body_angle, ends + layout.body_angular_velocity,
+            starts + layout.body_angle, starts + layout.body_angular_velocity,
+        ], axis=1) - base) // 4
+        self._writes = (np.concatenate(
+            [joints + layout.joint_motor_speed, joints + layout.joint_max_motor_torque], axis=1
+        ) - base) // 4
+        self._references = np.zeros((len(self.worlds), 8), dtype=np.float32)
+        self._references[:, :4] = [[j.GetReferenceAngle() for j in w.joints] for w in self.worlds]
+
+    def step(self, rows: np.ndarray, speeds: np.ndarray, torques: np.ndarray) -> np.ndarray:
+        """Set the motors of the worlds ``rows``, step each once, and return their (n, 14) state."""
+        self._memory[self._writes[rows]] = np.concatenate((speeds, torques), axis=1)
+        box2d_step = Box2D.b2World.Step  # looked up per call: benchmarks.env_speed times it
+        for row in rows.tolist():
+            box2d_step(self.worlds[row].world, TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
+        words = self._memory[self._reads[rows]]
+        state = np.empty((len(rows), 14), dtype=np.float32)
+        state[:, :6] = words[:, :6]
+        state[:, 6:] = (words[:, 6:14] - words[:, 14:22]) - self._references[rows]
+        still = ~words[:, HULL_SPIN:HULL_X].any(axis=1)
+        for row in rows[still].tolist():
+            self.worlds[row].wake()
+        return state
+
+
+def _same_steps(layout: Layout) -> bool:
+    """Whether probe walkers step bit for bit alike through memory and through the binding."""
+    course = build_course(EnvEncoding.from_dict({"roughness": 2.0, "stump_height": [0.4, 0.8]}), 1)
+    rows = np.arange(3)
+    memory = MemoryWorlds([WalkerWorld(course) for _ in rows], layout)
+    binding = BindingWorlds([WalkerWorld(course) for _ in rows])
+    for action in probe_actions(_VERIFY_STEPS):
+        actions = np.stack([action, -action, action[::-1]])
+        speeds, torques = np.sign(actions) * 4.0, 80.0 * np.abs(actions)
+        ours, theirs = memory.step(rows, speeds, torques), binding.step(rows, speeds, torques)
+        if not np.array_equal(ours.view(np.uint32), theirs.view(np.uint32)):
+            return False
+    return True
+
+
+@cache
+def verified_layout() -> Layout | None:
+    """The memory layout, if it was found and gives the binding's steps exactly."""
+    layout = find_layout()
+    return layout if layout is not None and _same_steps(layout) else None
+
+
+def world_arrays(worlds: Sequence[WalkerWorld]) -> MemoryWorlds | BindingWorlds:
+    """The fastest way to step these worlds that gives the binding's results."""
+    layout = verified_layout()
+    return BindingWorlds(worlds) if layout is None else MemoryWorlds(worlds, layout)
