@@ -65,12 +65,19 @@ class _Tally:
         return self.steps / self.seconds
 
 
-def _episodes(env: gym.Env, controllers: list[BatchedPolicy], seconds: float, tally: _Tally) -> None:
-    """Whole episodes through the gymnasium API for ``seconds``, cycling through controllers."""
+def _episodes(
+    env: gym.Env, controllers: list[BatchedPolicy], seconds: float, tally: _Tally, seeded: bool = False
+) -> None:
+    """Whole episodes through the gymnasium API for ``seconds``, cycling through controllers.
+
+    ``seeded`` resets with the episode's number as seed: gymnasium's Hardcore walker
+    draws a new course at every reset, and so the same courses come in every run of
+    the benchmark (ours replays its one course; the lockstep's are numbered too).
+    """
     start = time.perf_counter()
     while time.perf_counter() - start < seconds:
         policy = controllers[tally.episodes % len(controllers)]
-        observation, _ = env.reset()
+        observation, _ = env.reset(seed=tally.episodes) if seeded else env.reset()
         for _ in range(MAX_STEPS):
             observation, _, terminated, truncated, _ = env.step(policy.act(observation[None])[0])
             tally.steps += 1
@@ -151,9 +158,9 @@ def main() -> None:
         # shared machine's speed then affect all three alike, and the ratios hold.
         duration = _lockstep_batch(params, lockstep)
         _episodes(ours, controllers, duration, single)
-        _episodes(hardcore, controllers, duration, reference)
+        _episodes(hardcore, controllers, duration, reference, seeded=True)
     ours_physics = box2d_step_us(lambda: _lockstep_batch(params, _Tally()))
-    reference_physics = box2d_step_us(lambda: _episodes(hardcore, controllers, 2.0, _Tally()))
+    reference_physics = box2d_step_us(lambda: _episodes(hardcore, controllers, 2.0, _Tally(), seeded=True))
     print(json.dumps({
         "benchmark": "env_speed",
         "single_steps_per_s": round(single.rate),

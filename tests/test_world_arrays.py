@@ -48,10 +48,11 @@ def test_memory_steps_are_the_bindings_bit_for_bit_while_walkers_drop_out() -> N
     for step in range(400):
         if step in (150, 300):
             rows = rows[1:]  # a walker's episode ended: the others go on
+            memory.select(rows)
+            binding.select(rows)
         actions = rng.uniform(-1, 1, size=(len(rows), 4))
-        speeds, torques = np.sign(actions) * 6.0, 80.0 * np.abs(actions)
-        ours = memory.step(rows, speeds, torques)
-        theirs = binding.step(rows, speeds, torques)
+        commands = np.concatenate([np.sign(actions) * 6.0, 80.0 * np.abs(actions)], axis=1)
+        ours, theirs = memory.step(commands), binding.step(commands)
         np.testing.assert_array_equal(ours.view(np.uint32), theirs.view(np.uint32), err_msg=f"step {step}")
         np.testing.assert_array_equal(memory_flags, binding_flags, err_msg=f"step {step}")
     assert memory_flags[:, :2].any(), "no leg ever touched the ground: contacts untested"

@@ -70,32 +70,42 @@ class Lockstep:
         self.reached_end = np.zeros(k, dtype=bool)
         self.observations = np.empty((k, 24), dtype=np.float32)
         # Gymnasium's reset step: zero action, a reward baseline, nothing scored.
-        x, hull_angle, _ = self._advance(np.zeros((k, 4)))
+        x, hull_angle, _, _ = self._advance(np.zeros((k, 4)))
         self.prev_shaping = shaping(x, hull_angle)
 
-    def _advance(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Drive and step the live walkers, observe them; returns hull x, hull angle, |actions|."""
+    def _advance(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Drive and step the live walkers, observe them.
+
+        Returns hull x, hull angle, |actions| clipped to 1 and the contact flags.
+        """
+        commands = np.empty((len(actions), 8))
+        speeds, torques = commands[:, :4], commands[:, 4:]
+        np.sign(actions, out=speeds)
+        speeds *= _SPEEDS
+        speeds += 0.0  # no motor speed of -0.0: gymnasium's is 0.0 for a zero action
         magnitudes = np.minimum(np.abs(actions), 1.0)
-        box2d = self.worlds.step(self.live, np.sign(actions) * _SPEEDS + 0.0, MOTORS_TORQUE * magnitudes)
-        state = np.empty((len(self.live), 14))
+        np.multiply(MOTORS_TORQUE, magnitudes, out=torques)
+        box2d = self.worlds.step(commands)
+        flags = self.contact_flags[self.live]
+        state = np.empty((len(box2d), 14))
         state[:, _STATE_COLUMNS] = box2d[:, _BOX2D_COLUMNS]
-        state[:, _CONTACTS] = self.contact_flags[self.live][:, LEG_FLAGS]
+        state[:, _CONTACTS] = flags[:, LEG_FLAGS]
         state *= _FACTORS
         state[:, _KNEES] += 1.0
         state /= _DIVISORS
         x, y = box2d[:, HULL_X].astype(np.float64), box2d[:, HULL_Y].astype(np.float64)
         self.observations[:, :14] = state
         self.observations[:, 14:] = self.lidar.cast(self.course_index, x, y)
-        return x, state[:, HULL_ANGLE], magnitudes
+        return x, state[:, HULL_ANGLE], magnitudes, flags
 
     def step(self) -> None:
         """Advance every live episode by one step, score it, and drop those that ended."""
-        x, hull_angle, magnitudes = self._advance(self.policy.act(self.observations))
+        x, hull_angle, magnitudes, flags = self._advance(self.policy.act(self.observations))
         now = shaping(x, hull_angle)
         effort = magnitudes[:, 0] + magnitudes[:, 1] + magnitudes[:, 2] + magnitudes[:, 3]
         reward = now - self.prev_shaping - TORQUE_COST * effort
         self.prev_shaping = now
-        fallen = (self.contact_flags[self.live, HULL_FLAG] > 0) | (x < 0)
+        fallen = (flags[:, HULL_FLAG] > 0) | (x < 0)
         reward[fallen] = FALL_REWARD
         at_end = x > FINISH_X
         self.score[self.live] += reward
@@ -105,6 +115,7 @@ class Lockstep:
         if ended.any():
             keep = np.flatnonzero(~ended)
             self.live = self.live[keep]
+            self.worlds.select(self.live)
             self.course_index = self.course_index[keep]
             self.observations = self.observations[keep]
             self.prev_shaping = self.prev_shaping[keep]

@@ -9,8 +9,8 @@ Two ways to do it, with the same results bit for bit:
   minus the reference angle).  Setting a motor through Box2D also wakes the walker's
   bodies; a raw write does not.  A walker's bodies are one island (joined), which
   Box2D puts to sleep as a whole, zeroing its velocities; so a walker whose hull has
-  exactly zero velocity after a step is woken through the binding (a no-op when it
-  was awake), before it can miss a step.
+  exactly zero angular velocity after a step is woken through the binding (a no-op
+  when it was awake), before it can miss a step.
 * ``BindingWorlds`` makes the binding's calls, world by world: the fallback, and the
   reference ``MemoryWorlds`` is checked against once per process before it is used.
 """
@@ -47,14 +47,21 @@ class BindingWorlds:
 
     def __init__(self, worlds: Sequence[WalkerWorld]) -> None:
         self.worlds = list(worlds)
+        self.select(np.arange(len(self.worlds)))
 
-    def step(self, rows: np.ndarray, speeds: np.ndarray, torques: np.ndarray) -> np.ndarray:
-        """Set the motors of the worlds ``rows``, step each once, and return their (n, 14) state."""
-        state = np.empty((len(rows), 14), dtype=np.float32)
+    def select(self, rows: np.ndarray) -> None:
+        """Step only these worlds from now on (the others' episodes ended)."""
+        self._live = [self.worlds[row] for row in rows.tolist()]
+
+    def step(self, commands: np.ndarray) -> np.ndarray:
+        """Set the live worlds' motors (n, 8: speeds, then maximal torques), step each once.
+
+        Returns their (n, 14) float32 state (see ``WalkerWorld.observe``).
+        """
+        state = np.empty((len(self._live), 14), dtype=np.float32)
         box2d_step = Box2D.b2World.Step  # looked up per call: benchmarks.env_speed times it
-        for i, (row, speed, torque) in enumerate(zip(rows.tolist(), speeds.tolist(), torques.tolist())):
-            walker = self.worlds[row]
-            walker.drive(speed, torque)
+        for i, (walker, command) in enumerate(zip(self._live, commands.tolist())):
+            walker.drive(command[:4], command[4:])
             box2d_step(walker.world, TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
             state[i] = walker.observe()
         return state
@@ -89,19 +96,31 @@ class MemoryWorlds:
         ) - base) // 4
         self._references = np.zeros((len(self.worlds), 8), dtype=np.float32)
         self._references[:, :4] = [[j.GetReferenceAngle() for j in w.joints] for w in self.worlds]
+        self.select(np.arange(len(self.worlds)))
 
-    def step(self, rows: np.ndarray, speeds: np.ndarray, torques: np.ndarray) -> np.ndarray:
-        """Set the motors of the worlds ``rows``, step each once, and return their (n, 14) state."""
-        self._memory[self._writes[rows]] = np.concatenate((speeds, torques), axis=1)
+    def select(self, rows: np.ndarray) -> None:
+        """Step only these worlds from now on (the others' episodes ended)."""
+        self._rows = rows
+        self._live_reads, self._live_writes = self._reads[rows], self._writes[rows]
+        self._live_references = self._references[rows]
+        self._live_worlds = [self.worlds[row].world for row in rows.tolist()]
+
+    def step(self, commands: np.ndarray) -> np.ndarray:
+        """Set the live worlds' motors (n, 8: speeds, then maximal torques), step each once.
+
+        Returns their (n, 14) float32 state (see ``WalkerWorld.observe``).
+        """
+        self._memory[self._live_writes] = commands
         box2d_step = Box2D.b2World.Step  # looked up per call: benchmarks.env_speed times it
-        for row in rows.tolist():
-            box2d_step(self.worlds[row].world, TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
-        words = self._memory[self._reads[rows]]
-        state = np.empty((len(rows), 14), dtype=np.float32)
+        for world in self._live_worlds:
+            box2d_step(world, TIME_STEP, VELOCITY_ITERATIONS, POSITION_ITERATIONS)
+        words = self._memory[self._live_reads]
+        state = np.empty((len(words), 14), dtype=np.float32)
         state[:, :6] = words[:, :6]
-        state[:, 6:] = (words[:, 6:14] - words[:, 14:22]) - self._references[rows]
-        still = ~words[:, HULL_SPIN:HULL_X].any(axis=1)
-        for row in rows[still].tolist():
+        np.subtract(words[:, 6:14], words[:, 14:22], out=state[:, 6:])
+        state[:, 6:] -= self._live_references
+        # Exactly zero spin: maybe asleep, so wake it (see the module's docstring).
+        for row in self._rows[words[:, HULL_SPIN] == 0.0].tolist():
             self.worlds[row].wake()
         return state
 
@@ -109,13 +128,12 @@ class MemoryWorlds:
 def _same_steps(layout: Layout) -> bool:
     """Whether probe walkers step bit for bit alike through memory and through the binding."""
     course = build_course(EnvEncoding.from_dict({"roughness": 2.0, "stump_height": [0.4, 0.8]}), 1)
-    rows = np.arange(3)
-    memory = MemoryWorlds([WalkerWorld(course) for _ in rows], layout)
-    binding = BindingWorlds([WalkerWorld(course) for _ in rows])
+    memory = MemoryWorlds([WalkerWorld(course) for _ in range(3)], layout)
+    binding = BindingWorlds([WalkerWorld(course) for _ in range(3)])
     for action in probe_actions(_VERIFY_STEPS):
         actions = np.stack([action, -action, action[::-1]])
-        speeds, torques = np.sign(actions) * 4.0, 80.0 * np.abs(actions)
-        ours, theirs = memory.step(rows, speeds, torques), binding.step(rows, speeds, torques)
+        commands = np.concatenate([np.sign(actions) * 4.0, 80.0 * np.abs(actions)], axis=1)
+        ours, theirs = memory.step(commands), binding.step(commands)
         if not np.array_equal(ours.view(np.uint32), theirs.view(np.uint32)):
             return False
     return True
