@@ -87,14 +87,34 @@ class Scheduler:
     def leased(self) -> int:
         return len(self._leases)
 
-    def take(self, worker_id: str, want: int, now: float) -> list[Job]:
-        """Lease up to ``want`` of the oldest pending jobs to a worker."""
-        taken = []
+    def rollout_share(self, workers: int) -> int:
+        """An even share among ``workers`` of the outstanding (pending or leased) jobs' rollouts.
+
+        A request takes at most this many rollouts (``take``): when an iteration's jobs
+        arrive while all workers wait, each gets an equally wide batch (rollouts stepped
+        in lockstep are much faster per step when many), instead of the first ones
+        taking what the others would have run beside them; leased jobs count, so a
+        later request does not get a smaller half of the rest.
+        """
+        outstanding = sum(self._jobs[job_id].rollouts for job_id in (*self._pending, *self._leases))
+        return -(-outstanding // max(1, workers))
+
+    def take(self, worker_id: str, want: int, now: float, rollout_budget: int | None = None) -> list[Job]:
+        """Lease up to ``want`` of the oldest pending jobs to a worker.
+
+        With a ``rollout_budget``, the jobs taken hold at most that many rollouts in
+        all, unless one job alone holds more.
+        """
+        taken, rollouts = [], 0
         while self._pending and len(taken) < want:
-            job_id = heapq.heappop(self._pending)
-            self._leases[job_id] = _Lease(worker_id, now + self.lease_s)
-            self._held_by.setdefault(worker_id, set()).add(job_id)
-            taken.append(self._jobs[job_id])
+            job = self._jobs[self._pending[0]]
+            if taken and rollout_budget is not None and rollouts + job.rollouts > rollout_budget:
+                break
+            heapq.heappop(self._pending)
+            self._leases[job.job_id] = _Lease(worker_id, now + self.lease_s)
+            self._held_by.setdefault(worker_id, set()).add(job.job_id)
+            taken.append(job)
+            rollouts += job.rollouts
         self.counters["jobs_leased"] += len(taken)
         return taken
 

@@ -270,8 +270,12 @@ class RolloutService:
     def _serve_held(self, now: float) -> None:
         while self._held and self.scheduler.pending:
             poll = self._held.pop(0)
-            jobs = self.scheduler.take(poll.worker_id, poll.want, now)
+            jobs = self._take(poll.worker_id, poll.want, now)
             self._reply(poll.query, JobBatch(self.epoch, tuple(jobs)))
+
+    def _take(self, worker_id: str, want: int, now: float) -> list[Job]:
+        """Lease a worker what it wants, up to its share of the outstanding rollouts."""
+        return self.scheduler.take(worker_id, want, now, self.scheduler.rollout_share(self.process_count))
 
     def _finish_submissions(self) -> None:
         open_ = []
@@ -372,7 +376,7 @@ class RolloutService:
         if worker is None:
             self._reply(query, JobBatch(self.epoch, refused=f"unknown worker {request.worker_id}: say hello"))
             return
-        jobs = self.scheduler.take(request.worker_id, request.want, self._clock())
+        jobs = self._take(request.worker_id, request.want, self._clock())
         if jobs or request.want == 0:
             self._reply(query, JobBatch(self.epoch, tuple(jobs)))
         else:

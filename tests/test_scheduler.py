@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -32,6 +34,24 @@ def test_jobs_are_handed_out_oldest_first_and_results_come_back_in_job_order() -
         assert scheduler.complete(_result(job_id, reward=reward), "a" if job_id < 2 else "b") == "accepted"
     assert ticket.done
     assert [r.rewards[0] for r in ticket.ordered_results()] == [0.0, 1.0, 2.0, 3.0, 4.0]
+
+
+def test_a_request_gets_at_most_an_even_share_of_the_outstanding_rollouts() -> None:
+    scheduler = Scheduler(lease_s=10)
+    scheduler.submit(_jobs(12, pairs=4) + [replace(_jobs(1)[0], kind="eval", offsets=np.zeros(0, "<i8"))])
+    assert scheduler.rollout_share(workers=2) == 49  # 12 jobs of 8 rollouts and one of 1
+    first = scheduler.take("a", 64, now=0, rollout_budget=scheduler.rollout_share(2))
+    # The leased jobs still count: the second worker gets as wide a batch, not half the rest.
+    second = scheduler.take("b", 64, now=0, rollout_budget=scheduler.rollout_share(2))
+    assert [sum(job.rollouts for job in jobs) for jobs in (first, second)] == [48, 49]
+    assert scheduler.rollout_share(workers=0) == 97, "no worker known yet: all of them"
+
+
+def test_a_job_bigger_than_the_budget_is_still_handed_out_alone() -> None:
+    scheduler = Scheduler(lease_s=10)
+    scheduler.submit(_jobs(3, pairs=4))
+    assert [j.job_id for j in scheduler.take("a", 10, now=0, rollout_budget=5)] == [0]
+    assert len(scheduler.take("b", 2, now=0, rollout_budget=100)) == 2, "the worker's want still caps"
 
 
 def test_expired_leases_are_reissued_and_the_first_result_wins() -> None:

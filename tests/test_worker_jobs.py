@@ -153,15 +153,15 @@ def test_results_survive_the_wire(table: NoiseTable) -> None:
         assert received.elapsed == sent.elapsed
 
 
-def test_batch_sizer_aims_at_half_a_second_per_batch() -> None:
+def test_batch_sizer_aims_at_five_seconds_per_batch() -> None:
     sizer = BatchSizer()
     assert sizer.want() == 1
-    sizer.record([0.05])
+    sizer.record([0.5])
     assert sizer.want() == 10
-    sizer.record([0.001] * 50)
+    sizer.record([0.01] * 50)
     assert sizer.want() == 64  # capped
     slow = BatchSizer()
-    slow.record([3.0])
+    slow.record([30.0])
     assert slow.want() == 1
 
 

@@ -192,10 +192,14 @@ class BatchSizer:
     """How many jobs to ask for so that one batch keeps the process busy for ``target_s``.
 
     Tracks an exponential average of seconds per job; starts with one job, since
-    nothing is known yet about this host's speed or the run's episodes.
+    nothing is known yet about this host's speed or the run's episodes.  Batches are
+    long enough to hold many rollouts, which the worker steps in lockstep: 8 walkers
+    (one job of 4 mirrored pairs) step ~30% slower each than 64 (measured); the
+    coordinator keeps batches to an even share of an iteration's jobs, so they stay
+    shorter than this where an iteration is small.
     """
 
-    def __init__(self, target_s: float = 0.5, cap: int = 64, smoothing: float = 0.3) -> None:
+    def __init__(self, target_s: float = 5.0, cap: int = 64, smoothing: float = 0.3) -> None:
         self.target_s = target_s
         self.cap = cap
         self.smoothing = smoothing
