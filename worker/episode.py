@@ -1,10 +1,11 @@
 """One walker's episode on one course: physics step, observation and reward.
 
-Shared by the gymnasium environment (one walker) and the lockstep rollouts (many
-walkers whose lidar and controller are batched), so both compute the same episode.
-The reward is the paper's: 130 * dx (in 1/SCALE units) - 5 * d|hull angle| - 0.00035
-* applied torque, -100 on a fall (the hull touches the ground or the walker leaves
-the course backwards), and the episode ends at the far end of the course.
+The gymnasium environment's episode; ``worker.lockstep`` computes the same episodes
+for many walkers at once, as arrays, from the same shaping and constants (tests
+compare the two bit for bit).  The reward is the paper's: 130 * dx (in 1/SCALE
+units) - 5 * d|hull angle| - 0.00035 * applied torque, -100 on a fall (the hull
+touches the ground or the walker leaves the course backwards), and the episode ends
+at the far end of the course.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Rollouts: controller parameters on an environment -> total reward, steps, reached end.
 
-``rollout_batch`` steps K walkers in lockstep, each with its own parameters and
-course: one batched controller forward pass and one batched lidar cast per step
-serve all K, so the Python cost per walker shrinks while Box2D's physics (one world
-per walker) stays untouched.  A rollout's result does not depend on the batch it
+``rollout_batch`` steps K walkers in lockstep (``worker.lockstep``), each with its
+own parameters and course: one batched controller forward pass, state read and
+lidar cast per step serve all K, so the Python cost per walker shrinks while Box2D's
+physics (one world per walker) stays untouched.  A rollout's result does not depend on the batch it
 ran in: every walker has its own world, and the batched computations are row-wise.
 """
 
