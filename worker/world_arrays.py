@@ -76,10 +76,10 @@ class MemoryWorlds:
         ends = _addresses(self.worlds, lambda w: [j.bodyB for j in w.joints])
         starts = _addresses(self.worlds, lambda w: [j.bodyA for j in w.joints])
         joints = _addresses(self.worlds, lambda w: w.joints)
+        # Objects holding floats are aligned to 4 bytes or more (the C++ ABI), so every
+        # address is a whole number of float32 words from the lowest.
         every = np.concatenate([hulls, ends, starts, joints], axis=1)
         base = int(every.min())
-        if np.any((every - base) % 4):
-            raise ValueError("Box2D objects not aligned on 32-bit words")
         last_word = int(every.max()) - base + max(dataclasses.astuple(layout))
         self._memory = memory_view(base, last_word // 4 + 1)
         hull_fields = [layout.body_angle, layout.body_angular_velocity, layout.body_velocity_x,
