@@ -149,6 +149,28 @@ def test_lost_worker_jobs_are_rerun_elsewhere_with_the_same_outcome(
     assert service.scheduler.counters["jobs_requeued_worker_lost"] == 10
 
 
+def test_waiting_workers_get_equally_wide_shares(service: RolloutService, standins: Standins) -> None:
+    plan, mirrored, _ = _plan(service)  # 18 jobs, 101 rollouts: 16 jobs of 6, one of 4, one of 1
+    runner = threading.Thread(target=plan.run)
+    with _client(service) as session:
+        tokens, taken = [], []
+        for name in ("w-a", "w-b"):
+            epoch = _hello(session, service, name).epoch
+            tokens.append(session.liveliness().declare_token(keys.worker_token_key(NS, name)))
+        runner.start()
+        for name in ("w-a", "w-b"):  # both want everything; the first one's poll waits for the jobs
+            reply = _ask(session, keys.work_key(NS), encode(WorkRequest(name, epoch, 64)))
+            taken.append(sum(job.rollouts for job in decode(reply.ok.payload.to_bytes(), JobBatch).jobs))
+        # At most half of the 101 each: the second worker's batch is as wide as the first's.
+        assert taken == [48, 48]
+        for token in tokens:
+            token.undeclare()
+    standins.add(2)
+    runner.join(timeout=30)
+    assert not runner.is_alive()
+    np.testing.assert_array_equal(plan.returns(mirrored), _expected_returns())
+
+
 def test_stale_and_unknown_results_are_ignored_and_counted(service: RolloutService) -> None:
     result = JobResult(12345, np.zeros(2), np.zeros(2, np.int32), np.zeros(2, bool), 0.0)
     with _client(service) as session:
