@@ -93,6 +93,9 @@ def test_wrong_parameter_shape_and_arguments() -> None:
         rollout(initial_parameters(0), COURSE, 0, max_steps=0)
     with pytest.raises(ValueError, match="2 parameter vectors but 3 environments"):
         rollout_batch(np.zeros((2, PARAMETER_COUNT)), [(COURSE, 0)] * 3)
+    with pytest.raises(ParameterError, match="2804"):
+        rollout_batch(np.zeros((0, 10)), [])
+    assert rollout_batch(np.zeros((0, PARAMETER_COUNT)), []) == []
 
 
 def test_rollout_fingerprint_is_stable_and_reflects_the_episodes(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.controller import initial_parameters
+from protocol.controller import check_parameters, initial_parameters
 from protocol.encoding import EnvEncoding
 from worker.env import DEFAULT_MAX_STEPS
 from worker.lockstep import EnvId, Lockstep
@@ -50,11 +50,13 @@ def rollout_batch(
     """
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
-    params = np.atleast_2d(params)
+    params = check_parameters(np.atleast_2d(params))  # before any world is built
     if len(envs) == 1 and len(params) > 1:
         envs = list(envs) * len(params)
     if len(envs) != len(params):
         raise ValueError(f"rollout_batch: {len(params)} parameter vectors but {len(envs)} environments")
+    if not len(params):
+        return []
     lockstep = Lockstep(params, envs, max_steps)
     lockstep.run()
     return [
