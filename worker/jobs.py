@@ -195,7 +195,7 @@ class BatchSizer:
     nothing is known yet about this host's speed or the run's episodes.  Batches are
     long enough to hold many rollouts, which the worker steps in lockstep: 8 walkers
     (one job of 4 mirrored pairs) step ~30% slower each than 64 (measured); the
-    coordinator keeps batches to an even share of an iteration's jobs, so they stay
+    coordinator keeps batches to an even share of an iteration's rollouts, so they stay
     shorter than this where an iteration is small.
     """
 

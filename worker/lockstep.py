@@ -32,7 +32,7 @@ from worker.walker_world import (
     VELOCITY_Y_SCALE,
     WalkerWorld,
 )
-from worker.world_arrays import HULL_ANGLE, HULL_X, HULL_Y, world_arrays
+from worker.world_arrays import HULL_X, HULL_Y, world_arrays
 
 EnvId = tuple[EnvEncoding, int]
 
@@ -42,6 +42,7 @@ _SPEEDS = np.array([SPEED_HIP, SPEED_KNEE, SPEED_HIP, SPEED_KNEE])
 _BOX2D_COLUMNS = [0, 1, 2, 3, 6, 7, 8, 9, 10, 11, 12, 13]
 _STATE_COLUMNS = [0, 1, 2, 3, 4, 6, 9, 11, 5, 7, 10, 12]
 _CONTACTS = [8, 13]
+_OBSERVED_HULL_ANGLE = 0
 _FACTORS = np.ones(14)
 _FACTORS[[1, 2, 3]] = ANGULAR_VELOCITY_SCALE, VELOCITY_X_SCALE, VELOCITY_Y_SCALE
 _KNEES = [6, 11]
@@ -50,9 +51,12 @@ _DIVISORS[[5, 10, 7, 12]] = SPEED_HIP, SPEED_HIP, SPEED_KNEE, SPEED_KNEE
 
 
 class Lockstep:
-    """K episodes advanced together until every one has ended; then ``score`` etc. hold them."""
+    """K episodes advanced together until every one has ended; then ``score`` etc. hold them.
 
-    def __init__(self, params: np.ndarray, envs: Sequence[EnvId], max_steps: int) -> None:
+    Row k is ``policy``'s k-th controller on ``envs[k]``.
+    """
+
+    def __init__(self, policy: BatchedPolicy, envs: Sequence[EnvId], max_steps: int) -> None:
         unique = list(dict.fromkeys(envs))
         built = [course_and_windows(encoding, seed) for encoding, seed in unique]
         self.lidar = Lidar([windows for _, windows in built])
@@ -63,7 +67,7 @@ class Lockstep:
         self.worlds = world_arrays(
             [WalkerWorld(built[c][0], self.contact_flags[row]) for row, c in enumerate(self.course_index)]
         )
-        self.policy = BatchedPolicy(params)
+        self.policy = policy
         self.live = np.arange(k)
         self.score = np.zeros(k)
         self.steps = np.zeros(k, dtype=np.int64)
@@ -96,7 +100,7 @@ class Lockstep:
         x, y = box2d[:, HULL_X].astype(np.float64), box2d[:, HULL_Y].astype(np.float64)
         self.observations[:, :14] = state
         self.observations[:, 14:] = self.lidar.cast(self.course_index, x, y)
-        return x, state[:, HULL_ANGLE], magnitudes, flags
+        return x, state[:, _OBSERVED_HULL_ANGLE], magnitudes, flags
 
     def step(self) -> None:
         """Advance every live episode by one step, score it, and drop those that ended."""

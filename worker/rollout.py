@@ -15,10 +15,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from protocol.controller import check_parameters, initial_parameters
+from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
 from worker.env import DEFAULT_MAX_STEPS
 from worker.lockstep import EnvId, Lockstep
+from worker.policy import BatchedPolicy
 
 # Walkers stepped together: wide enough to amortize the batched lidar and controller,
 # small enough that one episode's end does not leave most of the batch idle.
@@ -50,14 +51,14 @@ def rollout_batch(
     """
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
-    params = check_parameters(np.atleast_2d(params))  # before any world is built
-    if len(envs) == 1 and len(params) > 1:
-        envs = list(envs) * len(params)
-    if len(envs) != len(params):
-        raise ValueError(f"rollout_batch: {len(params)} parameter vectors but {len(envs)} environments")
-    if not len(params):
+    policy = BatchedPolicy(params)  # checks the parameters before any world is built
+    if len(envs) == 1 and len(policy) > 1:
+        envs = list(envs) * len(policy)
+    if len(envs) != len(policy):
+        raise ValueError(f"rollout_batch: {len(policy)} parameter vectors but {len(envs)} environments")
+    if not len(policy):
         return []
-    lockstep = Lockstep(params, envs, max_steps)
+    lockstep = Lockstep(policy, envs, max_steps)
     lockstep.run()
     return [
         RolloutResult(score, steps, reached_end)
