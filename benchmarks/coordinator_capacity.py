@@ -4,7 +4,11 @@ Prints one JSON line.  Stand-in workers (``benchmarks.standin_worker``, the real
 protocol with answers computed instantly) run in separate processes, several client
 sessions each, asking for ``--want`` jobs per request; the coordinator runs plans of
 tiny eval jobs back to back.  Target: >= 2,000 jobs/s (about 1,000 workers at
-half-second jobs).
+half-second jobs).  Measured for each way of running, one after the other in the
+same run: ``insecure`` (no authentication, as before authentication existed),
+``auth`` (the run's secret, the default), ``tls`` (secret and mutual TLS), each with
+verification off, and ``auth_verify`` (secret, verification at its default
+fraction: the checks are jobs too, not counted in jobs/s).
 
     python -m benchmarks.coordinator_capacity [--seconds 10] [--processes 2] [--sessions 2] [--want 8]
 """
@@ -18,24 +22,30 @@ import os
 import tempfile
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_standin
+from benchmarks.tls_files import make_certificates
 from coordinator.job_plan import JobPlan
-from coordinator.service import RolloutService
+from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
+from protocol.credentials import new_secret
 from protocol.encoding import FLAT
 from protocol.messages import EnvSpec
 from protocol.noise_table import NoiseTable
+from protocol.transport import SessionOptions, TlsFiles
 
 PLAN_JOBS = 2000
 
 
-def _standin_process(connect: str, namespace: str, sessions: int, want: int, stop) -> None:
+def _standin_process(
+    connect: str, namespace: str, options: SessionOptions, sessions: int, want: int, stop
+) -> None:
     local_stop = threading.Event()
     threads = [
-        threading.Thread(target=run_standin, args=(connect, namespace, local_stop, want))
+        threading.Thread(target=run_standin, args=(connect, namespace, local_stop, options, want))
         for _ in range(sessions)
     ]
     for thread in threads:
@@ -46,56 +56,82 @@ def _standin_process(connect: str, namespace: str, sessions: int, want: int, sto
         thread.join()
 
 
+def measure(
+    table: NoiseTable, listen: str, coordinator: SessionOptions, worker: SessionOptions, verify: float, args
+) -> tuple[float, int]:
+    """Jobs/s of plans of tiny eval jobs through one service, and how many stand-ins served them."""
+    context = multiprocessing.get_context("spawn")
+    namespace = f"poet/capacity-{os.getpid()}"
+    with RolloutService(listen, table, coordinator, namespace, verify_fraction=verify) as service:
+        stop = context.Event()
+        procs = [
+            context.Process(
+                target=_standin_process, args=(listen, namespace, worker, args.sessions, args.want, stop)
+            )
+            for _ in range(args.processes)
+        ]
+        for proc in procs:
+            proc.start()
+        try:
+            theta = np.zeros(2804)
+            warmup = JobPlan(service)
+            for i in range(100):
+                warmup.evaluate(theta, EnvSpec(FLAT, i), 10)
+            warmup.run()
+            jobs, start = 0, time.perf_counter()
+            while time.perf_counter() - start < args.seconds:
+                plan = JobPlan(service)
+                for i in range(PLAN_JOBS):
+                    plan.evaluate(theta, EnvSpec(FLAT, i), 10)
+                plan.run()
+                jobs += PLAN_JOBS
+            return jobs / (time.perf_counter() - start), service.worker_count
+        finally:
+            stop.set()
+            for proc in procs:
+                proc.join(timeout=15)
+                if proc.is_alive():
+                    proc.kill()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=10.0)
+    parser.add_argument("--seconds", type=float, default=10.0, help="per way of running")
     parser.add_argument("--processes", type=int, default=2, help="stand-in worker processes")
     parser.add_argument("--sessions", type=int, default=2, help="stand-in workers (sessions) per process")
     parser.add_argument("--want", type=int, default=8, help="jobs asked for per request")
     args = parser.parse_args()
-    context = multiprocessing.get_context("spawn")
+    secret = new_secret()
+    figures: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as cache:
         table = NoiseTable.open(seed=0, size=2**16, cache_dir=cache)
-        with RolloutService(free_endpoint(), table, namespace=f"poet/capacity-{os.getpid()}") as service:
-            stop = context.Event()
-            procs = [
-                context.Process(
-                    target=_standin_process,
-                    args=(service.listen, service.namespace, args.sessions, args.want, stop),
-                )
-                for _ in range(args.processes)
-            ]
-            for proc in procs:
-                proc.start()
-            try:
-                theta = np.zeros(2804)
-                warmup = JobPlan(service)
-                for i in range(100):
-                    warmup.evaluate(theta, EnvSpec(FLAT, i), 10)
-                warmup.run()
-                jobs, start = 0, time.perf_counter()
-                while time.perf_counter() - start < args.seconds:
-                    plan = JobPlan(service)
-                    for i in range(PLAN_JOBS):
-                        plan.evaluate(theta, EnvSpec(FLAT, i), 10)
-                    plan.run()
-                    jobs += PLAN_JOBS
-                seconds = time.perf_counter() - start
-                workers = service.worker_count
-            finally:
-                stop.set()
-                for proc in procs:
-                    proc.join(timeout=15)
-                    if proc.is_alive():
-                        proc.kill()
+        pki = make_certificates(Path(cache) / "tls")
+        tls_endpoint = free_endpoint().replace("tcp/", "tls/")
+        server = TlsFiles(*pki.coordinator, pki.ca)
+        client = TlsFiles(*pki.worker(), pki.ca)
+        ways = {
+            "insecure": (free_endpoint(), SessionOptions(None), SessionOptions(None), 0.0),
+            "auth": (free_endpoint(), SessionOptions(secret), SessionOptions(secret), 0.0),
+            "tls": (tls_endpoint, SessionOptions(secret, server), SessionOptions(secret, client), 0.0),
+            "auth_verify": (
+                free_endpoint(),
+                SessionOptions(secret),
+                SessionOptions(secret),
+                DEFAULT_VERIFY_FRACTION,
+            ),
+        }
+        for name, (listen, coordinator, worker, verify) in ways.items():
+            rate, workers = measure(table, listen, coordinator, worker, verify, args)
+            figures[f"jobs_per_s_{name}"] = round(rate)
     print(
         json.dumps(
             {
                 "benchmark": "coordinator_capacity",
-                "jobs_per_s": round(jobs / seconds),
+                **figures,
+                "jobs_per_s": figures["jobs_per_s_auth"],
                 "standin_workers": workers,
                 "want": args.want,
-                "seconds": round(seconds, 1),
+                "seconds_each": args.seconds,
             }
         )
     )

@@ -1,13 +1,20 @@
-"""Efficiency of the distributed service: 2 local workers against 2x one process alone.
+"""Efficiency of the distributed service: 2 workers against 2x one process alone.
 
 Prints one JSON line.  The same mirrored jobs (Hardcore-like course, fresh controllers,
 4 pairs per job) run (a) in this process through ``worker.jobs.run_jobs`` with no
 network, and (b) through a coordinator (``RolloutService``) with one ``poet-worker``
-program of 2 processes on loopback.  ``efficiency`` = service episodes/s divided by 2x
-the single-process episodes/s; the target is >= 0.9.  The single-process figure is
-measured right before and right after the service run and averaged, because this
-machine's speed drifts; the service is timed after its workers have connected and
-loaded the noise table.
+program of 2 processes, connected in each of these ways, one after the other:
+
+- ``local``: the coordinator's own local workers (unix socket, trusted: no checks);
+- ``auth``: remote workers over loopback TCP with the run's secret, verification off;
+- ``tls``: the same over mutual TLS;
+- ``auth_verify``: remote workers with the secret and verification at its default
+  fraction (the checks' rollouts are extra work, so this shows their cost).
+
+``efficiency`` = service episodes/s divided by 2x the single-process episodes/s; the
+target is >= 0.9.  The single-process figure is measured right before and right after
+the service runs and averaged, because this machine's speed drifts; each service run
+is timed after its workers have connected and loaded the noise table.
 
     python -m benchmarks.service_efficiency [--jobs 96] [--max-steps 400]
 """
@@ -17,21 +24,27 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
+import sys
 import tempfile
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from benchmarks.env_speed import HARDCORE_LIKE
 from benchmarks.loopback import free_endpoint
+from benchmarks.tls_files import make_certificates
 from coordinator.job_plan import JobPlan
-from coordinator.local_workers import LocalWorkers
-from coordinator.service import RolloutService
+from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
+from coordinator.service.local_workers import LocalWorkers
 from protocol.controller import initial_parameters
+from protocol.credentials import SECRET_ENV_VAR, new_secret
 from protocol.messages import EnvSpec, Job, params_hash
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
+from protocol.transport import SessionOptions, TlsFiles
 from worker.jobs import ParamsCache, run_jobs
 
 PAIRS_PER_JOB = 4
@@ -57,12 +70,42 @@ def single_process(theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, ma
     return episodes / (time.perf_counter() - start)
 
 
+@contextmanager
+def _remote_workers(service: RolloutService, cache_dir: Path, worker: SessionOptions):
+    """One ``poet-worker`` program of 2 processes, connecting as a remote machine's would."""
+    command = [sys.executable, "-m", "worker", "--connect", service.listen, "--processes", str(WORKERS)]
+    command += ["--namespace", service.namespace, "--cache-dir", str(cache_dir)]
+    tls = worker.tls
+    if tls:
+        command += ["--tls-ca", tls.ca, "--tls-cert", tls.certificate, "--tls-key", tls.key]
+    proc = subprocess.Popen(
+        command, env={**os.environ, SECRET_ENV_VAR: worker.secret}, stderr=subprocess.DEVNULL
+    )
+    try:
+        yield
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def _workers(way: str, service: RolloutService, cache_dir: Path, worker: SessionOptions):
+    if way == "local":
+        args = ["--cache-dir", str(cache_dir)]
+        return LocalWorkers(
+            service.local_endpoint, service.namespace, WORKERS, worker.secret, service.local_key, args
+        )
+    return _remote_workers(service, cache_dir, worker)
+
+
 def through_service(
-    theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, max_steps: int, cache_dir: Path
+    theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, max_steps: int, cache_dir: Path, way: tuple
 ) -> tuple[float, int]:
-    """Episodes/s of the same jobs through a coordinator and 2 local worker processes."""
-    with RolloutService(free_endpoint(), table, namespace=f"poet/bench-{os.getpid()}") as service:
-        with LocalWorkers(service.listen, service.namespace, WORKERS, ["--cache-dir", str(cache_dir)]):
+    """Episodes/s of the same jobs through a coordinator and 2 worker processes connected one way,
+    and how many checks verification ran beside them."""
+    name, listen, coordinator, worker, verify = way
+    namespace = f"poet/bench-{os.getpid()}"
+    with RolloutService(listen, table, coordinator, namespace, verify_fraction=verify) as service:
+        with _workers(name, service, cache_dir, worker):
             deadline = time.monotonic() + 60
             while service.worker_count < WORKERS and time.monotonic() < deadline:
                 time.sleep(0.05)  # a benchmark waiting for its workers to start, not a test
@@ -72,7 +115,21 @@ def through_service(
             start = time.perf_counter()
             plan.run()
             seconds = time.perf_counter() - start
-            return plan.episodes / seconds, service.worker_count
+            return plan.episodes / seconds, service.scheduler.counters["checks_submitted"]
+
+
+def _ways(directory: Path) -> list[tuple]:
+    secret = new_secret()
+    pki = make_certificates(directory / "tls")
+    tls_listen = free_endpoint().replace("tcp/", "tls/")
+    server, client = TlsFiles(*pki.coordinator, pki.ca), TlsFiles(*pki.worker(), pki.ca)
+    plain = SessionOptions(secret)
+    return [
+        ("local", free_endpoint(), plain, plain, DEFAULT_VERIFY_FRACTION),
+        ("auth", free_endpoint(), plain, plain, 0.0),
+        ("tls", tls_listen, SessionOptions(secret, server), SessionOptions(secret, client), 0.0),
+        ("auth_verify", free_endpoint(), plain, plain, DEFAULT_VERIFY_FRACTION),
+    ]
 
 
 def main() -> None:
@@ -85,7 +142,11 @@ def main() -> None:
         theta = initial_parameters(0)
         offsets = draw_offsets(StableRandom(1), args.jobs * PAIRS_PER_JOB, table.size)
         before = single_process(theta, offsets, table, args.max_steps)
-        distributed, workers = through_service(theta, offsets, table, args.max_steps, Path(cache_dir))
+        rates, checks = {}, {}
+        for way in _ways(Path(cache_dir)):
+            rates[way[0]], checks[way[0]] = through_service(
+                theta, offsets, table, args.max_steps, Path(cache_dir), way
+            )
         after = single_process(theta, offsets, table, args.max_steps)
     alone = (before + after) / 2
     print(
@@ -97,9 +158,11 @@ def main() -> None:
                 "max_steps": args.max_steps,
                 "single_process_episodes_per_s": round(alone, 1),
                 "single_process_before_after": [round(before, 1), round(after, 1)],
-                "service_episodes_per_s": round(distributed, 1),
-                "workers": workers,
-                "efficiency": round(distributed / (WORKERS * alone), 3),
+                **{f"service_episodes_per_s_{name}": round(rate, 1) for name, rate in rates.items()},
+                "workers": WORKERS,
+                "checks_auth_verify": checks["auth_verify"],
+                **{f"efficiency_{name}": round(rate / (WORKERS * alone), 3) for name, rate in rates.items()},
+                "efficiency": round(rates["local"] / (WORKERS * alone), 3),
             }
         )
     )

@@ -2,7 +2,9 @@
 
 Its "rollouts" are a cheap deterministic function of the job, so the coordinator's
 scheduling and transport can be tested and benchmarked without Box2D.  It trusts
-the coordinator's noise checksum instead of building the table.
+the coordinator's noise checksum instead of building the table.  It authenticates
+like a real worker (the session options: secret, TLS) and is an untrusted, remote
+worker to the coordinator, so verification checks its results.
 """
 
 from __future__ import annotations
@@ -21,13 +23,14 @@ from protocol.messages import (
     Job,
     JobBatch,
     JobResult,
+    ResultBatch,
     RunInfo,
     WorkRequest,
     decode,
     encode,
 )
 from protocol.processes import package_version
-from protocol.transport import client_config
+from protocol.transport import SessionOptions, client_config
 
 GET_TIMEOUT_S = 5.0
 
@@ -40,9 +43,10 @@ def fake_rewards(job: Job) -> np.ndarray:
     return np.stack([plus, -plus], axis=1).reshape(-1)
 
 
-def _ask(session: zenoh.Session, key: str, message=None):
+def _ask(session: zenoh.Session, key: str, message=None, attachment=None):
     payload = encode(message) if message is not None else None
-    for reply in session.get(key, payload=payload, timeout=GET_TIMEOUT_S):
+    extra = encode(attachment) if attachment is not None else None
+    for reply in session.get(key, payload=payload, attachment=extra, timeout=GET_TIMEOUT_S):
         if reply.ok is not None:
             return decode(reply.ok.payload.to_bytes())
     return None
@@ -52,6 +56,7 @@ def run_standin(
     connect: str,
     namespace: str,
     stop: threading.Event,
+    options: SessionOptions,
     want: int = 16,
     rewards: Callable[[Job], np.ndarray] = fake_rewards,
     worker_id: str | None = None,
@@ -59,23 +64,26 @@ def run_standin(
     """Serve jobs until ``stop`` is set; returns how many jobs it answered."""
     worker_id = worker_id or f"standin-{os.getpid()}-{threading.get_ident() % 100000}"
     answered = 0
-    with zenoh.open(client_config(connect)) as session:
+    with zenoh.open(client_config(connect, options)) as session:
         info = None
         while info is None and not stop.is_set():
             info = _ask(session, keys.info_key(namespace))
         if info is None:
             return 0
         assert isinstance(info, RunInfo)
-        hello = Hello(worker_id, package_version(), info.noise_checksum, 1)
+        token = session.liveliness().declare_token(keys.worker_token_key(namespace, worker_id))
+        hello = Hello(
+            worker_id, package_version(), info.noise_checksum, host="standin", nonce=os.urandom(16).hex()
+        )
         reply = _ask(session, keys.hello_key(namespace), hello)
+        if reply is None and stop.is_set():  # the coordinator closed while it said hello
+            return 0
         if not isinstance(reply, HelloReply) or not reply.accepted:
             raise RuntimeError(f"stand-in worker refused: {reply}")
-        token = session.liveliness().declare_token(keys.worker_token_key(namespace, worker_id))
+        request = WorkRequest(worker_id, reply.epoch, want, reply.session)
         results: tuple[JobResult, ...] = ()
         while not stop.is_set():
-            batch = _ask(
-                session, keys.work_key(namespace), WorkRequest(worker_id, reply.epoch, want, results)
-            )
+            batch = _ask(session, keys.work_key(namespace), ResultBatch(results), request)
             if not isinstance(batch, JobBatch) or batch.refused:
                 results = ()
                 continue

@@ -3,9 +3,11 @@
     poet-coordinator --db run.sqlite [--local-workers N] [--iterations N] [--preset paper]
 
 On one machine it starts local workers itself; remote ``poet-worker`` processes may
-join at any time.  Started again with the same ``--db`` it continues from the last
-committed iteration.  Order of start-up: arguments, the existing database (read
-only), the noise table, the listening endpoint, then the database is written.
+join at any time, with the run's secret (``<db>.secret``, made for a new run).
+Started again with the same ``--db`` it continues from the last committed iteration.
+Order of start-up: arguments, the existing database (read only), the secret, the
+noise table, the listening endpoint, then the secret file and the database are
+written.
 """
 
 from __future__ import annotations
@@ -19,18 +21,28 @@ from dataclasses import fields
 from pathlib import Path
 
 from coordinator.config import PRESETS, ConfigError, PoetConfig, build_config, load_toml
-from coordinator.local_workers import LocalWorkers
 from coordinator.poet import Poet
 from coordinator.progress import Progress
-from coordinator.service import DEFAULT_LEASE_S, RolloutService, ServiceError
+from coordinator.security import SecretSource, security_summary, worker_command
+from coordinator.service import (
+    DEFAULT_LEASE_S,
+    DEFAULT_MAX_WORKERS,
+    DEFAULT_VERIFY_FRACTION,
+    Ban,
+    RolloutService,
+    ServiceError,
+)
+from coordinator.service.local_workers import LocalWorkers
 from coordinator.store import RunStore, StoreError
+from protocol.credentials import SecretError
 from protocol.keys import DEFAULT_NAMESPACE, check_namespace
 from protocol.noise_table import NoiseTable, NoiseTableError
-from protocol.transport import EndpointError, check_endpoint
+from protocol.transport import EndpointError, SessionOptions, TlsFiles, TransportError, check_endpoint
 
 log = logging.getLogger("poet.coordinator")
 
 MAX_LOCAL_WORKERS = 4096  # poet-worker's own limit
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 
 _HELP = {
     "seed": "the run's random seed",
@@ -63,7 +75,12 @@ _HELP = {
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="poet-coordinator", description=__doc__.splitlines()[0])
     p.add_argument("--db", required=True, type=Path, help="the run's SQLite file (created or resumed)")
-    p.add_argument("--listen", default="tcp/0.0.0.0:7447", help="Zenoh endpoint workers connect to")
+    p.add_argument(
+        "--listen",
+        default=DEFAULT_LISTEN,
+        help="Zenoh endpoint remote workers connect to, tcp/HOST:PORT or tls/HOST:PORT (default: loopback "
+        "only; tcp/0.0.0.0:7447 for every interface)",
+    )
     p.add_argument(
         "--local-workers",
         type=int,
@@ -90,6 +107,32 @@ def parser() -> argparse.ArgumentParser:
         "--cache-dir", type=Path, help="noise table cache (default: $POET_CACHE_DIR or ~/.cache/poet)"
     )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
+    security = p.add_argument_group("security (see README, Security)")
+    security.add_argument(
+        "--secret-file",
+        type=Path,
+        help="the run's secret (default: DB.secret, made for a new run, readable by its owner only)",
+    )
+    security.add_argument(
+        "--insecure", action="store_true", help="no authentication: anyone who reaches --listen may join"
+    )
+    security.add_argument("--tls-cert", metavar="PEM", help="the coordinator's certificate (tls/ endpoints)")
+    security.add_argument("--tls-key", metavar="PEM", help="the key of --tls-cert")
+    security.add_argument(
+        "--tls-ca", metavar="PEM", help="mutual TLS: workers must show a certificate signed by this CA"
+    )
+    security.add_argument(
+        "--zenoh-config", metavar="FILE", help="a Zenoh configuration file (JSON5) for any other setting"
+    )
+    security.add_argument(
+        "--verify-fraction",
+        type=float,
+        default=DEFAULT_VERIFY_FRACTION,
+        help="fraction of remote workers' jobs re-run on another worker and compared (0: off)",
+    )
+    security.add_argument(
+        "--max-workers", type=int, default=DEFAULT_MAX_WORKERS, help="most worker processes the run admits"
+    )
     group = p.add_argument_group("POET and ES settings (defaults: the preset's)")
     for f in fields(PoetConfig):
         kind = {"int": int, "float": float}.get(str(f.type), str)
@@ -135,6 +178,16 @@ def _check_args(args: argparse.Namespace) -> None:
         raise ConfigError(f"--iterations: must be >= 0, got {args.iterations}")
     if not args.lease_s > 0:
         raise ConfigError(f"--lease-s: must be > 0, got {args.lease_s}")
+    if not 0 <= args.verify_fraction <= 1:
+        raise ConfigError(f"--verify-fraction: must be in [0, 1], got {args.verify_fraction}")
+    if not 1 <= args.max_workers <= 100_000:
+        raise ConfigError(f"--max-workers: must be in [1, 100000], got {args.max_workers}")
+    if args.local_workers > args.max_workers:
+        raise ConfigError(
+            f"--local-workers {args.local_workers} is more than --max-workers {args.max_workers}"
+        )
+    if args.insecure and args.secret_file:
+        raise ConfigError("--insecure and --secret-file: choose one")
 
 
 def _stop_on_sigterm() -> None:
@@ -157,42 +210,84 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+def _session_options(args: argparse.Namespace, secret: SecretSource) -> SessionOptions:
+    tls = TlsFiles(args.tls_cert, args.tls_key, args.tls_ca).check()
+    return SessionOptions(secret.secret, tls, args.zenoh_config)
+
+
+def _stored_bans(path: Path) -> tuple[Ban, ...]:
+    if not path.exists():
+        return ()
+    store = RunStore.open(path, readonly=True)
+    try:
+        return tuple(Ban(b["worker_id"], b["host"], b["reason"], b["at"]) for b in store.bans())
+    finally:
+        store.close()
+
+
 def _start(args: argparse.Namespace) -> int:
     """Check everything, open the table and the endpoint, then run; see the module docstring."""
     try:
         _check_args(args)
         stored = _stored_config(args.db)
         config = _config(args, stored)
-    except (ConfigError, StoreError, EndpointError, ValueError) as error:
+        secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
+        options = _session_options(args, secret)
+        bans = _stored_bans(args.db)
+    except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
         print(f"poet-coordinator: {error}", file=sys.stderr)
         return 2
     try:
         table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
-        service = RolloutService(args.listen, table, args.namespace, lease_s=args.lease_s).start()
+        service = RolloutService(
+            args.listen,
+            table,
+            options,
+            args.namespace,
+            lease_s=args.lease_s,
+            verify_fraction=args.verify_fraction,
+            max_workers=args.max_workers,
+            bans=bans,
+        ).start()
     except (ServiceError, NoiseTableError, OSError) as error:
         print(f"poet-coordinator: {error}", file=sys.stderr)
         return 1
     try:
-        return _run(args, config, stored, service, table)
+        secret.keep()
+        return _run(args, config, stored, service, secret)
+    except (SecretError, OSError) as error:
+        print(f"poet-coordinator: {error}", file=sys.stderr)
+        return 1
     finally:
         service.close()
 
 
 def _run(
-    args, config: PoetConfig, stored: PoetConfig | None, service: RolloutService, table: NoiseTable
+    args, config: PoetConfig, stored: PoetConfig | None, service: RolloutService, secret: SecretSource
 ) -> int:
     store = RunStore.open(args.db) if stored is not None else RunStore.create(args.db, config)
     if stored is not None and config != stored:
         store.replace_config(config)
-    workers = LocalWorkers(args.listen, args.namespace, args.local_workers, _worker_args(args)).start()
+    _announce(args, service, secret)
+    workers = LocalWorkers(
+        service.local_endpoint,
+        args.namespace,
+        args.local_workers,
+        secret.secret,
+        service.local_key,
+        _worker_args(args),
+    ).start()
     progress = Progress(service, args.iterations)
+    security = security_summary(service.options, args.verify_fraction)
 
     def on_iteration(summary) -> None:
-        store.set_live(service.worker_count, service.process_count, args.listen)
+        _keep_bans(store, service)
+        store.set_live(service.worker_count, args.listen, security, dict(service.counters))
         progress(summary)
 
+    poet: Poet | None = None
     try:
-        poet = Poet(config, store, service, table, on_iteration)
+        poet = Poet(config, store, service, service.table, on_iteration)
         log.info(
             "run %s: iteration %d, listening on %s (namespace %s)",
             args.db,
@@ -201,9 +296,15 @@ def _run(
             args.namespace,
         )
         poet.run(args.iterations)
+        log.info("reached --iterations %d; the run is complete in %s", args.iterations, args.db)
         return 0
     except KeyboardInterrupt:
-        log.info("interrupted; the last committed iteration is kept in %s", args.db)
+        waiting = (
+            f" ({len(poet.commits)} computed iterations awaited verification)"
+            if poet and poet.commits
+            else ""
+        )
+        log.info("interrupted; the last committed iteration is kept in %s%s", args.db, waiting)
         return 130
     except ServiceError as error:
         print(
@@ -212,8 +313,31 @@ def _run(
         return 1
     finally:
         workers.stop()
+        _keep_bans(store, service)
         store.clear_live()
         store.close()
+
+
+def _keep_bans(store: RunStore, service: RolloutService) -> None:
+    """Write the bans the service made since the last call (its queue is filled by its own thread)."""
+    bans = []
+    while not service.new_bans.empty():
+        ban = service.new_bans.get()
+        bans.append({"worker_id": ban.worker_id, "host": ban.host, "reason": ban.reason, "at": ban.at})
+    store.record_bans(bans)
+
+
+def _announce(args: argparse.Namespace, service: RolloutService, secret: SecretSource) -> None:
+    """Say how the run is protected and what other machines run to join it."""
+    if secret.secret is None:
+        log.warning(
+            "--insecure: no authentication; anyone who can reach %s can join this run and send results",
+            args.listen,
+        )
+    elif secret.created:
+        log.info("a new secret for this run is in %s (readable by its owner only)", secret.path)
+    command = worker_command(args.listen, args.namespace, secret, service.options.tls)
+    print(f"poet-coordinator: workers on other machines join with: {command}", file=sys.stderr, flush=True)
 
 
 def _worker_args(args: argparse.Namespace) -> list[str]:

@@ -24,7 +24,9 @@ Each iteration ``t``:
 Each phase submits all of its rollouts at once, so workers stay busy across pairs.
 Every random draw comes from one seeded generator in a fixed order and every rollout
 is deterministic, so a run's outcome depends only on its config; the state after each
-iteration is committed in one transaction, so a killed run resumes exactly.
+iteration is committed in one transaction (once verification vouches for its results,
+``coordinator.commits``), so a killed run resumes exactly, and a run whose lying
+worker was caught goes back to its last commit and ends as an honest run would.
 """
 
 from __future__ import annotations
@@ -37,10 +39,11 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from coordinator import environments
+from coordinator.commits import PendingCommits
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, es_update, fresh_state, propose
 from coordinator.job_plan import JobPlan
-from coordinator.service import RolloutService
+from coordinator.service import ResultsRevoked, RolloutService
 from coordinator.store import IterationRecord, Pair, RunState, RunStore, encoding_json
 from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
@@ -81,6 +84,7 @@ class IterationSummary:
     seconds: float
     episodes: int
     env_steps: int
+    uncommitted: int = 0  # computed iterations waiting for their results to be vouched for
 
 
 @dataclass
@@ -122,22 +126,45 @@ class Poet:
         self.service = service
         self.table = table
         self.allowed = environments.parse_obstacles(config.obstacles)
-        self.state = store.load_state() or initial_state(config)
         self.rng = StableRandom(0)
-        self.rng.set_state(self.state.rng_state)
+        self._load()
+        self.commits = PendingCommits(store, service)
         self.on_iteration = on_iteration
         self._episodes = 0
         self._env_steps = 0
 
     # ------------------------------------------------------------ main loop
 
+    def _load(self) -> None:
+        """The state after the last committed iteration (or the initial state)."""
+        self.state = self.store.load_state() or initial_state(self.config)
+        self.rng.set_state(self.state.rng_state)
+
     def run(self, iterations: int | None) -> None:
-        """Iterate until ``iterations`` iterations exist in total (forever if None)."""
-        while iterations is None or self.state.iteration < iterations:
-            self.iterate()
+        """Iterate until ``iterations`` iterations exist in total (forever if None), all committed."""
+        while True:
+            try:
+                while iterations is None or self.state.iteration < iterations:
+                    self.iterate()
+                self.commits.flush()
+                return
+            except ResultsRevoked:
+                self._rewind()
+
+    def _rewind(self) -> None:
+        """Drop what was computed since the last commit and go on from there."""
+        dropped = self.commits.drop()
+        self._load()
+        self.service.rewound()
+        log.warning(
+            "a banned worker's results were in use: %d computed iterations dropped; "
+            "recomputing from iteration %d",
+            dropped,
+            self.state.iteration,
+        )
 
     def iterate(self) -> None:
-        """Run and commit iteration ``self.state.iteration``."""
+        """Run iteration ``self.state.iteration``; commit it once its results are vouched for."""
         t = self.state.iteration
         started = time.monotonic()
         self._episodes = self._env_steps = 0
@@ -148,9 +175,12 @@ class Poet:
         scores = self._es_steps(t, active, record)
         if len(active) > 1 and t % self.config.transfer_interval == 0:
             self._transfers(t, active, record)
-        record.changed_pairs = self._changed(record.changed_pairs, active)
+        # Copies: the pairs go on changing while the record waits for its commit.
+        changed = self._changed(record.changed_pairs, active)
+        record.changed_pairs = [replace(pair, theta=pair.theta.copy()) for pair in changed]
         self.state.iteration = t + 1
         self.state.rng_state = self.rng.get_state()
+        record.state = RunState(t + 1, self.state.rng_state, self.state.next_env_id, [])
         seconds = time.monotonic() - started
         record.log = {
             "finished_at": time.time(),
@@ -158,12 +188,15 @@ class Poet:
             "episodes": self._episodes,
             "env_steps": self._env_steps,
             "workers": self.service.worker_count,
-            "processes": self.service.process_count,
+            "processes": self.service.worker_count,
         }
-        self.store.commit_iteration(record)
+        self.commits.add(record, self.service.result_mark)
         if self.on_iteration is not None:
             archived = sum(1 for pair in self.state.pairs if pair.archived_iteration is not None)
-            self.on_iteration(IterationSummary(t, scores, archived, seconds, self._episodes, self._env_steps))
+            summary = IterationSummary(
+                t, scores, archived, seconds, self._episodes, self._env_steps, len(self.commits)
+            )
+            self.on_iteration(summary)
 
     @staticmethod
     def _changed(extra: list[Pair], active: list[Pair]) -> list[Pair]:

@@ -42,10 +42,11 @@ class Progress:
         solved = sum(1 for _, is_solved in summary.scores.values() if is_solved)
         head = (
             f"iteration {summary.iteration} | {len(summary.scores)} active ({solved} solved), "
-            f"{summary.archived} archived | workers {self.service.worker_count} "
-            f"({self.service.process_count} processes) | {rate:,.0f} episodes/s | "
-            f"{summary.seconds:.1f} s/iteration{eta}"
+            f"{summary.archived} archived | workers {self.service.worker_count} | "
+            f"{rate:,.0f} episodes/s | {summary.seconds:.1f} s/iteration{eta}"
         )
+        if summary.uncommitted:
+            head += f" | {summary.uncommitted} awaiting verification"
         scores = "  ".join(
             f"env {env_id}: {score:7.1f}{'*' if is_solved else ' '}"
             for env_id, (score, is_solved) in sorted(summary.scores.items())

@@ -77,8 +77,9 @@ def _live(store: RunStore) -> dict[str, Any] | None:
     row = rows[0]
     return {
         "workers": row["workers"],
-        "processes": row["processes"],
         "listen": row["listen"],
+        "security": row.get("security") or "unknown",
+        "counters": json.loads(row.get("counters") or "{}"),
         "updated_at": row["updated_at"],
     }
 
@@ -95,6 +96,7 @@ def status(path: Path) -> dict[str, Any]:
             "transfers": _transfer_stats(store),
             "children": _children_stats(store),
             "live": _live(store),
+            "bans": store.bans(),
             "state_digest": store.state_digest(),
         }
     finally:
@@ -108,10 +110,16 @@ def format_status(report: dict[str, Any]) -> str:
     lines = [f"{report['db']}: {progress}"]
     live = report["live"]
     lines.append(
-        f"coordinator: running on {live['listen']}, {live['workers']} workers ({live['processes']} processes)"
+        f"coordinator: running on {live['listen']} ({live['security']}), {live['workers']} workers"
         if live
         else "coordinator: not running (no recent live update)"
     )
+    if live and live["counters"]:
+        counts = ", ".join(f"{reason.replace('_', ' ')} {n}" for reason, n in live["counters"].items())
+        lines.append(f"service: {counts}")
+    for ban in report["bans"]:
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(ban["at"]))
+        lines.append(f"banned: worker {ban['worker_id']} (host {ban['host']}) at {when}: {ban['reason']}")
     lines.append("environments:")
     for env in report["environments"]:
         score = "   -   " if env["score"] is None else f"{env['score']:7.1f}"

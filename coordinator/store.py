@@ -11,8 +11,9 @@ moment resumes from the last committed iteration and computes exactly what the
 uninterrupted run would have.
 
 Readers (``poet status``, reports) open the file read-only; WAL keeps them from ever
-blocking the coordinator's writes.  Wall-clock data (``iteration_log``, ``live``) is
-kept apart so that ``state_digest`` covers exactly the POET state.
+blocking the coordinator's writes.  Wall-clock and service data (``iteration_log``,
+``live``, ``bans``) is kept apart so that ``state_digest`` covers exactly the POET
+state: a run whose lying worker was caught and banned ends with an honest run's digest.
 """
 
 from __future__ import annotations
@@ -160,7 +161,9 @@ class RunStore:
         lock = cls._writer_lock(path)
         db = sqlite_utils.Database(path)
         db.enable_wal()
-        return cls(path, db, readonly=False, lock=lock)
+        store = cls(path, db, readonly=False, lock=lock)
+        store._create_service_tables()  # runs made before these tables existed get them now
+        return store
 
     @staticmethod
     def _check(path: Path) -> None:
@@ -245,8 +248,28 @@ class RunStore:
             },
             pk="iteration",
         )
+        self._create_service_tables()
+
+    def _create_service_tables(self) -> None:
+        db = self.db
         db["live"].create(
-            {"id": int, "updated_at": float, "workers": int, "processes": int, "listen": str}, pk="id"
+            {
+                "id": int,
+                "updated_at": float,
+                "workers": int,
+                "processes": int,
+                "listen": str,
+                "security": str,
+                "counters": str,
+            },
+            pk="id",
+            if_not_exists=True,
+        )
+        for column in ("security", "counters"):  # a live table of an older run lacks them
+            if column not in db["live"].columns_dict:
+                db["live"].add_column(column, str)
+        db["bans"].create(
+            {"worker_id": str, "host": str, "reason": str, "at": float}, pk="worker_id", if_not_exists=True
         )
 
     # ------------------------------------------------------------ reading
@@ -336,19 +359,36 @@ class RunStore:
             if record.log:
                 db["iteration_log"].upsert({"iteration": record.iteration, **record.log}, pk="iteration")
 
-    def set_live(self, workers: int, processes: int, listen: str) -> None:
-        """Record the coordinator's live status (not POET state; not in the digest)."""
+    def set_live(self, workers: int, listen: str, security: str, counters: dict[str, int]) -> None:
+        """Record the coordinator's live status (not POET state; not in the digest).
+
+        ``processes`` is kept for older readers: since protocol 2 each worker is one process.
+        """
         with self.db.atomic():
             self.db["live"].upsert(
                 {
                     "id": 0,
                     "updated_at": time.time(),
                     "workers": workers,
-                    "processes": processes,
+                    "processes": workers,
                     "listen": listen,
+                    "security": security,
+                    "counters": json.dumps(dict(sorted(counters.items()))),
                 },
                 pk="id",
             )
+
+    def record_bans(self, bans: list[dict[str, Any]]) -> None:
+        """Keep banned workers (id, host, reason, unix time ``at``): a restarted coordinator refuses them."""
+        if bans:
+            with self.db.atomic():
+                self.db["bans"].upsert_all(bans, pk="worker_id")
+
+    def bans(self) -> list[dict[str, Any]]:
+        """The run's banned workers, oldest first (none for a run made before bans existed)."""
+        if "bans" not in self.db.table_names():
+            return []
+        return list(self.db.query("SELECT * FROM bans ORDER BY at"))
 
     def clear_live(self) -> None:
         """Say that no coordinator is running this run any more (on a clean shutdown)."""

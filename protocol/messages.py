@@ -9,11 +9,18 @@ The exchange, all through Zenoh queries (``protocol.keys``):
 
 1. ``info``: the worker asks for the run's protocol version and noise table
    (seed, size, checksum) and builds or loads that table.
-2. ``hello``: the worker introduces itself (id, versions, its table's checksum,
-   processes); the coordinator accepts or refuses it, saying what differs.
+2. ``hello``: the worker introduces itself (id, host, versions, its table's checksum,
+   a nonce); the coordinator accepts it, giving it a session key, or refuses it,
+   saying what differs and whether trying again can help.  The reply carries a proof
+   (an HMAC under the run's secret over the nonce and the reply), so a worker knows
+   that a refusal comes from its run's coordinator.
 3. ``work``: the worker sends the results of its last batch and asks for more; the
    coordinator answers with a job batch at once or holds the query until work exists
-   (long poll), answering an empty batch before the worker's timeout.
+   (long poll), answering an empty batch before the worker's timeout.  Who asks
+   (``WorkRequest``: id, epoch, session key, how many jobs) travels in the query's
+   attachment and the results (``ResultBatch``) in its payload, so the coordinator
+   checks the sender, and the payload's size against what the sender holds, before
+   it decodes any result.
 4. ``params``: the worker fetches controller parameters by content hash, once.
 
 A job is either ``mirrored`` (rollouts of theta + sigma*eps_i and theta - sigma*eps_i
@@ -35,7 +42,12 @@ from protocol.controller import PARAMETER_COUNT, ParameterError, check_parameter
 from protocol.encoding import EncodingError, EnvEncoding
 from protocol.noise_table import MAX_SIZE as NOISE_MAX_SIZE
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
+# Size limits, checked before a message is decoded.  A results payload may also be
+# no larger than ``results_allowance`` of what its sender holds.
+MAX_MESSAGE_BYTES = 16 * 1024  # info, hello, params and the work request header
+MAX_RESULTS_BYTES = 16 * 1024 * 1024
+_ALLOWANCE_BASE, _ALLOWANCE_PER_JOB, _ALLOWANCE_PER_ROLLOUT = 4096, 2304, 32
 MAX_STEPS_LIMIT = 100_000
 MAX_ID = 2**63 - 1
 KINDS = ("mirrored", "eval")
@@ -151,20 +163,49 @@ class RunInfo:
         )
 
 
+def _key_text(data: dict, name: str, where: str) -> str:
+    """A key-safe text (a worker id, a host name): non-empty, no '/', '*' or whitespace."""
+    value = _text(data, name, where, 100)
+    if not value or any(c in value for c in "/*$#? \t\n"):
+        raise ProtocolError(
+            f"{where}.{name}: {value!r} must be non-empty, without '/', '*', '$', '#', '?' or spaces"
+        )
+    return value
+
+
+def _hex(data: dict, name: str, where: str, length: int, optional: bool = False) -> str:
+    value = _text(data, name, where, length)
+    if optional and not value:
+        return value
+    if len(value) != length or any(c not in "0123456789abcdef" for c in value):
+        raise ProtocolError(f"{where}.{name}: expected {length} lowercase hex digits")
+    return value
+
+
+NONCE_HEX = 32
+SESSION_HEX = 32
+PROOF_HEX = 64
+
+
 @dataclass(frozen=True)
 class Hello:
     """A worker process introducing itself.
 
     ``fingerprint`` hashes a few fixed rollouts computed by this host: two hosts whose
     CPU, NumPy or Box2D build compute episodes differently have different ones, and
-    mixing them would make a run depend on which host ran which job.
+    mixing them would make a run depend on which host ran which job.  ``host`` is the
+    name the worker gives for its machine (shown in logs and bans; not verified).
+    ``nonce`` is fresh per hello: the reply's proof covers it, so an old reply cannot
+    be replayed.  ``local_key`` is set only by the coordinator's own local workers.
     """
 
     worker_id: str
     package: str
     noise_checksum: str
-    processes: int
     fingerprint: str = ""
+    host: str = "unknown"
+    nonce: str = "0" * NONCE_HEX
+    local_key: str = ""
     protocol: int = PROTOCOL_VERSION
 
     TYPE = "hello"
@@ -175,43 +216,87 @@ class Hello:
             "protocol": self.protocol,
             "package": self.package,
             "noise_checksum": self.noise_checksum,
-            "processes": self.processes,
             "fingerprint": self.fingerprint,
+            "host": self.host,
+            "nonce": self.nonce,
+            "local_key": self.local_key,
         }
 
     @classmethod
     def parse(cls, data: dict) -> Hello:
         w = cls.TYPE
-        worker_id = _text(data, "worker_id", w, 100)
-        if not worker_id or "/" in worker_id or "*" in worker_id:
-            raise ProtocolError(f"hello.worker_id: {worker_id!r} must be non-empty without '/' or '*'")
         return cls(
-            worker_id,
+            _key_text(data, "worker_id", w),
             _text(data, "package", w),
             _text(data, "noise_checksum", w),
-            _int(data, "processes", w, 1, 4096),
             _text(data, "fingerprint", w, 64),
+            _key_text(data, "host", w),
+            _hex(data, "nonce", w, NONCE_HEX),
+            _text(data, "local_key", w, 64),
             _int(data, "protocol", w),
         )
 
 
 @dataclass(frozen=True)
 class HelloReply:
-    """Accepted, or refused with the reason (what differs)."""
+    """Accepted (with the worker's session key), or refused with the reason (what differs).
+
+    ``final``: trying again cannot help (a version, table or fingerprint mismatch, a
+    ban); otherwise the worker retries (the run is full, its liveliness token was not
+    seen yet).  ``proof`` is ``reply_proof(secret, nonce, accepted, final, reason,
+    epoch, session)``, empty on a run without a secret.  A reply of another protocol
+    version is read as a final refusal (it still says what differs), whose proof,
+    if any, covers those same fields with ``final`` true and no session.
+    """
 
     accepted: bool
     reason: str
     epoch: str
+    final: bool = True
+    session: str = ""
+    proof: str = ""
 
     TYPE = "hello_reply"
 
     def fields(self) -> dict:
-        return {"accepted": self.accepted, "reason": self.reason, "epoch": self.epoch}
+        return {
+            "accepted": self.accepted,
+            "final": self.final,
+            "reason": self.reason,
+            "epoch": self.epoch,
+            "session": self.session,
+            "proof": self.proof,
+        }
+
+    def proof_fields(self, nonce: str) -> tuple:
+        """What the proof covers, in order."""
+        return (nonce, self.accepted, self.final, self.reason, self.epoch, self.session)
 
     @classmethod
     def parse(cls, data: dict) -> HelloReply:
         w = cls.TYPE
-        return cls(_get(data, "accepted", bool, w), _text(data, "reason", w, 2000), _text(data, "epoch", w))
+        accepted = _get(data, "accepted", bool, w)
+        reason, epoch = _text(data, "reason", w, 2000), _text(data, "epoch", w)
+        if data.get("v") != PROTOCOL_VERSION:  # a refusal, final: another version cannot work with this one
+            return cls(
+                False,
+                reason,
+                epoch,
+                True,
+                "",
+                _hex(data, "proof", w, PROOF_HEX, True) if "proof" in data else "",
+            )
+        session = _hex(data, "session", w, SESSION_HEX, optional=True)
+        if accepted and not session:
+            raise ProtocolError(f"{w}.session: an accepted hello needs a session key")
+        return cls(
+            accepted,
+            reason,
+            epoch,
+            _get(data, "final", bool, w),
+            session,
+            _hex(data, "proof", w, PROOF_HEX, True),
+        )
 
 
 @dataclass(frozen=True)
@@ -363,52 +448,87 @@ class JobFailure:
 
 @dataclass(frozen=True)
 class WorkRequest:
-    """A worker's results (and failures) for its last batch and how many jobs it wants next."""
+    """Who asks for work (in the query's attachment): id, epoch, session key, jobs wanted."""
 
     worker_id: str
     epoch: str
     want: int
-    results: tuple[JobResult, ...] = ()
-    failures: tuple[JobFailure, ...] = ()
+    session: str = "0" * SESSION_HEX
 
     TYPE = "work"
 
     def fields(self) -> dict:
+        return {"worker_id": self.worker_id, "epoch": self.epoch, "session": self.session, "want": self.want}
+
+    @classmethod
+    def parse(cls, data: dict) -> WorkRequest:
+        w = cls.TYPE
+        return cls(
+            _key_text(data, "worker_id", w),
+            _text(data, "epoch", w),
+            _int(data, "want", w, 0, 10_000),
+            _hex(data, "session", w, SESSION_HEX),
+        )
+
+
+def results_allowance(jobs: int, rollouts: int) -> int:
+    """The largest results payload a worker holding ``jobs`` jobs of ``rollouts`` rollouts may send.
+
+    An encoded result is ~60 bytes plus 13 a rollout, a failure at most ~2,100; the
+    allowance is about twice that, so no honest batch comes near it, and a sender can
+    never make the coordinator decode much more than what it was given to compute.
+    """
+    return _ALLOWANCE_BASE + _ALLOWANCE_PER_JOB * jobs + _ALLOWANCE_PER_ROLLOUT * rollouts
+
+
+@dataclass(frozen=True)
+class ResultBatch:
+    """A worker's results (and failures) for its last batch (the work query's payload)."""
+
+    results: tuple[JobResult, ...] = ()
+    failures: tuple[JobFailure, ...] = ()
+
+    TYPE = "results"
+
+    def fields(self) -> dict:
         return {
-            "worker_id": self.worker_id,
-            "epoch": self.epoch,
-            "want": self.want,
             "results": [result.fields() for result in self.results],
             "failures": [failure.fields() for failure in self.failures],
         }
 
     @classmethod
-    def parse(cls, data: dict) -> WorkRequest:
+    def parse(cls, data: dict) -> ResultBatch:
         w = cls.TYPE
         results = tuple(
-            JobResult.parse(r, f"work.results[{i}]") for i, r in enumerate(_list(data, "results", w))
+            JobResult.parse(r, f"{w}.results[{i}]") for i, r in enumerate(_list(data, "results", w))
         )
         failures = tuple(
-            JobFailure.parse(f, f"work.failures[{i}]") for i, f in enumerate(_list(data, "failures", w))
+            JobFailure.parse(f, f"{w}.failures[{i}]") for i, f in enumerate(_list(data, "failures", w))
         )
-        worker_id, epoch = _text(data, "worker_id", w, 100), _text(data, "epoch", w)
-        return cls(worker_id, epoch, _int(data, "want", w, 0, 10_000), results, failures)
+        return cls(results, failures)
 
 
 @dataclass(frozen=True)
 class ParamsRequest:
-    """A worker asking for the parameter vector with a content hash."""
+    """A worker asking for the parameter vector with a content hash (with its session key)."""
 
     params: str
+    worker_id: str = "none"
+    session: str = "0" * SESSION_HEX
 
     TYPE = "params"
 
     def fields(self) -> dict:
-        return {"params": self.params}
+        return {"params": self.params, "worker_id": self.worker_id, "session": self.session}
 
     @classmethod
     def parse(cls, data: dict) -> ParamsRequest:
-        return cls(_text(data, "params", cls.TYPE, 64))
+        w = cls.TYPE
+        return cls(
+            _text(data, "params", w, 64),
+            _key_text(data, "worker_id", w),
+            _hex(data, "session", w, SESSION_HEX),
+        )
 
 
 @dataclass(frozen=True)
@@ -444,12 +564,13 @@ class ParamsReply:
 
 
 MESSAGE_TYPES = {
-    cls.TYPE: cls for cls in (RunInfo, Hello, HelloReply, JobBatch, WorkRequest, ParamsRequest, ParamsReply)
+    cls.TYPE: cls
+    for cls in (RunInfo, Hello, HelloReply, JobBatch, WorkRequest, ResultBatch, ParamsRequest, ParamsReply)
 }
 # The handshake stays readable across protocol versions, so that a mismatch can be
 # refused with a message saying what differs instead of failing to parse.
 HANDSHAKE_TYPES = (RunInfo, Hello, HelloReply)
-Message = RunInfo | Hello | HelloReply | JobBatch | WorkRequest | ParamsRequest | ParamsReply
+Message = RunInfo | Hello | HelloReply | JobBatch | WorkRequest | ResultBatch | ParamsRequest | ParamsReply
 
 
 def encode(message: Message) -> bytes:
@@ -457,8 +578,10 @@ def encode(message: Message) -> bytes:
     return msgpack.packb({"v": PROTOCOL_VERSION, "type": message.TYPE, **message.fields()}, use_bin_type=True)
 
 
-def decode(data: bytes, expected: type | None = None) -> Message:
-    """Parse and check a message; ``expected`` restricts its type."""
+def decode(data: bytes, expected: type | None = None, limit: int | None = None) -> Message:
+    """Parse and check a message (of at most ``limit`` bytes); ``expected`` restricts its type."""
+    if limit is not None and len(data) > limit:
+        raise ProtocolError(f"message: {len(data)} bytes, more than the {limit} allowed")
     try:
         raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as error:  # msgpack raises several unrelated types for bad input

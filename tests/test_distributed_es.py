@@ -22,15 +22,18 @@ from coordinator.es import ESConfig, es_update, fresh_state
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService
 from protocol.controller import initial_parameters
+from protocol.credentials import SECRET_ENV_VAR, new_secret
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec, params_hash
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
+from protocol.transport import SessionOptions
 
 ENV = EnvSpec(EnvEncoding.from_dict({"stump_height": [0.2, 0.5], "roughness": 0.5}), 5)
 ES = ESConfig(population=16)
 STEPS = 6
 MAX_STEPS = 80
+SECRET = new_secret()
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +55,8 @@ def _worker(service: RolloutService, cache: Path) -> subprocess.Popen:
         "--cache-dir",
         str(cache),
     ]
-    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    env = {**os.environ, SECRET_ENV_VAR: SECRET}  # remote workers: verification checks their results
+    return subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
 
 
 def _wait_for(condition: Callable[[], bool], timeout: float) -> None:
@@ -82,7 +86,8 @@ def _es_run(service: RolloutService, table: NoiseTable, between_steps: Callable[
 
 def _with_workers(cache: Path, count: int, between_steps: Callable[[int, RolloutService, list], None]):
     table = NoiseTable.open(seed=2, size=2**18, cache_dir=cache)
-    with RolloutService(free_endpoint(), table, namespace=f"poet/es-{os.getpid()}-{count}") as service:
+    namespace = f"poet/es-{os.getpid()}-{count}"
+    with RolloutService(free_endpoint(), table, SessionOptions(SECRET), namespace) as service:
         workers = [_worker(service, cache) for _ in range(count)]
         try:
             return _es_run(service, table, lambda step: between_steps(step, service, workers)), service
@@ -127,9 +132,9 @@ def test_a_killed_and_replaced_worker_changes_nothing(one_worker: list[str], cac
         if step == 3:  # the replacement joins before the next step's jobs go out
             _wait_for(killed.is_set, timeout=60)
             workers.append(_worker(service, cache))
-            _wait_for(lambda: service.counters["hellos_accepted"] >= 3, timeout=60)
+            _wait_for(lambda: service.counters["workers_joined"] >= 3, timeout=60)
 
     hashes, service = _with_workers(cache, 2, kill_then_replace)
     assert killed.is_set()
     assert hashes == one_worker
-    assert service.counters["hellos_accepted"] >= 3
+    assert service.counters["workers_joined"] >= 3

@@ -24,7 +24,7 @@ from coordinator.es import (
     fresh_state,
     propose,
 )
-from coordinator.scheduler import Scheduler
+from coordinator.service.scheduler import Scheduler
 from protocol.controller import PARAMETER_COUNT, ParameterError, initial_parameters
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec, Job, JobResult

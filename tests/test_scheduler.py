@@ -7,7 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from coordinator.scheduler import MAX_FAILURES, Scheduler
+from coordinator.service.scheduler import MAX_FAILURES, Scheduler
 from protocol.encoding import FLAT
 from protocol.messages import EnvSpec, Job, JobResult
 
@@ -69,15 +69,19 @@ def test_expired_leases_are_reissued_and_the_first_result_wins() -> None:
     assert scheduler.counters["results_duplicate"] == 1
 
 
-def test_a_late_result_for_a_requeued_job_is_accepted_and_the_job_leaves_the_queue() -> None:
+def test_only_the_lease_holder_can_complete_a_job() -> None:
     scheduler = Scheduler(lease_s=1)
     ticket = scheduler.submit(_jobs(1))
     scheduler.take("a", 1, now=0)
+    assert scheduler.complete(_result(0), "intruder") == "not_lease_holder"
     scheduler.expire(now=2)
     assert scheduler.pending == 1
-    assert scheduler.complete(_result(0), "a") == "accepted"
-    assert scheduler.pending == 0 and ticket.done
-    assert scheduler.take("b", 1, now=3) == []
+    assert scheduler.complete(_result(0), "a") == "not_lease_holder"  # too late: no lease any more
+    assert scheduler.pending == 1 and not ticket.done
+    scheduler.take("b", 1, now=3)
+    assert scheduler.complete(_result(0), "a") == "not_lease_holder"
+    assert scheduler.complete(_result(0), "b") == "accepted" and ticket.done
+    assert scheduler.counters["results_not_lease_holder"] == 3
 
 
 def test_lost_worker_jobs_are_requeued() -> None:
@@ -95,14 +99,14 @@ def test_unknown_and_invalid_results() -> None:
     ticket = scheduler.submit(_jobs(1, pairs=3))
     scheduler.take("a", 1, now=0)
     assert scheduler.complete(_result(99, rollouts=6), "a") == "unknown"
-    assert scheduler.complete(_result(0, rollouts=2), "intruder") == "invalid"  # the job has 6 rollouts
-    assert scheduler.leased == 1  # a non-holder's bad result does not cancel a's lease
+    assert scheduler.complete(_result(0, rollouts=2), "intruder") == "not_lease_holder"
+    assert scheduler.leased == 1  # a non-holder's result does not cancel a's lease
     assert scheduler.complete(_result(0, rollouts=2), "a") == "invalid"
     assert scheduler.pending == 1 and not ticket.done  # re-queued for another try
     scheduler.take("b", 1, now=1)
     assert scheduler.complete(_result(0, rollouts=6), "b") == "accepted"
     assert ticket.done
-    assert scheduler.counters["results_unknown"] == 1 and scheduler.counters["results_invalid"] == 2
+    assert scheduler.counters["results_unknown"] == 1 and scheduler.counters["results_invalid"] == 1
 
 
 def test_bad_lease() -> None:

@@ -12,31 +12,32 @@ from collections.abc import Iterator
 import msgpack
 import numpy as np
 import pytest
-import zenoh
+from peers import Peer
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import fake_rewards, run_standin
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
 from protocol import keys
+from protocol.credentials import new_secret
 from protocol.encoding import EnvEncoding
 from protocol.messages import (
     Hello,
     HelloReply,
-    JobBatch,
     JobResult,
     ParamsReply,
     ParamsRequest,
-    RunInfo,
+    ResultBatch,
     WorkRequest,
     decode,
     encode,
 )
 from protocol.noise_table import NoiseTable
-from protocol.transport import client_config
+from protocol.transport import SessionOptions
 
 NS = "poet/test-service"
 ENV = EnvEncoding.from_dict({"stump_height": [0.2, 0.4]})
+OPTIONS = SessionOptions(new_secret())
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +47,7 @@ def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
 
 @pytest.fixture
 def service(table: NoiseTable) -> Iterator[RolloutService]:
-    with RolloutService(free_endpoint(), table, namespace=NS, lease_s=30) as svc:
+    with RolloutService(free_endpoint(), table, OPTIONS, namespace=NS, lease_s=30) as svc:
         yield svc
 
 
@@ -60,7 +61,9 @@ class Standins:
 
     def add(self, count: int = 1, want: int = 4) -> None:
         for _ in range(count):
-            thread = threading.Thread(target=run_standin, args=(self.service.listen, NS, self.stop, want))
+            thread = threading.Thread(
+                target=run_standin, args=(self.service.listen, NS, self.stop, OPTIONS, want)
+            )
             thread.start()
             self.threads.append(thread)
 
@@ -101,32 +104,21 @@ def test_jobs_run_and_come_back_in_order(service: RolloutService, standins: Stan
     assert service.scheduler.counters["results_accepted"] == 18
 
 
-def _client(service: RolloutService) -> zenoh.Session:
-    return zenoh.open(client_config(service.listen))
-
-
-def _ask(session: zenoh.Session, key: str, payload: bytes | None, timeout: float = 5.0):
-    replies = list(session.get(key, payload=payload, timeout=timeout))
-    return replies[0] if replies else None
-
-
-def _hello(session: zenoh.Session, service: RolloutService, worker_id: str, **changes) -> HelloReply:
-    info = decode(_ask(session, keys.info_key(NS), None).ok.payload.to_bytes(), RunInfo)
-    fields = {"package": service.package, "noise_checksum": info.noise_checksum, "processes": 1, **changes}
-    reply = _ask(session, keys.hello_key(NS), encode(Hello(worker_id, **fields)))
-    return decode(reply.ok.payload.to_bytes(), HelloReply)
+def _peer(service: RolloutService) -> Peer:
+    return Peer(service.listen, OPTIONS, NS)
 
 
 def test_hello_refused_when_checksum_or_version_differs(service: RolloutService) -> None:
-    with _client(service) as session:
-        refused = _hello(session, service, "w-bad-table", noise_checksum="0" * 64)
-        assert not refused.accepted and "noise table checksum" in refused.reason
-        refused = _hello(session, service, "w-old", protocol=99)
+    with _peer(service) as peer:
+        refused = peer.hello("w-bad-table", service.package, noise_checksum="0" * 64)
+        assert not refused.accepted and refused.final and "noise table checksum" in refused.reason
+        assert service.table.checksum not in refused.reason  # says what differs, not what is expected
+        refused = peer.hello("w-old", service.package, protocol=99)
         assert not refused.accepted and "protocol version: worker 99" in refused.reason
-        refused = _hello(session, service, "w-other", package="0.0.1")
+        refused = peer.hello("w-other", "0.0.1")
         assert not refused.accepted and "package version: worker 0.0.1" in refused.reason
-        assert _hello(session, service, "w-good").accepted
-    assert service.counters["hellos_refused"] == 3
+        assert peer.hello("w-good", service.package).accepted
+    assert service.counters["hello_refused_mismatch"] == 3
 
 
 def test_lost_worker_jobs_are_rerun_elsewhere_with_the_same_outcome(
@@ -135,13 +127,11 @@ def test_lost_worker_jobs_are_rerun_elsewhere_with_the_same_outcome(
     plan, mirrored, _ = _plan(service)
     runner = threading.Thread(target=plan.run)
     runner.start()
-    with _client(service) as session:  # a worker that takes jobs and dies without answering
-        epoch = _hello(session, service, "w-doomed").epoch
-        token = session.liveliness().declare_token(keys.worker_token_key(NS, "w-doomed"))
-        reply = _ask(session, keys.work_key(NS), encode(WorkRequest("w-doomed", epoch, 10)))
-        taken = decode(reply.ok.payload.to_bytes(), JobBatch).jobs
+    with _peer(service) as peer:  # a worker that takes jobs and dies without answering
+        hello = peer.hello("w-doomed", service.package)
+        taken = peer.work("w-doomed", hello, 10).jobs
         assert len(taken) == 10
-        del token
+        peer.drop_token("w-doomed")
     standins.add(2)
     runner.join(timeout=30)
     assert not runner.is_alive()
@@ -152,19 +142,16 @@ def test_lost_worker_jobs_are_rerun_elsewhere_with_the_same_outcome(
 def test_waiting_workers_get_equally_wide_shares(service: RolloutService, standins: Standins) -> None:
     plan, mirrored, _ = _plan(service)  # 18 jobs, 101 rollouts: 16 jobs of 6, one of 4, one of 1
     runner = threading.Thread(target=plan.run)
-    with _client(service) as session:
-        tokens, taken = [], []
-        for name in ("w-a", "w-b"):
-            epoch = _hello(session, service, name).epoch
-            tokens.append(session.liveliness().declare_token(keys.worker_token_key(NS, name)))
+    with _peer(service) as peer:
+        hellos = {name: peer.hello(name, service.package) for name in ("w-a", "w-b")}
         runner.start()
-        for name in ("w-a", "w-b"):  # both want everything; the first one's poll waits for the jobs
-            reply = _ask(session, keys.work_key(NS), encode(WorkRequest(name, epoch, 64)))
-            taken.append(sum(job.rollouts for job in decode(reply.ok.payload.to_bytes(), JobBatch).jobs))
+        taken = []
+        for name, hello in hellos.items():  # both want everything; the first one's poll waits for the jobs
+            taken.append(sum(job.rollouts for job in peer.work(name, hello, 64).jobs))
         # At most half of the 101 each: the second worker's batch is as wide as the first's.
         assert taken == [48, 48]
-        for token in tokens:
-            token.undeclare()
+        for name in hellos:
+            peer.drop_token(name)
     standins.add(2)
     runner.join(timeout=30)
     assert not runner.is_alive()
@@ -173,28 +160,27 @@ def test_waiting_workers_get_equally_wide_shares(service: RolloutService, standi
 
 def test_stale_and_unknown_results_are_ignored_and_counted(service: RolloutService) -> None:
     result = JobResult(12345, np.zeros(2), np.zeros(2, np.int32), np.zeros(2, bool), 0.0)
-    with _client(service) as session:
-        stale = decode(
-            _ask(
-                session, keys.work_key(NS), encode(WorkRequest("w", "old-epoch", 0, (result,)))
-            ).ok.payload.to_bytes()
-        )
+    with _peer(service) as peer:
+        hello = peer.hello("w-known", service.package)
+        stale = peer.work("w-known", hello, 0, (result,), epoch="old-epoch")
         assert "stale epoch" in stale.refused
-        epoch = _hello(session, service, "w-known").epoch
-        _ask(session, keys.work_key(NS), encode(WorkRequest("w-known", epoch, 0, (result,))))
-    assert service.counters["results_stale_epoch"] == 1
-    assert service.scheduler.counters["results_unknown"] == 1
+        peer.work("w-known", hello, 0, (result,))
+    assert service.counters["work_refused_stale_epoch"] == 1
+    assert service.counters["results_dropped_unknown"] == 1
 
 
 def test_params_are_served_by_hash(service: RolloutService) -> None:
     params = np.random.default_rng(0).normal(size=2804)
     name = service.add_params(params)
-    with _client(service) as session:
-        reply = decode(_ask(session, keys.params_key(NS), encode(ParamsRequest(name))).ok.payload.to_bytes())
+    with _peer(service) as peer:
+        hello = peer.hello("w-params", service.package)
+        reply = decode(peer.params("w-params", hello, name).ok.payload.to_bytes())
         np.testing.assert_array_equal(reply.values, params)
         service.release_params(name)
-        reply = decode(_ask(session, keys.params_key(NS), encode(ParamsRequest(name))).ok.payload.to_bytes())
+        reply = decode(peer.params("w-params", hello, name).ok.payload.to_bytes())
         assert isinstance(reply, ParamsReply) and reply.values is None and "unknown" in reply.reason
+        refused = peer.params("w-params", HelloReply(True, "", hello.epoch, session="0" * 32), name)
+        assert refused.ok is None and "session key" in refused.err.payload.to_bytes().decode()
 
 
 def _mutations(valid: bytes, rng: random.Random) -> Iterator[bytes]:
@@ -208,10 +194,10 @@ def _mutations(valid: bytes, rng: random.Random) -> Iterator[bytes]:
         yield bytes(data)
     yield valid[: len(valid) // 2]
     yield msgpack.packb(
-        {"v": 1, "type": "work", "worker_id": "x", "epoch": "e", "want": 10**9, "results": []}
+        {"v": 2, "type": "work", "worker_id": "x", "epoch": "e", "want": 10**9, "session": "0"}
     )
     yield msgpack.packb([1, 2, 3])
-    yield msgpack.packb({"v": 1, "type": "work", "worker_id": 5, "epoch": None, "want": -1, "results": "no"})
+    yield msgpack.packb({"v": 2, "type": "results", "results": "no", "failures": [1]})
 
 
 def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
@@ -220,19 +206,11 @@ def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
     caplog.set_level(logging.CRITICAL, logger="poet.service")
     rng = random.Random(1234)
     result = JobResult(0, np.zeros(2), np.zeros(2, np.int32), np.zeros(2, bool), 0.0)
-    valid = {
-        keys.info_key(NS): b"",
-        keys.hello_key(NS): encode(Hello("fuzz", service.package, service.table.checksum, 1)),
-        keys.work_key(NS): encode(WorkRequest("fuzz", service.epoch, 2, (result,))),
-        keys.params_key(NS): encode(ParamsRequest("ab" * 16)),
-    }
     nan_result = msgpack.packb(
         {
-            "v": 1,
-            "type": "work",
-            "worker_id": "fuzz",
-            "epoch": service.epoch,
-            "want": 0,
+            "v": 2,
+            "type": "results",
+            "failures": [],
             "results": [
                 {
                     "id": 0,
@@ -244,13 +222,27 @@ def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
             ],
         }
     )
-    with _client(service) as session:
-        _ask(session, keys.work_key(NS), nan_result, timeout=2)
-        for key, message in valid.items():
-            for payload in _mutations(message, rng):
-                _ask(session, key, payload, timeout=2)
+    with _peer(service) as peer:
+        hello = peer.hello("fuzz", service.package)
+        header = encode(WorkRequest("fuzz", hello.epoch, 0, hello.session))
+        results = encode(ResultBatch((result,)))
+        peer.ask(keys.work_key(NS), nan_result, header, timeout=2)
+        cases = [
+            (keys.info_key(NS), b"", None),
+            (keys.hello_key(NS), encode(Hello("fuzz2", service.package, service.table.checksum)), None),
+            (keys.work_key(NS), header, results),  # the request header fuzzed, then the results
+            (keys.work_key(NS), results, header),
+            (keys.params_key(NS), encode(ParamsRequest("ab" * 16, "fuzz", hello.session)), None),
+        ]
+        for key, message, other in cases:
+            for mutated in _mutations(message, rng):
+                if key == keys.work_key(NS) and message is header:
+                    peer.ask(key, other, mutated, timeout=2)
+                else:
+                    peer.ask(key, mutated, other, timeout=2)
     assert service._thread.is_alive()
-    assert service.counters["rejected_work"] > 10 and service.counters["dispatcher_errors"] == 0
+    assert service.counters["rejected_work"] > 20 and service.counters["dispatcher_errors"] == 0
+    assert service.counters["rejected_hello"] > 10 and service.counters["rejected_params"] > 10
     standins.add(2)
     plan, mirrored, evaluation = _plan(service)
     plan.run()
@@ -295,9 +287,9 @@ def test_an_interrupted_run_withdraws_its_jobs(service: RolloutService) -> None:
 
 def test_listen_endpoint_taken_or_malformed(service: RolloutService, table: NoiseTable) -> None:
     with pytest.raises(ServiceError, match="cannot listen on"):
-        RolloutService(service.listen, table, namespace=NS).start()
+        RolloutService(service.listen, table, OPTIONS, namespace=NS).start()
     with pytest.raises(ServiceError, match="not of the form"):
-        RolloutService("tcp/127.0.0.1:99999", table, namespace=NS).start()
+        RolloutService("tcp/127.0.0.1:99999", table, OPTIONS, namespace=NS).start()
 
 
 def test_fake_rewards_are_deterministic() -> None:
@@ -308,8 +300,8 @@ def test_fake_rewards_are_deterministic() -> None:
 
 
 def test_a_worker_computing_episodes_differently_is_refused(service: RolloutService) -> None:
-    with _client(service) as session:
-        assert _hello(session, service, "w-first", fingerprint="a" * 32).accepted
-        refused = _hello(session, service, "w-other-cpu", fingerprint="b" * 32)
+    with _peer(service) as peer:
+        assert peer.hello("w-first", service.package, fingerprint="a" * 32).accepted
+        refused = peer.hello("w-other-cpu", service.package, fingerprint="b" * 32)
         assert not refused.accepted and "rollout fingerprint: worker bbbb" in refused.reason
-        assert _hello(session, service, "w-same", fingerprint="a" * 32).accepted
+        assert peer.hello("w-same", service.package, fingerprint="a" * 32).accepted

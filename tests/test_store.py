@@ -78,7 +78,10 @@ def test_digest_covers_poet_state_but_not_wall_clock(tmp_path: Path) -> None:
         record = _record(initial_state(CONFIG), 0, score)
         record.log["finished_at"] = finished
         store.commit_iteration(record)
-        store.set_live(3, 6, "tcp/127.0.0.1:1")
+        store.set_live(3, "tcp/127.0.0.1:1", "authenticated", {"results_dropped_unknown": 2})
+        if name == "b":  # a ban is service data: a run that caught a liar has an honest run's digest
+            store.record_bans([{"worker_id": "w-1", "host": "h", "reason": "lied", "at": 1.0}])
+            assert [ban["worker_id"] for ban in store.bans()] == ["w-1"]
         digests.append(store.state_digest())
         store.close()
     assert digests[0] == digests[1] != digests[2]

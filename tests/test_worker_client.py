@@ -18,6 +18,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import msgpack
@@ -27,8 +28,10 @@ import pytest
 import zenoh
 
 from benchmarks.loopback import free_endpoint
+from coordinator.service.router import open_router
 from protocol import keys
 from protocol.controller import initial_parameters
+from protocol.credentials import SECRET_ENV_VAR, new_secret, reply_proof
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import (
     EnvSpec,
@@ -39,6 +42,7 @@ from protocol.messages import (
     JobResult,
     ParamsReply,
     ParamsRequest,
+    ResultBatch,
     RunInfo,
     WorkRequest,
     decode,
@@ -46,7 +50,7 @@ from protocol.messages import (
     params_hash,
 )
 from protocol.noise_table import NoiseTable
-from protocol.transport import router_config
+from protocol.transport import SessionOptions
 from worker.cli import parse_options
 from worker.client import REFUSED_EXIT
 from worker.perturbed import perturbed_rollouts
@@ -60,6 +64,8 @@ HILLY = EnvEncoding.from_dict({"roughness": 2.0, "stump_height": [0.2, 0.6]})
 THETAS = [initial_parameters(seed) for seed in range(2)]
 PARAMS = {params_hash(theta): theta for theta in THETAS}
 HASHES = list(PARAMS)
+SECRET = new_secret()
+SESSION_KEY = "5e" * 16
 
 
 def wait_until(condition: Callable[[], object], timeout: float, what: str) -> None:
@@ -92,7 +98,8 @@ class FakeCoordinator:
     Callbacks only queue the query (never block Zenoh's delivery); work requests that
     find no job are held for HOLD_S, then answered with an empty batch.  ``canned``
     holds, per key kind, replies given before the real ones: bytes as the payload,
-    text as an error reply.
+    text as an error reply, a callable as a function of the hello it answers.  It
+    authenticates workers with ``SECRET`` (or ``secret``) and proves it in hello replies.
     """
 
     def __init__(
@@ -101,7 +108,9 @@ class FakeCoordinator:
         checksum: str,
         epoch: str,
         jobs: Sequence[Job] = (),
-        canned: dict[str, list[bytes | str]] | None = None,
+        canned: dict[str, list] | None = None,
+        runtime_dir: Path | None = None,
+        secret: str = SECRET,
     ) -> None:
         self.checksum, self.epoch = checksum, epoch
         self.canned = canned or {}
@@ -112,7 +121,8 @@ class FakeCoordinator:
         self._inbox: queue.Queue = queue.Queue()
         self._held: list[tuple[float, zenoh.Query]] = []
         self._closed = threading.Event()
-        self.session = zenoh.open(router_config(endpoint))
+        self.secret = secret
+        self.session = open_router([endpoint], SessionOptions(secret), NAMESPACE, runtime_dir, 16)
         handlers = {
             "info": keys.info_key,
             "hello": keys.hello_key,
@@ -154,7 +164,9 @@ class FakeCoordinator:
         query.reply(query.key_expr, payload)
         query.drop()
 
-    def _reply_canned(self, query: zenoh.Query, reply: bytes | str) -> None:
+    def _reply_canned(self, query: zenoh.Query, reply) -> None:
+        if callable(reply):
+            reply = reply(decode(query.payload.to_bytes(), Hello), self.secret)
         if isinstance(reply, str):
             query.reply_err(reply.encode())
             query.drop()
@@ -168,24 +180,26 @@ class FakeCoordinator:
         hello = decode(payload, Hello)
         self.hellos.append(hello)
         accepted = hello.noise_checksum == self.checksum
-        reason = (
-            ""
-            if accepted
-            else f"noise table checksum: worker {hello.noise_checksum}, coordinator {self.checksum}"
-        )
-        self._reply(query, encode(HelloReply(accepted, reason, self.epoch)))
+        reason = "" if accepted else f"noise table checksum: worker {hello.noise_checksum} differs"
+        reply = HelloReply(accepted, reason, self.epoch, final=True, session=SESSION_KEY if accepted else "")
+        proof = reply_proof(self.secret, *reply.proof_fields(hello.nonce))
+        self._reply(query, encode(replace(reply, proof=proof)))
 
     def _on_params(self, query: zenoh.Query, payload: bytes) -> None:
-        name = decode(payload, ParamsRequest).params
+        request = decode(payload, ParamsRequest)
+        assert request.session == SESSION_KEY
+        name = request.params
         values = PARAMS.get(name)
         self._reply(query, encode(ParamsReply(name, values, "" if values is not None else "unknown")))
 
     def _on_work(self, query: zenoh.Query, payload: bytes) -> None:
-        request = decode(payload, WorkRequest)
+        request = decode(query.attachment.to_bytes(), WorkRequest)
+        batch = decode(payload, ResultBatch)
         if request.epoch != self.epoch or request.worker_id not in {h.worker_id for h in self.hellos}:
             self._reply(query, encode(JobBatch(self.epoch, refused=f"stale epoch {request.epoch}")))
             return
-        for result in request.results:
+        assert request.session == SESSION_KEY
+        for result in batch.results:
             self.results.setdefault(result.job_id, result)
         jobs, self.pending = self.pending[: request.want], self.pending[request.want :]
         self.handed[request.worker_id] = self.handed.get(request.worker_id, 0) + len(jobs)
@@ -212,8 +226,14 @@ class WorkerProgram:
             "--cache-dir",
             str(cache_dir),
         ]
+        env = {**os.environ, SECRET_ENV_VAR: SECRET}
         self.proc = subprocess.Popen(
-            command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True
+            command,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            start_new_session=True,
+            env=env,
         )
         self.lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -258,13 +278,14 @@ def table(cache_dir: Path) -> NoiseTable:
 class Launcher:
     """Starts fakes and worker programs and, at the end, closes or kills whatever it started."""
 
-    def __init__(self, cache_dir: Path) -> None:
+    def __init__(self, cache_dir: Path, runtime_dir: Path) -> None:
         self.cache_dir = cache_dir
+        self.runtime_dir = runtime_dir
         self.fakes: list[FakeCoordinator] = []
         self.programs: list[WorkerProgram] = []
 
     def fake(self, *args: object, **kwargs: object) -> FakeCoordinator:
-        self.fakes.append(FakeCoordinator(*args, **kwargs))
+        self.fakes.append(FakeCoordinator(*args, runtime_dir=self.runtime_dir, **kwargs))
         return self.fakes[-1]
 
     def worker(self, endpoint: str, processes: int = 1) -> WorkerProgram:
@@ -279,27 +300,25 @@ class Launcher:
 
 
 @pytest.fixture
-def start(cache_dir: Path, table: NoiseTable) -> Iterator[Launcher]:
+def start(cache_dir: Path, table: NoiseTable, tmp_path: Path) -> Iterator[Launcher]:
     """A launcher for one test; the table is built first so that no worker waits on its build."""
-    launcher = Launcher(cache_dir)
+    launcher = Launcher(cache_dir, tmp_path)
     try:
         yield launcher
     finally:
         launcher.cleanup()
 
 
-def refused_by_version(epoch: str) -> bytes:
+def refused_by_version(epoch: str):
     """A hello reply of a future protocol version, readable because the handshake is version-tolerant."""
-    return msgpack.packb(
-        {
-            "v": 2,
-            "type": "hello_reply",
-            "accepted": False,
-            "epoch": epoch,
-            "reason": "protocol version: worker 1, coordinator 2",
-        },
-        use_bin_type=True,
-    )
+    reason = "protocol version: worker 2, coordinator 3"
+
+    def reply(hello: Hello, secret: str) -> bytes:
+        proof = reply_proof(secret, hello.nonce, False, True, reason, epoch, "")
+        fields = {"v": 3, "type": "hello_reply", "accepted": False, "epoch": epoch, "reason": reason}
+        return msgpack.packb({**fields, "proof": proof}, use_bin_type=True)
+
+    return reply
 
 
 @pytest.mark.parametrize("case", ["checksum", "version"])
@@ -309,10 +328,10 @@ def test_a_refused_hello_ends_the_program_with_the_reason(
     endpoint = free_endpoint()
     if case == "checksum":
         fake = start.fake(endpoint, "f" * 64, "e1")
-        reason = f"noise table checksum: worker {table.checksum}, coordinator {'f' * 64}"
+        reason = f"noise table checksum: worker {table.checksum} differs"
     else:
         fake = start.fake(endpoint, table.checksum, "e1", canned={"hello": [refused_by_version("e1")]})
-        reason = "protocol version: worker 1, coordinator 2"
+        reason = "protocol version: worker 2, coordinator 3"
     program = start.worker(endpoint, processes=2)
     assert program.finish(timeout=30) == REFUSED_EXIT
     assert reason in program.output and "refused" in program.output
@@ -465,8 +484,77 @@ def test_a_cache_dir_that_cannot_be_created_is_a_usage_error(
     blocker = tmp_path / "file"
     blocker.write_text("")
     with pytest.raises(SystemExit) as exit_info:
-        parse_options(["--connect", "tcp/host:7447", "--cache-dir", str(blocker / "cache")])
+        parse_options(["--connect", "tcp/host:7447", "--insecure", "--cache-dir", str(blocker / "cache")])
     assert (
         exit_info.value.code == 2
         and f"--cache-dir {blocker / 'cache'}: cannot create it" in capsys.readouterr().err
     )
+
+
+def _files(tmp_path: Path) -> dict[str, str]:
+    """Files the security argument cases refer to, by name."""
+    contents = {
+        "short.secret": "abc\n",
+        "good.secret": SECRET + "\n",
+        "colon.secret": "a:" + "b" * 40 + "\n",
+        "mode.json5": '{ mode: "peer" }',
+        "broken.json5": "{ mode: ",
+        "fine.json5": "{ transport: { link: { tx: { batch_size: 32768 } } } }",
+        "cert.pem": "-----BEGIN CERTIFICATE-----\n",
+        "text.pem": "just text\n",
+    }
+    for name, text in contents.items():
+        (tmp_path / name).write_text(text)
+    return {name: str(tmp_path / name) for name in contents}
+
+
+@pytest.mark.parametrize(
+    "arguments, message",
+    [
+        ([], "no secret: give --secret-file PATH"),
+        (["--secret-file", "@missing.secret"], "missing.secret: no such file"),
+        (["--secret-file", "@short.secret"], "a secret has 22 to 256 characters, this one 3"),
+        (["--secret-file", "@colon.secret"], "may only hold letters, digits"),
+        (["--secret-file", "@good.secret", "--insecure"], "--insecure, yet a secret is given"),
+        (["--insecure", "--tls-cert", "@cert.pem"], "--tls-cert and --tls-key go together"),
+        (["--insecure", "--tls-ca", "@text.pem"], "text.pem: not a PEM file"),
+        (["--insecure", "--tls-ca", "@cert.pem"], "TLS files are given, but the endpoint is not tls/"),
+        (["--insecure", "--zenoh-config", "@missing.json5"], "missing.json5: no such file"),
+        (["--insecure", "--zenoh-config", "@broken.json5"], "not a valid Zenoh configuration"),
+        (
+            ["--insecure", "--zenoh-config", "@mode.json5"],
+            'it sets mode to "peer", which poet sets to "client"',
+        ),
+    ],
+)
+def test_bad_security_arguments_exit_with_code_2(
+    arguments: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch
+) -> None:
+    for name in (SECRET_ENV_VAR, "POET_SECRET_FILE"):
+        monkeypatch.delenv(name, raising=False)
+    files = {**_files(tmp_path), "missing.secret": str(tmp_path / "missing.secret")}
+    files["missing.json5"] = str(tmp_path / "missing.json5")
+    filled = [files[argument[1:]] if argument.startswith("@") else argument for argument in arguments]
+    with pytest.raises(SystemExit) as exit_info:
+        parse_options(["--connect", "tcp/host:7447", *filled])
+    assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_tls_endpoint_needs_the_coordinators_ca(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        parse_options(["--connect", "tls/host:7447", "--insecure"])
+    assert "a tls/ endpoint needs --tls-ca" in capsys.readouterr().err
+
+
+def test_the_secret_comes_from_the_flag_or_the_environment(tmp_path: Path, monkeypatch) -> None:
+    files = _files(tmp_path)
+    monkeypatch.setenv(SECRET_ENV_VAR, "e" * 40)
+    assert (
+        parse_options(["--connect", "tcp/h:1", "--secret-file", files["good.secret"]])[0].session.secret
+        == SECRET
+    )
+    assert parse_options(["--connect", "tcp/h:1"])[0].session.secret == "e" * 40
+    monkeypatch.delenv(SECRET_ENV_VAR)
+    monkeypatch.setenv("POET_SECRET_FILE", files["good.secret"])
+    options, _ = parse_options(["--connect", "tcp/h:1", "--zenoh-config", files["fine.json5"]])
+    assert options.session.secret == SECRET and options.session.zenoh_config == files["fine.json5"]

@@ -7,7 +7,7 @@ import pytest
 
 from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, EnvEncoding
-from protocol.messages import EnvSpec, Job, JobResult, WorkRequest, decode, encode, params_hash
+from protocol.messages import EnvSpec, Job, JobResult, ResultBatch, decode, encode, params_hash
 from protocol.noise_table import NoiseTable
 from worker import jobs as jobs_module
 from worker.jobs import BatchSizer, ParamsCache, run_jobs
@@ -142,9 +142,8 @@ def test_an_eval_group_that_raises_fails_only_its_bad_job(
 def test_results_survive_the_wire(table: NoiseTable) -> None:
     batch = [mirrored(1, HASHES[0], [5, 6]), evaluation(2, HASHES[1], EnvSpec(HILLY, 3))]
     outcome = run_jobs(batch, table, ParamsCache(CountingFetch()))
-    request = WorkRequest("host-1-abc", "epoch-1", 3, outcome.results)
-    decoded = decode(encode(request), WorkRequest)
-    assert isinstance(decoded, WorkRequest) and len(decoded.results) == 2
+    decoded = decode(encode(ResultBatch(outcome.results)), ResultBatch)
+    assert isinstance(decoded, ResultBatch) and len(decoded.results) == 2
     for sent, received in zip(outcome.results, decoded.results):
         assert isinstance(received, JobResult) and received.job_id == sent.job_id
         np.testing.assert_array_equal(received.rewards, sent.rewards)

@@ -23,9 +23,23 @@ from multiprocessing.process import BaseProcess
 from pathlib import Path
 from types import FrameType
 
+from protocol.credentials import (
+    LOCAL_KEY_ENV_VAR,
+    SECRET_ENV_VAR,
+    SECRET_FILE_ENV_VAR,
+    SecretError,
+    secret_from_environment,
+)
 from protocol.keys import DEFAULT_NAMESPACE, check_namespace
 from protocol.noise_table import CACHE_ENV_VAR, default_cache_dir
-from protocol.transport import EndpointError, check_endpoint
+from protocol.transport import (
+    EndpointError,
+    SessionOptions,
+    TlsFiles,
+    TransportError,
+    check_endpoint,
+    client_config,
+)
 from worker.client import REFUSED_EXIT, WorkerOptions, process_main
 
 MAX_PROCESSES = 4096  # the hello message's limit
@@ -67,7 +81,7 @@ def _parser() -> argparse.ArgumentParser:
         required=True,
         type=_endpoint,
         metavar="tcp/HOST:PORT",
-        help="the coordinator's Zenoh endpoint, e.g. tcp/10.0.0.5:7447",
+        help="the coordinator's Zenoh endpoint, e.g. tcp/10.0.0.5:7447 or tls/coordinator.example:7447",
     )
     parser.add_argument(
         "--processes",
@@ -87,6 +101,26 @@ def _parser() -> argparse.ArgumentParser:
         metavar="DIR",
         help=f"where the noise table is cached (default: ${CACHE_ENV_VAR} or ~/.cache/poet)",
     )
+    security = parser.add_argument_group("security (see README, Security)")
+    security.add_argument(
+        "--secret-file",
+        metavar="PATH",
+        help=f"the run's secret, as the coordinator printed it (default: ${SECRET_ENV_VAR} itself, "
+        f"or the file ${SECRET_FILE_ENV_VAR})",
+    )
+    security.add_argument(
+        "--insecure",
+        action="store_true",
+        help="no secret: only for a coordinator started with --insecure",
+    )
+    security.add_argument(
+        "--tls-ca", metavar="PEM", help="CA of the coordinator's certificate (tls/ endpoints)"
+    )
+    security.add_argument("--tls-cert", metavar="PEM", help="this worker's certificate, for mutual TLS")
+    security.add_argument("--tls-key", metavar="PEM", help="the key of --tls-cert")
+    security.add_argument(
+        "--zenoh-config", metavar="FILE", help="a Zenoh configuration file (JSON5) for any other setting"
+    )
     return parser
 
 
@@ -102,11 +136,37 @@ def _cache_dir(parser: argparse.ArgumentParser, given: str | None) -> str:
     return str(directory)
 
 
+def _session(parser: argparse.ArgumentParser, args: argparse.Namespace) -> SessionOptions:
+    """The secret, TLS files and Zenoh file, each checked now (a session is configured once, as a test)."""
+    try:
+        secret = secret_from_environment(args.secret_file)
+        if args.insecure and secret is not None:
+            parser.error("--insecure, yet a secret is given (--secret-file or $POET_SECRET): choose one")
+        if not args.insecure and secret is None:
+            parser.error(
+                f"no secret: give --secret-file PATH (or ${SECRET_ENV_VAR}, ${SECRET_FILE_ENV_VAR}) as the "
+                "coordinator printed it, or --insecure for a coordinator started with --insecure"
+            )
+        tls = TlsFiles(args.tls_cert, args.tls_key, args.tls_ca).check()
+        session = SessionOptions(secret, tls, args.zenoh_config)
+        client_config(args.connect, session)
+    except (SecretError, TransportError) as error:
+        parser.error(str(error))
+    return session
+
+
 def parse_options(argv: list[str] | None = None) -> tuple[WorkerOptions, int]:
     """The worker options and process count from the command line; exits with code 2 on a bad one."""
     parser = _parser()
     args = parser.parse_args(argv)
-    return WorkerOptions(args.connect, args.namespace, _cache_dir(parser, args.cache_dir)), args.processes
+    options = WorkerOptions(
+        args.connect,
+        _session(parser, args),
+        args.namespace,
+        _cache_dir(parser, args.cache_dir),
+        os.environ.get(LOCAL_KEY_ENV_VAR, ""),
+    )
+    return options, args.processes
 
 
 def _say(text: str) -> None:

@@ -4,8 +4,13 @@ Everything goes through blocking ``session.get()`` queries to the coordinator's
 queryables (``protocol.keys``), so no compute ever runs inside a Zenoh callback:
 
 1. ``info``: the run's noise table and epoch; the worker opens that table.
-2. ``hello``: accepted, or refused with a reason -- printed, and the process exits
-   with ``REFUSED_EXIT`` (retrying cannot fix a version or checksum mismatch).
+2. ``hello``: accepted (with a session key every later request carries), or refused
+   with a reason.  A refusal the coordinator marks final -- a version or checksum
+   mismatch, a ban -- is printed and the process exits with ``REFUSED_EXIT``; others
+   (the run is full, the token was not seen yet) are retried.  A reply counts only
+   when it comes from the router this worker connected to and, on a run with a
+   secret, proves that its sender knows the secret: nobody else can make a worker
+   stop.
 3. ``work`` in a loop: the last batch's results out, the next batch in.  A refusal
    (the coordinator restarted, or this worker's epoch is stale) means: hello again and
    drop the old epoch's results.  No reply at all (coordinator down or restarting)
@@ -38,7 +43,9 @@ import numpy as np
 import zenoh
 
 from protocol import keys
+from protocol.credentials import reply_proof, same_text
 from protocol.messages import (
+    NONCE_HEX,
     Hello,
     HelloReply,
     JobBatch,
@@ -48,6 +55,7 @@ from protocol.messages import (
     ParamsReply,
     ParamsRequest,
     ProtocolError,
+    ResultBatch,
     RunInfo,
     WorkRequest,
     decode,
@@ -55,7 +63,7 @@ from protocol.messages import (
 )
 from protocol.noise_table import NoiseTable, NoiseTableError
 from protocol.processes import die_with_parent, package_version
-from protocol.transport import client_config
+from protocol.transport import SessionOptions, client_config, zenoh_text
 from worker.jobs import BatchSizer, ParamsCache, run_jobs
 from worker.rollout import rollout_fingerprint
 
@@ -77,8 +85,10 @@ class WorkerOptions:
     """What a worker process needs; picklable, so it crosses the spawn boundary."""
 
     connect: str
+    session: SessionOptions
     namespace: str = keys.DEFAULT_NAMESPACE
     cache_dir: str | None = None
+    local_key: str = ""  # set by a coordinator for the workers it starts itself
 
 
 class StopRequested(BaseException):
@@ -163,15 +173,14 @@ class Backoff:
         self.delay = min(2 * self.delay, BACKOFF_MAX_S)
 
 
+def host_name() -> str:
+    """This machine's name as a key-safe word (letters, digits, '_', '.', '-')."""
+    return re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:60] or "host"
+
+
 def new_worker_id() -> str:
     """Unique per process: host, pid and random hex, without the key characters '/' and '*'."""
-    host = re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:60] or "host"
-    return f"{host}-{os.getpid()}-{secrets.token_hex(3)}"
-
-
-def _zenoh_text(error: Exception) -> str:
-    """A Zenoh error without its Rust source location."""
-    return re.sub(r" at /\S+:\d+\.?$", "", str(error))
+    return f"{host_name()}-{os.getpid()}-{secrets.token_hex(3)}"
 
 
 def _parent_alive() -> bool:
@@ -205,6 +214,7 @@ class Worker:
         self.table: NoiseTable | None = None
         self.fingerprint: str | None = None  # computed once, at the first handshake
         self.epoch = ""
+        self.session_key = ""
         self.params = ParamsCache(self._fetch_params)
         self.sizer = BatchSizer()
         self.batches = 0
@@ -233,7 +243,7 @@ class Worker:
         """Open the client session, retrying while no router listens at the endpoint."""
         # client_config keeps open()'s timeout short: it blocks in native code, deaf to
         # SIGTERM, so a stop while the coordinator is unreachable waits a second at most.
-        config = client_config(self.options.connect)
+        config = client_config(self.options.connect, self.options.session)
         self.say(
             f"connecting to the coordinator at {self.options.connect} (namespace {self.options.namespace})"
         )
@@ -246,12 +256,19 @@ class Worker:
             except zenoh.ZError as error:
                 if not reported:
                     self.say(
-                        f"cannot reach the coordinator at {self.options.connect} "
-                        f"({_zenoh_text(error)}); retrying with backoff up to {BACKOFF_MAX_S:g} s "
-                        "(Ctrl-C to stop)"
+                        f"cannot reach the coordinator at {self.options.connect} ({zenoh_text(error)}): "
+                        f"it is not running, or it refuses this worker's {self._credentials()}; "
+                        f"retrying with backoff up to {BACKOFF_MAX_S:g} s (Ctrl-C to stop)"
                     )
                     reported = True
                 backoff.wait()
+
+    def _credentials(self) -> str:
+        session = self.options.session
+        what = ["secret" if session.secret is not None else "lack of a secret (--insecure)"]
+        if session.tls:
+            what.append("TLS certificate or CA")
+        return " or ".join(what)
 
     def _close(self) -> None:
         """Close the session (undeclaring the token); later signals no longer interrupt."""
@@ -261,7 +278,7 @@ class Worker:
         try:
             self.session.close()
         except Exception as error:  # close() has been seen to time out; nothing left to save
-            self.say(f"closing the Zenoh session failed: {_zenoh_text(error)}")
+            self.say(f"closing the Zenoh session failed: {zenoh_text(error)}")
 
     def _serve(self) -> NoReturn:
         """Handshake and work, again after every refusal; only Stop or Refused leave.
@@ -298,17 +315,38 @@ class Worker:
         # Each process is a worker of its own (own id, token and pulls): it runs 1 process.
         if self.fingerprint is None:
             self.fingerprint = rollout_fingerprint()
-        hello = Hello(self.worker_id, package_version(), table.checksum, 1, self.fingerprint)
+        hello = Hello(
+            self.worker_id,
+            package_version(),
+            table.checksum,
+            self.fingerprint,
+            host_name(),
+            secrets.token_hex(NONCE_HEX // 2),
+            self.options.local_key,
+        )
         reply = self._ask_patiently(keys.hello_key(namespace), hello, HelloReply, QUERY_TIMEOUT_S)
-        if not reply.accepted:
+        self._check_proof(hello, reply)
+        if not reply.accepted and reply.final:
             raise Refused(reply.reason or "no reason given")
+        if not reply.accepted:
+            raise Transient(f"the coordinator cannot take this worker now ({reply.reason})")
         if reply.epoch != info.epoch:
             raise Transient(
                 f"the coordinator restarted during the handshake (epoch {info.epoch!r}, then {reply.epoch!r})"
             )
         verb = "reconnected" if self.epoch else "connected"
-        self.epoch = info.epoch
+        self.epoch, self.session_key = info.epoch, reply.session
         self.say(f"{verb} to the coordinator at {self.options.connect} (epoch {self.epoch})")
+
+    def _check_proof(self, hello: Hello, reply: HelloReply) -> None:
+        """On a run with a secret, a hello reply counts only if its sender knows the secret."""
+        secret = self.options.session.secret
+        if secret is None:
+            return
+        if not same_text(reply.proof, reply_proof(secret, *reply.proof_fields(hello.nonce))):
+            raise BadReply(
+                "the hello reply does not prove the run's secret: it is not from this run's coordinator"
+            )
 
     def _open_table(self, info: RunInfo) -> NoiseTable:
         """The run's noise table, built into the cache on first use, reused while unchanged."""
@@ -334,9 +372,11 @@ class Worker:
         failures: tuple[JobFailure, ...] = ()
         key = keys.work_key(self.options.namespace)
         while _parent_alive():
-            request = WorkRequest(self.worker_id, self.epoch, self.sizer.want(), results, failures)
+            request = WorkRequest(self.worker_id, self.epoch, self.sizer.want(), self.session_key)
             try:
-                batch = self._ask_patiently(key, request, JobBatch, WORK_TIMEOUT_S)
+                batch = self._ask_patiently(
+                    key, ResultBatch(results, failures), JobBatch, WORK_TIMEOUT_S, request
+                )
             except Rejected as rejection:
                 raise Transient(f"{rejection}; dropping {len(results)} results, saying hello again") from None
             if batch.refused or batch.epoch != self.epoch:
@@ -361,23 +401,33 @@ class Worker:
 
     def _fetch_params(self, name: str) -> np.ndarray:
         """The parameter vector with content hash ``name`` (ParamsReply.parse checks the hash)."""
-        reply = self._ask(
-            keys.params_key(self.options.namespace), ParamsRequest(name), ParamsReply, QUERY_TIMEOUT_S
-        )
+        request = ParamsRequest(name, self.worker_id, self.session_key)
+        reply = self._ask(keys.params_key(self.options.namespace), request, ParamsReply, QUERY_TIMEOUT_S)
         if reply.params != name:
             raise BadReply(f"asked for parameters {name}, the reply is for {reply.params}")
         if reply.values is None:
             raise LookupError(f"the coordinator does not know them ({reply.reason or 'no reason given'})")
         return reply.values
 
-    def _ask(self, key: str, message: Message | None, expected: type[Reply], timeout: float) -> Reply:
-        """One query; the first reply that decodes as ``expected``, else NoAnswer saying why."""
+    def _ask(
+        self,
+        key: str,
+        message: Message | None,
+        expected: type[Reply],
+        timeout: float,
+        attachment: Message | None = None,
+    ) -> Reply:
+        """One query; the first reply from the router decoding as ``expected``, else NoAnswer saying why."""
         assert self.session is not None  # opened by _connect
         payload = None if message is None else encode(message)
+        extra = None if attachment is None else encode(attachment)
         problem: NoAnswer = NoAnswer(f"no reply on {key}")
         try:
-            for reply in self.session.get(key, payload=payload, timeout=timeout):
-                if reply.ok is not None:
+            routers = {str(zid) for zid in self.session.info.routers_zid()}
+            for reply in self.session.get(key, payload=payload, attachment=extra, timeout=timeout):
+                if reply.replier_id is not None and str(reply.replier_id.zid) not in routers:
+                    problem = BadReply(f"on {key}: a reply from {reply.replier_id.zid}, not the coordinator")
+                elif reply.ok is not None:
                     try:
                         return decode(reply.ok.payload.to_bytes(), expected)
                     except ProtocolError as error:
@@ -389,11 +439,16 @@ class Worker:
                         f"the coordinator rejected the query on {key}: {_error_text(reply.err)}"
                     )
         except zenoh.ZError as error:
-            problem = NoAnswer(f"query on {key} failed: {_zenoh_text(error)}")
+            problem = NoAnswer(f"query on {key} failed: {zenoh_text(error)}")
         raise problem
 
     def _ask_patiently(
-        self, key: str, message: Message | None, expected: type[Reply], timeout: float
+        self,
+        key: str,
+        message: Message | None,
+        expected: type[Reply],
+        timeout: float,
+        attachment: Message | None = None,
     ) -> Reply:
         """``_ask`` until it gets an answer, backing off; an outage is reported once.
 
@@ -404,7 +459,7 @@ class Worker:
         backoff, misses, reported = Backoff(), 0, False
         while True:
             try:
-                answer = self._ask(key, message, expected, timeout)
+                answer = self._ask(key, message, expected, timeout, attachment)
             except Rejected:
                 raise
             except NoAnswer as problem:

@@ -1,8 +1,13 @@
 """Worker processes started by the coordinator on its own machine (``--local-workers``).
 
-They are ordinary ``poet-worker`` processes (``python -m worker``) connecting over
-loopback, so one command runs a whole experiment; remote workers may join too.
-The coordinator does not import the worker package: it only starts the program.
+They are ordinary ``poet-worker`` processes (``python -m worker``), so one command
+runs a whole experiment; remote workers may join too.  They connect to the service's
+unix socket (in a directory only this user can enter) and get the run's secret and
+the service's local-worker key through their environment, never on a command line
+that other users could read in the process list.  That key marks them as trusted:
+they run this installation's code on this machine, so their results need no
+verification.  The coordinator does not import the worker package: it only starts
+the program.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import sys
 import threading
 from collections.abc import Sequence
 
+from protocol.credentials import LOCAL_KEY_ENV_VAR, SECRET_ENV_VAR, SECRET_FILE_ENV_VAR
 from protocol.processes import die_with_parent
 
 log = logging.getLogger("poet.local_workers")
@@ -22,29 +28,36 @@ log = logging.getLogger("poet.local_workers")
 STOP_TIMEOUT_S = 5.0
 
 
-def loopback_endpoint(listen: str) -> str:
-    """Where a local worker connects for a coordinator listening on ``listen``."""
-    protocol, address = listen.split("/", 1)
-    port = address.rsplit(":", 1)[1]
-    return f"{protocol}/127.0.0.1:{port}"
-
-
 class LocalWorkers:
     """One ``poet-worker`` program running ``processes`` rollout processes."""
 
-    def __init__(self, listen: str, namespace: str, processes: int, extra_args: Sequence[str] = ()) -> None:
+    def __init__(
+        self,
+        endpoint: str,
+        namespace: str,
+        processes: int,
+        secret: str | None,
+        local_key: str,
+        extra_args: Sequence[str] = (),
+    ) -> None:
         self.command = [
             sys.executable,
             "-m",
             "worker",
             "--connect",
-            loopback_endpoint(listen),
+            endpoint,
             "--processes",
             str(processes),
             "--namespace",
             namespace,
+            *(["--insecure"] if secret is None else []),
             *extra_args,
         ]
+        self.environment = {**os.environ, LOCAL_KEY_ENV_VAR: local_key}
+        for name in (SECRET_ENV_VAR, SECRET_FILE_ENV_VAR):  # the user's, meant for other programs
+            self.environment.pop(name, None)
+        if secret is not None:
+            self.environment[SECRET_ENV_VAR] = secret
         self.processes = processes
         self._proc: subprocess.Popen | None = None
         self._stopping = threading.Event()
@@ -52,7 +65,7 @@ class LocalWorkers:
     def start(self) -> LocalWorkers:
         if self.processes > 0:
             log.info("starting %d local worker processes", self.processes)
-            self._proc = subprocess.Popen(self.command, env=os.environ.copy(), preexec_fn=die_with_parent)
+            self._proc = subprocess.Popen(self.command, env=self.environment, preexec_fn=die_with_parent)
             threading.Thread(
                 target=self._watch, args=(self._proc,), name="poet-local-workers", daemon=True
             ).start()

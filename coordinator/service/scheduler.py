@@ -2,10 +2,15 @@
 
 Jobs are deterministic (an environment's seed fixes its course and push, and noise
 comes from the shared table), so any copy of a job's result is equal: a job whose
-worker vanished or whose lease expired is simply handed out again, the first result
-wins, and duplicates are dropped.  Pending jobs are handed out oldest first.  A
-ticket's results are returned in job order, so what the algorithm sees does not
-depend on the number of workers, their speed or their failures.
+worker vanished or whose lease expired is simply handed out again.  A result counts
+only when it comes from the worker holding the job's lease; everything else is
+dropped with its reason.  Pending jobs are handed out oldest first.  A ticket's
+results are returned in job order, so what the algorithm sees does not depend on the
+number of workers, their speed or their failures.
+
+Besides tickets' jobs the queue holds *checks*: copies of finished jobs that
+verification has another worker run (``submit_check``), never handed to the workers
+it excludes, and handed out before tickets' jobs.
 """
 
 from __future__ import annotations
@@ -65,6 +70,8 @@ class Scheduler:
         self._leases: dict[int, _Lease] = {}
         self._held_by: dict[str, set[int]] = {}  # worker -> its leased jobs, for O(own) lookups
         self._failures: dict[int, list[str]] = {}
+        self._check_excludes: dict[int, frozenset[str]] = {}  # live checks -> workers not to run them
+        self._pending_checks: list[int] = []
         self.counters: Counter[str] = Counter()
 
     def submit(self, jobs: Sequence[Job]) -> Ticket:
@@ -79,9 +86,31 @@ class Scheduler:
         self.counters["jobs_submitted"] += len(numbered)
         return ticket
 
+    def submit_check(self, job: Job, exclude: frozenset[str]) -> int:
+        """Queue a copy of ``job`` (a new id, no ticket) that no worker in ``exclude`` may run."""
+        check = replace(job, job_id=self._next_id)
+        self._next_id += 1
+        self._jobs[check.job_id] = check
+        self._check_excludes[check.job_id] = exclude
+        self._pending_checks.append(check.job_id)
+        self.counters["checks_submitted"] += 1
+        return check.job_id
+
+    def is_check(self, job_id: int) -> bool:
+        return job_id in self._check_excludes
+
+    def cancel_check(self, job_id: int) -> None:
+        """Forget a check (verification no longer needs it); its late result counts as unknown."""
+        if self._check_excludes.pop(job_id, None) is not None:
+            del self._jobs[job_id]
+            self._failures.pop(job_id, None)
+            if self._drop_lease(job_id) is None:
+                self._pending_checks.remove(job_id)
+
     @property
     def pending(self) -> int:
-        return len(self._pending)
+        """Jobs waiting for a worker, checks included."""
+        return len(self._pending) + len(self._pending_checks)
 
     @property
     def leased(self) -> int:
@@ -96,41 +125,70 @@ class Scheduler:
         taking what the others would have run beside them; leased jobs count, so a
         later request does not get a smaller half of the rest.
         """
-        outstanding = sum(self._jobs[job_id].rollouts for job_id in (*self._pending, *self._leases))
+        outstanding = sum(
+            self._jobs[job_id].rollouts for job_id in (*self._pending, *self._pending_checks, *self._leases)
+        )
         return -(-outstanding // max(1, workers))
+
+    def held_by(self, worker_id: str) -> tuple[int, int]:
+        """How many jobs a worker holds, and their rollouts (what its next results may hold)."""
+        held = self._held_by.get(worker_id, ())
+        return len(held), sum(self._jobs[job_id].rollouts for job_id in held)
 
     def take(self, worker_id: str, want: int, now: float, rollout_budget: int | None = None) -> list[Job]:
         """Lease up to ``want`` of the oldest pending jobs to a worker.
 
         With a ``rollout_budget``, the jobs taken hold at most that many rollouts in
-        all, unless one job alone holds more.
+        all, unless one job alone holds more.  Checks the worker may run come first.
         """
         taken, rollouts = [], 0
+        for job_id in list(self._pending_checks):
+            job = self._jobs[job_id]
+            if len(taken) >= want or (
+                taken and rollout_budget is not None and rollouts + job.rollouts > rollout_budget
+            ):
+                break
+            if worker_id not in self._check_excludes[job_id]:
+                self._pending_checks.remove(job_id)
+                self._lease(job_id, worker_id, now)
+                taken.append(job)
+                rollouts += job.rollouts
         while self._pending and len(taken) < want:
             job = self._jobs[self._pending[0]]
             if taken and rollout_budget is not None and rollouts + job.rollouts > rollout_budget:
                 break
             heapq.heappop(self._pending)
-            self._leases[job.job_id] = _Lease(worker_id, now + self.lease_s)
-            self._held_by.setdefault(worker_id, set()).add(job.job_id)
+            self._lease(job.job_id, worker_id, now)
             taken.append(job)
             rollouts += job.rollouts
         self.counters["jobs_leased"] += len(taken)
         return taken
 
+    def _lease(self, job_id: int, worker_id: str, now: float) -> None:
+        self._leases[job_id] = _Lease(worker_id, now + self.lease_s)
+        self._held_by.setdefault(worker_id, set()).add(job_id)
+
+    def job(self, job_id: int) -> Job | None:
+        """A live job (pending or leased), or None."""
+        return self._jobs.get(job_id)
+
     def complete(self, result: JobResult, worker_id: str) -> str:
         """Record a result; returns what happened to it (also counted in ``counters``).
 
-        ``accepted``: the first valid result of a live job.  ``duplicate``: the job
-        already has its result.  ``unknown``: no such job (never issued, or its ticket
-        is finished).  ``invalid``: the result does not fit the job; if the sender
-        holds the job, that counts as a failure of the job.
+        ``accepted``: the result of a ticket's job, from the worker holding its lease.
+        ``check``: the same for a check (the caller hands it to verification).
+        ``not_lease_holder``: the job is live, but leased to another worker or to
+        none.  ``duplicate``: the job already has its result.  ``unknown``: no such
+        job (never issued, or its ticket is finished or cancelled).  ``invalid``: the
+        lease holder's result does not fit the job, which counts as a failure of it.
         """
-        job = self._jobs.get(result.job_id)
+        job, lease = self._jobs.get(result.job_id), self._leases.get(result.job_id)
         if job is None:
             # Ids are only ever retired by their first result, so an issued id that is
             # no longer live has finished.
             outcome = "duplicate" if 0 <= result.job_id < self._next_id else "unknown"
+        elif lease is None or lease.worker_id != worker_id:
+            outcome = "not_lease_holder"
         elif len(result.rewards) != job.rollouts:
             outcome = "invalid"
             self.fail(
@@ -139,20 +197,25 @@ class Scheduler:
                 f"{len(result.rewards)} rollouts in the result, {job.rollouts} in the job",
             )
         else:
-            outcome = "accepted"
-            ticket = self._ticket_of.pop(result.job_id)
-            ticket.results[result.job_id] = result
-            del self._jobs[result.job_id]
-            self._failures.pop(result.job_id, None)
-            if self._drop_lease(result.job_id) is None:
-                self._pending.remove(result.job_id)
-                heapq.heapify(self._pending)
+            outcome = "check" if result.job_id in self._check_excludes else "accepted"
+            self._retire(result.job_id)
+            if outcome == "accepted":
+                ticket = self._ticket_of.pop(result.job_id)
+                ticket.results[result.job_id] = result
         self.counters[f"results_{outcome}"] += 1
         return outcome
 
+    def _retire(self, job_id: int) -> None:
+        """A leased job is done: forget it."""
+        del self._jobs[job_id]
+        self._check_excludes.pop(job_id, None)
+        self._failures.pop(job_id, None)
+        self._drop_lease(job_id)
+
     def fail(self, job_id: int, worker_id: str, reason: str) -> bool:
         """A worker could not run a job it holds: re-queue it now, or after ``MAX_FAILURES``
-        fail its ticket.  Returns False (and changes nothing) if the worker holds no such job."""
+        fail its ticket (a check is dropped instead: ``is_check`` is then false).
+        Returns False (and changes nothing) if the worker holds no such job."""
         lease = self._leases.get(job_id)
         if lease is None or lease.worker_id != worker_id:
             self.counters["failures_ignored"] += 1
@@ -162,6 +225,9 @@ class Scheduler:
         reasons.append(f"{worker_id}: {reason}")
         if len(reasons) < MAX_FAILURES:
             self._requeue(job_id)
+            return True
+        if job_id in self._check_excludes:  # verification gives up on it (the caller is told)
+            self._retire(job_id)
             return True
         job, ticket = self._jobs[job_id], self._ticket_of[job_id]
         ticket.error = (
@@ -215,7 +281,10 @@ class Scheduler:
 
     def _requeue(self, job_id: int) -> None:
         if self._drop_lease(job_id) is not None:
-            heapq.heappush(self._pending, job_id)
+            if job_id in self._check_excludes:
+                self._pending_checks.append(job_id)
+            else:
+                heapq.heappush(self._pending, job_id)
 
     def _drop_lease(self, job_id: int) -> _Lease | None:
         lease = self._leases.pop(job_id, None)

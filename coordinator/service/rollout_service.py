@@ -1,0 +1,722 @@
+"""The rollout service: hands jobs to workers over Zenoh and collects their results.
+
+The coordinator's Zenoh session is a router (``router.py``: authentication, access
+control, limits) that workers (clients) connect to: on the user's ``--listen``
+endpoint, and on a unix socket in a private directory for the coordinator's own
+local workers.  It serves four queryables under the run's namespace
+(``protocol.keys``): ``info``, ``hello``, ``work`` (long poll: results in, the next
+batch out) and ``params``.  Zenoh callbacks only put the query on a queue; one
+dispatcher thread owns all state (the ``Scheduler``, the ``WorkerRegistry``, the
+``Verifier``, the held polls), so there are no locks around it and a slow or
+malicious message can never stall Zenoh's own threads.
+
+Nothing from the network is trusted before it is checked, in this order: its size,
+then who sent it (an admitted worker of this epoch with its session key and live
+liveliness token), then, and only then, the results it carries, each of which must
+come from the worker holding its job's lease.  Every refusal and drop is counted by
+reason (``counters``) and logged at most once a minute per reason.
+
+The algorithm calls ``run(jobs)`` (from any thread): it blocks until every job has a
+result and returns them in job order.  Several environments' jobs submitted in one
+call (or in concurrent calls) are in flight together, so no worker idles while any
+work is left.  With verification on, the algorithm also asks which of the results it
+got are vouched for (``vouched_through``) before it commits them; when a worker is
+caught lying, every blocked or later call raises ``ResultsRevoked`` until the
+algorithm has gone back to its last commit (``rewound``).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import secrets
+import shutil
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import zenoh
+
+from coordinator.service.router import open_router
+from coordinator.service.scheduler import Scheduler, Ticket
+from coordinator.service.tally import Tally
+from coordinator.service.verification import DEFAULT_VERIFY_FRACTION, Verdict, Verifier
+from coordinator.service.workers import (
+    DEFAULT_MAX_WORKERS,
+    HELLO_TOKEN_WAIT_S,
+    Ban,
+    Refusal,
+    WorkerRecord,
+    WorkerRegistry,
+)
+from protocol import keys
+from protocol.credentials import reply_proof, same_text
+from protocol.messages import (
+    MAX_MESSAGE_BYTES,
+    MAX_RESULTS_BYTES,
+    Hello,
+    HelloReply,
+    Job,
+    JobBatch,
+    JobResult,
+    ParamsReply,
+    ParamsRequest,
+    ProtocolError,
+    ResultBatch,
+    RunInfo,
+    WorkRequest,
+    decode,
+    encode,
+    params_hash,
+    results_allowance,
+)
+from protocol.noise_table import NoiseTable
+from protocol.processes import package_version
+from protocol.transport import SessionOptions, TransportError, zenoh_text
+
+log = logging.getLogger("poet.service")
+
+POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers wait longer
+DEFAULT_LEASE_S = 60.0
+WAITING_NOTICE_S = 10.0
+EXPIRY_PERIOD_S = 0.1
+
+
+class ServiceError(RuntimeError):
+    """The service cannot start (for example, its listen endpoint is taken or malformed)."""
+
+
+class ResultsRevoked(RuntimeError):
+    """Results the algorithm received since its last commit came from a banned worker.
+
+    The algorithm must drop what it computed since its last commit and go on from
+    there (then call ``rewound``); the recomputation gets honest results.
+    """
+
+
+@dataclass
+class _HeldPoll:
+    query: zenoh.Query
+    worker_id: str
+    want: int
+    deadline: float
+
+
+@dataclass
+class _HeldHello:
+    query: zenoh.Query
+    hello: Hello
+    deadline: float
+
+
+@dataclass(eq=False)  # compared by identity
+class _Submission:
+    jobs: Sequence[Job]
+    done: threading.Event = field(default_factory=threading.Event)
+    ticket: Ticket | None = None
+    revoked: bool = False
+
+
+@dataclass(eq=False)
+class _VouchWaiter:
+    mark: int
+    done: threading.Event = field(default_factory=threading.Event)
+    revoked: bool = False
+
+
+class RolloutService:
+    """A Zenoh router serving rollout jobs to any number of workers."""
+
+    def __init__(
+        self,
+        listen: str,
+        table: NoiseTable,
+        options: SessionOptions,
+        namespace: str = keys.DEFAULT_NAMESPACE,
+        lease_s: float = DEFAULT_LEASE_S,
+        verify_fraction: float = DEFAULT_VERIFY_FRACTION,
+        max_workers: int = DEFAULT_MAX_WORKERS,
+        bans: tuple[Ban, ...] = (),
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.listen = listen
+        self.options = options
+        self.namespace = keys.check_namespace(namespace)
+        self.table = table
+        self.epoch = secrets.token_hex(6)
+        self.package = package_version()
+        self.local_key = secrets.token_hex(16)  # proves a hello comes from one of our local workers
+        self.local_endpoint = ""
+        self.scheduler = Scheduler(lease_s)
+        self.registry = WorkerRegistry(table, self.package, self.local_key, max_workers, bans)
+        self.verifier = Verifier(verify_fraction, self.scheduler.submit_check, self.scheduler.cancel_check)
+        self.tally = Tally(log)
+        self.new_bans: queue.SimpleQueue[Ban] = queue.SimpleQueue()  # for the owner to persist
+        self._clock = clock
+        self._events: queue.Queue = queue.Queue()
+        self._params: dict[str, bytes] = {}
+        self._params_refs: dict[str, int] = {}
+        self._params_lock = threading.Lock()
+        self._sessions: dict[str, str] = {}  # worker -> session key, replaced whole (read by callbacks)
+        self._held: list[_HeldPoll] = []
+        self._hellos: list[_HeldHello] = []
+        self._submissions: list[_Submission] = []
+        self._waiters: list[_VouchWaiter] = []
+        self._seq = 0  # accepted results so far
+        self._vouched = 0  # every result up to this sequence number is vouched for
+        self._revoked = False
+        self._vouch_lock = threading.Lock()
+        self._runtime_dir: Path | None = None
+        self._session: zenoh.Session | None = None
+        self._entities: list = []
+        self._thread: threading.Thread | None = None
+        self._stopping = threading.Event()
+        self._last_notice = 0.0
+        self._last_expiry = 0.0
+
+    # ------------------------------------------------------------ lifecycle
+
+    def start(self) -> RolloutService:
+        """Open the router session and start serving; raises ServiceError if it cannot listen."""
+        self._runtime_dir = Path(tempfile.mkdtemp(prefix="poet-coordinator-"))  # mode 0700
+        self.local_endpoint = f"unixsock-stream/{self._runtime_dir / 'workers.sock'}"
+        try:
+            self._session = open_router(
+                [self.listen, self.local_endpoint],
+                self.options,
+                self.namespace,
+                self._runtime_dir,
+                self.registry.max_workers,
+            )
+        except (zenoh.ZError, TransportError, ValueError) as error:
+            self._remove_runtime_dir()
+            raise ServiceError(_listen_problem(self.listen, error)) from None
+        ns = self.namespace
+        declare = self._session.declare_queryable
+        self._entities = [
+            declare(keys.info_key(ns), lambda q: self._events.put(("info", q))),
+            declare(keys.hello_key(ns), lambda q: self._events.put(("hello", q))),
+            declare(keys.work_key(ns), lambda q: self._events.put(("work", q))),
+            declare(keys.params_key(ns), self._serve_params),
+            self._session.liveliness().declare_subscriber(
+                keys.workers_pattern(ns), lambda s: self._events.put(("liveliness", s)), history=True
+            ),
+        ]
+        self._thread = threading.Thread(target=self._dispatch, name="poet-dispatcher", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        """Stop serving; pending ``run`` calls raise ServiceError."""
+        self._stopping.set()
+        self._events.put(("stop", None))
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        for entity in self._entities:
+            try:
+                entity.undeclare()
+            except zenoh.ZError as error:
+                log.debug("undeclare failed: %s", error)
+        self._entities = []
+        if self._session is not None:
+            try:
+                self._session.close()
+            except zenoh.ZError as error:  # seen: 'close operation timed out'
+                log.warning("closing the Zenoh session failed: %s", error)
+            self._session = None
+        self._remove_runtime_dir()
+
+    def _remove_runtime_dir(self) -> None:
+        if self._runtime_dir is not None:
+            shutil.rmtree(self._runtime_dir, ignore_errors=True)
+            self._runtime_dir = None
+
+    def __enter__(self) -> RolloutService:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------ the algorithm's side
+
+    def add_params(self, params: np.ndarray) -> str:
+        """Make a parameter vector fetchable by workers; returns its content hash."""
+        raw = np.asarray(params, dtype="<f8").tobytes()
+        name = params_hash(params)
+        with self._params_lock:
+            self._params[name] = raw
+            self._params_refs[name] = self._params_refs.get(name, 0) + 1
+        return name
+
+    def release_params(self, name: str) -> None:
+        """Forget a parameter vector once no submitted job needs it any more."""
+        with self._params_lock:
+            self._params_refs[name] -= 1
+            if self._params_refs[name] <= 0:
+                del self._params_refs[name]
+                self._params.pop(name, None)
+
+    def run(self, jobs: Sequence[Job]) -> list[JobResult]:
+        """Run jobs (their ``job_id`` is assigned here); results come back in job order."""
+        if not jobs:
+            return []
+        submission = _Submission(jobs)
+        self._events.put(("submit", submission))
+        self._wait(submission.done, lambda: self._events.put(("withdraw", submission)))
+        if submission.revoked:
+            raise ResultsRevoked("a banned worker's results were in use")
+        ticket = submission.ticket
+        if ticket is not None and ticket.error:
+            raise ServiceError(ticket.error)
+        if ticket is None or not ticket.done:
+            raise ServiceError("the rollout service was closed while jobs were running")
+        return ticket.ordered_results()
+
+    @property
+    def result_mark(self) -> int:
+        """The sequence number of the latest accepted result: what the caller has received so far."""
+        return self._seq
+
+    def vouched_through(self, mark: int) -> bool:
+        """Whether every result up to ``mark`` is vouched for; ResultsRevoked if some never will be."""
+        with self._vouch_lock:
+            if self._revoked:
+                raise ResultsRevoked("a banned worker's results were in use")
+            return mark <= self._vouched
+
+    def request_vouch(self, mark: int) -> None:
+        """Have every result up to ``mark`` verified soon (checks at once), without waiting."""
+        self._events.put(("force", mark))
+
+    def wait_vouched(self, mark: int) -> None:
+        """Block until every result up to ``mark`` is vouched for (forcing checks)."""
+        waiter = _VouchWaiter(mark)
+        self._events.put(("vouch", waiter))
+        self._wait(waiter.done, lambda: None)
+        if waiter.revoked:
+            raise ResultsRevoked("a banned worker's results were in use")
+        if not self.vouched_through(mark):
+            raise ServiceError("the rollout service was closed while results were being verified")
+
+    def rewound(self) -> None:
+        """The algorithm dropped everything since its last commit: new results count again."""
+        self._events.put(("rewound", None))
+
+    def _wait(self, done: threading.Event, on_interrupt: Callable[[], None]) -> None:
+        try:
+            while not done.wait(timeout=0.5):
+                if self._stopping.is_set():
+                    break
+        except BaseException:  # Ctrl-C or SIGTERM while waiting: nobody wants these jobs now
+            on_interrupt()
+            raise
+
+    @property
+    def worker_count(self) -> int:
+        return len(self.registry.workers)
+
+    @property
+    def counters(self):
+        """Refusals and drops by reason, and the scheduler's counts."""
+        return self.tally.counts + self.scheduler.counters
+
+    # ------------------------------------------------------------ dispatcher thread
+
+    def _dispatch(self) -> None:
+        handlers = {
+            "info": self._on_info,
+            "hello": self._on_hello,
+            "work": self._on_work,
+            "liveliness": self._on_liveliness,
+            "submit": self._on_submit,
+            "withdraw": self._on_withdraw,
+            "vouch": self._on_vouch,
+            "force": self._on_force,
+            "rewound": self._on_rewound,
+        }
+        while True:
+            try:
+                kind, item = self._events.get(timeout=0.1)
+            except queue.Empty:
+                kind, item = "tick", None
+            if kind == "stop":
+                break
+            try:
+                if kind != "tick":
+                    handlers[kind](item)
+                self._housekeeping()
+            except Exception:  # the dispatcher must survive anything; log and go on
+                self.tally.count("dispatcher_errors", level=logging.ERROR)
+                log.exception("error while handling %s", kind)
+        for poll in self._held:
+            self._reply(poll.query, JobBatch(self.epoch))
+        for hello in self._hellos:
+            self._reply_error(hello.query, "the coordinator is shutting down")
+        self._held, self._hellos = [], []
+        for submission in self._submissions:
+            submission.done.set()
+        for waiter in self._waiters:
+            waiter.done.set()
+
+    def _housekeeping(self) -> None:
+        now = self._clock()
+        if now - self._last_expiry >= EXPIRY_PERIOD_S:
+            self._last_expiry = now
+            expired = self.scheduler.expire(now)
+            if expired:
+                self.tally.count("leases_expired", f"{len(expired)} jobs re-queued", n=len(expired))
+            self._expire_hellos(now)
+        still_held = []
+        for poll in self._held:
+            if poll.deadline <= now:
+                self._reply(poll.query, JobBatch(self.epoch))
+            else:
+                still_held.append(poll)
+        self._held = still_held
+        self._serve_held(now)
+        self._finish_submissions()
+        self._update_vouched()
+        if (
+            self.scheduler.pending
+            and not self.registry.workers
+            and now - self._last_notice >= WAITING_NOTICE_S
+        ):
+            self._last_notice = now
+            log.warning(
+                "waiting for workers: 0 connected, %d jobs pending, listening on %s (namespace %s)",
+                self.scheduler.pending,
+                self.listen,
+                self.namespace,
+            )
+
+    def _serve_held(self, now: float) -> None:
+        """Give waiting workers what they may take (a check never goes to its author)."""
+        if not self._held or not self.scheduler.pending:
+            return
+        still_held = []
+        for poll in self._held:
+            jobs = self._take(poll.worker_id, poll.want, now) if self.scheduler.pending else []
+            if jobs:
+                self._reply(poll.query, JobBatch(self.epoch, tuple(jobs)))
+            else:
+                still_held.append(poll)
+        self._held = still_held
+
+    def _take(self, worker_id: str, want: int, now: float) -> list[Job]:
+        """Lease a worker what it wants, up to its share of the outstanding rollouts."""
+        return self.scheduler.take(worker_id, want, now, self.scheduler.rollout_share(self.worker_count))
+
+    def _finish_submissions(self) -> None:
+        self._refresh_vouched()  # before a submission is done: its caller asks right after
+        open_ = []
+        for submission in self._submissions:
+            if submission.ticket is not None and submission.ticket.done:
+                submission.done.set()
+            else:
+                open_.append(submission)
+        self._submissions = open_
+
+    def _on_submit(self, submission: _Submission) -> None:
+        if self._revoked:  # the algorithm has not gone back yet: these jobs belong to a dropped past
+            submission.revoked = True
+            submission.done.set()
+            return
+        submission.ticket = self.scheduler.submit(submission.jobs)
+        self._submissions.append(submission)
+
+    def _on_withdraw(self, submission: _Submission) -> None:
+        """Drop an interrupted submission's unfinished jobs (workers' late results are unknown)."""
+        if submission in self._submissions:
+            self._submissions.remove(submission)
+            if submission.ticket is not None and not submission.ticket.done:
+                self.scheduler.cancel(submission.ticket)
+
+    # ------------------------------------------------------------ verification
+
+    def _refresh_vouched(self) -> None:
+        with self._vouch_lock:
+            if not self._revoked:
+                self._vouched = self.verifier.vouched_mark(self._seq)
+
+    def _update_vouched(self) -> None:
+        self._refresh_vouched()
+        waiting = []
+        for waiter in self._waiters:
+            if waiter.mark <= self._vouched or self._revoked:
+                waiter.revoked = self._revoked
+                waiter.done.set()
+            else:
+                waiting.append(waiter)
+        self._waiters = waiting
+        if self._waiters:
+            self._report_waiting_checks()
+
+    def _on_vouch(self, waiter: _VouchWaiter) -> None:
+        self._waiters.append(waiter)
+        self._on_force(waiter.mark)
+
+    def _on_force(self, mark: int) -> None:
+        for worker_id in self.verifier.force(mark, self.registry.connected_other_than):
+            self.tally.count(
+                "results_unverifiable",
+                f"only {worker_id} is connected: its results cannot be compared with another "
+                "worker's, so a worker that lies consistently goes unnoticed; verification "
+                "resumes when a second worker joins",
+            )
+
+    def _report_waiting_checks(self) -> None:
+        for case in self.verifier.waiting(self.registry.connected_other_than):
+            who = ", ".join(sorted(case.exclude))
+            self.tally.count("checks_waiting", f"job {case.job.job_id} needs a worker other than {who}")
+
+    def _on_rewound(self, _: object) -> None:
+        with self._vouch_lock:
+            self._revoked = False
+
+    def _judge(self, verdict: Verdict) -> None:
+        for liar in verdict.liars:
+            host = liar.worker_id
+            record = self.registry.workers.get(liar.worker_id)
+            if record is not None:
+                host = record.host
+            reason = (
+                f"its result for job {verdict.job.job_id} ({verdict.job.kind} on "
+                f"{verdict.job.env.encoding.to_dict()} seed {verdict.job.env.seed}) differs from "
+                f"{', '.join(verdict.agreeing) or 'every other worker'}'s"
+            )
+            self._ban(liar.worker_id, host, reason)
+
+    def _ban(self, worker_id: str, host: str, reason: str) -> None:
+        ban = self.registry.ban(worker_id, host, reason)
+        self._refresh_sessions()
+        self.new_bans.put(ban)
+        log.error("banned worker %s (host %s): %s", worker_id, host, reason)
+        self.scheduler.worker_lost(worker_id)
+        self._held = [poll for poll in self._held if poll.worker_id != worker_id]
+        if self.verifier.discard(worker_id):
+            self._revoke()
+
+    def _revoke(self) -> None:
+        """A banned worker's unvouched results were handed out: everything since the last commit is void."""
+        with self._vouch_lock:
+            self._revoked = True
+        log.warning("results of the banned worker were in use: the run goes back to its last commit")
+        for submission in self._submissions:
+            if submission.ticket is not None:
+                self.scheduler.cancel(submission.ticket)
+            submission.revoked = True
+            submission.done.set()
+        self._submissions = []
+
+    # ------------------------------------------------------------ queries
+
+    def _payload(self, query: zenoh.Query, expected: type, limit: int = MAX_MESSAGE_BYTES):
+        """The query's message, its size checked before it is copied or decoded."""
+        if query.payload is None:
+            raise ProtocolError("query without payload")
+        if len(query.payload) > limit:
+            raise ProtocolError(f"message: {len(query.payload)} bytes, more than the {limit} allowed")
+        return decode(query.payload.to_bytes(), expected)
+
+    def _refuse(self, query: zenoh.Query, kind: str, error: Exception) -> None:
+        self.tally.count(f"rejected_{kind}", str(error))
+        self._reply_error(query, str(error))
+
+    def _on_info(self, query: zenoh.Query) -> None:
+        info = RunInfo(self.table.seed, self.table.size, self.table.checksum, self.epoch)
+        self._reply(query, info)
+
+    def _on_hello(self, query: zenoh.Query) -> None:
+        try:
+            hello = self._payload(query, Hello)
+        except ProtocolError as error:
+            self._refuse(query, "hello", error)
+            return
+        refusal = self.registry.refusal(hello)
+        if refusal is not None:
+            self._refuse_hello(query, hello, refusal)
+        elif self.registry.has_token(hello.worker_id):
+            self._admit(query, hello)
+        elif len(self._hellos) >= self.registry.max_workers:
+            self._refuse_hello(
+                query, hello, Refusal("hellos_waiting", "too many hellos wait for their tokens")
+            )
+        else:  # the token may still be on its way: wait for it a moment
+            self._hellos.append(_HeldHello(query, hello, self._clock() + HELLO_TOKEN_WAIT_S))
+
+    def _admit(self, query: zenoh.Query, hello: Hello) -> None:
+        record = self.registry.admit(hello)
+        self._refresh_sessions()
+        self.tally.count("workers_joined", f"{record.worker_id} on {record.host}", level=logging.INFO)
+        log.debug("worker %s joined; %d workers", record.worker_id, self.worker_count)
+        self._reply_hello(query, hello, HelloReply(True, "", self.epoch, final=False, session=record.session))
+
+    def _refuse_hello(self, query: zenoh.Query, hello: Hello, refusal: Refusal) -> None:
+        self.tally.count(f"hello_refused_{refusal.code}", f"{hello.worker_id}: {refusal.reason}")
+        self._reply_hello(query, hello, HelloReply(False, refusal.reason, self.epoch, final=refusal.final))
+
+    def _reply_hello(self, query: zenoh.Query, hello: Hello, reply: HelloReply) -> None:
+        if self.options.secret is not None:
+            proof = reply_proof(self.options.secret, *reply.proof_fields(hello.nonce))
+            reply = HelloReply(reply.accepted, reply.reason, reply.epoch, reply.final, reply.session, proof)
+        self._reply(query, reply)
+
+    def _expire_hellos(self, now: float) -> None:
+        waiting = []
+        for held in self._hellos:
+            if self.registry.has_token(held.hello.worker_id):
+                refusal = self.registry.refusal(held.hello)
+                if refusal is None:
+                    self._admit(held.query, held.hello)
+                else:
+                    self._refuse_hello(held.query, held.hello, refusal)
+            elif held.deadline <= now:
+                key = keys.worker_token_key(self.namespace, held.hello.worker_id)
+                reason = f"no liveliness token {key} was seen: declare it before saying hello"
+                self._refuse_hello(held.query, held.hello, Refusal("no_token", reason))
+            else:
+                waiting.append(held)
+        self._hellos = waiting
+
+    def _on_work(self, query: zenoh.Query) -> None:
+        size = len(query.payload) if query.payload is not None else 0
+        if size > MAX_RESULTS_BYTES:
+            self._refuse(
+                query, "work", ProtocolError(f"results: {size} bytes, more than {MAX_RESULTS_BYTES}")
+            )
+            return
+        try:
+            if query.attachment is None:
+                raise ProtocolError("work query without its request (the attachment)")
+            size = len(query.attachment)
+            if size > MAX_MESSAGE_BYTES:
+                raise ProtocolError(f"work request: {size} bytes, more than the {MAX_MESSAGE_BYTES} allowed")
+            request = decode(query.attachment.to_bytes(), WorkRequest)
+        except ProtocolError as error:
+            self._refuse(query, "work", error)
+            return
+        worker = self._sender(request)
+        if isinstance(worker, Refusal):
+            self.tally.count(f"work_refused_{worker.code}", f"{request.worker_id}: {worker.reason}")
+            self._reply(query, JobBatch(self.epoch, refused=worker.reason))
+            return
+        jobs, rollouts = self.scheduler.held_by(worker.worker_id)
+        try:
+            batch = self._payload(query, ResultBatch, results_allowance(jobs, rollouts))
+        except ProtocolError as error:
+            self._refuse(query, "work", error)
+            return
+        self._take_results(worker, batch)
+        now = self._clock()
+        taken = self._take(worker.worker_id, request.want, now) if request.want else []
+        if taken or request.want == 0:
+            self._reply(query, JobBatch(self.epoch, tuple(taken)))
+        else:
+            self._held.append(_HeldPoll(query, worker.worker_id, request.want, now + POLL_HOLD_S))
+
+    def _sender(self, request: WorkRequest) -> WorkerRecord | Refusal:
+        if request.epoch != self.epoch:
+            return Refusal("stale_epoch", f"stale epoch {request.epoch}: say hello again")
+        return self.registry.authenticate(request.worker_id, request.session)
+
+    def _take_results(self, worker: WorkerRecord, batch: ResultBatch) -> None:
+        """Results and failures of an authenticated worker's last batch."""
+        for result in batch.results:
+            job = self.scheduler.job(result.job_id)
+            outcome = self.scheduler.complete(result, worker.worker_id)
+            if outcome in ("accepted", "check"):
+                self._seq += 1
+            if outcome == "accepted":
+                self.verifier.recorded(self._seq, job, result, worker.worker_id, worker.trusted)
+            elif outcome == "check":
+                verdict = self.verifier.checked(
+                    result.job_id, self._seq, result, worker.worker_id, worker.trusted
+                )
+                if verdict is not None:
+                    self._judge(verdict)
+            else:
+                self.tally.count(f"results_dropped_{outcome}", f"job {result.job_id} from {worker.worker_id}")
+        for failure in batch.failures:
+            check = self.scheduler.is_check(failure.job_id)
+            if self.scheduler.fail(failure.job_id, worker.worker_id, failure.reason):
+                self.tally.count(
+                    "jobs_failed", f"worker {worker.worker_id}, job {failure.job_id}: {failure.reason}"
+                )
+                if check and not self.scheduler.is_check(failure.job_id):
+                    self.verifier.check_lost(failure.job_id)
+            else:
+                self.tally.count("failures_dropped_not_lease_holder", f"job {failure.job_id}")
+        answered = {r.job_id for r in batch.results} | {f.job_id for f in batch.failures}
+        lost = self.scheduler.abandoned(worker.worker_id, answered)
+        if lost:
+            self.tally.count(
+                "batches_lost", f"worker {worker.worker_id}: {len(lost)} jobs re-queued", level=logging.INFO
+            )
+        self._finish_submissions()
+
+    def _on_liveliness(self, sample: zenoh.Sample) -> None:
+        worker_id = str(sample.key_expr).rsplit("/", 1)[-1]
+        if sample.kind != zenoh.SampleKind.DELETE:
+            self.registry.token_declared(worker_id)
+            return
+        if self.registry.token_dropped(worker_id) is not None:
+            self._refresh_sessions()
+            lost = self.scheduler.worker_lost(worker_id)
+            self._held = [poll for poll in self._held if poll.worker_id != worker_id]
+            self.tally.count("workers_left", f"{worker_id}, {len(lost)} jobs re-queued", level=logging.INFO)
+
+    def _refresh_sessions(self) -> None:
+        """Publish the session keys to the params callback (a new dict: no lock needed to read it)."""
+        self._sessions = {worker_id: record.session for worker_id, record in self.registry.workers.items()}
+
+    def _serve_params(self, query: zenoh.Query) -> None:
+        """Answered in Zenoh's callback: a session-key check and a dictionary lookup, nothing more."""
+        try:
+            request = self._payload(query, ParamsRequest)
+        except ProtocolError as error:
+            self._refuse(query, "params", error)
+            return
+        session = self._sessions.get(request.worker_id)
+        if session is None or not same_text(session, request.session):
+            self.tally.count("params_refused_unknown_session", request.worker_id)
+            self._reply_error(query, f"unknown worker or session key for {request.worker_id}: say hello")
+            return
+        with self._params_lock:
+            raw = self._params.get(request.params)
+        if raw is None:
+            self._reply(query, ParamsReply(request.params, None, f"unknown parameters {request.params}"))
+        else:
+            self._reply(query, ParamsReply(request.params, np.frombuffer(raw, dtype="<f8")))
+
+    def _reply(self, query: zenoh.Query, message) -> None:
+        try:
+            query.reply(query.key_expr, encode(message))
+        except zenoh.ZError as error:
+            self.tally.count("reply_failures", zenoh_text(error), level=logging.INFO)
+        finally:
+            query.drop()
+
+    def _reply_error(self, query: zenoh.Query, text: str) -> None:
+        try:
+            query.reply_err(text.encode())
+        except zenoh.ZError as error:
+            self.tally.count("reply_failures", zenoh_text(error), level=logging.INFO)
+        finally:
+            query.drop()
+
+
+def _listen_problem(listen: str, error: Exception) -> str:
+    """One line for a router that cannot start, with the likely cause."""
+    text = zenoh_text(error)
+    if isinstance(error, TransportError):
+        return str(error)
+    if "in use" in text.lower() or "addrinuse" in text.lower().replace(" ", ""):
+        return (
+            f"cannot listen on {listen}: the address is in use (is another coordinator running? "
+            "give it another port with --listen)"
+        )
+    return f"cannot listen on {listen}: {text}"

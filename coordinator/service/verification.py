@@ -1,0 +1,235 @@
+"""Verification: remote workers' results re-run on another worker and compared bit for bit.
+
+Rollouts are deterministic, so two honest workers return identical results for a job.
+A worker holding the run's secret can still lie about rewards; verification is how a
+lie is found and undone:
+
+- Every result of an untrusted (remote) worker gets a sequence number and stays
+  *unvouched* until a job of that worker returned at or after it has been verified.
+  Results of trusted workers (the coordinator's own local workers) count as vouched.
+- Each untrusted result is, with probability ``fraction``, re-run as a *check* on a
+  worker other than its author, chosen by whoever asks first; the draw comes from the
+  operating system's randomness, so no worker can predict it (and it never touches
+  the run's own seeded generator: verification cannot change a run's outcome).
+- The algorithm commits an iteration only when every result before its mark is
+  vouched (``vouched_mark``).  When it gets too far ahead it ``force``s: each worker
+  still holding it back has its latest result checked at once.
+- Equal results vouch for both workers.  Different ones go to a further worker
+  until two agree (a trusted worker's result decides at once); whoever disagrees
+  with them is banned, and its unvouched results are void: the service makes the
+  algorithm recompute everything after its last commit, so the run ends as an
+  honest run would.
+- A check no other connected worker can run (a single worker) cannot be done: when a
+  commit waits on one, the worker's results are vouched as *unverifiable* and the
+  service says so.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from random import SystemRandom
+
+import numpy as np
+
+from protocol.messages import Job, JobResult
+
+_SYSTEM_RANDOM = SystemRandom()  # unpredictable to workers, and apart from the run's own generator
+MAX_OPINIONS = 5  # a job whose results never agree after this many workers bans them all
+DEFAULT_VERIFY_FRACTION = 0.05
+
+
+@dataclass(frozen=True)
+class Opinion:
+    """One worker's result for a job, with its sequence number."""
+
+    worker_id: str
+    trusted: bool
+    seq: int
+    result: JobResult
+
+
+def same_result(a: JobResult, b: JobResult) -> bool:
+    """Bit-for-bit equality of what a job computed (its elapsed time aside)."""
+    return (
+        a.rewards.tobytes() == b.rewards.tobytes()
+        and np.array_equal(a.steps, b.steps)
+        and np.array_equal(a.reached_end, b.reached_end)
+    )
+
+
+@dataclass
+class Case:
+    """A job under verification: the opinions so far and the check now out for it."""
+
+    job: Job
+    opinions: list[Opinion]
+    check_id: int = -1
+
+    @property
+    def exclude(self) -> frozenset[str]:
+        return frozenset(opinion.worker_id for opinion in self.opinions)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """A decided case with disagreement: the workers whose results were wrong."""
+
+    job: Job
+    liars: tuple[Opinion, ...]
+    agreeing: tuple[str, ...]
+
+
+@dataclass
+class _WorkerResults:
+    unvouched: deque[int] = field(default_factory=deque)  # sequence numbers, ascending
+    latest: tuple[Job, Opinion] | None = None
+    forced: Case | None = None
+
+
+class Verifier:
+    """Sampling, vouching and verdicts; the service runs the checks it submits."""
+
+    def __init__(
+        self,
+        fraction: float,
+        submit_check: Callable[[Job, frozenset[str]], int],
+        cancel_check: Callable[[int], None],
+        chance: Callable[[], float] = _SYSTEM_RANDOM.random,
+    ) -> None:
+        if not 0 <= fraction <= 1:
+            raise ValueError(f"verify fraction must be in [0, 1], got {fraction!r}")
+        self.fraction = fraction
+        self._submit_check = submit_check
+        self._cancel_check = cancel_check
+        self._chance = chance
+        self._workers: dict[str, _WorkerResults] = {}
+        self.cases: dict[int, Case] = {}  # check job id -> case
+
+    @property
+    def enabled(self) -> bool:
+        return self.fraction > 0
+
+    # ------------------------------------------------------------ results in
+
+    def recorded(self, seq: int, job: Job, result: JobResult, worker_id: str, trusted: bool) -> None:
+        """An accepted result of a ticket's job: unvouched if untrusted, and maybe sampled."""
+        if not self.enabled or trusted:
+            return
+        mine = self._workers.setdefault(worker_id, _WorkerResults())
+        opinion = Opinion(worker_id, trusted, seq, result)
+        mine.unvouched.append(seq)
+        mine.latest = (job, opinion)
+        if self._chance() < self.fraction:
+            self._open(Case(job, [opinion]))
+
+    def checked(
+        self, check_id: int, seq: int, result: JobResult, worker_id: str, trusted: bool
+    ) -> Verdict | None:
+        """A check's result: vouches, asks one more worker, or decides who was wrong."""
+        case = self.cases.pop(check_id, None)
+        if case is None:
+            return None
+        case.opinions.append(Opinion(worker_id, trusted, seq, result))
+        truth = _majority(case.opinions)
+        if truth is None and len(case.opinions) < MAX_OPINIONS:
+            self._open(case)  # no two agree yet: one more worker decides
+            return None
+        self._close_forced(case)
+        agrees = [truth is not None and same_result(o.result, truth) for o in case.opinions]
+        for opinion, agreed in zip(case.opinions, agrees):
+            if agreed:
+                self._vouch(opinion.worker_id, opinion.seq)
+        liars = tuple(o for o, agreed in zip(case.opinions, agrees) if not agreed and not o.trusted)
+        if not liars:
+            return None
+        agreeing = tuple(o.worker_id for o, agreed in zip(case.opinions, agrees) if agreed)
+        return Verdict(case.job, liars, agreeing)
+
+    def check_lost(self, check_id: int) -> None:
+        """A check that failed on every worker that tried it: the case is dropped unresolved."""
+        case = self.cases.pop(check_id, None)
+        if case is not None:
+            self._close_forced(case)
+
+    # ------------------------------------------------------------ commits
+
+    def vouched_mark(self, latest_seq: int) -> int:
+        """The highest sequence number up to which every result is vouched."""
+        firsts = [mine.unvouched[0] for mine in self._workers.values() if mine.unvouched]
+        return min(firsts) - 1 if firsts else latest_seq
+
+    def force(self, mark: int, can_run: Callable[[frozenset[str]], bool]) -> list[str]:
+        """Check at once the latest result of each worker with unvouched results up to ``mark``.
+
+        ``can_run(exclude)`` says whether a connected worker outside ``exclude`` exists.
+        A worker whose check nobody else can run is vouched as unverifiable, unless it
+        is in an open dispute (then the commit waits for a worker that can decide it);
+        returns the unverifiable workers' ids.
+        """
+        disputed = {
+            o.worker_id for case in self.cases.values() if len(case.opinions) > 1 for o in case.opinions
+        }
+        unverifiable = []
+        for worker_id, mine in self._workers.items():
+            if not mine.unvouched or mine.unvouched[0] > mark or mine.latest is None:
+                continue
+            case = mine.forced or Case(mine.latest[0], [mine.latest[1]])
+            if not can_run(case.exclude):
+                if worker_id not in disputed:
+                    unverifiable.append(worker_id)
+            elif mine.forced is None:
+                mine.forced = case
+                self._open(case)
+        for worker_id in unverifiable:
+            self._give_up_on(worker_id)
+        return unverifiable
+
+    def discard(self, worker_id: str) -> bool:
+        """Forget a banned worker's results; True if some were unvouched (now void)."""
+        mine = self._workers.pop(worker_id, None)
+        return bool(mine and mine.unvouched)
+
+    def waiting(self, can_run: Callable[[frozenset[str]], bool]) -> list[Case]:
+        """Cases whose check no connected worker may run (for the service to report)."""
+        return [case for case in self.cases.values() if not can_run(case.exclude)]
+
+    # ------------------------------------------------------------ internals
+
+    def _open(self, case: Case) -> None:
+        case.check_id = self._submit_check(case.job, case.exclude)
+        self.cases[case.check_id] = case
+
+    def _vouch(self, worker_id: str, seq: int) -> None:
+        mine = self._workers.get(worker_id)
+        if mine is None:
+            return
+        while mine.unvouched and mine.unvouched[0] <= seq:
+            mine.unvouched.popleft()
+
+    def _close_forced(self, case: Case) -> None:
+        for mine in self._workers.values():
+            if mine.forced is case:
+                mine.forced = None
+
+    def _give_up_on(self, worker_id: str) -> None:
+        """Vouch a worker's results unverified and drop the checks only it could be compared on."""
+        mine = self._workers[worker_id]
+        mine.unvouched.clear()
+        mine.forced = None
+        for check_id, case in list(self.cases.items()):
+            if case.exclude == {worker_id}:
+                del self.cases[check_id]
+                self._cancel_check(check_id)
+
+
+def _majority(opinions: list[Opinion]) -> JobResult | None:
+    """The result to believe: a trusted worker's, else one that two workers agree on."""
+    for opinion in opinions:
+        if opinion.trusted:
+            return opinion.result
+    for opinion in opinions:
+        if sum(same_result(opinion.result, other.result) for other in opinions) >= 2:
+            return opinion.result
+    return None

@@ -1,0 +1,93 @@
+"""A hand-driven Zenoh client speaking the worker protocol, for service and security tests.
+
+Each step a real worker takes (info, liveliness token, hello, work, params) is one
+method, so a test can leave steps out, repeat them or forge them, as an attacker would.
+"""
+
+from __future__ import annotations
+
+import zenoh
+
+from protocol import keys
+from protocol.messages import (
+    Hello,
+    HelloReply,
+    JobBatch,
+    JobResult,
+    Message,
+    ParamsRequest,
+    ResultBatch,
+    RunInfo,
+    WorkRequest,
+    decode,
+    encode,
+)
+from protocol.transport import SessionOptions, client_config
+
+
+class Peer:
+    """One client session and the liveliness tokens it declared."""
+
+    def __init__(self, endpoint: str, options: SessionOptions, namespace: str) -> None:
+        self.namespace = namespace
+        self.session = zenoh.open(client_config(endpoint, options))
+        self.tokens: dict[str, zenoh.LivelinessToken] = {}
+
+    def __enter__(self) -> Peer:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.tokens.clear()
+        self.session.close()
+
+    def ask(
+        self,
+        key: str,
+        payload: bytes | Message | None = None,
+        attachment: bytes | Message | None = None,
+        timeout=5.0,
+    ) -> zenoh.Reply | None:
+        """The first reply to one query, or None."""
+        payload = encode(payload) if payload is not None and not isinstance(payload, bytes) else payload
+        attachment = (
+            encode(attachment) if attachment is not None and not isinstance(attachment, bytes) else attachment
+        )
+        replies = list(self.session.get(key, payload=payload, attachment=attachment, timeout=timeout))
+        return replies[0] if replies else None
+
+    def info(self) -> RunInfo:
+        return decode(self.ask(keys.info_key(self.namespace)).ok.payload.to_bytes(), RunInfo)
+
+    def token(self, worker_id: str) -> None:
+        self.tokens[worker_id] = self.session.liveliness().declare_token(
+            keys.worker_token_key(self.namespace, worker_id)
+        )
+
+    def drop_token(self, worker_id: str) -> None:
+        self.tokens.pop(worker_id).undeclare()
+
+    def hello(self, worker_id: str, package: str, token: bool = True, **changes) -> HelloReply:
+        """Info and hello as a worker does them: its liveliness token first, unless ``token`` is False."""
+        info = self.info()
+        if token and worker_id not in self.tokens:
+            self.token(worker_id)
+        fields = {"package": package, "noise_checksum": info.noise_checksum, "nonce": "ab" * 16, **changes}
+        reply = self.ask(keys.hello_key(self.namespace), Hello(worker_id, **fields))
+        return decode(reply.ok.payload.to_bytes(), HelloReply)
+
+    def work(
+        self, worker_id: str, hello: HelloReply, want: int, results: tuple[JobResult, ...] = (), **changes
+    ) -> JobBatch | str:
+        """One work request; the job batch, or the text of an error reply."""
+        fields = {"epoch": hello.epoch, "session": hello.session, **changes}
+        request = WorkRequest(worker_id, want=want, **fields)
+        reply = self.ask(keys.work_key(self.namespace), ResultBatch(results), request)
+        if reply.ok is None:
+            return reply.err.payload.to_bytes().decode()
+        return decode(reply.ok.payload.to_bytes(), JobBatch)
+
+    def params(self, worker_id: str, hello: HelloReply, name: str) -> zenoh.Reply:
+        return self.ask(keys.params_key(self.namespace), ParamsRequest(name, worker_id, hello.session))
