@@ -33,6 +33,7 @@ from coordinator.service import (
     ServiceError,
 )
 from coordinator.service.local_workers import LocalWorkers
+from coordinator.service.router import router_config
 from coordinator.store import RunStore, StoreError
 from protocol.credentials import SecretError
 from protocol.keys import DEFAULT_NAMESPACE, check_namespace
@@ -211,8 +212,11 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _session_options(args: argparse.Namespace, secret: SecretSource) -> SessionOptions:
+    """The router's session options, its whole configuration built once as a check (exit 2 if wrong)."""
     tls = TlsFiles(args.tls_cert, args.tls_key, args.tls_ca).check()
-    return SessionOptions(secret.secret, tls, args.zenoh_config)
+    options = SessionOptions(secret.secret, tls, args.zenoh_config)
+    router_config([args.listen], options, args.namespace, Path("users.txt"), args.max_workers)
+    return options
 
 
 def _stored_bans(path: Path) -> tuple[Ban, ...]:

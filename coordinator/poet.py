@@ -129,6 +129,7 @@ class Poet:
         self.rng = StableRandom(0)
         self._load()
         self.commits = PendingCommits(store, service)
+        self.rewinds = 0  # times a banned worker's results made the loop go back to its last commit
         self.on_iteration = on_iteration
         self._episodes = 0
         self._env_steps = 0
@@ -154,6 +155,7 @@ class Poet:
     def _rewind(self) -> None:
         """Drop what was computed since the last commit and go on from there."""
         dropped = self.commits.drop()
+        self.rewinds += 1
         self._load()
         self.service.rewound()
         log.warning(

@@ -125,3 +125,42 @@ def test_preset_in_toml_and_on_the_command_line(tmp_path: Path) -> None:
     toml = tmp_path / "run.toml"
     toml.write_text('preset = "default"\n')
     assert build_config("paper", load_toml(toml), {}).population == 512
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--listen", "tls/127.0.0.1:7447"], "a tls/ endpoint needs --tls-cert and --tls-key"),
+        (["--verify-fraction", "2"], "--verify-fraction: must be in [0, 1]"),
+        (["--max-workers", "0"], "--max-workers: must be in [1, 100000]"),
+        (["--insecure", "--secret-file", "s"], "--insecure and --secret-file: choose one"),
+        (["--secret-file", "missing.secret"], "missing.secret: no such file"),
+        (["--zenoh-config", "mode.json5"], 'mode.json5: it sets mode to "peer", which poet sets to "router"'),
+        (["--tls-key", "k.pem"], "--tls-cert and --tls-key go together"),
+    ],
+)
+def test_bad_security_arguments_exit_2_without_a_database(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
+    (tmp_path / "mode.json5").write_text('{ mode: "peer" }')
+    result = _run("--db", "run.sqlite", "--local-workers", "0", *args, cwd=tmp_path)
+    assert result.returncode == 2, result.stderr
+    assert message in result.stderr and "Traceback" not in result.stderr
+    assert not (tmp_path / "run.sqlite").exists() and not (tmp_path / "run.sqlite.secret").exists()
+
+
+def test_a_new_run_gets_a_private_secret_and_says_how_workers_join(tmp_path: Path) -> None:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    common = ["--db", "run.sqlite", "--listen", f"tcp/127.0.0.1:{port}", "--local-workers", "0"]
+    first = _run(*common, "--iterations", "0", "--noise-size", "65536", cwd=tmp_path)
+    assert first.returncode == 0, first.stderr
+    secret = tmp_path / "run.sqlite.secret"
+    assert secret.stat().st_mode & 0o777 == 0o600 and len(secret.read_text().strip()) == 64
+    command = f"poet-worker --connect tcp/127.0.0.1:{port} --secret-file {secret.resolve()}"
+    assert command in first.stderr and "a new secret for this run" in first.stderr
+    before = secret.read_text()
+    resumed = _run(*common, "--iterations", "0", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert secret.read_text() == before and "a new secret" not in resumed.stderr

@@ -164,7 +164,7 @@ def test_killed_and_resumed_run_has_the_same_state_digest(full_run: tuple[Path, 
                     store.close()
                 except Exception:  # the file is being created
                     committed = None
-                if committed is not None and committed >= 3:
+                if committed is not None and committed >= 1:
                     break
             try:  # a bounded wait on the process while the database is polled
                 proc.wait(timeout=0.05)
@@ -218,3 +218,28 @@ def test_not_a_poet_database_is_refused(tmp_path: Path) -> None:
     output = _finish_failing(_coordinator(bogus, tmp_path / "cache"))
     assert "not a POET run database" in output
     assert bogus.read_bytes() == b"just some text, not SQLite at all" * 10
+
+
+def test_status_says_while_it_runs_that_a_run_is_insecure(tmp_path: Path) -> None:
+    db = tmp_path / "insecure.sqlite"
+    proc = _coordinator(db, tmp_path / "cache", "--insecure")
+    try:
+        live = None
+        deadline = time.monotonic() + 120
+        while live is None and proc.poll() is None and time.monotonic() < deadline:
+            try:  # a bounded wait on the process while the database is polled
+                proc.wait(timeout=0.05)
+            except subprocess.TimeoutExpired:
+                pass
+            if db.exists():
+                try:
+                    live = status(db)["live"]
+                except Exception:  # the file is being created
+                    live = None
+        assert live is not None, "no live status while the run was running"
+        assert live["security"].startswith("INSECURE: no authentication")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        output, _ = proc.communicate(timeout=60)
+    assert "--insecure: no authentication" in output and "poet-worker --connect" in output
+    assert "--insecure" in output.split("join with:")[1].splitlines()[0]

@@ -558,3 +558,18 @@ def test_the_secret_comes_from_the_flag_or_the_environment(tmp_path: Path, monke
     monkeypatch.setenv("POET_SECRET_FILE", files["good.secret"])
     options, _ = parse_options(["--connect", "tcp/h:1", "--zenoh-config", files["fine.json5"]])
     assert options.session.secret == SECRET and options.session.zenoh_config == files["fine.json5"]
+
+
+def test_a_refusal_that_does_not_prove_the_secret_is_not_final(start: Launcher, table: NoiseTable) -> None:
+    """Only the run's coordinator can stop a worker: a refusal with a wrong proof is retried."""
+
+    def impostor(hello: Hello, secret: str) -> bytes:
+        reply = HelloReply(False, "go away", "e1", final=True)
+        return encode(replace(reply, proof=reply_proof(new_secret(), *reply.proof_fields(hello.nonce))))
+
+    endpoint = free_endpoint()
+    fake = start.fake(endpoint, table.checksum, "e1", [mirrored(1, [3])], canned={"hello": [impostor]})
+    program = start.worker(endpoint)
+    wait_until(lambda: 1 in fake.results, 30, f"a result; output:\n{program.output}")
+    assert "does not prove the run's secret" in program.output and "go away" not in program.output
+    assert program.proc.poll() is None

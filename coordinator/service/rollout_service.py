@@ -638,8 +638,10 @@ class RolloutService:
                 )
                 if verdict is not None:
                     self._judge(verdict)
-            else:
-                self.tally.count(f"results_dropped_{outcome}", f"job {result.job_id} from {worker.worker_id}")
+            else:  # a duplicate or unknown result is normal after a re-issue or a withdrawn plan
+                level = logging.INFO if outcome in ("duplicate", "unknown") else logging.WARNING
+                detail = f"job {result.job_id} from {worker.worker_id}"
+                self.tally.count(f"results_dropped_{outcome}", detail, level=level)
         for failure in batch.failures:
             check = self.scheduler.is_check(failure.job_id)
             if self.scheduler.fail(failure.job_id, worker.worker_id, failure.reason):

@@ -60,15 +60,11 @@ def worker_access_control(namespace: str) -> dict:
     }
 
 
-def open_router(
-    listen: Sequence[str], options: SessionOptions, namespace: str, runtime_dir: Path, max_workers: int
-) -> zenoh.Session:
-    """Open the router session (raises ``zenoh.ZError`` or ``TransportError``)."""
-    dictionary = runtime_dir / "users.txt"
-    if options.secret is not None:
-        descriptor = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-        with os.fdopen(descriptor, "w") as file:
-            file.write(f"{WORKER_USER}:{options.secret}\n")
+def router_config(
+    listen: Sequence[str], options: SessionOptions, namespace: str, dictionary: Path, max_workers: int
+) -> zenoh.Config:
+    """The router's whole configuration (``TransportError`` if it cannot work); reads no file but
+    the user's Zenoh file, so the command line can check it before anything starts."""
     settings = router_settings(
         listen, options, str(dictionary) if options.secret else None, max_workers + SESSION_HEADROOM
     )
@@ -76,7 +72,20 @@ def open_router(
         ("transport/link/rx/max_message_size", MAX_ZENOH_MESSAGE_BYTES),
         ("access_control", worker_access_control(namespace)),
     ]
+    return build_config(settings, options.zenoh_config)
+
+
+def open_router(
+    listen: Sequence[str], options: SessionOptions, namespace: str, runtime_dir: Path, max_workers: int
+) -> zenoh.Session:
+    """Open the router session (raises ``zenoh.ZError`` or ``TransportError``)."""
+    dictionary = runtime_dir / "users.txt"
+    config = router_config(listen, options, namespace, dictionary, max_workers)
+    if options.secret is not None:
+        descriptor = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+        with os.fdopen(descriptor, "w") as file:
+            file.write(f"{WORKER_USER}:{options.secret}\n")
     try:
-        return zenoh.open(build_config(settings, options.zenoh_config))
+        return zenoh.open(config)
     finally:
         dictionary.unlink(missing_ok=True)

@@ -178,8 +178,8 @@ class Scheduler:
         ``accepted``: the result of a ticket's job, from the worker holding its lease.
         ``check``: the same for a check (the caller hands it to verification).
         ``not_lease_holder``: the job is live, but leased to another worker or to
-        none.  ``duplicate``: the job already has its result.  ``unknown``: no such
-        job (never issued, or its ticket is finished or cancelled).  ``invalid``: the
+        none.  ``duplicate``: the job was issued and is no longer live (it has its
+        result, or its ticket was cancelled).  ``unknown``: no such job was issued.  ``invalid``: the
         lease holder's result does not fit the job, which counts as a failure of it.
         """
         job, lease = self._jobs.get(result.job_id), self._leases.get(result.job_id)

@@ -1,0 +1,271 @@
+"""Attacks on the rollout service, on loopback: each refused or dropped, the results unchanged.
+
+Every test runs a real ``RolloutService`` with the run's secret; the attacker is a
+hand-driven Zenoh client (``peers.Peer``) doing what a worker would, or what it should
+not; honest stand-in workers then finish the work and the results must be exactly
+those of an undisturbed run.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from peers import Peer
+
+from benchmarks.loopback import free_endpoint
+from benchmarks.standin_worker import run_standin
+from benchmarks.tls_files import make_certificates
+from coordinator.job_plan import JobPlan
+from coordinator.service import RolloutService, ServiceError
+from protocol import keys
+from protocol.credentials import new_secret, reply_proof
+from protocol.encoding import EnvEncoding
+from protocol.messages import (
+    MAX_RESULTS_BYTES,
+    EnvSpec,
+    Hello,
+    HelloReply,
+    JobResult,
+    WorkRequest,
+    decode,
+    encode,
+)
+from protocol.noise_table import NoiseTable
+from protocol.transport import SessionOptions, TlsFiles, client_config
+
+NS = "poet/test-security"
+ENV = EnvSpec(EnvEncoding.from_dict({"gap_width": [0.5, 1.0]}), 4)
+SECRET = new_secret()
+OPTIONS = SessionOptions(SECRET)
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
+    return NoiseTable.open(seed=1, size=2**18, cache_dir=tmp_path_factory.mktemp("noise"))
+
+
+@pytest.fixture
+def service(table: NoiseTable) -> Iterator[RolloutService]:
+    with RolloutService(free_endpoint(), table, OPTIONS, NS, lease_s=30, max_workers=32) as svc:
+        yield svc
+
+
+class Honest:
+    """Honest stand-in workers and a plan they run; ``finish`` checks its results."""
+
+    def __init__(self, service: RolloutService) -> None:
+        self.service = service
+        self.stop = threading.Event()
+        self.threads: list[threading.Thread] = []
+        self.plan = JobPlan(service, pairs_per_job=2)
+        self.handle = self.plan.mirrored(np.zeros(2804), 0.1, np.arange(20, dtype=np.int64) * 3, ENV, 50)
+        self.runner = threading.Thread(target=self.plan.run)
+
+    def start_plan(self) -> None:
+        if not self.runner.is_alive() and self.runner.ident is None:
+            self.runner.start()
+
+    def add(self, count: int = 2) -> None:
+        for _ in range(count):
+            args = (self.service.listen, NS, self.stop, OPTIONS, 4)
+            self.threads.append(threading.Thread(target=run_standin, args=args))
+            self.threads[-1].start()
+
+    def finish(self) -> None:
+        """The plan completes with exactly the honest results."""
+        self.start_plan()
+        if not self.threads:
+            self.add()
+        self.runner.join(timeout=60)
+        assert not self.runner.is_alive()
+        plus = np.sin(np.arange(20) * 3.0) * 100.0
+        np.testing.assert_array_equal(self.plan.returns(self.handle), np.stack([plus, -plus], axis=1))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.service.close()
+        for thread in self.threads:
+            thread.join(timeout=15)
+
+
+@pytest.fixture
+def honest(service: RolloutService) -> Iterator[Honest]:
+    workers = Honest(service)
+    yield workers
+    workers.close()
+
+
+def _peer(service: RolloutService, options: SessionOptions = OPTIONS) -> Peer:
+    return Peer(service.listen, options, NS)
+
+
+def _forged(job_id: int, rollouts: int) -> JobResult:
+    return JobResult(
+        job_id, np.full(rollouts, 31337.0), np.ones(rollouts, np.int32), np.zeros(rollouts, bool), 0.0
+    )
+
+
+def test_no_session_opens_without_the_secret(service: RolloutService, honest: Honest) -> None:
+    for options in (SessionOptions(None), SessionOptions(new_secret())):
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(client_config(service.listen, options))
+    honest.finish()
+
+
+def test_an_authenticated_client_can_neither_answer_for_the_coordinator_nor_listen_in(
+    service: RolloutService, honest: Honest
+) -> None:
+    calls: list[str] = []
+    with _peer(service) as rogue, _peer(service) as victim:
+        rogue.session.declare_queryable(keys.hello_key(NS), lambda q: calls.append("hello"))
+        for key in (keys.info_key(NS), keys.work_key(NS), keys.params_key(NS)):  # a second coordinator
+            rogue.session.declare_queryable(key, lambda q: calls.append("coordinator"))
+        rogue.session.declare_subscriber(f"{NS}/**", lambda s: calls.append("subscriber"))
+        rogue.session.liveliness().declare_subscriber(f"{NS}/**", lambda s: calls.append("liveliness"))
+        honest.start_plan()
+        honest.add()
+        reply = victim.hello("victim", service.package)
+        assert reply.accepted and reply.proof == reply_proof(SECRET, *reply.proof_fields("ab" * 16))
+        victim.session.put(keys.work_key(NS), b"31337")  # reaches nobody: no put is routed
+        honest.finish()
+        assert [str(r.ok.key_expr) for r in rogue.session.liveliness().get(f"{NS}/**") if r.ok] == []
+    assert calls == []
+
+
+def test_results_count_only_from_the_lease_holder_with_its_session_key(
+    service: RolloutService, honest: Honest
+) -> None:
+    honest.start_plan()
+    with _peer(service) as holder, _peer(service) as thief:
+        held = holder.hello("holder", service.package)
+        jobs = holder.work("holder", held, 3).jobs
+        assert jobs
+        forged = tuple(_forged(job.job_id, job.rollouts) for job in jobs)
+        refused = thief.work("holder", held, 0, forged, session="0" * 32)  # the holder's id, not its key
+        assert "wrong session key" in refused.refused
+        refused = thief.work("stranger", held, 0, forged)  # never said hello
+        assert "unknown worker" in refused.refused
+        stolen = thief.hello("thief", service.package)
+        thief.work("thief", stolen, 0, forged)  # its own identity, another worker's jobs
+        holder.drop_token("holder")  # the holder vanishes: its jobs go to honest workers
+        honest.finish()
+    counters = service.counters
+    assert counters["work_refused_bad_session_key"] == 1 and counters["work_refused_unknown_worker"] == 1
+    assert counters["results_dropped_not_lease_holder"] == len(jobs)
+
+
+def test_oversize_results_are_refused_before_they_are_decoded(
+    service: RolloutService, honest: Honest
+) -> None:
+    with _peer(service) as peer:
+        hello = peer.hello("big", service.package)
+        request = WorkRequest("big", hello.epoch, 0, hello.session)
+        huge = b"\x00" * (MAX_RESULTS_BYTES + 1)
+        assert "more than" in peer.ask(keys.work_key(NS), huge, request).err.payload.to_bytes().decode()
+        many = tuple(_forged(job_id, 8) for job_id in range(2000))  # ~200 kB; it holds no job
+        text = peer.work("big", hello, 0, many)
+        assert isinstance(text, str) and "more than the 4096 allowed" in text
+    assert service.counters["rejected_work"] == 2
+    assert not any(reason.startswith("results_dropped") for reason in service.counters)  # none decoded
+    honest.finish()
+
+
+def test_a_flood_of_hellos_cannot_grow_the_run_beyond_its_limit(
+    service: RolloutService, honest: Honest, caplog: pytest.LogCaptureFixture
+) -> None:
+    caplog.set_level(logging.INFO, logger="poet.service")
+    with _peer(service) as flood:
+        info = flood.info()
+        for i in range(5000):
+            flood.token(f"f{i}")
+        pending = []
+        for i in range(10_000):  # half of them with a token, half without
+            hello = _hello_payload(f"f{i}", service.package, info.noise_checksum)
+            pending.append(flood.session.get(keys.hello_key(NS), payload=hello, timeout=30))
+        replies = [_decoded(next(iter(handler))) for handler in pending]
+        assert sum(reply.accepted for reply in replies) == 32 == service.worker_count
+        assert not any(reply.final for reply in replies if not reply.accepted)  # the worker may retry
+    counters = service.counters
+    assert counters["hello_refused_run_full"] == 10_000 - 32  # a full run refuses before it waits for tokens
+    refusal_lines = [r for r in caplog.records if "hello refused" in r.getMessage()]
+    assert len(refusal_lines) <= 3  # one per reason and minute, not one per hello
+    honest.finish()  # the flood's session is gone, and with it its tokens and workers
+
+
+def _hello_payload(worker_id: str, package: str, checksum: str) -> bytes:
+    return encode(Hello(worker_id, package, checksum, nonce="cd" * 16))
+
+
+def _decoded(reply: zenoh.Reply) -> HelloReply:
+    return decode(reply.ok.payload.to_bytes(), HelloReply)
+
+
+def test_a_hello_waits_for_its_liveliness_token(service: RolloutService) -> None:
+    with _peer(service) as peer:
+        refused = peer.hello("tokenless", service.package, token=False)
+        assert not refused.accepted and not refused.final and "no liveliness token" in refused.reason
+        info = peer.info()
+        waiting = peer.session.get(
+            keys.hello_key(NS), payload=_hello_payload("late", service.package, info.noise_checksum)
+        )
+        peer.token("late")  # declared after the hello went out: the hello waits for it
+        assert _decoded(next(iter(waiting))).accepted
+    assert service.counters["hello_refused_no_token"] == 1
+
+
+def test_a_banned_worker_is_refused_for_good(table: NoiseTable) -> None:
+    from coordinator.service import Ban
+
+    ban = Ban("cheat", "host-x", "its result for job 3 differs from a's", 0.0)
+    with RolloutService(free_endpoint(), table, OPTIONS, NS, bans=(ban,)) as service:
+        with _peer(service) as peer:
+            refused = peer.hello("cheat", service.package)
+    assert not refused.accepted and refused.final and "banned" in refused.reason
+
+
+def test_mutual_tls_admits_only_certificates_of_the_runs_ca(table: NoiseTable, tmp_path: Path) -> None:
+    pki = make_certificates(tmp_path / "pki", workers=["w1"])
+    other = make_certificates(tmp_path / "other", workers=["w1"])
+    listen = free_endpoint().replace("tcp/", "tls/")
+    server = SessionOptions(SECRET, TlsFiles(*pki.coordinator, pki.ca))
+    with RolloutService(listen, table, server, NS) as service:
+        with Peer(listen, SessionOptions(SECRET, TlsFiles(*pki.worker("w1"), pki.ca)), NS) as peer:
+            assert peer.hello("tls-worker", service.package).accepted
+        for options in (
+            SessionOptions(SECRET, TlsFiles(*other.worker("w1"), pki.ca)),  # a certificate of another CA
+            SessionOptions(SECRET, TlsFiles(None, None, pki.ca)),  # no certificate at all
+        ):
+            with pytest.raises(zenoh.ZError):
+                zenoh.open(client_config(listen, options))
+        with pytest.raises(zenoh.ZError):  # plain TCP on the TLS port
+            zenoh.open(client_config(listen.replace("tls/", "tcp/"), OPTIONS))
+
+
+def test_insecure_mode_admits_clients_without_credentials(table: NoiseTable) -> None:
+    with RolloutService(free_endpoint(), table, SessionOptions(None), NS) as service:
+        with _peer(service, SessionOptions(None)) as peer:
+            reply = peer.hello("anyone", service.package)
+    assert reply.accepted and reply.proof == ""
+
+
+def test_a_zenoh_file_that_conflicts_with_the_projects_settings_is_named(
+    table: NoiseTable, tmp_path: Path
+) -> None:
+    conflicting = tmp_path / "zenoh.json5"
+    conflicting.write_text('{ access_control: { enabled: false, default_permission: "allow" } }')
+    options = SessionOptions(SECRET, zenoh_config=str(conflicting))
+    with pytest.raises(ServiceError, match=r"zenoh.json5: it sets access_control to"):
+        RolloutService(free_endpoint(), table, options, NS).start()
+    compatible = tmp_path / "ok.json5"
+    compatible.write_text("{ transport: { link: { tx: { batch_size: 32768 } } } }")
+    with RolloutService(
+        free_endpoint(), table, SessionOptions(SECRET, zenoh_config=str(compatible)), NS
+    ) as svc:
+        with _peer(svc) as peer:
+            assert peer.hello("w", svc.package).accepted

@@ -1,0 +1,129 @@
+"""Whole POET runs through the real service with remote stand-in workers and verification on.
+
+The stand-ins answer instantly with a deterministic function of each job, so POET's
+loop, the service, verification and the store run for real in a few seconds.  A
+stand-in that adds a tiny bias to every reward must be caught, banned, and undone:
+the run's digest must equal the honest run's.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from benchmarks.loopback import free_endpoint
+from benchmarks.standin_worker import fake_rewards, run_standin
+from coordinator.config import build_config
+from coordinator.poet import Poet
+from coordinator.service import RolloutService
+from coordinator.store import RunStore
+from protocol.credentials import new_secret
+from protocol.messages import Job
+from protocol.noise_table import NoiseTable
+from protocol.transport import SessionOptions
+
+OPTIONS = SessionOptions(new_secret())
+ITERATIONS = 8
+SETTINGS = {
+    "population": 8,
+    "max_steps": 50,
+    "capacity": 3,
+    "max_children": 6,
+    "max_admitted": 2,
+    "repro_threshold": -200.0,
+    "mc_lower": 60.0,
+    "mc_upper": 110.0,
+    "mutate_interval": 2,
+    "transfer_interval": 2,
+    "noise_size": 2**18,
+    "seed": 5,
+    "snapshot_interval": 3,
+}
+CONFIG = build_config("default", {}, SETTINGS)
+
+
+def biased(job: Job) -> np.ndarray:
+    """Rewards a hair off the honest ones: invisible in the run's scores, caught bit for bit."""
+    return fake_rewards(job) + 1e-9
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
+    return NoiseTable.open(CONFIG.noise_seed, CONFIG.noise_size, tmp_path_factory.mktemp("noise"))
+
+
+class Fleet:
+    """Stand-in worker threads of one service, stopped and joined at the end."""
+
+    def __init__(self, service: RolloutService) -> None:
+        self.service = service
+        self.stop = threading.Event()
+        self.threads: list[threading.Thread] = []
+
+    def add(self, worker_id: str, rewards: Callable[[Job], np.ndarray] = fake_rewards) -> None:
+        args = (self.service.listen, self.service.namespace, self.stop, OPTIONS, 4, rewards, worker_id)
+        thread = threading.Thread(target=run_standin, args=args)
+        thread.start()
+        self.threads.append(thread)
+
+    def close(self) -> None:
+        self.stop.set()
+        for thread in self.threads:
+            thread.join(timeout=15)
+
+
+@contextmanager
+def _run(
+    tmp_path: Path, table: NoiseTable, name: str, verify: float, workers: dict[str, Callable]
+) -> Iterator[tuple[str, RolloutService, Poet]]:
+    store = RunStore.create(tmp_path / f"{name}.sqlite", CONFIG)
+    with RolloutService(
+        free_endpoint(), table, OPTIONS, f"poet/verified-{name}", verify_fraction=verify
+    ) as service:
+        fleet = Fleet(service)
+        try:
+            for worker_id, rewards in workers.items():
+                fleet.add(worker_id, rewards)
+            poet = Poet(CONFIG, store, service, table)
+            poet.run(ITERATIONS)
+            yield store.state_digest(), service, poet
+        finally:
+            fleet.close()
+            store.close()
+
+
+@pytest.fixture(scope="module")
+def honest_digest(tmp_path_factory: pytest.TempPathFactory, table: NoiseTable) -> str:
+    """Two honest remote workers, verification off."""
+    directory = tmp_path_factory.mktemp("honest")
+    with _run(directory, table, "honest", 0.0, {"h1": fake_rewards, "h2": fake_rewards}) as (digest, _, _):
+        return digest
+
+
+def test_verification_of_honest_workers_changes_nothing(
+    tmp_path: Path, table: NoiseTable, honest_digest: str
+) -> None:
+    with _run(tmp_path, table, "checked", 0.5, {"h1": fake_rewards, "h2": fake_rewards}) as (
+        digest,
+        service,
+        _,
+    ):
+        assert digest == honest_digest
+        assert service.scheduler.counters["checks_submitted"] > 0
+        assert not service.registry.banned
+
+
+def test_a_biased_worker_is_caught_banned_and_its_results_undone(
+    tmp_path: Path, table: NoiseTable, honest_digest: str
+) -> None:
+    workers = {"liar": biased, "h1": fake_rewards, "h2": fake_rewards}
+    with _run(tmp_path, table, "biased", 0.5, workers) as (digest, service, poet):
+        assert list(service.registry.banned) == ["liar"]
+        assert "differs from" in service.registry.banned["liar"].reason
+        assert poet.rewinds >= 1  # what it had computed since the last commit was recomputed
+        assert digest == honest_digest
