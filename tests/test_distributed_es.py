@@ -87,7 +87,10 @@ def _es_run(service: RolloutService, table: NoiseTable, between_steps: Callable[
 def _with_workers(cache: Path, count: int, between_steps: Callable[[int, RolloutService, list], None]):
     table = NoiseTable.open(seed=2, size=2**18, cache_dir=cache)
     namespace = f"poet/es-{os.getpid()}-{count}"
-    with RolloutService(free_endpoint(), table, SessionOptions(SECRET), namespace) as service:
+    # Half of the jobs checked on the other worker: the checks must run (their parameters kept
+    # after the plan that needed them ended) and change nothing.
+    options = SessionOptions(SECRET)
+    with RolloutService(free_endpoint(), table, options, namespace, verify_fraction=0.5) as service:
         workers = [_worker(service, cache) for _ in range(count)]
         try:
             return _es_run(service, table, lambda step: between_steps(step, service, workers)), service
@@ -111,6 +114,8 @@ def one_worker(cache: Path) -> list[str]:
 def test_two_workers_give_the_same_run(one_worker: list[str], cache: Path) -> None:
     hashes, service = _with_workers(cache, 2, lambda *_: None)
     assert hashes == one_worker
+    counters = service.counters
+    assert counters["results_check"] > 0 and counters["jobs_failed"] == 0 and not service.registry.banned
     assert len(set(one_worker)) == STEPS  # theta moved at every step
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import pytest
 
@@ -12,23 +14,48 @@ from protocol.messages import EnvSpec, Job, JobResult
 
 
 def _job(job_id: int) -> Job:
-    return Job(job_id, "eval", "h" * 32, EnvSpec(FLAT, job_id), 10)
+    return Job(job_id, "eval", f"{job_id:032x}", EnvSpec(FLAT, job_id), 10)
 
 
 def _result(job_id: int, reward: float) -> JobResult:
     return JobResult(job_id, np.array([reward]), np.array([5], np.int32), np.array([False]), 0.1)
 
 
+class Checks:
+    """The service's side of checks: a real scheduler, and the parameters held, counted."""
+
+    def __init__(self) -> None:
+        self.scheduler = Scheduler(lease_s=100)
+        self.held: Counter[str] = Counter()
+
+    def submit(self, job: Job, exclude: frozenset[str]) -> int:
+        return self.scheduler.submit_check(job, exclude)
+
+    def cancel(self, check_id: int) -> None:
+        self.scheduler.cancel_check(check_id)
+
+    def hold(self, job: Job) -> None:
+        self.held[job.params] += 1
+
+    def release(self, job: Job) -> None:
+        self.held[job.params] -= 1
+        assert self.held[job.params] >= 0, "released more often than held"
+
+
 class Staged:
     """A verifier over a real scheduler, with a chance that samples exactly what a test says."""
 
     def __init__(self, fraction: float = 0.5, draws: list[float] | None = None) -> None:
-        self.scheduler = Scheduler(lease_s=100)
+        self.checks = Checks()
+        self.scheduler = self.checks.scheduler
         self.draws = list(draws or [])
-        self.verifier = Verifier(
-            fraction, self.scheduler.submit_check, self.scheduler.cancel_check, self._chance
-        )
+        self.verifier = Verifier(fraction, self.checks, self._chance)
         self.seq = 0
+
+    @property
+    def held(self) -> int:
+        """Parameters still held (for a worker's latest result or an open case)."""
+        return sum(self.checks.held.values())
 
     def _chance(self) -> float:
         return self.draws.pop(0) if self.draws else 1.0  # 1.0: never sampled
@@ -53,9 +80,11 @@ def test_results_are_vouched_only_when_a_check_at_or_after_them_agrees() -> None
     second = staged.record(1, "a", 2.0)
     assert staged.verifier.vouched_mark(second) == first - 1
     assert staged.scheduler.take("a", 5, now=0) == []  # a check never goes to the result's author
+    assert staged.held == 2  # a's latest result and the open case keep their job's parameters
     check, verdict = staged.run_check("b", 2.0)
     assert verdict is None and check.env == _job(1).env and check.job_id != 1  # a copy with its own id
     assert staged.verifier.vouched_mark(staged.seq) == staged.seq  # both of a's results, and b's check
+    assert staged.held == 0  # settled: nothing kept
 
 
 def test_trusted_results_need_no_check_and_sampling_follows_the_fraction() -> None:
@@ -75,6 +104,7 @@ def test_a_disagreement_goes_to_a_third_worker_who_decides() -> None:
     assert staged.scheduler.take("liar", 1, now=0) == [] and staged.scheduler.take("honest", 1, now=0) == []
     _, verdict = staged.run_check("third", 1.0)
     assert [liar.worker_id for liar in verdict.liars] == ["liar"] and verdict.agreeing == ("honest", "third")
+    assert staged.verifier.discard("liar") is True and staged.held == 0
 
 
 def test_a_trusted_checker_decides_at_once_and_is_never_banned() -> None:
@@ -114,6 +144,11 @@ def test_force_checks_each_blocking_workers_latest_result() -> None:
     assert sorted(check.env.seed for check in checks) == [1, 2]  # a's latest and b's latest
     assert staged.verifier.force(mark, can_run=lambda exclude: True) == []  # already out: none added
     assert staged.scheduler.pending == 0
+    for check in checks:
+        staged.seq += 1
+        reward = 2.0 if check.env.seed == 1 else 3.0
+        staged.verifier.checked(check.job_id, staged.seq, _result(check.job_id, reward), "c", False)
+    assert staged.verifier.vouched_mark(staged.seq) == staged.seq and staged.held == 0
 
 
 def test_a_lone_worker_is_vouched_as_unverifiable_but_a_dispute_waits() -> None:
@@ -121,6 +156,7 @@ def test_a_lone_worker_is_vouched_as_unverifiable_but_a_dispute_waits() -> None:
     mark = staged.record(0, "alone", 1.0)
     assert staged.verifier.force(mark, can_run=lambda exclude: False) == ["alone"]
     assert staged.verifier.vouched_mark(staged.seq) == staged.seq and staged.scheduler.pending == 0
+    assert staged.held == 0
     mark = staged.record(1, "liar", 9.0)
     staged.run_check("honest", 1.0)  # a dispute: nobody left to decide it
     assert staged.verifier.force(mark, can_run=lambda exclude: False) == []
@@ -138,4 +174,4 @@ def test_equality_is_bit_for_bit() -> None:
 
 def test_a_fraction_outside_zero_to_one_is_refused() -> None:
     with pytest.raises(ValueError, match="verify fraction"):
-        Verifier(1.5, lambda job, exclude: 0, lambda job_id: None)
+        Verifier(1.5, Checks())

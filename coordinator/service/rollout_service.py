@@ -34,6 +34,7 @@ import shutil
 import tempfile
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +42,7 @@ from pathlib import Path
 import numpy as np
 import zenoh
 
+from coordinator.service.params import ParamsStore
 from coordinator.service.router import open_router
 from coordinator.service.scheduler import Scheduler, Ticket
 from coordinator.service.tally import Tally
@@ -71,7 +73,6 @@ from protocol.messages import (
     WorkRequest,
     decode,
     encode,
-    params_hash,
     results_allowance,
 )
 from protocol.noise_table import NoiseTable
@@ -98,6 +99,26 @@ class ResultsRevoked(RuntimeError):
     """
 
 
+@dataclass(frozen=True)
+class _Checks:
+    """What verification needs of the service: checks queued, and their parameters kept."""
+
+    scheduler: Scheduler
+    params: ParamsStore
+
+    def submit(self, job: Job, exclude: frozenset[str]) -> int:
+        return self.scheduler.submit_check(job, exclude)
+
+    def cancel(self, check_id: int) -> None:
+        self.scheduler.cancel_check(check_id)
+
+    def hold(self, job: Job) -> None:
+        self.params.hold(job.params)
+
+    def release(self, job: Job) -> None:
+        self.params.release(job.params)
+
+
 @dataclass
 class _HeldPoll:
     query: zenoh.Query
@@ -119,6 +140,12 @@ class _Submission:
     done: threading.Event = field(default_factory=threading.Event)
     ticket: Ticket | None = None
     revoked: bool = False
+
+
+@dataclass(eq=False)
+class _CountersRequest:
+    done: threading.Event = field(default_factory=threading.Event)
+    counts: Counter[str] = field(default_factory=Counter)
 
 
 @dataclass(eq=False)
@@ -152,20 +179,19 @@ class RolloutService:
         self.local_key = secrets.token_hex(16)  # proves a hello comes from one of our local workers
         self.local_endpoint = ""
         self.scheduler = Scheduler(lease_s)
+        self.params = ParamsStore()
         self.registry = WorkerRegistry(table, self.package, self.local_key, max_workers, bans)
-        self.verifier = Verifier(verify_fraction, self.scheduler.submit_check, self.scheduler.cancel_check)
+        self.verifier = Verifier(verify_fraction, _Checks(self.scheduler, self.params))
         self.tally = Tally(log)
         self.new_bans: queue.SimpleQueue[Ban] = queue.SimpleQueue()  # for the owner to persist
         self._clock = clock
         self._events: queue.Queue = queue.Queue()
-        self._params: dict[str, bytes] = {}
-        self._params_refs: dict[str, int] = {}
-        self._params_lock = threading.Lock()
         self._sessions: dict[str, str] = {}  # worker -> session key, replaced whole (read by callbacks)
         self._held: list[_HeldPoll] = []
         self._hellos: list[_HeldHello] = []
         self._submissions: list[_Submission] = []
         self._waiters: list[_VouchWaiter] = []
+        self._reported_checks: set[int] = set()
         self._seq = 0  # accepted results so far
         self._vouched = 0  # every result up to this sequence number is vouched for
         self._revoked = False
@@ -245,20 +271,11 @@ class RolloutService:
 
     def add_params(self, params: np.ndarray) -> str:
         """Make a parameter vector fetchable by workers; returns its content hash."""
-        raw = np.asarray(params, dtype="<f8").tobytes()
-        name = params_hash(params)
-        with self._params_lock:
-            self._params[name] = raw
-            self._params_refs[name] = self._params_refs.get(name, 0) + 1
-        return name
+        return self.params.add(params)
 
     def release_params(self, name: str) -> None:
-        """Forget a parameter vector once no submitted job needs it any more."""
-        with self._params_lock:
-            self._params_refs[name] -= 1
-            if self._params_refs[name] <= 0:
-                del self._params_refs[name]
-                self._params.pop(name, None)
+        """The caller's jobs no longer need a parameter vector (checks may keep it a while)."""
+        self.params.release(name)
 
     def run(self, jobs: Sequence[Job]) -> list[JobResult]:
         """Run jobs (their ``job_id`` is assigned here); results come back in job order."""
@@ -320,9 +337,19 @@ class RolloutService:
         return len(self.registry.workers)
 
     @property
-    def counters(self):
-        """Refusals and drops by reason, and the scheduler's counts."""
-        return self.tally.counts + self.scheduler.counters
+    def counters(self) -> Counter[str]:
+        """Refusals and drops by reason, and the scheduler's counts: a copy made by the dispatcher
+        thread (which owns them), after every event queued before this call."""
+        if self._thread is None or not self._thread.is_alive():
+            return self._count_all()
+        request = _CountersRequest()
+        self._events.put(("counters", request))
+        self._wait(request.done, lambda: None)
+        return request.counts if request.done.is_set() else self._count_all()
+
+    def _count_all(self) -> Counter[str]:
+        with self.tally.lock:
+            return Counter(self.tally.counts) + self.scheduler.counters
 
     # ------------------------------------------------------------ dispatcher thread
 
@@ -337,6 +364,7 @@ class RolloutService:
             "vouch": self._on_vouch,
             "force": self._on_force,
             "rewound": self._on_rewound,
+            "counters": self._on_counters,
         }
         while True:
             try:
@@ -361,6 +389,10 @@ class RolloutService:
             submission.done.set()
         for waiter in self._waiters:
             waiter.done.set()
+        while not self._events.empty():  # a counters request that came too late is answered too
+            kind, item = self._events.get()
+            if kind == "counters":
+                self._on_counters(item)
 
     def _housekeeping(self) -> None:
         now = self._clock()
@@ -370,6 +402,9 @@ class RolloutService:
             if expired:
                 self.tally.count("leases_expired", f"{len(expired)} jobs re-queued", n=len(expired))
             self._expire_hellos(now)
+            if self._waiters:  # workers come and go: checks nobody can run must not block a commit
+                self._on_force(min(waiter.mark for waiter in self._waiters))
+                self._report_waiting_checks()
         still_held = []
         for poll in self._held:
             if poll.deadline <= now:
@@ -452,8 +487,6 @@ class RolloutService:
             else:
                 waiting.append(waiter)
         self._waiters = waiting
-        if self._waiters:
-            self._report_waiting_checks()
 
     def _on_vouch(self, waiter: _VouchWaiter) -> None:
         self._waiters.append(waiter)
@@ -469,9 +502,16 @@ class RolloutService:
             )
 
     def _report_waiting_checks(self) -> None:
+        """Count (once each) the checks a commit waits on that no connected worker may run."""
         for case in self.verifier.waiting(self.registry.connected_other_than):
-            who = ", ".join(sorted(case.exclude))
-            self.tally.count("checks_waiting", f"job {case.job.job_id} needs a worker other than {who}")
+            if case.check_id not in self._reported_checks:
+                self._reported_checks.add(case.check_id)
+                who = ", ".join(sorted(case.exclude))
+                self.tally.count("checks_waiting", f"job {case.job.job_id} needs a worker other than {who}")
+
+    def _on_counters(self, request: _CountersRequest) -> None:
+        request.counts = self._count_all()
+        request.done.set()
 
     def _on_rewound(self, _: object) -> None:
         with self._vouch_lock:
@@ -663,7 +703,8 @@ class RolloutService:
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         worker_id = str(sample.key_expr).rsplit("/", 1)[-1]
         if sample.kind != zenoh.SampleKind.DELETE:
-            self.registry.token_declared(worker_id)
+            if not self.registry.token_declared(worker_id):
+                self.tally.count("tokens_ignored", f"{worker_id}: more tokens than the run can use")
             return
         if self.registry.token_dropped(worker_id) is not None:
             self._refresh_sessions()
@@ -687,12 +728,11 @@ class RolloutService:
             self.tally.count("params_refused_unknown_session", request.worker_id)
             self._reply_error(query, f"unknown worker or session key for {request.worker_id}: say hello")
             return
-        with self._params_lock:
-            raw = self._params.get(request.params)
-        if raw is None:
+        values = self.params.get(request.params)
+        if values is None:
             self._reply(query, ParamsReply(request.params, None, f"unknown parameters {request.params}"))
         else:
-            self._reply(query, ParamsReply(request.params, np.frombuffer(raw, dtype="<f8")))
+            self._reply(query, ParamsReply(request.params, values))
 
     def _reply(self, query: zenoh.Query, message) -> None:
         try:

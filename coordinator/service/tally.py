@@ -29,11 +29,11 @@ class Tally:
         self._clock = clock
         self._logged_at: dict[str, float] = {}
         self._unlogged: Counter[str] = Counter()
-        self._lock = threading.Lock()  # the dispatcher and the params callback both count
+        self.lock = threading.Lock()  # the dispatcher and the params callback both count
 
     def count(self, reason: str, detail: str = "", n: int = 1, level: int = logging.WARNING) -> None:
         """Count ``n`` events of ``reason``; log a line if this reason was not logged this period."""
-        with self._lock:
+        with self.lock:
             seen = self._note(reason, n)
         if seen:
             self._log(reason, detail, seen, level)

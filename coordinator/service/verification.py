@@ -30,6 +30,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from random import SystemRandom
+from typing import Protocol
 
 import numpy as np
 
@@ -38,6 +39,22 @@ from protocol.messages import Job, JobResult
 _SYSTEM_RANDOM = SystemRandom()  # unpredictable to workers, and apart from the run's own generator
 MAX_OPINIONS = 5  # a job whose results never agree after this many workers bans them all
 DEFAULT_VERIFY_FRACTION = 0.05
+
+
+class CheckQueue(Protocol):
+    """Where checks run: the service's scheduler, and its parameters kept for them."""
+
+    def submit(self, job: Job, exclude: frozenset[str]) -> int:
+        """Queue a copy of ``job`` that no worker in ``exclude`` may run; returns its id."""
+
+    def cancel(self, check_id: int) -> None:
+        """Forget a queued check."""
+
+    def hold(self, job: Job) -> None:
+        """Keep what ``job`` needs (its parameters) until ``release``: a check may come later."""
+
+    def release(self, job: Job) -> None:
+        """``job`` may no longer be checked."""
 
 
 @dataclass(frozen=True)
@@ -92,17 +109,12 @@ class Verifier:
     """Sampling, vouching and verdicts; the service runs the checks it submits."""
 
     def __init__(
-        self,
-        fraction: float,
-        submit_check: Callable[[Job, frozenset[str]], int],
-        cancel_check: Callable[[int], None],
-        chance: Callable[[], float] = _SYSTEM_RANDOM.random,
+        self, fraction: float, checks: CheckQueue, chance: Callable[[], float] = _SYSTEM_RANDOM.random
     ) -> None:
         if not 0 <= fraction <= 1:
             raise ValueError(f"verify fraction must be in [0, 1], got {fraction!r}")
         self.fraction = fraction
-        self._submit_check = submit_check
-        self._cancel_check = cancel_check
+        self._checks = checks
         self._chance = chance
         self._workers: dict[str, _WorkerResults] = {}
         self.cases: dict[int, Case] = {}  # check job id -> case
@@ -120,7 +132,7 @@ class Verifier:
         mine = self._workers.setdefault(worker_id, _WorkerResults())
         opinion = Opinion(worker_id, trusted, seq, result)
         mine.unvouched.append(seq)
-        mine.latest = (job, opinion)
+        self._set_latest(mine, (job, opinion))
         if self._chance() < self.fraction:
             self._open(Case(job, [opinion]))
 
@@ -136,7 +148,7 @@ class Verifier:
         if truth is None and len(case.opinions) < MAX_OPINIONS:
             self._open(case)  # no two agree yet: one more worker decides
             return None
-        self._close_forced(case)
+        self._close(case)
         agrees = [truth is not None and same_result(o.result, truth) for o in case.opinions]
         for opinion, agreed in zip(case.opinions, agrees):
             if agreed:
@@ -151,7 +163,7 @@ class Verifier:
         """A check that failed on every worker that tried it: the case is dropped unresolved."""
         case = self.cases.pop(check_id, None)
         if case is not None:
-            self._close_forced(case)
+            self._close(case)
 
     # ------------------------------------------------------------ commits
 
@@ -189,7 +201,10 @@ class Verifier:
     def discard(self, worker_id: str) -> bool:
         """Forget a banned worker's results; True if some were unvouched (now void)."""
         mine = self._workers.pop(worker_id, None)
-        return bool(mine and mine.unvouched)
+        if mine is None:
+            return False
+        self._set_latest(mine, None)
+        return bool(mine.unvouched)
 
     def waiting(self, can_run: Callable[[frozenset[str]], bool]) -> list[Case]:
         """Cases whose check no connected worker may run (for the service to report)."""
@@ -198,8 +213,24 @@ class Verifier:
     # ------------------------------------------------------------ internals
 
     def _open(self, case: Case) -> None:
-        case.check_id = self._submit_check(case.job, case.exclude)
+        """Queue the case's (next) check; a new case holds its job's parameters until it closes."""
+        if case.check_id < 0:
+            self._checks.hold(case.job)
+        case.check_id = self._checks.submit(case.job, case.exclude)
         self.cases[case.check_id] = case
+
+    def _close(self, case: Case) -> None:
+        """A case is decided or given up: its job is no longer needed."""
+        self._checks.release(case.job)
+        self._close_forced(case)
+
+    def _set_latest(self, mine: _WorkerResults, latest: tuple[Job, Opinion] | None) -> None:
+        """A worker's latest result (what a forced check re-runs), its parameters held."""
+        if latest is not None:
+            self._checks.hold(latest[0])
+        if mine.latest is not None:
+            self._checks.release(mine.latest[0])
+        mine.latest = latest
 
     def _vouch(self, worker_id: str, seq: int) -> None:
         mine = self._workers.get(worker_id)
@@ -207,21 +238,30 @@ class Verifier:
             return
         while mine.unvouched and mine.unvouched[0] <= seq:
             mine.unvouched.popleft()
+        self._forget_if_settled(worker_id)
+
+    def _forget_if_settled(self, worker_id: str) -> None:
+        """Nothing of this worker waits any more: keep no record (workers come and go all run long)."""
+        mine = self._workers[worker_id]
+        if not mine.unvouched and mine.forced is None:
+            self._set_latest(mine, None)
+            del self._workers[worker_id]
 
     def _close_forced(self, case: Case) -> None:
-        for mine in self._workers.values():
+        for worker_id, mine in list(self._workers.items()):
             if mine.forced is case:
                 mine.forced = None
+                self._forget_if_settled(worker_id)
 
     def _give_up_on(self, worker_id: str) -> None:
         """Vouch a worker's results unverified and drop the checks only it could be compared on."""
-        mine = self._workers[worker_id]
-        mine.unvouched.clear()
-        mine.forced = None
+        mine = self._workers.pop(worker_id)
+        self._set_latest(mine, None)
         for check_id, case in list(self.cases.items()):
             if case.exclude == {worker_id}:
                 del self.cases[check_id]
-                self._cancel_check(check_id)
+                self._checks.cancel(check_id)
+                self._checks.release(case.job)
 
 
 def _majority(opinions: list[Opinion]) -> JobResult | None:

@@ -21,6 +21,7 @@ from protocol.noise_table import NoiseTable
 
 DEFAULT_MAX_WORKERS = 1024
 HELLO_TOKEN_WAIT_S = 3.0  # a hello waits this long for its liveliness token
+TOKENS_PER_WORKER = 4
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,7 @@ class WorkerRegistry:
         self.package = package
         self.local_key = local_key
         self.max_workers = max_workers
+        self.max_tokens = TOKENS_PER_WORKER * max_workers  # tokens of workers admitted or on their way
         self.fingerprint = ""  # set by the first admitted worker; later ones must match it
         self.workers: dict[str, WorkerRecord] = {}
         self.tokens: set[str] = set()
@@ -136,8 +138,12 @@ class WorkerRegistry:
 
     # ------------------------------------------------------------ tokens and bans
 
-    def token_declared(self, worker_id: str) -> None:
+    def token_declared(self, worker_id: str) -> bool:
+        """Note a live token; False (ignored) beyond ``max_tokens``, so tokens cannot fill memory."""
+        if len(self.tokens) >= self.max_tokens:
+            return False
         self.tokens.add(worker_id)
+        return True
 
     def token_dropped(self, worker_id: str) -> WorkerRecord | None:
         """The worker's token is gone: it leaves the run; returns its record if it was admitted."""
