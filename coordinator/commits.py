@@ -10,21 +10,26 @@ uncommitted iterations are dropped and recomputed from the last commit, and the 
 ends as an honest run would.  With only trusted workers, or verification off, every
 iteration is committed at once, as without this queue.
 
-The queue is short: with ``SOFT_LAG`` iterations waiting, the results holding the
-oldest back are checked at once; at ``MAX_LAG`` the loop waits for them.  So a
-killed coordinator recomputes at most ``MAX_LAG`` iterations more than it would
-without verification.
+The queue is short.  With ``lag`` iterations waiting, the results holding the oldest
+back are checked at once (one *forced* check per worker that has any); at twice that
+the loop waits for them.  A forced check vouches for everything its worker did in
+those iterations, so they cost about (remote workers) / (lag x jobs per iteration)
+more jobs: ``lag`` is chosen so that this is about the verify fraction itself,
+``remote workers / (fraction x jobs per iteration)``, between ``MIN_LAG`` and
+``MAX_LAG``.  A killed coordinator recomputes at most ``2 x lag`` iterations more than
+it would without verification.
 """
 
 from __future__ import annotations
 
+import math
 from collections import deque
 
 from coordinator.service import RolloutService
 from coordinator.store import IterationRecord, RunStore
 
-SOFT_LAG = 2
-MAX_LAG = 4
+MIN_LAG = 2
+MAX_LAG = 32
 
 
 class PendingCommits:
@@ -38,15 +43,23 @@ class PendingCommits:
     def __len__(self) -> int:
         return len(self._records)
 
-    def add(self, record: IterationRecord, mark: int) -> None:
-        """Queue a computed iteration and commit what can be; may block at ``MAX_LAG``."""
+    def add(self, record: IterationRecord, mark: int, jobs: int) -> None:
+        """Queue a computed iteration (that ran ``jobs`` jobs) and commit what can be; may block."""
         self._records.append((record, mark))
         self.commit_ready()
-        if len(self._records) >= SOFT_LAG:
+        lag = self.lag(jobs)
+        if len(self._records) >= lag:
             self.service.request_vouch(self._records[0][1])
-        if len(self._records) >= MAX_LAG:
+        if len(self._records) >= 2 * lag:
             self.service.wait_vouched(self._records[0][1])
             self.commit_ready()
+
+    def lag(self, jobs: int) -> int:
+        """Iterations allowed to wait before their results are checked at once (module docstring)."""
+        fraction, remote = self.service.verifier.fraction, self.service.remote_workers
+        if fraction == 0 or remote == 0:
+            return MIN_LAG
+        return min(MAX_LAG, max(MIN_LAG, math.ceil(remote / (fraction * max(jobs, 1)))))
 
     def commit_ready(self) -> None:
         """Commit, oldest first, every queued iteration whose results are all vouched for."""

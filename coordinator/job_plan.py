@@ -92,6 +92,11 @@ class JobPlan:
         return rewards.reshape(-1, 2)
 
     @property
+    def job_count(self) -> int:
+        """Jobs the plan holds."""
+        return len(self._jobs)
+
+    @property
     def episodes(self) -> int:
         """Episodes the plan ran (after ``run``)."""
         return sum(len(result.rewards) for result in self._results or ())

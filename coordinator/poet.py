@@ -132,6 +132,7 @@ class Poet:
         self.rewinds = 0  # times a banned worker's results made the loop go back to its last commit
         self.on_iteration = on_iteration
         self._episodes = 0
+        self._jobs = 0
         self._env_steps = 0
 
     # ------------------------------------------------------------ main loop
@@ -169,7 +170,7 @@ class Poet:
         """Run iteration ``self.state.iteration``; commit it once its results are vouched for."""
         t = self.state.iteration
         started = time.monotonic()
-        self._episodes = self._env_steps = 0
+        self._episodes = self._env_steps = self._jobs = 0
         record = IterationRecord(t, self.state, changed_pairs=[])
         if t > 0 and t % self.config.mutate_interval == 0:
             self._mutate_envs(t, record)
@@ -192,7 +193,7 @@ class Poet:
             "workers": self.service.worker_count,
             "processes": self.service.worker_count,
         }
-        self.commits.add(record, self.service.result_mark)
+        self.commits.add(record, self.service.result_mark, self._jobs)
         if self.on_iteration is not None:
             archived = sum(1 for pair in self.state.pairs if pair.archived_iteration is not None)
             summary = IterationSummary(
@@ -209,6 +210,7 @@ class Poet:
     def _run(self, plan: JobPlan) -> None:
         plan.run()
         self._episodes += plan.episodes
+        self._jobs += plan.job_count
         self._env_steps += plan.env_steps
 
     # ------------------------------------------------------------ ES steps

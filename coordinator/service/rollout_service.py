@@ -337,6 +337,11 @@ class RolloutService:
         return len(self.registry.workers)
 
     @property
+    def remote_workers(self) -> int:
+        """Admitted workers that are not this coordinator's own (their results get verified)."""
+        return self.registry.untrusted
+
+    @property
     def counters(self) -> Counter[str]:
         """Refusals and drops by reason, and the scheduler's counts: a copy made by the dispatcher
         thread (which owns them), after every event queued before this call."""

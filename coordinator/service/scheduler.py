@@ -84,6 +84,7 @@ class Scheduler:
             self._ticket_of[job.job_id] = ticket
             heapq.heappush(self._pending, job.job_id)
         self.counters["jobs_submitted"] += len(numbered)
+        self.counters["rollouts_submitted"] += sum(job.rollouts for job in numbered)
         return ticket
 
     def submit_check(self, job: Job, exclude: frozenset[str]) -> int:
@@ -94,6 +95,7 @@ class Scheduler:
         self._check_excludes[check.job_id] = exclude
         self._pending_checks.append(check.job_id)
         self.counters["checks_submitted"] += 1
+        self.counters["check_rollouts_submitted"] += check.rollouts
         return check.job_id
 
     def is_check(self, job_id: int) -> bool:

@@ -73,6 +73,7 @@ class WorkerRegistry:
         self.max_tokens = TOKENS_PER_WORKER * max_workers  # tokens of workers admitted or on their way
         self.fingerprint = ""  # set by the first admitted worker; later ones must match it
         self.workers: dict[str, WorkerRecord] = {}
+        self.untrusted = 0  # how many of them are not local: kept as a number other threads may read
         self.tokens: set[str] = set()
         self.banned: dict[str, Ban] = {ban.worker_id: ban for ban in bans}
 
@@ -120,7 +121,15 @@ class WorkerRegistry:
         record = WorkerRecord(
             hello.worker_id, hello.host, secrets.token_hex(SESSION_HEX // 2), trusted=bool(hello.local_key)
         )
+        self._remove(hello.worker_id)  # a worker saying hello again gets a new session key
         self.workers[hello.worker_id] = record
+        self.untrusted += not record.trusted
+        return record
+
+    def _remove(self, worker_id: str) -> WorkerRecord | None:
+        record = self.workers.pop(worker_id, None)
+        if record is not None:
+            self.untrusted -= not record.trusted
         return record
 
     # ------------------------------------------------------------ requests
@@ -148,12 +157,12 @@ class WorkerRegistry:
     def token_dropped(self, worker_id: str) -> WorkerRecord | None:
         """The worker's token is gone: it leaves the run; returns its record if it was admitted."""
         self.tokens.discard(worker_id)
-        return self.workers.pop(worker_id, None)
+        return self._remove(worker_id)
 
     def ban(self, worker_id: str, host: str, reason: str) -> Ban:
         ban = Ban(worker_id, host, reason, time.time())
         self.banned[worker_id] = ban
-        self.workers.pop(worker_id, None)
+        self._remove(worker_id)
         return ban
 
     def connected_other_than(self, exclude: frozenset[str]) -> bool:
