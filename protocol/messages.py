@@ -47,7 +47,8 @@ PROTOCOL_VERSION = 2
 # no larger than ``results_allowance`` of what its sender holds.
 MAX_MESSAGE_BYTES = 16 * 1024  # info, hello, params and the work request header
 MAX_RESULTS_BYTES = 16 * 1024 * 1024
-_ALLOWANCE_BASE, _ALLOWANCE_PER_JOB, _ALLOWANCE_PER_ROLLOUT = 4096, 2304, 32
+_ALLOWANCE_BASE, _ALLOWANCE_PER_JOB, _ALLOWANCE_PER_ROLLOUT = 4096, 320, 32
+MAX_REASON_CHARS = 200
 MAX_STEPS_LIMIT = 100_000
 MAX_ID = 2**63 - 1
 KINDS = ("mirrored", "eval")
@@ -197,6 +198,8 @@ class Hello:
     name the worker gives for its machine (shown in logs and bans; not verified).
     ``nonce`` is fresh per hello: the reply's proof covers it, so an old reply cannot
     be replayed.  ``local_key`` is set only by the coordinator's own local workers.
+    ``session`` is the worker's current session key when it says hello again: only
+    the worker holding an id can renew it.
     """
 
     worker_id: str
@@ -206,6 +209,7 @@ class Hello:
     host: str = "unknown"
     nonce: str = "0" * NONCE_HEX
     local_key: str = ""
+    session: str = ""
     protocol: int = PROTOCOL_VERSION
 
     TYPE = "hello"
@@ -220,6 +224,7 @@ class Hello:
             "host": self.host,
             "nonce": self.nonce,
             "local_key": self.local_key,
+            "session": self.session,
         }
 
     @classmethod
@@ -233,6 +238,7 @@ class Hello:
             _key_text(data, "host", w),
             _hex(data, "nonce", w, NONCE_HEX),
             _text(data, "local_key", w, 64),
+            _hex(data, "session", w, SESSION_HEX, optional=True),
             _int(data, "protocol", w),
         )
 
@@ -438,12 +444,12 @@ class JobFailure:
     reason: str
 
     def fields(self) -> dict:
-        return {"id": self.job_id, "reason": self.reason[:2000]}
+        return {"id": self.job_id, "reason": self.reason[:MAX_REASON_CHARS]}
 
     @classmethod
     def parse(cls, data: Any, where: str) -> JobFailure:
         data = _map(data, where)
-        return cls(_int(data, "id", where), _text(data, "reason", where, 2000))
+        return cls(_int(data, "id", where), _text(data, "reason", where, MAX_REASON_CHARS))
 
 
 @dataclass(frozen=True)
@@ -474,9 +480,9 @@ class WorkRequest:
 def results_allowance(jobs: int, rollouts: int) -> int:
     """The largest results payload a worker holding ``jobs`` jobs of ``rollouts`` rollouts may send.
 
-    An encoded result is ~60 bytes plus 13 a rollout, a failure at most ~2,100; the
-    allowance is about twice that, so no honest batch comes near it, and a sender can
-    never make the coordinator decode much more than what it was given to compute.
+    An encoded result is ~60 bytes plus 13 a rollout, a failure at most ~230; the
+    allowance is 1.4 to 3 times an honest batch, so none comes near it, and a sender
+    can never make the coordinator decode much more than what it was given to compute.
     """
     return _ALLOWANCE_BASE + _ALLOWANCE_PER_JOB * jobs + _ALLOWANCE_PER_ROLLOUT * rollouts
 
@@ -578,10 +584,8 @@ def encode(message: Message) -> bytes:
     return msgpack.packb({"v": PROTOCOL_VERSION, "type": message.TYPE, **message.fields()}, use_bin_type=True)
 
 
-def decode(data: bytes, expected: type | None = None, limit: int | None = None) -> Message:
-    """Parse and check a message (of at most ``limit`` bytes); ``expected`` restricts its type."""
-    if limit is not None and len(data) > limit:
-        raise ProtocolError(f"message: {len(data)} bytes, more than the {limit} allowed")
+def decode(data: bytes, expected: type | None = None) -> Message:
+    """Parse and check a message; ``expected`` restricts its type (sizes are the caller's to check)."""
     try:
         raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
     except Exception as error:  # msgpack raises several unrelated types for bad input

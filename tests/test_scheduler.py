@@ -146,3 +146,35 @@ def test_jobs_a_worker_no_longer_holds_are_requeued_when_it_asks_again() -> None
     assert scheduler.abandoned("a", keep={1}) == [0, 2]
     assert scheduler.leased == 2 and scheduler.pending == 2
     assert scheduler.counters["jobs_requeued_reply_lost"] == 2
+
+
+def test_one_worker_cannot_fail_a_job_for_good_while_others_could_run_it() -> None:
+    scheduler = Scheduler(lease_s=100)
+    ticket = scheduler.submit(_jobs(2))
+    for _ in range(MAX_FAILURES + 2):  # the same worker fails job 0 again and again
+        assert [job.job_id for job in scheduler.take("evil", 1, now=0)] in ([0], [1], [])
+        scheduler.fail(0, "evil", "no", others_connected=lambda failers: True)
+    assert not ticket.done and not ticket.error
+    assert [job.job_id for job in scheduler.take("evil", 5, now=1)] == []  # it never gets job 0 back
+    assert [job.job_id for job in scheduler.take("honest", 5, now=1)] == [0]
+
+
+def test_failures_from_different_workers_fail_the_ticket() -> None:
+    scheduler = Scheduler(lease_s=100)
+    ticket = scheduler.submit(_jobs(1))
+    for name in ("a", "b", "c"):
+        (job,) = scheduler.take(name, 1, now=0)
+        scheduler.fail(job.job_id, name, "Box2D exploded", others_connected=lambda failers: True)
+    assert ticket.done and "failed 3 times" in ticket.error
+
+
+def test_checks_go_only_to_the_workers_they_allow() -> None:
+    scheduler = Scheduler(lease_s=100)
+    (job,) = [j for j in _jobs(1)]
+    check = scheduler.submit_check(job, frozenset({"author"}))
+    arbiter = scheduler.submit_check(job, frozenset({"author", "other"}), trusted_only=True)
+    assert scheduler.take("author", 5, now=0) == []
+    assert [j.job_id for j in scheduler.take("other", 5, now=0)] == [check]
+    assert scheduler.take("third", 5, now=0) == []  # untrusted: not the arbiter's
+    assert [j.job_id for j in scheduler.take("local", 5, now=0, trusted=True)] == [arbiter]
+    assert scheduler.complete(_result(arbiter), "local") == "check" and not scheduler.is_check(arbiter)

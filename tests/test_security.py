@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -31,7 +32,9 @@ from protocol.messages import (
     EnvSpec,
     Hello,
     HelloReply,
+    JobBatch,
     JobResult,
+    ResultBatch,
     WorkRequest,
     decode,
     encode,
@@ -152,12 +155,19 @@ def test_results_count_only_from_the_lease_holder_with_its_session_key(
         refused = thief.work("stranger", held, 0, forged)  # never said hello
         assert "unknown worker" in refused.refused
         stolen = thief.hello("thief", service.package)
-        thief.work("thief", stolen, 0, forged)  # its own identity, another worker's jobs
+        surplus = thief.work("thief", stolen, 0, forged)  # its own identity, another worker's jobs
+        assert isinstance(surplus, str) and "for the 0 jobs this worker holds" in surplus
+        (own,) = thief.work("thief", stolen, 1).jobs  # holding a job of its own, it tries again
+        thief.work("thief", stolen, 0, forged[:1])  # the holder's ids mean nothing from the thief
+        takeover = thief.hello("holder", service.package, token=False)  # its id, not its session key
+        assert not takeover.accepted and "belongs to a connected worker" in takeover.reason
         holder.drop_token("holder")  # the holder vanishes: its jobs go to honest workers
+        thief.drop_token("thief")
         honest.finish()
     counters = service.counters
     assert counters["work_refused_bad_session_key"] == 1 and counters["work_refused_unknown_worker"] == 1
-    assert counters["results_dropped_not_lease_holder"] == len(jobs)
+    assert counters["rejected_work"] == 1 and counters["results_dropped_unknown"] == 1
+    assert counters["hello_refused_id_taken"] == 1 and own.job_id not in {job.job_id for job in jobs}
 
 
 def test_oversize_results_are_refused_before_they_are_decoded(
@@ -192,7 +202,8 @@ def test_a_flood_of_hellos_cannot_grow_the_run_beyond_its_limit(
         assert sum(reply.accepted for reply in replies) == 32 == service.worker_count
         assert not any(reply.final for reply in replies if not reply.accepted)  # the worker may retry
     counters = service.counters
-    assert counters["hello_refused_run_full"] == 10_000 - 32  # a full run refuses before it waits for tokens
+    refused = sum(n for reason, n in counters.items() if reason.startswith("hello_refused_"))
+    assert refused == 10_000 - 32 and counters["hello_refused_run_full"] > 5000
     refusal_lines = [r for r in caplog.records if "hello refused" in r.getMessage()]
     assert len(refusal_lines) <= 3  # one per reason and minute, not one per hello
     honest.finish()  # the flood's session is gone, and with it its tokens and workers
@@ -269,3 +280,57 @@ def test_a_zenoh_file_that_conflicts_with_the_projects_settings_is_named(
     ) as svc:
         with _peer(svc) as peer:
             assert peer.hello("w", svc.package).accepted
+
+
+def test_a_remote_worker_cannot_lock_the_coordinators_own_workers_out_with_its_fingerprint(
+    service: RolloutService,
+) -> None:
+    with _peer(service) as peer:
+        assert peer.hello("first", service.package, fingerprint="a" * 32).accepted  # sets the reference
+        other = peer.hello("second", service.package, fingerprint="b" * 32)
+        assert not other.accepted and not other.final  # a remote reference does not refuse for good
+        local = peer.hello("local", service.package, fingerprint="c" * 32, local_key=service.local_key)
+        assert local.accepted  # the coordinator's own worker replaces it
+        assert "first" not in service.registry.workers  # the worker of the other fingerprint is out
+        again = peer.hello("second", service.package, fingerprint="b" * 32)
+        assert not again.accepted and again.final and "rollout fingerprint" in again.reason
+
+
+def test_a_check_retired_by_invalid_results_does_not_block_commits(table: NoiseTable) -> None:
+    with RolloutService(free_endpoint(), table, OPTIONS, NS, verify_fraction=1.0) as service:
+        plan = JobPlan(service)
+        handle = plan.evaluate(np.zeros(2804), ENV, 10)
+        runner = threading.Thread(target=plan.run)
+        runner.start()
+        with _peer(service) as peer:
+            author = peer.hello("author", service.package)
+            (job,) = peer.work("author", author, 1).jobs
+            peer.work("author", author, 0, (_forged(job.job_id, 1),))  # accepted: every result is checked
+            runner.join(timeout=10)
+            mark = service.result_mark
+            for name in ("b", "c", "d"):  # each returns a result that does not fit the check
+                hello = peer.hello(name, service.package)
+                (check,) = peer.work(name, hello, 1).jobs
+                peer.work(name, hello, 0, (_forged(check.job_id, 2),))
+            assert not service.verifier.cases  # given up on, not left open to block commits forever
+            service.request_vouch(mark)  # so the commit asks for a fresh check of the author's result
+            checker = peer.hello("e", service.package)
+            (check,) = peer.work("e", checker, 1).jobs
+            peer.work("e", checker, 0, (_forged(check.job_id, 1),))  # the same result: vouched
+            service.wait_vouched(mark)
+        assert plan.evaluation(handle).reward == 31337.0
+
+
+def test_a_worker_holds_one_poll_at_most(service: RolloutService) -> None:
+    with _peer(service) as peer:
+        hello = peer.hello("poller", service.package)
+        header = WorkRequest("poller", hello.epoch, 4, hello.session)
+        polls = [
+            peer.session.get(keys.work_key(NS), payload=encode(ResultBatch()), attachment=encode(header))
+            for _ in range(50)
+        ]
+        deadline = time.monotonic() + 20
+        while service.counters["polls_replaced"] < 49 and time.monotonic() < deadline:
+            time.sleep(0.05)  # polling the condition, not timing the test
+        assert service.counters["polls_replaced"] == 49  # each older poll answered at once, empty
+        assert all(decode(next(iter(poll)).ok.payload.to_bytes(), JobBatch).jobs == () for poll in polls)

@@ -158,15 +158,29 @@ def test_waiting_workers_get_equally_wide_shares(service: RolloutService, standi
     np.testing.assert_array_equal(plan.returns(mirrored), _expected_returns())
 
 
-def test_stale_and_unknown_results_are_ignored_and_counted(service: RolloutService) -> None:
+def test_stale_unknown_and_surplus_results_are_dropped_and_counted(
+    service: RolloutService, standins: Standins
+) -> None:
+    plan, mirrored, _ = _plan(service)
+    runner = threading.Thread(target=plan.run)
+    runner.start()
     result = JobResult(12345, np.zeros(2), np.zeros(2, np.int32), np.zeros(2, bool), 0.0)
     with _peer(service) as peer:
         hello = peer.hello("w-known", service.package)
+        (job,) = peer.work("w-known", hello, 1).jobs
+        assert job.job_id >= 2**20  # a wire id: no hint of the scheduler's own numbering
         stale = peer.work("w-known", hello, 0, (result,), epoch="old-epoch")
         assert "stale epoch" in stale.refused
-        peer.work("w-known", hello, 0, (result,))
-    assert service.counters["work_refused_stale_epoch"] == 1
-    assert service.counters["results_dropped_unknown"] == 1
+        peer.work("w-known", hello, 0, (result,))  # an id it was never given; its real job goes back
+        surplus = peer.work("w-known", hello, 0, (result, result))  # it holds nothing now
+        assert isinstance(surplus, str) and "2 answers for the 0 jobs this worker holds" in surplus
+        peer.drop_token("w-known")
+    standins.add(2)
+    runner.join(timeout=30)
+    np.testing.assert_array_equal(plan.returns(mirrored), _expected_returns())
+    counters = service.counters
+    assert counters["work_refused_stale_epoch"] == 1 and counters["results_dropped_unknown"] == 1
+    assert counters["rejected_work"] == 1 and counters["jobs_requeued_reply_lost"] == 1
 
 
 def test_params_are_served_by_hash(service: RolloutService) -> None:

@@ -27,9 +27,13 @@ class Checks:
     def __init__(self) -> None:
         self.scheduler = Scheduler(lease_s=100)
         self.held: Counter[str] = Counter()
+        self.arbiter = False  # whether a trusted worker is connected
 
-    def submit(self, job: Job, exclude: frozenset[str]) -> int:
-        return self.scheduler.submit_check(job, exclude)
+    def submit(self, job: Job, exclude: frozenset[str], trusted_only: bool) -> int:
+        return self.scheduler.submit_check(job, exclude, trusted_only)
+
+    def trusted_available(self) -> bool:
+        return self.arbiter
 
     def cancel(self, check_id: int) -> None:
         self.scheduler.cancel_check(check_id)
@@ -67,7 +71,7 @@ class Staged:
 
     def run_check(self, worker: str, reward: float, trusted: bool = False):
         """The next check, run by ``worker`` (which must be allowed to take it)."""
-        (check,) = self.scheduler.take(worker, 1, now=0)
+        (check,) = self.scheduler.take(worker, 1, now=0, trusted=trusted)
         self.seq += 1
         return check, self.verifier.checked(
             check.job_id, self.seq, _result(check.job_id, reward), worker, trusted
@@ -175,3 +179,33 @@ def test_equality_is_bit_for_bit() -> None:
 def test_a_fraction_outside_zero_to_one_is_refused() -> None:
     with pytest.raises(ValueError, match="verify fraction"):
         Verifier(1.5, Checks())
+
+
+def test_a_result_under_an_open_check_is_not_vouched_by_its_authors_later_checks() -> None:
+    """A liar that answers others' checks honestly must not get its own open case vouched."""
+    staged = Staged(draws=[0.0, 0.0])
+    lie = staged.record(0, "liar", 9.0)  # sampled: its check is open
+    staged.record(1, "other", 1.0)  # sampled too, checked by the liar below
+    staged.scheduler.take("x", 1, now=0)  # someone holds the check of the lie, not run yet
+    _, verdict = staged.run_check("liar", 1.0)  # the liar checks the other's result, honestly
+    assert verdict is None
+    assert staged.verifier.vouched_mark(staged.seq) < lie  # the lie's own case is still open
+
+
+def test_a_dispute_goes_to_a_trusted_worker_when_one_is_connected() -> None:
+    staged = Staged(draws=[0.0])
+    staged.checks.arbiter = True
+    staged.record(0, "liar", 9.0)
+    staged.run_check("honest", 1.0)
+    assert staged.scheduler.take("third", 1, now=0) == []  # an untrusted third may not decide it
+    staged.checks.arbiter = False  # the local worker left: the dispute goes to anyone
+    staged.verifier.force(0, can_run=lambda exclude: True)
+    _, verdict = staged.run_check("third", 1.0)
+    assert [liar.worker_id for liar in verdict.liars] == ["liar"]
+
+
+def test_a_banned_workers_open_checks_are_dropped() -> None:
+    staged = Staged(draws=[0.0])
+    staged.record(0, "liar", 9.0)
+    assert staged.verifier.discard("liar") is True
+    assert staged.scheduler.pending == 0 and not staged.verifier.cases and staged.held == 0

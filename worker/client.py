@@ -323,6 +323,7 @@ class Worker:
             host_name(),
             secrets.token_hex(NONCE_HEX // 2),
             self.options.local_key,
+            self.session_key,  # saying hello again renews this worker's key; nobody else can
         )
         reply = self._ask_patiently(keys.hello_key(namespace), hello, HelloReply, QUERY_TIMEOUT_S)
         self._check_proof(hello, reply)

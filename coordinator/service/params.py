@@ -33,10 +33,9 @@ class ParamsStore:
         return name
 
     def hold(self, name: str) -> None:
-        """One more user of a vector that is still kept (a no-op for one that is gone)."""
+        """One more user of a vector (counted even if it is gone, so that holds and releases pair)."""
         with self._lock:
-            if name in self._users:
-                self._users[name] += 1
+            self._users[name] = self._users.get(name, 0) + 1
 
     def release(self, name: str) -> None:
         """One user fewer; the vector is forgotten with its last user."""

@@ -36,8 +36,9 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from random import SystemRandom
 
 import numpy as np
 import zenoh
@@ -52,6 +53,7 @@ from coordinator.service.workers import (
     HELLO_TOKEN_WAIT_S,
     Ban,
     Refusal,
+    RunMatch,
     WorkerRecord,
     WorkerRegistry,
 )
@@ -80,11 +82,13 @@ from protocol.processes import package_version
 from protocol.transport import SessionOptions, TransportError, zenoh_text
 
 log = logging.getLogger("poet.service")
+_SHUFFLE = SystemRandom()  # batch orders no worker can predict
 
 POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers wait longer
 DEFAULT_LEASE_S = 60.0
 WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
+LONE_GRACE_S = 30.0  # how long a lone worker waits for company before its results count unverified
 
 
 class ServiceError(RuntimeError):
@@ -101,13 +105,14 @@ class ResultsRevoked(RuntimeError):
 
 @dataclass(frozen=True)
 class _Checks:
-    """What verification needs of the service: checks queued, and their parameters kept."""
+    """What verification needs of the service: checks queued, their parameters kept, arbiters."""
 
     scheduler: Scheduler
     params: ParamsStore
+    registry: WorkerRegistry
 
-    def submit(self, job: Job, exclude: frozenset[str]) -> int:
-        return self.scheduler.submit_check(job, exclude)
+    def submit(self, job: Job, exclude: frozenset[str], trusted_only: bool) -> int:
+        return self.scheduler.submit_check(job, exclude, trusted_only)
 
     def cancel(self, check_id: int) -> None:
         self.scheduler.cancel_check(check_id)
@@ -117,6 +122,9 @@ class _Checks:
 
     def release(self, job: Job) -> None:
         self.params.release(job.params)
+
+    def trusted_available(self) -> bool:
+        return self.registry.trusted_connected()
 
 
 @dataclass
@@ -180,8 +188,9 @@ class RolloutService:
         self.local_endpoint = ""
         self.scheduler = Scheduler(lease_s)
         self.params = ParamsStore()
-        self.registry = WorkerRegistry(table, self.package, self.local_key, max_workers, bans)
-        self.verifier = Verifier(verify_fraction, _Checks(self.scheduler, self.params))
+        match = RunMatch(self.package, table.checksum, table.seed, table.size)
+        self.registry = WorkerRegistry(match, self.local_key, max_workers, bans)
+        self.verifier = Verifier(verify_fraction, _Checks(self.scheduler, self.params, self.registry))
         self.tally = Tally(log)
         self.new_bans: queue.SimpleQueue[Ban] = queue.SimpleQueue()  # for the owner to persist
         self._clock = clock
@@ -192,6 +201,7 @@ class RolloutService:
         self._submissions: list[_Submission] = []
         self._waiters: list[_VouchWaiter] = []
         self._reported_checks: set[int] = set()
+        self._wire_ids: dict[str, dict[int, int]] = {}  # worker -> the ids its current batch wears
         self._seq = 0  # accepted results so far
         self._vouched = 0  # every result up to this sequence number is vouched for
         self._revoked = False
@@ -203,6 +213,7 @@ class RolloutService:
         self._stopping = threading.Event()
         self._last_notice = 0.0
         self._last_expiry = 0.0
+        self._last_crowd = -LONE_GRACE_S  # when two or more workers were last connected
 
     # ------------------------------------------------------------ lifecycle
 
@@ -370,6 +381,7 @@ class RolloutService:
             "force": self._on_force,
             "rewound": self._on_rewound,
             "counters": self._on_counters,
+            "token": self._on_token,
         }
         while True:
             try:
@@ -401,6 +413,8 @@ class RolloutService:
 
     def _housekeeping(self) -> None:
         now = self._clock()
+        if self.worker_count >= 2:
+            self._last_crowd = now
         if now - self._last_expiry >= EXPIRY_PERIOD_S:
             self._last_expiry = now
             expired = self.scheduler.expire(now)
@@ -445,10 +459,6 @@ class RolloutService:
             else:
                 still_held.append(poll)
         self._held = still_held
-
-    def _take(self, worker_id: str, want: int, now: float) -> list[Job]:
-        """Lease a worker what it wants, up to its share of the outstanding rollouts."""
-        return self.scheduler.take(worker_id, want, now, self.scheduler.rollout_share(self.worker_count))
 
     def _finish_submissions(self) -> None:
         self._refresh_vouched()  # before a submission is done: its caller asks right after
@@ -497,8 +507,13 @@ class RolloutService:
         self._waiters.append(waiter)
         self._on_force(waiter.mark)
 
+    def _may_run(self, exclude: frozenset[str]) -> bool:
+        """Whether a worker outside ``exclude`` is connected, or was within the last moments:
+        a link that blinks must not make the others' results count as unverifiable."""
+        return self.registry.connected_other_than(exclude) or self._clock() - self._last_crowd < LONE_GRACE_S
+
     def _on_force(self, mark: int) -> None:
-        for worker_id in self.verifier.force(mark, self.registry.connected_other_than):
+        for worker_id in self.verifier.force(mark, self._may_run):
             self.tally.count(
                 "results_unverifiable",
                 f"only {worker_id} is connected: its results cannot be compared with another "
@@ -508,11 +523,16 @@ class RolloutService:
 
     def _report_waiting_checks(self) -> None:
         """Count (once each) the checks a commit waits on that no connected worker may run."""
+        self._reported_checks &= set(self.verifier.cases)
         for case in self.verifier.waiting(self.registry.connected_other_than):
             if case.check_id not in self._reported_checks:
                 self._reported_checks.add(case.check_id)
                 who = ", ".join(sorted(case.exclude))
-                self.tally.count("checks_waiting", f"job {case.job.job_id} needs a worker other than {who}")
+                self.tally.count(
+                    "checks_waiting",
+                    f"a check needs a worker other than {who}; start one more worker (a local one "
+                    "settles a dispute at once)",
+                )
 
     def _on_counters(self, request: _CountersRequest) -> None:
         request.counts = self._count_all()
@@ -523,25 +543,23 @@ class RolloutService:
             self._revoked = False
 
     def _judge(self, verdict: Verdict) -> None:
+        """Ban the workers whose result differed (the reason they are told names no other worker)."""
+        job = verdict.job
+        reason = (
+            f"its result for a {job.kind} job on {job.env.encoding.to_dict()} seed {job.env.seed} "
+            "differs from other workers'"
+        )
         for liar in verdict.liars:
-            host = liar.worker_id
             record = self.registry.workers.get(liar.worker_id)
-            if record is not None:
-                host = record.host
-            reason = (
-                f"its result for job {verdict.job.job_id} ({verdict.job.kind} on "
-                f"{verdict.job.env.encoding.to_dict()} seed {verdict.job.env.seed}) differs from "
-                f"{', '.join(verdict.agreeing) or 'every other worker'}'s"
-            )
+            host = record.host if record is not None else "unknown"
+            agreeing = ", ".join(verdict.agreeing) or "no two workers agreed"
+            log.error("banned worker %s (host %s): %s (agreeing: %s)", liar.worker_id, host, reason, agreeing)
             self._ban(liar.worker_id, host, reason)
 
     def _ban(self, worker_id: str, host: str, reason: str) -> None:
-        ban = self.registry.ban(worker_id, host, reason)
+        self.new_bans.put(self.registry.ban(worker_id, host, reason))
+        self._worker_gone(worker_id)
         self._refresh_sessions()
-        self.new_bans.put(ban)
-        log.error("banned worker %s (host %s): %s", worker_id, host, reason)
-        self.scheduler.worker_lost(worker_id)
-        self._held = [poll for poll in self._held if poll.worker_id != worker_id]
         if self.verifier.discard(worker_id):
             self._revoke()
 
@@ -561,11 +579,7 @@ class RolloutService:
 
     def _payload(self, query: zenoh.Query, expected: type, limit: int = MAX_MESSAGE_BYTES):
         """The query's message, its size checked before it is copied or decoded."""
-        if query.payload is None:
-            raise ProtocolError("query without payload")
-        if len(query.payload) > limit:
-            raise ProtocolError(f"message: {len(query.payload)} bytes, more than the {limit} allowed")
-        return decode(query.payload.to_bytes(), expected)
+        return _decoded(query.payload, "message", expected, limit)
 
     def _refuse(self, query: zenoh.Query, kind: str, error: Exception) -> None:
         self.tally.count(f"rejected_{kind}", str(error))
@@ -575,7 +589,10 @@ class RolloutService:
         info = RunInfo(self.table.seed, self.table.size, self.table.checksum, self.epoch)
         self._reply(query, info)
 
+    # ------------------------------------------------------------ hello
+
     def _on_hello(self, query: zenoh.Query) -> None:
+        """Check a hello, then hold it until its worker's liveliness token is seen (or not)."""
         try:
             hello = self._payload(query, Hello)
         except ProtocolError as error:
@@ -584,20 +601,43 @@ class RolloutService:
         refusal = self.registry.refusal(hello)
         if refusal is not None:
             self._refuse_hello(query, hello, refusal)
-        elif self.registry.has_token(hello.worker_id):
-            self._admit(query, hello)
         elif len(self._hellos) >= self.registry.max_workers:
-            self._refuse_hello(
-                query, hello, Refusal("hellos_waiting", "too many hellos wait for their tokens")
-            )
-        else:  # the token may still be on its way: wait for it a moment
+            self._refuse_hello(query, hello, Refusal("hellos_waiting", "too many hellos wait at once"))
+        else:
             self._hellos.append(_HeldHello(query, hello, self._clock() + HELLO_TOKEN_WAIT_S))
+            self._ask_token(hello.worker_id)
+
+    def _ask_token(self, worker_id: str) -> None:
+        """Ask Zenoh whether the worker's token is live; the answer comes back as an event."""
+        key = keys.worker_token_key(self.namespace, worker_id)
+        seen = lambda reply: reply.ok is not None and self._events.put(("token", worker_id))  # noqa: E731
+        try:
+            self._session.liveliness().get(key, zenoh.handlers.Callback(seen), timeout=HELLO_TOKEN_WAIT_S)
+        except zenoh.ZError as error:  # the token may still come as a liveliness sample
+            self.tally.count("token_queries_failed", zenoh_text(error), level=logging.INFO)
+
+    def _on_token(self, worker_id: str) -> None:
+        """A worker's token is live: its waiting hellos are answered."""
+        waiting = []
+        for held in self._hellos:
+            if held.hello.worker_id != worker_id:
+                waiting.append(held)
+                continue
+            refusal = self.registry.refusal(held.hello)  # the run may have changed meanwhile
+            if refusal is None:
+                self._admit(held.query, held.hello)
+            else:
+                self._refuse_hello(held.query, held.hello, refusal)
+        self._hellos = waiting
 
     def _admit(self, query: zenoh.Query, hello: Hello) -> None:
-        record = self.registry.admit(hello)
+        record, removed = self.registry.admit(hello)
+        for worker in removed:  # another fingerprint than a local worker's: they must not compute
+            self._worker_gone(worker.worker_id)
+            self.tally.count("workers_removed_fingerprint", worker.worker_id)
+        self._worker_gone(record.worker_id, keep=True)  # a renewed hello: its old jobs go back
         self._refresh_sessions()
         self.tally.count("workers_joined", f"{record.worker_id} on {record.host}", level=logging.INFO)
-        log.debug("worker %s joined; %d workers", record.worker_id, self.worker_count)
         self._reply_hello(query, hello, HelloReply(True, "", self.epoch, final=False, session=record.session))
 
     def _refuse_hello(self, query: zenoh.Query, hello: Hello, refusal: Refusal) -> None:
@@ -607,19 +647,13 @@ class RolloutService:
     def _reply_hello(self, query: zenoh.Query, hello: Hello, reply: HelloReply) -> None:
         if self.options.secret is not None:
             proof = reply_proof(self.options.secret, *reply.proof_fields(hello.nonce))
-            reply = HelloReply(reply.accepted, reply.reason, reply.epoch, reply.final, reply.session, proof)
+            reply = replace(reply, proof=proof)
         self._reply(query, reply)
 
     def _expire_hellos(self, now: float) -> None:
         waiting = []
         for held in self._hellos:
-            if self.registry.has_token(held.hello.worker_id):
-                refusal = self.registry.refusal(held.hello)
-                if refusal is None:
-                    self._admit(held.query, held.hello)
-                else:
-                    self._refuse_hello(held.query, held.hello, refusal)
-            elif held.deadline <= now:
+            if held.deadline <= now:
                 key = keys.worker_token_key(self.namespace, held.hello.worker_id)
                 reason = f"no liveliness token {key} was seen: declare it before saying hello"
                 self._refuse_hello(held.query, held.hello, Refusal("no_token", reason))
@@ -627,20 +661,14 @@ class RolloutService:
                 waiting.append(held)
         self._hellos = waiting
 
+    # ------------------------------------------------------------ work
+
     def _on_work(self, query: zenoh.Query) -> None:
-        size = len(query.payload) if query.payload is not None else 0
-        if size > MAX_RESULTS_BYTES:
-            self._refuse(
-                query, "work", ProtocolError(f"results: {size} bytes, more than {MAX_RESULTS_BYTES}")
-            )
-            return
+        """Size, sender, size against what it holds; only then its results, then more work."""
         try:
-            if query.attachment is None:
-                raise ProtocolError("work query without its request (the attachment)")
-            size = len(query.attachment)
-            if size > MAX_MESSAGE_BYTES:
-                raise ProtocolError(f"work request: {size} bytes, more than the {MAX_MESSAGE_BYTES} allowed")
-            request = decode(query.attachment.to_bytes(), WorkRequest)
+            if len(query.payload or b"") > MAX_RESULTS_BYTES:
+                raise ProtocolError(f"results: {len(query.payload)} bytes, more than {MAX_RESULTS_BYTES}")
+            request = _decoded(query.attachment, "work request", WorkRequest, MAX_MESSAGE_BYTES)
         except ProtocolError as error:
             self._refuse(query, "work", error)
             return
@@ -649,13 +677,20 @@ class RolloutService:
             self.tally.count(f"work_refused_{worker.code}", f"{request.worker_id}: {worker.reason}")
             self._reply(query, JobBatch(self.epoch, refused=worker.reason))
             return
-        jobs, rollouts = self.scheduler.held_by(worker.worker_id)
+        held, rollouts = self.scheduler.held_by(worker.worker_id)
         try:
-            batch = self._payload(query, ResultBatch, results_allowance(jobs, rollouts))
+            batch = self._payload(query, ResultBatch, results_allowance(held, rollouts))
+            answers = len(batch.results) + len(batch.failures)
+            if answers > held:
+                raise ProtocolError(f"results: {answers} answers for the {held} jobs this worker holds")
         except ProtocolError as error:
             self._refuse(query, "work", error)
             return
         self._take_results(worker, batch)
+        for poll in [poll for poll in self._held if poll.worker_id == worker.worker_id]:
+            self._held.remove(poll)  # one held poll per worker: an older one is answered empty
+            self._reply(poll.query, JobBatch(self.epoch))
+            self.tally.count("polls_replaced", f"worker {worker.worker_id} asked again", level=logging.INFO)
         now = self._clock()
         taken = self._take(worker.worker_id, request.want, now) if request.want else []
         if taken or request.want == 0:
@@ -668,54 +703,84 @@ class RolloutService:
             return Refusal("stale_epoch", f"stale epoch {request.epoch}: say hello again")
         return self.registry.authenticate(request.worker_id, request.session)
 
+    def _take(self, worker_id: str, want: int, now: float) -> list[Job]:
+        """Lease a worker what it wants, up to its share of the outstanding rollouts.
+
+        The worker sees its jobs under fresh random ids and in a random order, so that
+        nothing tells it which of them are checks.
+        """
+        record = self.registry.workers[worker_id]
+        share = self.scheduler.rollout_share(self.worker_count)
+        jobs = self.scheduler.take(worker_id, want, now, share, trusted=record.trusted)
+        wire = {secrets.randbits(62): job for job in jobs}
+        self._wire_ids[worker_id] = {wire_id: job.job_id for wire_id, job in wire.items()}
+        shown = [replace(job, job_id=wire_id) for wire_id, job in wire.items()]
+        _SHUFFLE.shuffle(shown)
+        return shown
+
     def _take_results(self, worker: WorkerRecord, batch: ResultBatch) -> None:
-        """Results and failures of an authenticated worker's last batch."""
+        """Results and failures of an authenticated worker's last batch (under its jobs' wire ids)."""
+        wire = self._wire_ids.pop(worker.worker_id, {})
+        answered = set()
         for result in batch.results:
-            job = self.scheduler.job(result.job_id)
-            outcome = self.scheduler.complete(result, worker.worker_id)
-            if outcome in ("accepted", "check"):
-                self._seq += 1
-            if outcome == "accepted":
-                self.verifier.recorded(self._seq, job, result, worker.worker_id, worker.trusted)
-            elif outcome == "check":
-                verdict = self.verifier.checked(
-                    result.job_id, self._seq, result, worker.worker_id, worker.trusted
-                )
-                if verdict is not None:
-                    self._judge(verdict)
-            else:  # a duplicate or unknown result is normal after a re-issue or a withdrawn plan
-                level = logging.INFO if outcome in ("duplicate", "unknown") else logging.WARNING
-                detail = f"job {result.job_id} from {worker.worker_id}"
-                self.tally.count(f"results_dropped_{outcome}", detail, level=level)
+            job_id = wire.get(result.job_id, -1)
+            answered.add(job_id)
+            self._take_result(worker, replace(result, job_id=job_id))
         for failure in batch.failures:
-            check = self.scheduler.is_check(failure.job_id)
-            if self.scheduler.fail(failure.job_id, worker.worker_id, failure.reason):
-                self.tally.count(
-                    "jobs_failed", f"worker {worker.worker_id}, job {failure.job_id}: {failure.reason}"
-                )
-                if check and not self.scheduler.is_check(failure.job_id):
-                    self.verifier.check_lost(failure.job_id)
-            else:
-                self.tally.count("failures_dropped_not_lease_holder", f"job {failure.job_id}")
-        answered = {r.job_id for r in batch.results} | {f.job_id for f in batch.failures}
+            job_id = wire.get(failure.job_id, -1)
+            answered.add(job_id)
+            self._take_failure(worker, job_id, failure.reason)
         lost = self.scheduler.abandoned(worker.worker_id, answered)
         if lost:
-            self.tally.count(
-                "batches_lost", f"worker {worker.worker_id}: {len(lost)} jobs re-queued", level=logging.INFO
-            )
+            detail = f"worker {worker.worker_id}: {len(lost)} jobs re-queued"
+            self.tally.count("batches_lost", detail, level=logging.INFO)
         self._finish_submissions()
+
+    def _take_result(self, worker: WorkerRecord, result: JobResult) -> None:
+        job_id, job = result.job_id, self.scheduler.job(result.job_id)
+        check = self.scheduler.is_check(job_id)
+        outcome = self.scheduler.complete(result, worker.worker_id)
+        if outcome in ("accepted", "check"):
+            self._seq += 1
+        if outcome == "accepted":
+            self.verifier.recorded(self._seq, job, result, worker.worker_id, worker.trusted)
+        elif outcome == "check":
+            verdict = self.verifier.checked(job_id, self._seq, result, worker.worker_id, worker.trusted)
+            if verdict is not None:
+                self._judge(verdict)
+        else:  # a duplicate or unknown result is normal after a re-issue or a withdrawn plan
+            level = logging.INFO if outcome in ("duplicate", "unknown") else logging.WARNING
+            self.tally.count(f"results_dropped_{outcome}", f"from {worker.worker_id}", level=level)
+            if check and not self.scheduler.is_check(job_id):  # three invalid results retired it
+                self.verifier.check_lost(job_id)
+
+    def _take_failure(self, worker: WorkerRecord, job_id: int, reason: str) -> None:
+        check = self.scheduler.is_check(job_id)
+        if self.scheduler.fail(job_id, worker.worker_id, reason, self.registry.connected_other_than):
+            self.tally.count("jobs_failed", f"worker {worker.worker_id}: {reason}")
+            if check and not self.scheduler.is_check(job_id):
+                self.verifier.check_lost(job_id)
+        else:
+            self.tally.count("failures_dropped_not_lease_holder", f"from {worker.worker_id}")
 
     def _on_liveliness(self, sample: zenoh.Sample) -> None:
         worker_id = str(sample.key_expr).rsplit("/", 1)[-1]
         if sample.kind != zenoh.SampleKind.DELETE:
-            if not self.registry.token_declared(worker_id):
-                self.tally.count("tokens_ignored", f"{worker_id}: more tokens than the run can use")
+            self._on_token(worker_id)
             return
-        if self.registry.token_dropped(worker_id) is not None:
+        self._hellos = [held for held in self._hellos if held.hello.worker_id != worker_id]
+        if self.registry.remove(worker_id) is not None:
+            lost = self._worker_gone(worker_id)
             self._refresh_sessions()
-            lost = self.scheduler.worker_lost(worker_id)
-            self._held = [poll for poll in self._held if poll.worker_id != worker_id]
             self.tally.count("workers_left", f"{worker_id}, {len(lost)} jobs re-queued", level=logging.INFO)
+
+    def _worker_gone(self, worker_id: str, keep: bool = False) -> list[int]:
+        """Re-queue what a worker held and forget its polls (and, unless ``keep``, its wire ids)."""
+        lost = self.scheduler.worker_lost(worker_id)
+        self._held = [poll for poll in self._held if poll.worker_id != worker_id]
+        if not keep:
+            self._wire_ids.pop(worker_id, None)
+        return lost
 
     def _refresh_sessions(self) -> None:
         """Publish the session keys to the params callback (a new dict: no lock needed to read it)."""
@@ -754,6 +819,15 @@ class RolloutService:
             self.tally.count("reply_failures", zenoh_text(error), level=logging.INFO)
         finally:
             query.drop()
+
+
+def _decoded(data: zenoh.ZBytes | None, what: str, expected: type, limit: int):
+    """A message from a query's payload or attachment: present, not too large, valid."""
+    if data is None:
+        raise ProtocolError(f"{what}: missing")
+    if len(data) > limit:
+        raise ProtocolError(f"{what}: {len(data)} bytes, more than the {limit} allowed")
+    return decode(data.to_bytes(), expected)
 
 
 def _listen_problem(listen: str, error: Exception) -> str:

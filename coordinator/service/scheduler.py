@@ -9,15 +9,16 @@ results are returned in job order, so what the algorithm sees does not depend on
 number of workers, their speed or their failures.
 
 Besides tickets' jobs the queue holds *checks*: copies of finished jobs that
-verification has another worker run (``submit_check``), never handed to the workers
-it excludes, and handed out before tickets' jobs.
+verification has another worker run (``submit_check``).  Checks, and jobs that
+failed on some workers, have rules on who may run them (workers excluded, or only
+trusted ones); they are handed out first, to the workers they allow.
 """
 
 from __future__ import annotations
 
 import heapq
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 from protocol.messages import Job, JobResult
@@ -69,9 +70,11 @@ class Scheduler:
         self._pending: list[int] = []
         self._leases: dict[int, _Lease] = {}
         self._held_by: dict[str, set[int]] = {}  # worker -> its leased jobs, for O(own) lookups
-        self._failures: dict[int, list[str]] = {}
-        self._check_excludes: dict[int, frozenset[str]] = {}  # live checks -> workers not to run them
-        self._pending_checks: list[int] = []
+        self._failures: dict[int, list[tuple[str, str]]] = {}  # job -> (worker, reason) of each failure
+        self._checks: set[int] = set()
+        self._excludes: dict[int, frozenset[str]] = {}  # jobs some workers may not run
+        self._trusted_only: set[int] = set()  # checks only a trusted worker may run
+        self._pending_restricted: list[int] = []  # pending jobs with rules on who runs them: first out
         self.counters: Counter[str] = Counter()
 
     def submit(self, jobs: Sequence[Job]) -> Ticket:
@@ -87,32 +90,36 @@ class Scheduler:
         self.counters["rollouts_submitted"] += sum(job.rollouts for job in numbered)
         return ticket
 
-    def submit_check(self, job: Job, exclude: frozenset[str]) -> int:
-        """Queue a copy of ``job`` (a new id, no ticket) that no worker in ``exclude`` may run."""
+    def submit_check(self, job: Job, exclude: frozenset[str], trusted_only: bool = False) -> int:
+        """Queue a copy of ``job`` (a new id, no ticket) that no worker in ``exclude`` may run,
+        and, if ``trusted_only``, no untrusted one either."""
         check = replace(job, job_id=self._next_id)
         self._next_id += 1
         self._jobs[check.job_id] = check
-        self._check_excludes[check.job_id] = exclude
-        self._pending_checks.append(check.job_id)
+        self._checks.add(check.job_id)
+        self._excludes[check.job_id] = exclude
+        if trusted_only:
+            self._trusted_only.add(check.job_id)
+        self._pending_restricted.append(check.job_id)
         self.counters["checks_submitted"] += 1
         self.counters["check_rollouts_submitted"] += check.rollouts
         return check.job_id
 
     def is_check(self, job_id: int) -> bool:
-        return job_id in self._check_excludes
+        """Whether ``job_id`` is a live check."""
+        return job_id in self._checks
 
     def cancel_check(self, job_id: int) -> None:
-        """Forget a check (verification no longer needs it); its late result counts as unknown."""
-        if self._check_excludes.pop(job_id, None) is not None:
-            del self._jobs[job_id]
-            self._failures.pop(job_id, None)
+        """Forget a check (verification no longer needs it); its late result counts as a duplicate."""
+        if job_id in self._checks:
             if self._drop_lease(job_id) is None:
-                self._pending_checks.remove(job_id)
+                self._pending_restricted.remove(job_id)
+            self._forget(job_id)
 
     @property
     def pending(self) -> int:
         """Jobs waiting for a worker, checks included."""
-        return len(self._pending) + len(self._pending_checks)
+        return len(self._pending) + len(self._pending_restricted)
 
     @property
     def leased(self) -> int:
@@ -128,7 +135,8 @@ class Scheduler:
         later request does not get a smaller half of the rest.
         """
         outstanding = sum(
-            self._jobs[job_id].rollouts for job_id in (*self._pending, *self._pending_checks, *self._leases)
+            self._jobs[job_id].rollouts
+            for job_id in (*self._pending, *self._pending_restricted, *self._leases)
         )
         return -(-outstanding // max(1, workers))
 
@@ -137,29 +145,39 @@ class Scheduler:
         held = self._held_by.get(worker_id, ())
         return len(held), sum(self._jobs[job_id].rollouts for job_id in held)
 
-    def take(self, worker_id: str, want: int, now: float, rollout_budget: int | None = None) -> list[Job]:
+    def take(
+        self,
+        worker_id: str,
+        want: int,
+        now: float,
+        rollout_budget: int | None = None,
+        trusted: bool = False,
+    ) -> list[Job]:
         """Lease up to ``want`` of the oldest pending jobs to a worker.
 
         With a ``rollout_budget``, the jobs taken hold at most that many rollouts in
-        all, unless one job alone holds more.  Checks the worker may run come first.
+        all, unless one job alone holds more.  Jobs with rules on who runs them
+        (checks, jobs that failed on some workers) come first, if this one may.
         """
         taken, rollouts = [], 0
-        for job_id in list(self._pending_checks):
+
+        def fits(job: Job) -> bool:
+            budget_ok = not taken or rollout_budget is None or rollouts + job.rollouts <= rollout_budget
+            return len(taken) < want and budget_ok
+
+        for job_id in list(self._pending_restricted):
             job = self._jobs[job_id]
-            if len(taken) >= want or (
-                taken and rollout_budget is not None and rollouts + job.rollouts > rollout_budget
-            ):
+            if not fits(job):
                 break
-            if worker_id not in self._check_excludes[job_id]:
-                self._pending_checks.remove(job_id)
+            if worker_id not in self._excludes.get(job_id, ()) and (
+                trusted or job_id not in self._trusted_only
+            ):
+                self._pending_restricted.remove(job_id)
                 self._lease(job_id, worker_id, now)
                 taken.append(job)
                 rollouts += job.rollouts
-        while self._pending and len(taken) < want:
-            job = self._jobs[self._pending[0]]
-            if taken and rollout_budget is not None and rollouts + job.rollouts > rollout_budget:
-                break
-            heapq.heappop(self._pending)
+        while self._pending and fits(self._jobs[self._pending[0]]):
+            job = self._jobs[heapq.heappop(self._pending)]
             self._lease(job.job_id, worker_id, now)
             taken.append(job)
             rollouts += job.rollouts
@@ -181,60 +199,76 @@ class Scheduler:
         ``check``: the same for a check (the caller hands it to verification).
         ``not_lease_holder``: the job is live, but leased to another worker or to
         none.  ``duplicate``: the job was issued and is no longer live (it has its
-        result, or its ticket was cancelled).  ``unknown``: no such job was issued.  ``invalid``: the
-        lease holder's result does not fit the job, which counts as a failure of it.
+        result, or it was cancelled).  ``unknown``: no such job was issued.
+        ``invalid``: the lease holder's result does not fit the job, which counts as a
+        failure of it.
         """
         job, lease = self._jobs.get(result.job_id), self._leases.get(result.job_id)
         if job is None:
-            # Ids are only ever retired by their first result, so an issued id that is
-            # no longer live has finished.
             outcome = "duplicate" if 0 <= result.job_id < self._next_id else "unknown"
         elif lease is None or lease.worker_id != worker_id:
             outcome = "not_lease_holder"
         elif len(result.rewards) != job.rollouts:
             outcome = "invalid"
-            self.fail(
-                result.job_id,
-                worker_id,
-                f"{len(result.rewards)} rollouts in the result, {job.rollouts} in the job",
-            )
+            reason = f"{len(result.rewards)} rollouts in the result, {job.rollouts} in the job"
+            self.fail(result.job_id, worker_id, reason)
         else:
-            outcome = "check" if result.job_id in self._check_excludes else "accepted"
-            self._retire(result.job_id)
+            outcome = "check" if result.job_id in self._checks else "accepted"
+            self._drop_lease(result.job_id)
             if outcome == "accepted":
-                ticket = self._ticket_of.pop(result.job_id)
+                ticket = self._ticket_of[result.job_id]
                 ticket.results[result.job_id] = result
+            self._forget(result.job_id)
         self.counters[f"results_{outcome}"] += 1
         return outcome
 
-    def _retire(self, job_id: int) -> None:
-        """A leased job is done: forget it."""
+    def _forget(self, job_id: int) -> None:
+        """A job that is neither pending nor leased any more leaves every table."""
         del self._jobs[job_id]
-        self._check_excludes.pop(job_id, None)
+        self._ticket_of.pop(job_id, None)
         self._failures.pop(job_id, None)
-        self._drop_lease(job_id)
+        self._checks.discard(job_id)
+        self._excludes.pop(job_id, None)
+        self._trusted_only.discard(job_id)
 
-    def fail(self, job_id: int, worker_id: str, reason: str) -> bool:
-        """A worker could not run a job it holds: re-queue it now, or after ``MAX_FAILURES``
-        fail its ticket (a check is dropped instead: ``is_check`` is then false).
-        Returns False (and changes nothing) if the worker holds no such job."""
+    def fail(
+        self,
+        job_id: int,
+        worker_id: str,
+        reason: str,
+        others_connected: Callable[[frozenset[str]], bool] = lambda failers: False,
+    ) -> bool:
+        """A worker could not run a job it holds: re-queue it, away from the workers it failed on.
+
+        The job's ticket fails once ``MAX_FAILURES`` different workers failed it, or
+        once it failed ``MAX_FAILURES`` times and no other worker is connected
+        (``others_connected(failers)``): one worker's reports cannot end a run while
+        others could still run the job.  A check is dropped instead of failing a
+        ticket (``is_check`` is then false).  Returns False (and changes nothing) if
+        the worker holds no such job.
+        """
         lease = self._leases.get(job_id)
         if lease is None or lease.worker_id != worker_id:
             self.counters["failures_ignored"] += 1
             return False
         self.counters["jobs_failed"] += 1
         reasons = self._failures.setdefault(job_id, [])
-        reasons.append(f"{worker_id}: {reason}")
-        if len(reasons) < MAX_FAILURES:
+        reasons.append((worker_id, reason))
+        failers = frozenset(worker for worker, _ in reasons)
+        others = others_connected(failers)
+        if len(failers) < MAX_FAILURES and (others or len(reasons) < MAX_FAILURES):
+            if others:
+                self._excludes[job_id] = self._excludes.get(job_id, frozenset()) | failers
             self._requeue(job_id)
             return True
-        if job_id in self._check_excludes:  # verification gives up on it (the caller is told)
-            self._retire(job_id)
+        if job_id in self._checks:  # verification gives up on it (the caller is told)
+            self._drop_lease(job_id)
+            self._forget(job_id)
             return True
         job, ticket = self._jobs[job_id], self._ticket_of[job_id]
         ticket.error = (
             f"job {job_id} ({job.kind} on {job.env.encoding.to_dict()} seed {job.env.seed}) failed "
-            f"{len(reasons)} times: " + "; ".join(reasons)
+            f"{len(reasons)} times: " + "; ".join(f"{worker}: {text}" for worker, text in reasons)
         )
         self.cancel(ticket)
         return True
@@ -242,14 +276,16 @@ class Scheduler:
     def cancel(self, ticket: Ticket) -> None:
         """Forget a ticket's unfinished jobs (it failed, or its submitter gave up on it).
 
-        Their late results count as unknown.
+        Their late results count as duplicates.
         """
         for job_id in ticket.job_ids:
             if job_id in self._jobs:
-                del self._jobs[job_id], self._ticket_of[job_id]
-                self._failures.pop(job_id, None)
                 if self._drop_lease(job_id) is None:
-                    self._pending.remove(job_id)
+                    if job_id in self._pending_restricted:
+                        self._pending_restricted.remove(job_id)
+                    else:
+                        self._pending.remove(job_id)
+                self._forget(job_id)
         heapq.heapify(self._pending)
 
     def abandoned(self, worker_id: str, keep: set[int]) -> list[int]:
@@ -283,8 +319,8 @@ class Scheduler:
 
     def _requeue(self, job_id: int) -> None:
         if self._drop_lease(job_id) is not None:
-            if job_id in self._check_excludes:
-                self._pending_checks.append(job_id)
+            if job_id in self._excludes or job_id in self._trusted_only:
+                self._pending_restricted.append(job_id)
             else:
                 heapq.heappush(self._pending, job_id)
 

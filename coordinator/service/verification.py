@@ -44,8 +44,9 @@ DEFAULT_VERIFY_FRACTION = 0.05
 class CheckQueue(Protocol):
     """Where checks run: the service's scheduler, and its parameters kept for them."""
 
-    def submit(self, job: Job, exclude: frozenset[str]) -> int:
-        """Queue a copy of ``job`` that no worker in ``exclude`` may run; returns its id."""
+    def submit(self, job: Job, exclude: frozenset[str], trusted_only: bool) -> int:
+        """Queue a copy of ``job`` that no worker in ``exclude`` (and, if ``trusted_only``, no
+        untrusted worker) may run; returns its id."""
 
     def cancel(self, check_id: int) -> None:
         """Forget a queued check."""
@@ -55,6 +56,9 @@ class CheckQueue(Protocol):
 
     def release(self, job: Job) -> None:
         """``job`` may no longer be checked."""
+
+    def trusted_available(self) -> bool:
+        """Whether a trusted (local) worker is connected to settle a dispute."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +87,7 @@ class Case:
     job: Job
     opinions: list[Opinion]
     check_id: int = -1
+    trusted_only: bool = False  # a dispute, sent to a trusted worker while one is connected
 
     @property
     def exclude(self) -> frozenset[str]:
@@ -168,8 +173,13 @@ class Verifier:
     # ------------------------------------------------------------ commits
 
     def vouched_mark(self, latest_seq: int) -> int:
-        """The highest sequence number up to which every result is vouched."""
+        """The highest sequence number up to which every result is vouched.
+
+        A result whose own check is still open is not, whatever later checks said: its
+        author may have answered those honestly and lied on this one.
+        """
         firsts = [mine.unvouched[0] for mine in self._workers.values() if mine.unvouched]
+        firsts += [case.opinions[0].seq for case in self.cases.values()]
         return min(firsts) - 1 if firsts else latest_seq
 
     def force(self, mark: int, can_run: Callable[[frozenset[str]], bool]) -> list[str]:
@@ -180,6 +190,7 @@ class Verifier:
         is in an open dispute (then the commit waits for a worker that can decide it);
         returns the unverifiable workers' ids.
         """
+        self._retarget_disputes()
         disputed = {
             o.worker_id for case in self.cases.values() if len(case.opinions) > 1 for o in case.opinions
         }
@@ -200,6 +211,9 @@ class Verifier:
 
     def discard(self, worker_id: str) -> bool:
         """Forget a banned worker's results; True if some were unvouched (now void)."""
+        for check_id, case in list(self.cases.items()):
+            if case.exclude == {worker_id}:  # its results are void: no need to check them
+                self._cancel(check_id, case)
         mine = self._workers.pop(worker_id, None)
         if mine is None:
             return False
@@ -213,11 +227,31 @@ class Verifier:
     # ------------------------------------------------------------ internals
 
     def _open(self, case: Case) -> None:
-        """Queue the case's (next) check; a new case holds its job's parameters until it closes."""
+        """Queue the case's (next) check; a new case holds its job's parameters until it closes.
+
+        A dispute goes to a trusted worker if one is connected: a liar's own processes
+        could otherwise outvote an honest worker.
+        """
         if case.check_id < 0:
             self._checks.hold(case.job)
-        case.check_id = self._checks.submit(case.job, case.exclude)
+        case.trusted_only = len(case.opinions) > 1 and self._checks.trusted_available()
+        case.check_id = self._checks.submit(case.job, case.exclude, case.trusted_only)
         self.cases[case.check_id] = case
+
+    def _retarget_disputes(self) -> None:
+        """Disputes sent to trusted workers go to any worker once no trusted one is connected."""
+        if self._checks.trusted_available():
+            return
+        for check_id, case in list(self.cases.items()):
+            if case.trusted_only:
+                self._checks.cancel(check_id)
+                del self.cases[check_id]
+                self._open(case)
+
+    def _cancel(self, check_id: int, case: Case) -> None:
+        del self.cases[check_id]
+        self._checks.cancel(check_id)
+        self._close(case)
 
     def _close(self, case: Case) -> None:
         """A case is decided or given up: its job is no longer needed."""
@@ -259,9 +293,7 @@ class Verifier:
         self._set_latest(mine, None)
         for check_id, case in list(self.cases.items()):
             if case.exclude == {worker_id}:
-                del self.cases[check_id]
-                self._checks.cancel(check_id)
-                self._checks.release(case.job)
+                self._cancel(check_id, case)
 
 
 def _majority(opinions: list[Opinion]) -> JobResult | None:

@@ -1,12 +1,18 @@
-"""Who may work for the run: hellos, liveliness tokens, session keys, limits and bans.
+"""Who may work for the run: hellos, session keys, the rollout fingerprint, limits and bans.
 
 A worker process takes part only after (1) its Zenoh session authenticated with the
-run's secret, (2) it declared its liveliness token, and (3) its hello matched the
-run (protocol, package, noise table, rollout fingerprint).  It then gets a random
-session key that every later request must carry: its id alone, which other workers
-can guess, proves nothing.  Its token going away removes it (and re-queues its jobs).
-Banned workers are refused for good.  No network and no threads here: the service's
-dispatcher thread calls it.
+run's secret, (2) a liveliness token for its id is live (the service checks that),
+and (3) its hello matched the run (protocol, package, noise table, rollout
+fingerprint).  It then gets a random session key that every later request must
+carry, and a hello for an id already admitted must carry it too: an id, which other
+workers may learn, proves nothing by itself.  Its token going away removes it (and
+re-queues its jobs).  Banned ids are refused for good.  No network and no threads
+here: the service's dispatcher thread calls it.
+
+The run's rollout fingerprint is the first admitted worker's, or a trusted (local)
+worker's as soon as one joins: a remote worker cannot lock the coordinator's own
+workers out with a made-up fingerprint, and a remote reference is given up when no
+admitted worker holds it any more.
 """
 
 from __future__ import annotations
@@ -17,11 +23,9 @@ from dataclasses import dataclass
 
 from protocol.credentials import same_text
 from protocol.messages import PROTOCOL_VERSION, SESSION_HEX, Hello
-from protocol.noise_table import NoiseTable
 
 DEFAULT_MAX_WORKERS = 1024
 HELLO_TOKEN_WAIT_S = 3.0  # a hello waits this long for its liveliness token
-TOKENS_PER_WORKER = 4
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,7 @@ class WorkerRecord:
     host: str
     session: str
     trusted: bool
+    fingerprint: str
 
 
 @dataclass(frozen=True)
@@ -53,83 +58,108 @@ class Refusal:
     final: bool = False
 
 
+@dataclass(frozen=True)
+class RunMatch:
+    """What every worker of the run must match: versions and the noise table."""
+
+    package: str
+    noise_checksum: str
+    noise_seed: int
+    noise_size: int
+
+
 class WorkerRegistry:
-    """The run's workers, their tokens and session keys, and the banned ones."""
+    """The run's workers, their session keys, the run's fingerprint, and the banned ones."""
 
     def __init__(
         self,
-        table: NoiseTable,
-        package: str,
+        match: RunMatch,
         local_key: str,
         max_workers: int = DEFAULT_MAX_WORKERS,
         bans: tuple[Ban, ...] = (),
     ) -> None:
         if max_workers < 1:
             raise ValueError(f"max_workers must be >= 1, got {max_workers}")
-        self.table = table
-        self.package = package
+        self.match = match
         self.local_key = local_key
         self.max_workers = max_workers
-        self.max_tokens = TOKENS_PER_WORKER * max_workers  # tokens of workers admitted or on their way
-        self.fingerprint = ""  # set by the first admitted worker; later ones must match it
+        self.fingerprint = ""
+        self.fingerprint_trusted = False
         self.workers: dict[str, WorkerRecord] = {}
         self.untrusted = 0  # how many of them are not local: kept as a number other threads may read
-        self.tokens: set[str] = set()
         self.banned: dict[str, Ban] = {ban.worker_id: ban for ban in bans}
 
     # ------------------------------------------------------------ hello
 
     def refusal(self, hello: Hello) -> Refusal | None:
         """Why this hello cannot be admitted now, or None.  Names what differs, never a secret."""
-        ban = self.banned.get(hello.worker_id)
-        if ban is not None:
-            return Refusal("banned", f"this worker was banned from the run: {ban.reason}", final=True)
+        if hello.worker_id in self.banned:
+            return self._banned(hello.worker_id)
+        trusted = bool(hello.local_key)
+        if trusted and not same_text(hello.local_key, self.local_key):
+            return Refusal("bad_local_key", "its local-worker key is not this coordinator's")
         mismatch = self._mismatch(hello)
         if mismatch:
             return Refusal("mismatch", mismatch, final=True)
-        if hello.local_key and not same_text(hello.local_key, self.local_key):
-            return Refusal("bad_local_key", "its local-worker key is not this coordinator's")
-        if hello.worker_id not in self.workers and len(self.workers) >= self.max_workers:
+        if self._fingerprint_differs(hello.fingerprint, trusted):
+            final = self.fingerprint_trusted
+            return Refusal("fingerprint", _fingerprint_text(hello.fingerprint, final), final=final)
+        record = self.workers.get(hello.worker_id)
+        if record is not None and not same_text(hello.session, record.session):
+            return Refusal("id_taken", f"worker id {hello.worker_id} belongs to a connected worker")
+        if record is None and len(self.workers) >= self.max_workers:
             return Refusal("run_full", f"the run already has its maximum of {self.max_workers} workers")
         return None
 
     def _mismatch(self, hello: Hello) -> str:
-        differences = []
+        match, differences = self.match, []
         if hello.protocol != PROTOCOL_VERSION:
             differences.append(f"protocol version: worker {hello.protocol}, coordinator {PROTOCOL_VERSION}")
-        if hello.package != self.package:
-            differences.append(f"package version: worker {hello.package}, coordinator {self.package}")
-        if self.fingerprint and hello.fingerprint != self.fingerprint:
-            differences.append(
-                f"rollout fingerprint: worker {hello.fingerprint} differs from this run's workers' "
-                "(this host computes episodes differently: another CPU kind, NumPy or Box2D build)"
-            )
-        if hello.noise_checksum != self.table.checksum:
+        if hello.package != match.package:
+            differences.append(f"package version: worker {hello.package}, coordinator {match.package}")
+        if hello.noise_checksum != match.noise_checksum:
             differences.append(
                 f"noise table checksum: worker {hello.noise_checksum} differs from the run's table "
-                f"(seed {self.table.seed}, size {self.table.size})"
+                f"(seed {match.noise_seed}, size {match.noise_size})"
             )
         return "; ".join(differences)
 
-    def has_token(self, worker_id: str) -> bool:
-        return worker_id in self.tokens
+    def _fingerprint_differs(self, fingerprint: str, trusted: bool) -> bool:
+        if not self.fingerprint or fingerprint == self.fingerprint:
+            return False
+        return self.fingerprint_trusted or not trusted  # a trusted worker replaces a remote reference
 
-    def admit(self, hello: Hello) -> WorkerRecord:
-        """Admit a worker whose hello has no ``refusal`` (so a local key in it is this coordinator's)
-        and whose token is live; it gets a new session key."""
-        self.fingerprint = self.fingerprint or hello.fingerprint
-        record = WorkerRecord(
-            hello.worker_id, hello.host, secrets.token_hex(SESSION_HEX // 2), trusted=bool(hello.local_key)
-        )
-        self._remove(hello.worker_id)  # a worker saying hello again gets a new session key
+    def admit(self, hello: Hello) -> tuple[WorkerRecord, list[WorkerRecord]]:
+        """Admit a worker whose hello has no ``refusal`` (its token checked by the caller).
+
+        It gets a new session key.  Returns its record and the workers it removes: those
+        of another fingerprint, when a trusted worker's fingerprint becomes the run's.
+        """
+        trusted = bool(hello.local_key)
+        removed: list[WorkerRecord] = []
+        if not self.fingerprint or (trusted and not self.fingerprint_trusted):
+            if self.fingerprint != hello.fingerprint:
+                removed = [r for r in self.workers.values() if r.fingerprint != hello.fingerprint]
+            self.fingerprint, self.fingerprint_trusted = hello.fingerprint, trusted
+        session = secrets.token_hex(SESSION_HEX // 2)
+        record = WorkerRecord(hello.worker_id, hello.host, session, trusted, hello.fingerprint)
+        for worker in removed:
+            self.remove(worker.worker_id)
+        self.remove(hello.worker_id)  # a worker saying hello again: its new key replaces the old
         self.workers[hello.worker_id] = record
         self.untrusted += not record.trusted
-        return record
+        return record, removed
 
-    def _remove(self, worker_id: str) -> WorkerRecord | None:
+    def remove(self, worker_id: str) -> WorkerRecord | None:
+        """A worker leaves (its token is gone, or it was removed); returns its record if it was admitted."""
         record = self.workers.pop(worker_id, None)
-        if record is not None:
-            self.untrusted -= not record.trusted
+        if record is None:
+            return None
+        self.untrusted -= not record.trusted
+        if not self.fingerprint_trusted and not any(
+            r.fingerprint == self.fingerprint for r in self.workers.values()
+        ):
+            self.fingerprint = ""  # nobody holds the remote reference any more: the next worker sets it
         return record
 
     # ------------------------------------------------------------ requests
@@ -137,7 +167,7 @@ class WorkerRegistry:
     def authenticate(self, worker_id: str, session: str) -> WorkerRecord | Refusal:
         """The admitted worker a request comes from, or why it is refused."""
         if worker_id in self.banned:
-            return Refusal("banned", f"this worker was banned from the run: {self.banned[worker_id].reason}")
+            return self._banned(worker_id)
         record = self.workers.get(worker_id)
         if record is None:
             return Refusal("unknown_worker", f"unknown worker {worker_id}: say hello")
@@ -145,26 +175,30 @@ class WorkerRegistry:
             return Refusal("bad_session_key", f"wrong session key for worker {worker_id}: say hello")
         return record
 
-    # ------------------------------------------------------------ tokens and bans
-
-    def token_declared(self, worker_id: str) -> bool:
-        """Note a live token; False (ignored) beyond ``max_tokens``, so tokens cannot fill memory."""
-        if len(self.tokens) >= self.max_tokens:
-            return False
-        self.tokens.add(worker_id)
-        return True
-
-    def token_dropped(self, worker_id: str) -> WorkerRecord | None:
-        """The worker's token is gone: it leaves the run; returns its record if it was admitted."""
-        self.tokens.discard(worker_id)
-        return self._remove(worker_id)
+    # ------------------------------------------------------------ bans
 
     def ban(self, worker_id: str, host: str, reason: str) -> Ban:
         ban = Ban(worker_id, host, reason, time.time())
         self.banned[worker_id] = ban
-        self._remove(worker_id)
+        self.remove(worker_id)
         return ban
+
+    def _banned(self, worker_id: str) -> Refusal:
+        reason = f"this worker was banned from the run: {self.banned[worker_id].reason}"
+        return Refusal("banned", reason, final=True)
 
     def connected_other_than(self, exclude: frozenset[str]) -> bool:
         """Whether any admitted worker outside ``exclude`` is connected (could run a check)."""
         return any(worker_id not in exclude for worker_id in self.workers)
+
+    def trusted_connected(self) -> bool:
+        """Whether one of this coordinator's own workers is connected (it can settle a dispute)."""
+        return self.untrusted < len(self.workers)
+
+
+def _fingerprint_text(fingerprint: str, final: bool) -> str:
+    text = (
+        f"rollout fingerprint: worker {fingerprint} differs from this run's workers' "
+        "(this host computes episodes differently: another CPU kind, NumPy or Box2D build)"
+    )
+    return text if final else text + "; it may join once the workers holding the other one have left"
