@@ -23,6 +23,7 @@ from pathlib import Path
 
 import pytest
 from netns import Hosts, netns_problem
+from test_poet_run import SMALL_RUN  # every part of POET within a few seconds
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.tls_files import make_certificates
@@ -34,13 +35,6 @@ if _PROBLEM is not None:
     pytest.skip(f"multi-host tests: {_PROBLEM}", allow_module_level=True)
 
 ROOT = Path(__file__).resolve().parents[1]
-# test_poet_run's small run: every part of POET within a few seconds.
-SMALL_RUN = [
-    *("--population", "8", "--max-steps", "60", "--capacity", "3", "--max-children", "6"),
-    *("--max-admitted", "2", "--repro-threshold", "-200", "--mc-lower", "-2.15", "--mc-upper", "50"),
-    *("--mutate-interval", "2", "--transfer-interval", "2", "--noise-size", "262144", "--seed", "3"),
-    *("--snapshot-interval", "3"),
-]
 ITERATIONS = 8
 CUT_AT = 2  # the second worker host loses its link once this iteration is committed
 PORT = 7447

@@ -88,7 +88,7 @@ POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers
 DEFAULT_LEASE_S = 60.0
 WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
-LONE_GRACE_S = 30.0  # how long a lone worker waits for company before its results count unverified
+LONE_GRACE_S = 10.0  # how long a lone worker waits for company before its results count unverified
 
 
 class ServiceError(RuntimeError):
