@@ -209,3 +209,14 @@ def test_a_banned_workers_open_checks_are_dropped() -> None:
     staged.record(0, "liar", 9.0)
     assert staged.verifier.discard("liar") is True
     assert staged.scheduler.pending == 0 and not staged.verifier.cases and staged.held == 0
+
+
+def test_a_lone_workers_open_check_does_not_block_commits_once_nobody_can_run_it() -> None:
+    staged = Staged(draws=[0.0, 0.0])
+    own = staged.record(0, "a", 1.0)  # sampled: a check of a's result is open
+    staged.record(1, "b", 2.0)  # sampled too
+    staged.scheduler.take("x", 1, now=0)  # the check of a's result is out, not answered
+    _, verdict = staged.run_check("a", 2.0)  # a checks b's result: a's own results are vouched...
+    assert verdict is None and staged.verifier.vouched_mark(staged.seq) < own  # ...but not the open one
+    assert staged.verifier.force(staged.seq, can_run=lambda exclude: False) == ["a"]  # b and x left
+    assert staged.verifier.vouched_mark(staged.seq) == staged.seq and staged.held == 0

@@ -191,23 +191,28 @@ class Verifier:
         returns the unverifiable workers' ids.
         """
         self._retarget_disputes()
+        unverifiable = {  # a result's own check that nobody may run holds commits back too
+            case.opinions[0].worker_id
+            for case in self.cases.values()
+            if len(case.opinions) == 1 and case.opinions[0].seq <= mark and not can_run(case.exclude)
+        }
         disputed = {
             o.worker_id for case in self.cases.values() if len(case.opinions) > 1 for o in case.opinions
         }
-        unverifiable = []
+        unverifiable -= disputed
         for worker_id, mine in self._workers.items():
             if not mine.unvouched or mine.unvouched[0] > mark or mine.latest is None:
                 continue
             case = mine.forced or Case(mine.latest[0], [mine.latest[1]])
             if not can_run(case.exclude):
                 if worker_id not in disputed:
-                    unverifiable.append(worker_id)
+                    unverifiable.add(worker_id)
             elif mine.forced is None:
                 mine.forced = case
                 self._open(case)
-        for worker_id in unverifiable:
+        for worker_id in sorted(unverifiable):
             self._give_up_on(worker_id)
-        return unverifiable
+        return sorted(unverifiable)
 
     def discard(self, worker_id: str) -> bool:
         """Forget a banned worker's results; True if some were unvouched (now void)."""
@@ -289,8 +294,9 @@ class Verifier:
 
     def _give_up_on(self, worker_id: str) -> None:
         """Vouch a worker's results unverified and drop the checks only it could be compared on."""
-        mine = self._workers.pop(worker_id)
-        self._set_latest(mine, None)
+        mine = self._workers.pop(worker_id, None)
+        if mine is not None:
+            self._set_latest(mine, None)
         for check_id, case in list(self.cases.items()):
             if case.exclude == {worker_id}:
                 self._cancel(check_id, case)
