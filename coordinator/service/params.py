@@ -51,6 +51,3 @@ class ParamsStore:
         with self._lock:
             raw = self._raw.get(name)
         return None if raw is None else np.frombuffer(raw, dtype="<f8")
-
-    def __len__(self) -> int:
-        return len(self._raw)

@@ -5,23 +5,26 @@ A worker holding the run's secret can still lie about rewards; verification is h
 lie is found and undone:
 
 - Every result of an untrusted (remote) worker gets a sequence number and stays
-  *unvouched* until a job of that worker returned at or after it has been verified.
-  Results of trusted workers (the coordinator's own local workers) count as vouched.
+  *unvouched* until a job of that worker returned at or after it has been verified,
+  and never while that result's own check is open.  Results of trusted workers (the
+  coordinator's own local workers) count as vouched.
 - Each untrusted result is, with probability ``fraction``, re-run as a *check* on a
   worker other than its author, chosen by whoever asks first; the draw comes from the
   operating system's randomness, so no worker can predict it (and it never touches
-  the run's own seeded generator: verification cannot change a run's outcome).
+  the run's own seeded generator: verification cannot change a run's outcome).  The
+  service shows workers their jobs under random ids in random order, so a check
+  looks like any other job.
 - The algorithm commits an iteration only when every result before its mark is
   vouched (``vouched_mark``).  When it gets too far ahead it ``force``s: each worker
   still holding it back has its latest result checked at once.
-- Equal results vouch for both workers.  Different ones go to a further worker
-  until two agree (a trusted worker's result decides at once); whoever disagrees
-  with them is banned, and its unvouched results are void: the service makes the
-  algorithm recompute everything after its last commit, so the run ends as an
-  honest run would.
+- Equal results vouch for both workers.  Different ones go to a further worker (a
+  trusted one if one is connected, whose result decides) until two agree; whoever
+  disagrees with them is banned, and its unvouched results are void: the service
+  makes the algorithm recompute everything after its last commit, so the run ends
+  as an honest run would.
 - A check no other connected worker can run (a single worker) cannot be done: when a
   commit waits on one, the worker's results are vouched as *unverifiable* and the
-  service says so.
+  service says so.  A dispute is never given up: it waits for a worker to decide it.
 """
 
 from __future__ import annotations
