@@ -1,17 +1,25 @@
-"""A hand-driven Zenoh client speaking the worker protocol, for service and security tests.
+"""Zenoh clients speaking the worker protocol, for service and security tests.
 
-Each step a real worker takes (info, liveliness token, hello, work, params) is one
-method, so a test can leave steps out, repeat them or forge them, as an attacker would.
+``Peer`` is hand-driven: each step a real worker takes (info, liveliness token,
+hello, work, params) is one method, so a test can leave steps out, repeat them or
+forge them, as an attacker would.  ``StandinPool`` runs stand-in workers
+(``benchmarks.standin_worker``) in threads.
 """
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
+
+import numpy as np
 import zenoh
 
+from benchmarks.standin_worker import fake_rewards, run_standin
 from protocol import keys
 from protocol.messages import (
     Hello,
     HelloReply,
+    Job,
     JobBatch,
     JobResult,
     Message,
@@ -91,3 +99,31 @@ class Peer:
 
     def params(self, worker_id: str, hello: HelloReply, name: str) -> zenoh.Reply:
         return self.ask(keys.params_key(self.namespace), ParamsRequest(name, worker_id, hello.session))
+
+
+class StandinPool:
+    """Stand-in worker threads of one service; ``close`` stops the service and joins them."""
+
+    def __init__(self, endpoint: str, namespace: str, options: SessionOptions, service=None) -> None:
+        self.endpoint, self.namespace, self.options, self.service = endpoint, namespace, options, service
+        self.stop = threading.Event()
+        self.threads: list[threading.Thread] = []
+
+    def add(
+        self,
+        count: int = 1,
+        want: int = 4,
+        rewards: Callable[[Job], np.ndarray] = fake_rewards,
+        worker_id: str | None = None,
+    ) -> None:
+        for _ in range(count):
+            args = (self.endpoint, self.namespace, self.stop, self.options, want, rewards, worker_id)
+            self.threads.append(threading.Thread(target=run_standin, args=args))
+            self.threads[-1].start()
+
+    def close(self) -> None:
+        self.stop.set()
+        if self.service is not None:
+            self.service.close()  # answers the stand-ins' held polls at once
+        for thread in self.threads:
+            thread.join(timeout=15)

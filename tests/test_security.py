@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
-from peers import Peer
+from peers import Peer, StandinPool
 
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import run_standin
 from benchmarks.tls_files import make_certificates
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
@@ -59,13 +58,11 @@ def service(table: NoiseTable) -> Iterator[RolloutService]:
         yield svc
 
 
-class Honest:
+class Honest(StandinPool):
     """Honest stand-in workers and a plan they run; ``finish`` checks its results."""
 
     def __init__(self, service: RolloutService) -> None:
-        self.service = service
-        self.stop = threading.Event()
-        self.threads: list[threading.Thread] = []
+        super().__init__(service.listen, NS, OPTIONS, service)
         self.plan = JobPlan(service, pairs_per_job=2)
         self.handle = self.plan.mirrored(np.zeros(2804), 0.1, np.arange(20, dtype=np.int64) * 3, ENV, 50)
         self.runner = threading.Thread(target=self.plan.run)
@@ -74,27 +71,15 @@ class Honest:
         if not self.runner.is_alive() and self.runner.ident is None:
             self.runner.start()
 
-    def add(self, count: int = 2) -> None:
-        for _ in range(count):
-            args = (self.service.listen, NS, self.stop, OPTIONS, 4)
-            self.threads.append(threading.Thread(target=run_standin, args=args))
-            self.threads[-1].start()
-
     def finish(self) -> None:
         """The plan completes with exactly the honest results."""
         self.start_plan()
         if not self.threads:
-            self.add()
+            self.add(2)
         self.runner.join(timeout=60)
         assert not self.runner.is_alive()
         plus = np.sin(np.arange(20) * 3.0) * 100.0
         np.testing.assert_array_equal(self.plan.returns(self.handle), np.stack([plus, -plus], axis=1))
-
-    def close(self) -> None:
-        self.stop.set()
-        self.service.close()
-        for thread in self.threads:
-            thread.join(timeout=15)
 
 
 @pytest.fixture
@@ -132,7 +117,7 @@ def test_an_authenticated_client_can_neither_answer_for_the_coordinator_nor_list
         rogue.session.declare_subscriber(f"{NS}/**", lambda s: calls.append("subscriber"))
         rogue.session.liveliness().declare_subscriber(f"{NS}/**", lambda s: calls.append("liveliness"))
         honest.start_plan()
-        honest.add()
+        honest.add(2)
         reply = victim.hello("victim", service.package)
         assert reply.accepted and reply.proof == reply_proof(SECRET, *reply.proof_fields("ab" * 16))
         victim.session.put(keys.work_key(NS), b"31337")  # reaches nobody: no put is routed

@@ -12,10 +12,10 @@ from collections.abc import Iterator
 import msgpack
 import numpy as np
 import pytest
-from peers import Peer
+from peers import Peer, StandinPool
 
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import fake_rewards, run_standin
+from benchmarks.standin_worker import fake_rewards
 from coordinator.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
 from protocol import keys
@@ -51,32 +51,9 @@ def service(table: NoiseTable) -> Iterator[RolloutService]:
         yield svc
 
 
-class Standins:
-    """Stand-in worker threads, stopped and joined at the end of the test."""
-
-    def __init__(self, service: RolloutService) -> None:
-        self.service = service
-        self.stop = threading.Event()
-        self.threads: list[threading.Thread] = []
-
-    def add(self, count: int = 1, want: int = 4) -> None:
-        for _ in range(count):
-            thread = threading.Thread(
-                target=run_standin, args=(self.service.listen, NS, self.stop, OPTIONS, want)
-            )
-            thread.start()
-            self.threads.append(thread)
-
-    def close(self) -> None:
-        self.stop.set()
-        self.service.close()  # answers the stand-ins' held polls at once
-        for thread in self.threads:
-            thread.join(timeout=15)
-
-
 @pytest.fixture
-def standins(service: RolloutService) -> Iterator[Standins]:
-    pool = Standins(service)
+def standins(service: RolloutService) -> Iterator[StandinPool]:
+    pool = StandinPool(service.listen, NS, OPTIONS, service)
     yield pool
     pool.close()
 
@@ -95,7 +72,7 @@ def _expected_returns() -> np.ndarray:
     return np.stack([plus, -plus], axis=1)
 
 
-def test_jobs_run_and_come_back_in_order(service: RolloutService, standins: Standins) -> None:
+def test_jobs_run_and_come_back_in_order(service: RolloutService, standins: StandinPool) -> None:
     standins.add(3)
     plan, mirrored, evaluation = _plan(service)
     plan.run()
@@ -122,7 +99,7 @@ def test_hello_refused_when_checksum_or_version_differs(service: RolloutService)
 
 
 def test_lost_worker_jobs_are_rerun_elsewhere_with_the_same_outcome(
-    service: RolloutService, standins: Standins
+    service: RolloutService, standins: StandinPool
 ) -> None:
     plan, mirrored, _ = _plan(service)
     runner = threading.Thread(target=plan.run)
@@ -139,7 +116,7 @@ def test_lost_worker_jobs_are_rerun_elsewhere_with_the_same_outcome(
     assert service.scheduler.counters["jobs_requeued_worker_lost"] == 10
 
 
-def test_waiting_workers_get_equally_wide_shares(service: RolloutService, standins: Standins) -> None:
+def test_waiting_workers_get_equally_wide_shares(service: RolloutService, standins: StandinPool) -> None:
     plan, mirrored, _ = _plan(service)  # 18 jobs, 101 rollouts: 16 jobs of 6, one of 4, one of 1
     runner = threading.Thread(target=plan.run)
     with _peer(service) as peer:
@@ -159,7 +136,7 @@ def test_waiting_workers_get_equally_wide_shares(service: RolloutService, standi
 
 
 def test_stale_unknown_and_surplus_results_are_dropped_and_counted(
-    service: RolloutService, standins: Standins
+    service: RolloutService, standins: StandinPool
 ) -> None:
     plan, mirrored, _ = _plan(service)
     runner = threading.Thread(target=plan.run)
@@ -215,7 +192,7 @@ def _mutations(valid: bytes, rng: random.Random) -> Iterator[bytes]:
 
 
 def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
-    service: RolloutService, standins: Standins, caplog: pytest.LogCaptureFixture
+    service: RolloutService, standins: StandinPool, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.CRITICAL, logger="poet.service")
     rng = random.Random(1234)
@@ -264,7 +241,7 @@ def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
 
 
 def test_no_workers_means_waiting_and_saying_so(
-    service: RolloutService, standins: Standins, caplog: pytest.LogCaptureFixture
+    service: RolloutService, standins: StandinPool, caplog: pytest.LogCaptureFixture
 ) -> None:
     caplog.set_level(logging.WARNING, logger="poet.service")
     plan, mirrored, _ = _plan(service)

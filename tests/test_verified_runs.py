@@ -8,16 +8,16 @@ the run's digest must equal the honest run's.
 
 from __future__ import annotations
 
-import threading
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 import pytest
+from peers import StandinPool
 
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import fake_rewards, run_standin
+from benchmarks.standin_worker import fake_rewards
 from coordinator.config import build_config
 from coordinator.poet import Poet
 from coordinator.service import RolloutService
@@ -57,26 +57,6 @@ def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
     return NoiseTable.open(CONFIG.noise_seed, CONFIG.noise_size, tmp_path_factory.mktemp("noise"))
 
 
-class Fleet:
-    """Stand-in worker threads of one service, stopped and joined at the end."""
-
-    def __init__(self, service: RolloutService) -> None:
-        self.service = service
-        self.stop = threading.Event()
-        self.threads: list[threading.Thread] = []
-
-    def add(self, worker_id: str, rewards: Callable[[Job], np.ndarray] = fake_rewards) -> None:
-        args = (self.service.listen, self.service.namespace, self.stop, OPTIONS, 4, rewards, worker_id)
-        thread = threading.Thread(target=run_standin, args=args)
-        thread.start()
-        self.threads.append(thread)
-
-    def close(self) -> None:
-        self.stop.set()
-        for thread in self.threads:
-            thread.join(timeout=15)
-
-
 @contextmanager
 def _run(
     tmp_path: Path, table: NoiseTable, name: str, verify: float, workers: dict[str, Callable]
@@ -85,10 +65,10 @@ def _run(
     with RolloutService(
         free_endpoint(), table, OPTIONS, f"poet/verified-{name}", verify_fraction=verify
     ) as service:
-        fleet = Fleet(service)
+        fleet = StandinPool(service.listen, service.namespace, OPTIONS)
         try:
             for worker_id, rewards in workers.items():
-                fleet.add(worker_id, rewards)
+                fleet.add(rewards=rewards, worker_id=worker_id)
             poet = Poet(CONFIG, store, service, table)
             poet.run(ITERATIONS)
             yield store.state_digest(), service, poet
