@@ -17,7 +17,7 @@ import logging
 import os
 import signal
 import sys
-from dataclasses import fields
+from dataclasses import asdict, fields
 from pathlib import Path
 
 from coordinator.config import PRESETS, ConfigError, PoetConfig, build_config, load_toml
@@ -141,13 +141,13 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _stored_config(path: Path) -> PoetConfig | None:
-    """The config of an existing run (the file is only read), or None for a new run."""
+def _stored_run(path: Path) -> tuple[PoetConfig | None, tuple[Ban, ...]]:
+    """The config and banned workers of an existing run (the file is only read); None, () for a new run."""
     if not path.exists():
-        return None
+        return None, ()
     store = RunStore.open(path, readonly=True)
     try:
-        return store.config
+        return store.config, tuple(Ban(**row) for row in store.bans())
     finally:
         store.close()
 
@@ -219,25 +219,14 @@ def _session_options(args: argparse.Namespace, secret: SecretSource) -> SessionO
     return options
 
 
-def _stored_bans(path: Path) -> tuple[Ban, ...]:
-    if not path.exists():
-        return ()
-    store = RunStore.open(path, readonly=True)
-    try:
-        return tuple(Ban(b["worker_id"], b["host"], b["reason"], b["at"]) for b in store.bans())
-    finally:
-        store.close()
-
-
 def _start(args: argparse.Namespace) -> int:
     """Check everything, open the table and the endpoint, then run; see the module docstring."""
     try:
         _check_args(args)
-        stored = _stored_config(args.db)
+        stored, bans = _stored_run(args.db)
         config = _config(args, stored)
         secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
         options = _session_options(args, secret)
-        bans = _stored_bans(args.db)
     except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
         print(f"poet-coordinator: {error}", file=sys.stderr)
         return 2
@@ -326,8 +315,7 @@ def _keep_bans(store: RunStore, service: RolloutService) -> None:
     """Write the bans the service made since the last call (its queue is filled by its own thread)."""
     bans = []
     while not service.new_bans.empty():
-        ban = service.new_bans.get()
-        bans.append({"worker_id": ban.worker_id, "host": ban.host, "reason": ban.reason, "at": ban.at})
+        bans.append(asdict(service.new_bans.get()))
     store.record_bans(bans)
 
 

@@ -19,7 +19,6 @@ import os
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import zenoh
 
@@ -75,7 +74,7 @@ class TlsFiles:
             if path and not os.access(path, os.R_OK):
                 what = "no such file" if not os.path.exists(path) else "not readable"
                 raise TransportError(f"{flag} {path}: {what}")
-            if path and "-----BEGIN" not in Path(path).read_text(errors="replace")[:4096]:
+            if path and b"-----BEGIN" not in _head(path):
                 raise TransportError(f"{flag} {path}: not a PEM file")
         return self
 
@@ -195,6 +194,11 @@ def router_settings(
             ("transport/link/tls/enable_mtls", True),
         ]
     return settings
+
+
+def _head(path: str, size: int = 4096) -> bytes:
+    with open(path, "rb") as file:
+        return file.read(size)
 
 
 def zenoh_text(error: Exception) -> str:

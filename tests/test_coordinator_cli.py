@@ -10,7 +10,9 @@ from pathlib import Path
 
 import pytest
 
+from benchmarks.loopback import free_endpoint
 from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
+from coordinator.store import RunStore
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -164,3 +166,14 @@ def test_a_new_run_gets_a_private_secret_and_says_how_workers_join(tmp_path: Pat
     resumed = _run(*common, "--iterations", "0", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert secret.read_text() == before and "a new secret" not in resumed.stderr
+
+
+def test_a_resumed_run_reads_its_bans(tmp_path: Path) -> None:
+    common = ["--db", "run.sqlite", "--listen", free_endpoint(), "--local-workers", "0", "--iterations", "0"]
+    common += ["--noise-size", "65536"]
+    assert _run(*common, cwd=tmp_path).returncode == 0
+    store = RunStore.open(tmp_path / "run.sqlite")
+    store.record_bans([{"worker_id": "w-1", "host": "h", "reason": "its result differs", "at": 1.0}])
+    store.close()
+    resumed = _run(*common, cwd=tmp_path)
+    assert resumed.returncode == 0 and "Traceback" not in resumed.stderr, resumed.stderr

@@ -88,6 +88,7 @@ POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers
 DEFAULT_LEASE_S = 60.0
 WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
+_REVOKED = "a banned worker's results were in use"
 LONE_GRACE_S = 10.0  # how long a lone worker waits for company before its results count unverified
 
 
@@ -296,7 +297,7 @@ class RolloutService:
         self._events.put(("submit", submission))
         self._wait(submission.done, lambda: self._events.put(("withdraw", submission)))
         if submission.revoked:
-            raise ResultsRevoked("a banned worker's results were in use")
+            raise ResultsRevoked(_REVOKED)
         ticket = submission.ticket
         if ticket is not None and ticket.error:
             raise ServiceError(ticket.error)
@@ -313,7 +314,7 @@ class RolloutService:
         """Whether every result up to ``mark`` is vouched for; ResultsRevoked if some never will be."""
         with self._vouch_lock:
             if self._revoked:
-                raise ResultsRevoked("a banned worker's results were in use")
+                raise ResultsRevoked(_REVOKED)
             return mark <= self._vouched
 
     def request_vouch(self, mark: int) -> None:
@@ -326,7 +327,7 @@ class RolloutService:
         self._events.put(("vouch", waiter))
         self._wait(waiter.done, lambda: None)
         if waiter.revoked:
-            raise ResultsRevoked("a banned worker's results were in use")
+            raise ResultsRevoked(_REVOKED)
         if not self.vouched_through(mark):
             raise ServiceError("the rollout service was closed while results were being verified")
 
@@ -432,8 +433,8 @@ class RolloutService:
                 still_held.append(poll)
         self._held = still_held
         self._serve_held(now)
-        self._finish_submissions()
-        self._update_vouched()
+        self._finish_submissions()  # which refreshes the vouched mark the waiters need
+        self._release_waiters()
         if (
             self.scheduler.pending
             and not self.registry.workers
@@ -492,8 +493,7 @@ class RolloutService:
             if not self._revoked:
                 self._vouched = self.verifier.vouched_mark(self._seq)
 
-    def _update_vouched(self) -> None:
-        self._refresh_vouched()
+    def _release_waiters(self) -> None:
         waiting = []
         for waiter in self._waiters:
             if waiter.mark <= self._vouched or self._revoked:
@@ -610,7 +610,11 @@ class RolloutService:
     def _ask_token(self, worker_id: str) -> None:
         """Ask Zenoh whether the worker's token is live; the answer comes back as an event."""
         key = keys.worker_token_key(self.namespace, worker_id)
-        seen = lambda reply: reply.ok is not None and self._events.put(("token", worker_id))  # noqa: E731
+
+        def seen(reply: zenoh.Reply) -> None:  # on Zenoh's thread: only queue it
+            if reply.ok is not None:
+                self._events.put(("token", worker_id))
+
         try:
             self._session.liveliness().get(key, zenoh.handlers.Callback(seen), timeout=HELLO_TOKEN_WAIT_S)
         except zenoh.ZError as error:  # the token may still come as a liveliness sample
@@ -635,7 +639,7 @@ class RolloutService:
         for worker in removed:  # another fingerprint than a local worker's: they must not compute
             self._worker_gone(worker.worker_id)
             self.tally.count("workers_removed_fingerprint", worker.worker_id)
-        self._worker_gone(record.worker_id, keep=True)  # a renewed hello: its old jobs go back
+        self._worker_gone(record.worker_id)  # a renewed hello: its old jobs go back
         self._refresh_sessions()
         self.tally.count("workers_joined", f"{record.worker_id} on {record.host}", level=logging.INFO)
         self._reply_hello(query, hello, HelloReply(True, "", self.epoch, final=False, session=record.session))
@@ -774,12 +778,11 @@ class RolloutService:
             self._refresh_sessions()
             self.tally.count("workers_left", f"{worker_id}, {len(lost)} jobs re-queued", level=logging.INFO)
 
-    def _worker_gone(self, worker_id: str, keep: bool = False) -> list[int]:
-        """Re-queue what a worker held and forget its polls (and, unless ``keep``, its wire ids)."""
+    def _worker_gone(self, worker_id: str) -> list[int]:
+        """Re-queue what a worker held and forget its polls and wire ids."""
         lost = self.scheduler.worker_lost(worker_id)
         self._held = [poll for poll in self._held if poll.worker_id != worker_id]
-        if not keep:
-            self._wire_ids.pop(worker_id, None)
+        self._wire_ids.pop(worker_id, None)
         return lost
 
     def _refresh_sessions(self) -> None:
