@@ -5,6 +5,7 @@
     poet render --db run.sqlite --env ID [--iteration N] --out walk.gif
     poet render --agent agent.npz --out walk.gif
     poet export --db run.sqlite --env ID [--iteration N] --out agent.npz
+    poet backup --db run.sqlite --out copy.sqlite
 
 Bad inputs (a missing or foreign database, an unknown environment, an unusable
 output path) are reported in one line on stderr with exit status 2.
@@ -19,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from analysis.run import AnalysisError
-from coordinator.store import StoreError
+from coordinator.storage import StoreError
 
 DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
 
@@ -116,12 +117,27 @@ def _export_parser(commands) -> None:
     p.add_argument("--out", required=True, type=Path, help="the .npz file to write")
 
 
+def _backup_parser(commands) -> None:
+    from coordinator.storage import backup
+
+    p = commands.add_parser(
+        "backup",
+        help="a consistent, checked copy of the database, also while the coordinator runs",
+        description=backup.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _db(p)
+    p.add_argument(
+        "--out", required=True, type=Path, help="the copy to write (replaced only by a checked copy)"
+    )
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="poet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     commands = p.add_subparsers(dest="command", required=True)
-    for add in (_status_parser, _report_parser, _render_parser, _export_parser):
+    for add in (_status_parser, _report_parser, _render_parser, _export_parser, _backup_parser):
         add(commands)
     return p
 
@@ -177,7 +193,13 @@ def _export(args: argparse.Namespace) -> str:
     return f"wrote {args.out}: {agent.describe()}{score}"
 
 
-COMMANDS = {"status": _status, "report": _report, "render": _render, "export": _export}
+def _backup(args: argparse.Namespace) -> str:
+    from coordinator.storage.backup import backup
+
+    return backup(args.db, args.out).describe()
+
+
+COMMANDS = {"status": _status, "report": _report, "render": _render, "export": _export, "backup": _backup}
 
 
 def main(argv: list[str] | None = None) -> int:

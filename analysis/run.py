@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
 
 
@@ -93,7 +93,7 @@ def _snapshot(store: RunStore, env_id: int, iteration: int) -> bytes:
     row = next(
         iter(
             store.db.query(
-                "SELECT theta FROM snapshots WHERE env_id = ? AND iteration = ?", [env_id, iteration]
+                "SELECT * FROM snapshots WHERE env_id = ? AND iteration = ?", [env_id, iteration]
             )
         ),
         None,
@@ -108,7 +108,7 @@ def _snapshot(store: RunStore, env_id: int, iteration: int) -> bytes:
             f"{store.path}: env {env_id} has no snapshot at iteration {iteration} "
             f"(snapshot iterations of env {env_id}: {listing}; leave out --iteration for its latest agent)"
         )
-    return row["theta"]
+    return store.checked("snapshots", row, "theta")
 
 
 def agent_from_run(store: RunStore, env_id: int, iteration: int | None = None) -> Agent:
@@ -122,7 +122,7 @@ def agent_from_run(store: RunStore, env_id: int, iteration: int | None = None) -
     }
     if iteration is None:
         pair = next(iter(store.db.query("SELECT * FROM pairs WHERE env_id = ?", [env_id])))
-        theta = np.frombuffer(pair["theta"], dtype="<f8").copy()
+        theta = np.frombuffer(store.checked("pairs", pair, "theta"), dtype="<f8").copy()
         return Agent(theta, iteration=pair["updated_iteration"], moment="end", **common)
     theta = np.frombuffer(_snapshot(store, env_id, iteration), dtype="<f8").copy()
     score = next(

@@ -15,7 +15,7 @@ from typing import Any
 
 from coordinator.environments import DIFFICULTY_CLASSES, difficulty, difficulty_class
 from coordinator.status import LIVE_WITHIN_S
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 from protocol.encoding import SOLVED_SCORE, EnvEncoding
 
 

@@ -26,7 +26,7 @@ from benchmarks.standin_worker import run_standin
 from coordinator.config import build_config
 from coordinator.poet import Poet
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 from protocol.credentials import new_secret
 from protocol.noise_table import NoiseTable
 from protocol.transport import SessionOptions

@@ -5,9 +5,9 @@
 On one machine it starts local workers itself; remote ``poet-worker`` processes may
 join at any time, with the run's secret (``<db>.secret``, made for a new run).
 Started again with the same ``--db`` it continues from the last committed iteration.
-Order of start-up: arguments, the existing database (read only), the secret, the
-noise table, the listening endpoint, then the secret file and the database are
-written.
+Order of start-up: arguments, the existing database (read only and checked), whether
+its folder and files can be written (and the run's lock), the secret, the noise table,
+the listening endpoint, then the secret file and the database are written.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ from coordinator.service import (
 )
 from coordinator.service.local_workers import LocalWorkers
 from coordinator.service.router import router_config
-from coordinator.store import RunStore, StoreError
+from coordinator.storage import RunStore, StoreError, WriterLock, check_writable
 from protocol.credentials import SecretError
 from protocol.keys import DEFAULT_NAMESPACE, check_namespace
 from protocol.noise_table import NoiseTable, NoiseTableError
@@ -145,7 +145,7 @@ def _stored_run(path: Path) -> tuple[PoetConfig | None, tuple[Ban, ...]]:
     """The config and banned workers of an existing run (the file is only read); None, () for a new run."""
     if not path.exists():
         return None, ()
-    store = RunStore.open(path, readonly=True)
+    store = RunStore.open(path, readonly=True, older=True)
     try:
         return store.config, tuple(Ban(**row) for row in store.bans())
     finally:
@@ -221,46 +221,67 @@ def _session_options(args: argparse.Namespace, secret: SecretSource) -> SessionO
 
 def _start(args: argparse.Namespace) -> int:
     """Check everything, open the table and the endpoint, then run; see the module docstring."""
+    lock: WriterLock | None = None
     try:
-        _check_args(args)
-        stored, bans = _stored_run(args.db)
-        config = _config(args, stored)
-        secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
-        options = _session_options(args, secret)
-    except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
-        print(f"poet-coordinator: {error}", file=sys.stderr)
-        return 2
-    try:
-        table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
-        service = RolloutService(
-            args.listen,
-            table,
-            options,
-            args.namespace,
-            lease_s=args.lease_s,
-            verify_fraction=args.verify_fraction,
-            max_workers=args.max_workers,
-            bans=bans,
-        ).start()
-    except (ServiceError, NoiseTableError, OSError) as error:
-        print(f"poet-coordinator: {error}", file=sys.stderr)
-        return 1
-    try:
-        secret.keep()
-        return _run(args, config, stored, service, secret)
-    except (SecretError, OSError) as error:
-        print(f"poet-coordinator: {error}", file=sys.stderr)
-        return 1
+        try:
+            _check_args(args)
+            stored, bans = _stored_run(args.db)
+            check_writable(args.db)
+            lock = WriterLock.acquire(args.db)
+            config = _config(args, stored)
+            secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
+            options = _session_options(args, secret)
+        except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
+            print(f"poet-coordinator: {error}", file=sys.stderr)
+            return 2
+        try:
+            table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
+            service = RolloutService(
+                args.listen,
+                table,
+                options,
+                args.namespace,
+                lease_s=args.lease_s,
+                verify_fraction=args.verify_fraction,
+                max_workers=args.max_workers,
+                bans=bans,
+            ).start()
+        except (ServiceError, NoiseTableError, OSError) as error:
+            print(f"poet-coordinator: {error}", file=sys.stderr)
+            return 1
+        try:
+            secret.keep()
+            return _run(args, config, stored, service, secret, lock)
+        except (SecretError, StoreError, OSError) as error:
+            print(f"poet-coordinator: {error}", file=sys.stderr)
+            return 1
+        finally:
+            service.close()
     finally:
-        service.close()
+        if lock is not None:
+            lock.release()
+
+
+def _open_store(
+    args: argparse.Namespace, config: PoetConfig, stored: PoetConfig | None, lock: WriterLock
+) -> RunStore:
+    if stored is None:
+        return RunStore.create(args.db, config, lock)
+    store = RunStore.open(args.db, lock=lock)
+    if config != stored:
+        store.replace_config(config)
+    return store
 
 
 def _run(
-    args, config: PoetConfig, stored: PoetConfig | None, service: RolloutService, secret: SecretSource
+    args,
+    config: PoetConfig,
+    stored: PoetConfig | None,
+    service: RolloutService,
+    secret: SecretSource,
+    lock: WriterLock,
 ) -> int:
-    store = RunStore.open(args.db) if stored is not None else RunStore.create(args.db, config)
-    if stored is not None and config != stored:
-        store.replace_config(config)
+    store = _open_store(args, config, stored, lock)
     _announce(args, service, secret)
     workers = LocalWorkers(
         service.local_endpoint,
@@ -293,22 +314,35 @@ def _run(
         return 0
     except KeyboardInterrupt:
         waiting = (
-            f" ({len(poet.commits)} computed iterations awaited verification)"
+            f" ({len(poet.commits)} computed iterations were not yet committed)"
             if poet and poet.commits
             else ""
         )
-        log.info("interrupted; the last committed iteration is kept in %s%s", args.db, waiting)
+        log.info("interrupted; %s%s", _kept(store, args.db), waiting)
         return 130
-    except ServiceError as error:
-        print(
-            f"poet-coordinator: {error}; the last committed iteration is kept in {args.db}", file=sys.stderr
-        )
+    except (ServiceError, StoreError) as error:
+        print(f"poet-coordinator: {error}; {_kept(store, args.db)}", file=sys.stderr)
         return 1
     finally:
         workers.stop()
-        _keep_bans(store, service)
-        store.clear_live()
-        store.close()
+        _close_store(store, service)
+
+
+def _kept(store: RunStore, db: Path) -> str:
+    """What the database holds now, for the last line of a stopped run."""
+    last = store.last_iteration()
+    return f"no iteration was committed to {db}" if last is None else f"{db} keeps iterations up to {last}"
+
+
+def _close_store(store: RunStore, service: RolloutService) -> None:
+    """Last writes of a stopping run, each given up at once on a full disk (the run is kept)."""
+    store.wait_for_space = False
+    for write in (lambda: _keep_bans(store, service), store.clear_live):
+        try:
+            write()
+        except StoreError as error:
+            log.warning("%s", error)
+    store.close()
 
 
 def _keep_bans(store: RunStore, service: RolloutService) -> None:

@@ -26,7 +26,7 @@ import math
 from collections import deque
 
 from coordinator.service import RolloutService
-from coordinator.store import IterationRecord, RunStore
+from coordinator.storage import IterationRecord, RunStore
 
 MIN_LAG = 2
 MAX_LAG = 32

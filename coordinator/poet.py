@@ -44,7 +44,7 @@ from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, es_update, fresh_state, propose
 from coordinator.job_plan import JobPlan
 from coordinator.service import ResultsRevoked, RolloutService
-from coordinator.store import IterationRecord, Pair, RunState, RunStore, encoding_json
+from coordinator.storage import IterationRecord, Pair, RunState, RunStore, encoding_json
 from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
 from protocol.messages import EnvSpec

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 from protocol.encoding import SOLVED_SCORE
 
 LIVE_WITHIN_S = 120.0

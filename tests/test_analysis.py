@@ -36,7 +36,7 @@ from analysis.run import read_run
 from analysis.summary import EnvSummary, summarize
 from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
 
 LIVE_AFTER_ITERATION = 3

@@ -12,7 +12,7 @@ import pytest
 
 from benchmarks.loopback import free_endpoint
 from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:

@@ -28,7 +28,7 @@ from test_poet_run import SMALL_RUN  # every part of POET within a few seconds
 from benchmarks.loopback import free_endpoint
 from benchmarks.tls_files import make_certificates
 from coordinator.status import status
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 
 _PROBLEM = netns_problem()
 if _PROBLEM is not None:

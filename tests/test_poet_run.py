@@ -14,7 +14,7 @@ import pytest
 
 from benchmarks.loopback import free_endpoint
 from coordinator.status import status
-from coordinator.store import STATE_TABLES, RunStore
+from coordinator.storage import STATE_TABLES, RunStore
 
 # Thresholds low enough that random agents reproduce, and an MC window that the
 # parents of this seed meet on some children and not on others (scores near -2.1).

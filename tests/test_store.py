@@ -11,7 +11,7 @@ import pytest
 from coordinator.config import PoetConfig
 from coordinator.es import ESConfig, fresh_state
 from coordinator.poet import initial_state
-from coordinator.store import IterationRecord, RunStore, StoreError
+from coordinator.storage import IterationRecord, RunStore, StoreError
 from protocol.encoding import EnvEncoding
 
 CONFIG = PoetConfig(population=8, noise_size=2**18)
@@ -64,7 +64,7 @@ def test_an_iteration_is_all_or_nothing(store: RunStore) -> None:
     digest = store.state_digest()
     broken = _record(state, 1, score=2.0)
     broken.children = [{"iteration": 1, "child": 0, "no_such_column": 1}]  # fails after other writes
-    with pytest.raises(sqlite3.OperationalError):
+    with pytest.raises(StoreError, match="cannot write iteration 1"):
         store.commit_iteration(broken)
     assert store.last_iteration() == 0
     assert store.state_digest() == digest

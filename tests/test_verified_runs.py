@@ -21,7 +21,7 @@ from benchmarks.standin_worker import fake_rewards
 from coordinator.config import build_config
 from coordinator.poet import Poet
 from coordinator.service import RolloutService
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 from protocol.credentials import new_secret
 from protocol.messages import Job
 from protocol.noise_table import NoiseTable

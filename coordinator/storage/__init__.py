@@ -1,0 +1,28 @@
+"""A run's database: what is stored, how it is checked, and its files on disk.
+
+- ``store``: ``RunStore``, reading and writing one run (one transaction per iteration).
+- ``schema``: the tables, the schema version, and upgrades of older databases.
+- ``integrity``: SQLite's structural check and the checksum beside every blob.
+- ``files``: whether the files can be written, the writer lock, and a full disk.
+- ``backup``: a consistent, checked copy of a running run.
+- ``errors``: ``StoreError`` and ``DamagedDatabase``, each one line for the user.
+"""
+
+from coordinator.storage.errors import DamagedDatabase, StoreError
+from coordinator.storage.files import WriterLock, check_writable
+from coordinator.storage.schema import SCHEMA_VERSION
+from coordinator.storage.store import STATE_TABLES, IterationRecord, Pair, RunState, RunStore, encoding_json
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "STATE_TABLES",
+    "DamagedDatabase",
+    "IterationRecord",
+    "Pair",
+    "RunState",
+    "RunStore",
+    "StoreError",
+    "WriterLock",
+    "check_writable",
+    "encoding_json",
+]

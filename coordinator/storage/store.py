@@ -1,0 +1,446 @@
+"""A POET run's whole state in one SQLite file (WAL), one transaction per iteration.
+
+Everything needed to continue a run and to analyse it lives here: the config, every
+environment ever admitted (encoding, seed, parent, iterations created and archived,
+novelty at admission), every pair's current parameters and optimizer state, every
+active pair's score at every iteration, every child considered with its fate, every
+transfer attempt, the coordinator's random generator, the iteration counter, and
+parameter snapshots (each the agent whose score is recorded at that iteration).
+``commit_iteration`` writes one iteration atomically, so a coordinator killed at any
+moment resumes from the last committed iteration and computes exactly what the
+uninterrupted run would have.
+
+Readers (``poet status``, reports) open the file read-only; WAL keeps them from ever
+blocking the coordinator's writes.  Wall-clock and service data (``iteration_log``,
+``live``, ``bans``) is kept apart so that ``state_digest`` covers exactly the POET
+state: a run whose lying worker was caught and banned ends with an honest run's digest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import sqlite3
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sqlite_utils
+
+from coordinator.config import PoetConfig
+from coordinator.es import OptimizerState, OptimizerStateError
+from coordinator.storage.errors import DamagedDatabase, StoreError
+from coordinator.storage.files import DiskFullWait, WriterLock, companions, on_read_only_mount
+from coordinator.storage.integrity import checked, checksum, quick_check, verify_checksums
+from coordinator.storage.schema import MAGIC, SCHEMA_VERSION, create_tables, read_version, upgrade
+from protocol.encoding import EnvEncoding
+
+log = logging.getLogger("poet.storage")
+
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def _unreadable(path: Path, error: sqlite3.DatabaseError) -> StoreError:
+    """Why SQLite could not read ``path``: damage, no SQLite file at all, or no access."""
+    code = getattr(error, "sqlite_errorcode", None)
+    if code == sqlite3.SQLITE_CANTOPEN:
+        return StoreError(f"{path}: cannot open it ({error}; SQLite needs to read its -wal and -shm too)")
+    with open(path, "rb") as file:
+        is_sqlite = file.read(len(SQLITE_HEADER)) == SQLITE_HEADER
+    if is_sqlite and code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
+        return DamagedDatabase(path, f"SQLite cannot read it ({error})")
+    return StoreError(f"{path}: not a POET run database ({error})")
+
+
+# Tables hashed by state_digest, each with the columns that order its rows.
+STATE_TABLES = {
+    "meta": "key",
+    "state": "id",
+    "environments": "env_id",
+    "pairs": "env_id",
+    "scores": "iteration, env_id",
+    "children": "iteration, child",
+    "transfers": "iteration, attempt",
+    "snapshots": "env_id, iteration",
+}
+
+
+@dataclass
+class Pair:
+    """An environment with its paired agent (active or archived)."""
+
+    env_id: int
+    encoding: EnvEncoding
+    seed: int
+    parent_id: int | None
+    created_iteration: int
+    theta: np.ndarray
+    optimizer: OptimizerState
+    novelty: float | None = None
+    archived_iteration: int | None = None
+
+
+@dataclass
+class RunState:
+    """What the main loop needs to continue: the next iteration and everything it reads."""
+
+    iteration: int  # the next iteration to run
+    rng_state: dict
+    next_env_id: int
+    pairs: list[Pair]  # active and archived, in creation order
+
+    @property
+    def active(self) -> list[Pair]:
+        return [pair for pair in self.pairs if pair.archived_iteration is None]
+
+
+@dataclass
+class IterationRecord:
+    """Everything one iteration changed, written in one transaction."""
+
+    iteration: int
+    state: RunState
+    changed_pairs: list[Pair]
+    scores: list[dict[str, Any]] = field(default_factory=list)
+    children: list[dict[str, Any]] = field(default_factory=list)
+    transfers: list[dict[str, Any]] = field(default_factory=list)
+    snapshots: list[Pair] = field(default_factory=list)  # agents at the start of the iteration
+    log: dict[str, Any] = field(default_factory=dict)
+
+
+def encoding_json(encoding: EnvEncoding) -> str:
+    return json.dumps(encoding.to_dict(), sort_keys=True)
+
+
+def _theta_blob(theta: np.ndarray) -> bytes:
+    return np.asarray(theta, dtype="<f8").tobytes()
+
+
+def _read_only_uri(path: Path) -> str:
+    """A read-only SQLite URI; on a read-only mount ``immutable`` (SQLite cannot make its -shm there)."""
+    uri = path.resolve().as_uri() + "?mode=ro"
+    if not on_read_only_mount(path.parent):
+        return uri
+    wal = companions(path)[0]
+    if wal.exists() and wal.stat().st_size > 0:
+        log.warning(
+            "%s is on a read-only mount: its %s is not read (iterations after its last checkpoint)",
+            path,
+            wal.name,
+        )
+    return uri + "&immutable=1"
+
+
+class RunStore:
+    """Read and write one run's database.
+
+    Every write goes through ``_write``: a full disk makes it wait and retry (the data
+    stays in memory, nothing is lost) and any other SQLite failure becomes one
+    StoreError line. After each committed iteration the WAL is folded into the main
+    file, so the main file alone holds every committed iteration (a lost or
+    un-copied ``-wal`` costs nothing).
+    """
+
+    def __init__(
+        self, path: Path, db: sqlite_utils.Database, readonly: bool, lock: WriterLock | None = None
+    ) -> None:
+        self.path = path
+        self.db = db
+        self.readonly = readonly
+        self.wait_for_space = True  # False while shutting down: a full disk then fails at once
+        self.full_disk_sleep: Callable[[float], None] = time.sleep  # between attempts on a full disk
+        self._lock = lock
+
+    # ------------------------------------------------------------ opening
+
+    @classmethod
+    def create(cls, path: Path, config: PoetConfig, lock: WriterLock | None = None) -> RunStore:
+        """A new database for a run with ``config``; the file must not exist."""
+        path = Path(path)
+        if path.exists():
+            raise StoreError(f"{path}: already exists")
+        lock = lock or WriterLock.acquire(path)
+        store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock)
+
+        def write() -> None:
+            store.db.enable_wal()
+            with store.db.atomic():
+                create_tables(store.db)
+                store.db["meta"].insert_all(
+                    [
+                        {"key": "magic", "value": MAGIC},
+                        {"key": "schema_version", "value": str(SCHEMA_VERSION)},
+                        {"key": "config", "value": config.to_json()},
+                    ],
+                    pk="key",
+                )
+
+        try:
+            store._write(write, "the new run")
+        except StoreError:
+            store.close()
+            raise
+        return store
+
+    @classmethod
+    def open(
+        cls, path: Path, readonly: bool = False, lock: WriterLock | None = None, older: bool = False
+    ) -> RunStore:
+        """An existing POET database, checked whole; refused (and left untouched) if it is not.
+
+        Read-only, it must have this release's schema (``older``: or an older one, for
+        reading its config and bans before an upgrade). For writing, it is upgraded from
+        an older schema (after a backup copy) and every blob's checksum is checked.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise StoreError(f"{path}: no such database")
+        version = cls._check(path)
+        if readonly:
+            if version < SCHEMA_VERSION and not older:
+                raise StoreError(
+                    f"{path}: schema version {version} is from an older release; resume it once with "
+                    f"poet-coordinator, which upgrades it to version {SCHEMA_VERSION} after a backup copy"
+                )
+            conn = sqlite3.connect(_read_only_uri(path), uri=True, check_same_thread=False)
+            return cls(path, sqlite_utils.Database(conn), readonly=True)
+        store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock or WriterLock.acquire(path))
+        try:
+            store._write(store.db.enable_wal, "the journal mode")
+            if version < SCHEMA_VERSION:
+                backup = store._write(lambda: upgrade(store.db, path, version), "the schema upgrade")
+                log.warning(
+                    "%s: upgraded schema %d -> %d; the old database is kept in %s",
+                    path,
+                    version,
+                    SCHEMA_VERSION,
+                    backup,
+                )
+            verify_checksums(store.db.conn, path)
+        except BaseException:
+            store.close()
+            raise
+        return store
+
+    @staticmethod
+    def _check(path: Path) -> int:
+        """The schema version, once SQLite's structural check passed (read-only; nothing written)."""
+        try:
+            conn = sqlite3.connect(_read_only_uri(path), uri=True)
+            try:
+                version = read_version(conn, path)
+                quick_check(conn, path)
+                return version
+            finally:
+                conn.close()
+        except sqlite3.DatabaseError as error:
+            raise _unreadable(path, error) from None
+
+    # ------------------------------------------------------------ reading
+
+    @property
+    def config(self) -> PoetConfig:
+        return PoetConfig.from_json(self.db["meta"].get("config")["value"])
+
+    def last_iteration(self) -> int | None:
+        """The last committed iteration, or None before the first."""
+        rows = list(self.db.query("SELECT iteration FROM state WHERE id = 0"))
+        return rows[0]["iteration"] if rows else None
+
+    def checked(self, table: str, row: dict, column: str) -> Any:
+        """A blob of ``row`` (read from ``table``, with its checksum column) after checking it."""
+        return checked(self.path, table, row, column)
+
+    def load_state(self) -> RunState | None:
+        """The state after the last committed iteration, or None if none was committed."""
+        rows = list(self.db.query("SELECT * FROM state WHERE id = 0"))
+        if not rows:
+            return None
+        row = rows[0]
+        params = {r["env_id"]: r for r in self.db.query("SELECT * FROM pairs")}
+        pairs = [
+            self._pair(env, params[env["env_id"]])
+            for env in self.db.query("SELECT * FROM environments ORDER BY env_id")
+        ]
+        rng_state = json.loads(self.checked("state", row, "rng_state"))
+        return RunState(row["iteration"] + 1, rng_state, row["next_env_id"], pairs)
+
+    def _pair(self, env: dict, params: dict) -> Pair:
+        try:
+            optimizer = OptimizerState.from_bytes(self.checked("pairs", params, "optimizer"))
+        except OptimizerStateError as error:
+            raise DamagedDatabase(self.path, f"the optimizer state of env {env['env_id']}: {error}") from None
+        return Pair(
+            env_id=env["env_id"],
+            encoding=EnvEncoding.from_dict(json.loads(env["encoding"])),
+            seed=env["seed"],
+            parent_id=env["parent_id"],
+            created_iteration=env["created_iteration"],
+            theta=np.frombuffer(self.checked("pairs", params, "theta"), dtype="<f8").copy(),
+            optimizer=optimizer,
+            novelty=env["novelty"],
+            archived_iteration=env["archived_iteration"],
+        )
+
+    # ------------------------------------------------------------ writing
+
+    def _write(self, action: Callable[[], Any], what: str) -> Any:
+        """Run ``action`` (one transaction); wait out a full disk; any other failure is a StoreError."""
+        wait = DiskFullWait(self.path, what, sleep=self.full_disk_sleep)
+        while True:
+            try:
+                result = action()
+            except sqlite3.Error as error:
+                if self.db.conn.in_transaction:
+                    self.db.conn.rollback()
+                if getattr(error, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL and self.wait_for_space:
+                    wait()
+                    continue
+                raise StoreError(f"{self.path}: cannot write {what} ({error})") from None
+            wait.done()
+            return result
+
+    def commit_iteration(self, record: IterationRecord) -> None:
+        """Write one iteration's changes atomically, then fold the WAL into the main file."""
+        self._write(lambda: self._commit(record), f"iteration {record.iteration}")
+        self._checkpoint("PASSIVE")
+
+    def _commit(self, record: IterationRecord) -> None:
+        db = self.db
+        state = record.state
+        rng_state = json.dumps(state.rng_state)
+        with db.atomic():
+            db["state"].upsert(
+                {
+                    "id": 0,
+                    "iteration": record.iteration,
+                    "rng_state": rng_state,
+                    "next_env_id": state.next_env_id,
+                    "rng_crc": checksum(rng_state),
+                },
+                pk="id",
+            )
+            for pair in record.changed_pairs:
+                db["environments"].upsert(
+                    {
+                        "env_id": pair.env_id,
+                        "encoding": encoding_json(pair.encoding),
+                        "seed": pair.seed,
+                        "parent_id": pair.parent_id,
+                        "created_iteration": pair.created_iteration,
+                        "archived_iteration": pair.archived_iteration,
+                        "novelty": pair.novelty,
+                    },
+                    pk="env_id",
+                )
+                theta, optimizer = _theta_blob(pair.theta), pair.optimizer.to_bytes()
+                db["pairs"].upsert(
+                    {
+                        "env_id": pair.env_id,
+                        "theta": theta,
+                        "optimizer": optimizer,
+                        "updated_iteration": record.iteration,
+                        "theta_crc": checksum(theta),
+                        "optimizer_crc": checksum(optimizer),
+                    },
+                    pk="env_id",
+                )
+            db["scores"].insert_all(record.scores, pk=("iteration", "env_id"))
+            db["children"].insert_all(record.children, pk=("iteration", "child"))
+            db["transfers"].insert_all(record.transfers, pk=("iteration", "attempt"))
+            snapshots = [(p.env_id, _theta_blob(p.theta)) for p in record.snapshots]
+            db["snapshots"].insert_all(
+                [
+                    {
+                        "env_id": env_id,
+                        "iteration": record.iteration,
+                        "theta": theta,
+                        "theta_crc": checksum(theta),
+                    }
+                    for env_id, theta in snapshots
+                ],
+                pk=("env_id", "iteration"),
+            )
+            if record.log:
+                db["iteration_log"].upsert({"iteration": record.iteration, **record.log}, pk="iteration")
+
+    def _checkpoint(self, mode: str) -> None:
+        """Copy the WAL into the main file (PASSIVE: never waits for readers; TRUNCATE: empties it).
+
+        A checkpoint that fails (a full disk: the main file cannot grow) loses nothing,
+        the iterations stay in the WAL; the next one catches up.
+        """
+        try:
+            self.db.execute(f"PRAGMA wal_checkpoint({mode})")
+        except sqlite3.Error as error:
+            log.warning("%s: the WAL is not yet folded into the main file (%s); it is kept", self.path, error)
+
+    def set_live(self, workers: int, listen: str, security: str, counters: dict[str, int]) -> None:
+        """Record the coordinator's live status (not POET state; not in the digest).
+
+        ``processes`` is kept for older readers: since protocol 2 each worker is one process.
+        """
+        row = {
+            "id": 0,
+            "updated_at": time.time(),
+            "workers": workers,
+            "processes": workers,
+            "listen": listen,
+            "security": security,
+            "counters": json.dumps(dict(sorted(counters.items()))),
+        }
+        self._write(lambda: self._upsert("live", [row], "id"), "the live status")
+
+    def _upsert(self, table: str, rows: list[dict[str, Any]], pk: str) -> None:
+        with self.db.atomic():
+            self.db[table].upsert_all(rows, pk=pk)
+
+    def record_bans(self, bans: list[dict[str, Any]]) -> None:
+        """Keep banned workers (id, host, reason, unix time ``at``): a restarted coordinator refuses them."""
+        if bans:
+            self._write(lambda: self._upsert("bans", bans, "worker_id"), "the bans")
+
+    def bans(self) -> list[dict[str, Any]]:
+        """The run's banned workers, oldest first (none for an old run made before bans existed)."""
+        if "bans" not in self.db.table_names():
+            return []
+        return list(self.db.query("SELECT * FROM bans ORDER BY at"))
+
+    def clear_live(self) -> None:
+        """Say that no coordinator is running this run any more (on a clean shutdown)."""
+
+        def delete() -> None:
+            with self.db.atomic():
+                self.db.execute("DELETE FROM live")
+
+        self._write(delete, "the live status")
+
+    def replace_config(self, config: PoetConfig) -> None:
+        """Record a changed config (an explicit override by the user)."""
+        self._write(
+            lambda: self._upsert("meta", [{"key": "config", "value": config.to_json()}], "key"), "the config"
+        )
+
+    def close(self) -> None:
+        """Close; a writer first empties the WAL into the main file (a clean stop leaves one file)."""
+        if not self.readonly:
+            self._checkpoint("TRUNCATE")
+        self.db.close()
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    # ------------------------------------------------------------ digest
+
+    def state_digest(self) -> str:
+        """sha256 over all persisted POET state (not wall-clock data), table by table."""
+        digest = hashlib.sha256()
+        for table, order in STATE_TABLES.items():
+            digest.update(table.encode())
+            for row in self.db.execute(f"SELECT * FROM {table} ORDER BY {order}"):
+                digest.update(repr(tuple(row)).encode())
+        return digest.hexdigest()
