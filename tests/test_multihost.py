@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 from netns import Hosts, netns_problem
-from test_poet_run import SMALL_RUN  # every part of POET within a few seconds
+from small_run import SMALL_RUN  # every part of POET within a few seconds
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.tls_files import make_certificates

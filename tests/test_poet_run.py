@@ -3,91 +3,16 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-import pytest
+from small_run import ITERATIONS, coordinator, finish, finish_failing
 
-from benchmarks.loopback import free_endpoint
 from coordinator.status import status
 from coordinator.storage import STATE_TABLES, RunStore
-
-# Thresholds low enough that random agents reproduce, and an MC window that the
-# parents of this seed meet on some children and not on others (scores near -2.1).
-SMALL_RUN = [
-    "--population",
-    "8",
-    "--max-steps",
-    "60",
-    "--capacity",
-    "3",
-    "--max-children",
-    "6",
-    "--max-admitted",
-    "2",
-    "--repro-threshold",
-    "-200",
-    "--mc-lower",
-    "-2.15",
-    "--mc-upper",
-    "50",
-    "--mutate-interval",
-    "2",
-    "--transfer-interval",
-    "2",
-    "--noise-size",
-    "262144",
-    "--seed",
-    "3",
-    "--snapshot-interval",
-    "3",
-]
-ITERATIONS = 9
-
-
-def _coordinator(db: Path, cache: Path, *extra: str) -> subprocess.Popen:
-    command = [
-        sys.executable,
-        "-m",
-        "coordinator",
-        "--db",
-        str(db),
-        "--listen",
-        free_endpoint(),
-        "--local-workers",
-        "2",
-        "--namespace",
-        f"poet/test-{os.getpid()}-{db.stem}",
-        "--iterations",
-        str(ITERATIONS),
-        *SMALL_RUN,
-        *extra,
-    ]
-    env = {**os.environ, "POET_CACHE_DIR": str(cache)}
-    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _finish(proc: subprocess.Popen, timeout: float = 240) -> str:
-    try:
-        output, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        output, _ = proc.communicate()
-        pytest.fail(f"coordinator did not finish:\n{output[-3000:]}")
-    assert proc.returncode == 0, output[-3000:]
-    return output
-
-
-@pytest.fixture(scope="module")
-def full_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
-    root = tmp_path_factory.mktemp("poet")
-    db = root / "full.sqlite"
-    output = _finish(_coordinator(db, root / "cache"))
-    return db, output
 
 
 def test_small_run_goes_through_every_part_of_poet(full_run: tuple[Path, str]) -> None:
@@ -153,7 +78,7 @@ def test_status_command(full_run: tuple[Path, str]) -> None:
 
 def test_killed_and_resumed_run_has_the_same_state_digest(full_run: tuple[Path, str], tmp_path: Path) -> None:
     db = tmp_path / "killed.sqlite"
-    proc = _coordinator(db, tmp_path / "cache")
+    proc = coordinator(db, tmp_path / "cache")
     deadline = time.monotonic() + 180
     try:
         while time.monotonic() < deadline and proc.poll() is None:
@@ -174,7 +99,7 @@ def test_killed_and_resumed_run_has_the_same_state_digest(full_run: tuple[Path, 
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.communicate()
-    resumed = _finish(_coordinator(db, tmp_path / "cache"))
+    resumed = finish(coordinator(db, tmp_path / "cache"))
     assert _differing_tables(db, full_run[0]) == []
     assert status(db)["state_digest"] == status(full_run[0])["state_digest"], resumed[-2000:]
 
@@ -200,29 +125,23 @@ def _differing_tables(a: Path, b: Path) -> list[str]:
 def test_different_config_is_refused_and_the_database_left_untouched(full_run: tuple[Path, str]) -> None:
     db, _ = full_run
     before = db.read_bytes()
-    proc = _coordinator(db, db.parent / "cache", "--population", "16")
-    output = _finish_failing(proc)
+    proc = coordinator(db, db.parent / "cache", "--population", "16")
+    output = finish_failing(proc)
     assert "different config" in output and "--population: 8 -> 16" in output
     assert db.read_bytes() == before
-
-
-def _finish_failing(proc: subprocess.Popen) -> str:
-    output, _ = proc.communicate(timeout=60)
-    assert proc.returncode == 2, output
-    return output
 
 
 def test_not_a_poet_database_is_refused(tmp_path: Path) -> None:
     bogus = tmp_path / "notes.sqlite"
     bogus.write_bytes(b"just some text, not SQLite at all" * 10)
-    output = _finish_failing(_coordinator(bogus, tmp_path / "cache"))
+    output = finish_failing(coordinator(bogus, tmp_path / "cache"))
     assert "not a POET run database" in output
     assert bogus.read_bytes() == b"just some text, not SQLite at all" * 10
 
 
 def test_status_says_while_it_runs_that_a_run_is_insecure(tmp_path: Path) -> None:
     db = tmp_path / "insecure.sqlite"
-    proc = _coordinator(db, tmp_path / "cache", "--insecure")
+    proc = coordinator(db, tmp_path / "cache", "--insecure")
     try:
         live = None
         deadline = time.monotonic() + 120

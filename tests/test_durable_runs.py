@@ -1,0 +1,143 @@
+"""Whole runs at the edges of their disk: a lost -wal, a backup while running, a second
+coordinator, a full disk, a read-only mount, and start-up failures in one line.
+
+Every run is the shared small run (``small_run``); a run that survives an accident must
+end with the uninterrupted run's state digest. The tmpfs tests need root (mounts) and
+skip elsewhere with that reason.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+from small_run import coordinator, digest, finish, finish_failing, next_iteration, next_line
+
+from analysis.cli import main as poet_main
+from coordinator.storage import RunStore
+from coordinator.storage.files import companions
+
+
+def _last_committed(db: Path) -> int | None:
+    store = RunStore.open(db, readonly=True)
+    try:
+        return store.last_iteration()
+    finally:
+        store.close()
+
+
+def test_a_killed_run_resumes_from_its_main_file_alone(full_run: tuple[Path, str], tmp_path: Path) -> None:
+    db = tmp_path / "killed.sqlite"
+    proc = coordinator(db, tmp_path / "cache")
+    try:
+        shown = next_iteration(proc, 4)  # printed once iteration `shown` is committed
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate()
+    for companion in companions(db):  # lost, or never copied
+        companion.unlink(missing_ok=True)
+    assert _last_committed(db) == shown
+    finish(coordinator(db, tmp_path / "cache"))
+    assert digest(db) == digest(full_run[0])
+
+
+def test_a_running_run_is_backed_up_and_not_run_twice(full_run: tuple[Path, str], tmp_path: Path) -> None:
+    db, copy = tmp_path / "live.sqlite", tmp_path / "copy.sqlite"
+    proc = coordinator(db, tmp_path / "cache")
+    try:
+        next_iteration(proc, 3)
+        second = finish_failing(coordinator(db, tmp_path / "cache"))
+        assert "another coordinator is running this run" in second
+        assert poet_main(["backup", "--db", str(db), "--out", str(copy)]) == 0
+    finally:
+        finish(proc)
+    assert _last_committed(copy) >= 3
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".copy")] == []  # no temporary left
+    finish(coordinator(copy, tmp_path / "cache"))  # the copy resumes to the same outcome
+    assert digest(copy) == digest(db) == digest(full_run[0])
+
+
+def test_a_missing_folder_is_one_line_before_anything_starts(tmp_path: Path) -> None:
+    output = finish_failing(coordinator(tmp_path / "nowhere" / "run.sqlite", tmp_path / "cache"))
+    assert f"the folder {tmp_path / 'nowhere'} does not exist" in output
+    assert not (tmp_path / "nowhere").exists()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes read-only files (the tmpfs tests cover root)")
+def test_an_unwritable_database_is_refused_before_any_work(
+    full_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    db = tmp_path / "readonly.sqlite"
+    db.write_bytes(full_run[0].read_bytes())
+    db.chmod(0o444)
+    output = finish_failing(coordinator(db, tmp_path / "cache"))
+    assert f"{db}: not writable by this user" in output and "iteration" not in output
+
+
+@contextmanager
+def _tmpfs(where: Path, size: str) -> Iterator[Path]:
+    if os.geteuid() != 0:
+        pytest.skip("needs root (mounts a tmpfs)")
+    where.mkdir()
+    mounted = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(where)], capture_output=True
+    )
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs: {mounted.stderr.decode().strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=True)
+
+
+def _fill(path: Path) -> None:
+    """Write ``path`` until its file system has no space left."""
+    with open(path, "wb", buffering=0) as file:
+        block = bytes(64 * 1024)
+        while True:
+            try:
+                file.write(block)
+            except OSError as error:
+                assert error.errno == errno.ENOSPC
+                break
+        for size in (4096, 512, 1):  # the last partial blocks
+            try:
+                while True:
+                    file.write(bytes(size))
+            except OSError:
+                pass
+
+
+def test_a_full_disk_pauses_the_run_until_space_returns(full_run: tuple[Path, str], tmp_path: Path) -> None:
+    with _tmpfs(tmp_path / "small", "8m") as disk:
+        db = disk / "run.sqlite"
+        proc = coordinator(db, tmp_path / "cache")
+        try:
+            next_iteration(proc, 2)
+            _fill(disk / "filler")
+            waiting = next_line(proc, "disk full: cannot write")
+            assert "MiB free" in waiting and "retried every 5 s" in waiting
+            (disk / "filler").unlink()
+            next_line(proc, "disk space again")
+        finally:
+            output = finish(proc)
+        assert "Traceback" not in output
+        assert digest(db) == digest(full_run[0])
+
+
+def test_a_read_only_mount_is_named_and_still_readable(full_run: tuple[Path, str], tmp_path: Path) -> None:
+    with _tmpfs(tmp_path / "ro", "8m") as disk:
+        db = disk / "run.sqlite"
+        db.write_bytes(full_run[0].read_bytes())
+        subprocess.run(["mount", "-o", "remount,ro", str(disk)], check=True)
+        output = finish_failing(coordinator(db, tmp_path / "cache"))
+        assert f"{disk} is on a read-only file system" in output
+        assert poet_main(["status", "--db", str(db)]) == 0
+        assert poet_main(["backup", "--db", str(db), "--out", str(tmp_path / "copy.sqlite")]) == 0
+        assert digest(db) == digest(tmp_path / "copy.sqlite") == digest(full_run[0])
