@@ -86,7 +86,11 @@ def test_taken_endpoint_exits_before_touching_the_database(tmp_path: Path) -> No
             cwd=tmp_path,
         )
     assert result.returncode == 1
-    assert f"cannot listen on tcp/127.0.0.1:{port}" in result.stderr
+    assert (
+        f"cannot listen on tcp/127.0.0.1:{port}: the address is in use (is another coordinator running?"
+        in (result.stderr)
+    )
+    assert len(result.stderr.splitlines()) == 1 and ".rs" not in result.stderr  # no Rust source paths
     assert not (tmp_path / "run.sqlite").exists()
 
 

@@ -52,6 +52,7 @@ def test_small_run_goes_through_every_part_of_poet(full_run: tuple[Path, str]) -
         active = {s["env_id"] for s in rows["scores"] if s["iteration"] == t}
         assert len(pair_attempts) == (2 * len(active) * (len(active) - 1) if len(active) > 1 else 0)
     assert "iteration 8" in output
+    assert f"reached --iterations {ITERATIONS}; the run is complete in {db}" in output
 
 
 def test_status_command(full_run: tuple[Path, str]) -> None:
