@@ -145,7 +145,7 @@ def _stored_run(path: Path) -> tuple[PoetConfig | None, tuple[Ban, ...]]:
     """The config and banned workers of an existing run (the file is only read); None, () for a new run."""
     if not path.exists():
         return None, ()
-    store = RunStore.open(path, readonly=True, older=True)
+    store = RunStore.open(path, readonly=True, before_resume=True)
     try:
         return store.config, tuple(Ban(**row) for row in store.bans())
     finally:

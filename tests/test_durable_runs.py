@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from small_run import coordinator, digest, finish, finish_failing, next_iteration, next_line
+from test_storage_integrity import as_version_1
 
 from analysis.cli import main as poet_main
 from coordinator.storage import RunStore
@@ -61,6 +62,40 @@ def test_a_running_run_is_backed_up_and_not_run_twice(full_run: tuple[Path, str]
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".copy")] == []  # no temporary left
     finish(coordinator(copy, tmp_path / "cache"))  # the copy resumes to the same outcome
     assert digest(copy) == digest(db) == digest(full_run[0])
+
+
+def test_a_damaged_database_is_refused_before_anything_starts(
+    full_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    db = tmp_path / "damaged.sqlite"
+    data = bytearray(full_run[0].read_bytes())
+    store = RunStore.open(full_run[0], readonly=True)
+    theta = store.db.execute("SELECT theta FROM pairs ORDER BY env_id").fetchone()[0]
+    store.close()
+    at = data.index(theta[4000:4064])
+    data[at : at + 64] = bytes(64)
+    db.write_bytes(bytes(data))
+    output = finish_failing(coordinator(db, tmp_path / "cache"))
+    assert f"{db}: damaged: pairs.theta of the row with env_id 0 fails its checksum" in output
+    assert "workers on other machines join" not in output  # refused before the endpoint opened
+    assert db.read_bytes() == bytes(data)
+
+
+def test_a_run_of_the_older_schema_is_upgraded_and_resumed(
+    full_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    db = tmp_path / "old.sqlite"
+    proc = coordinator(db, tmp_path / "cache")
+    try:
+        next_iteration(proc, 3)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate()
+    as_version_1(db)
+    output = finish(coordinator(db, tmp_path / "cache"))
+    assert "upgraded schema 1 -> 2; the old database is kept in" in output
+    assert (tmp_path / "old.sqlite.schema-1.backup").exists()
+    assert digest(db) == digest(full_run[0])
 
 
 def test_a_missing_folder_is_one_line_before_anything_starts(tmp_path: Path) -> None:

@@ -178,7 +178,7 @@ def test_a_page_check_failure_is_refused(tmp_path: Path) -> None:
         RunStore.open(path, readonly=True)
 
 
-def _as_version_1(path: Path) -> None:
+def as_version_1(path: Path) -> None:
     """Turn a database into what release 1 wrote: no checksum columns, no bans table."""
     conn = sqlite3.connect(path)
     for table, (_, columns) in CHECKSUMMED.items():
@@ -203,7 +203,7 @@ def test_an_older_schema_is_upgraded_after_a_backup(tmp_path: Path) -> None:
     store = _run(path)
     digest, state = store.state_digest(), store.load_state()
     store.close()
-    _as_version_1(path)
+    as_version_1(path)
     old = _dump(path)
     with pytest.raises(StoreError, match="schema version 1 is from an older release; resume it once"):
         RunStore.open(path, readonly=True)
@@ -220,7 +220,7 @@ def test_an_older_schema_is_upgraded_after_a_backup(tmp_path: Path) -> None:
 
 def test_a_failed_upgrade_leaves_the_database_as_it_was(tmp_path: Path, monkeypatch) -> None:
     path = _closed_run(tmp_path / "run.sqlite")
-    _as_version_1(path)
+    as_version_1(path)
     old = _dump(path)
 
     real_upgrade = schema.UPGRADES[1]

@@ -188,25 +188,32 @@ class RunStore:
 
     @classmethod
     def open(
-        cls, path: Path, readonly: bool = False, lock: WriterLock | None = None, older: bool = False
+        cls, path: Path, readonly: bool = False, lock: WriterLock | None = None, before_resume: bool = False
     ) -> RunStore:
         """An existing POET database, checked whole; refused (and left untouched) if it is not.
 
-        Read-only, it must have this release's schema (``older``: or an older one, for
-        reading its config and bans before an upgrade). For writing, it is upgraded from
-        an older schema (after a backup copy) and every blob's checksum is checked.
+        Read-only, it must have this release's schema; ``before_resume`` (a coordinator's
+        first look, before it starts anything) also takes an older one, to read its config
+        and bans before the upgrade, and checks every blob of a current one. For writing,
+        it is upgraded from an older schema (after a backup copy) and every blob is checked.
         """
         path = Path(path)
         if not path.is_file():
             raise StoreError(f"{path}: no such database")
         version = cls._check(path)
         if readonly:
-            if version < SCHEMA_VERSION and not older:
+            if version < SCHEMA_VERSION and not before_resume:
                 raise StoreError(
                     f"{path}: schema version {version} is from an older release; resume it once with "
                     f"poet-coordinator, which upgrades it to version {SCHEMA_VERSION} after a backup copy"
                 )
             conn = sqlite3.connect(_read_only_uri(path), uri=True, check_same_thread=False)
+            if before_resume and version == SCHEMA_VERSION:
+                try:
+                    verify_checksums(conn, path)
+                except BaseException:
+                    conn.close()
+                    raise
             return cls(path, sqlite_utils.Database(conn), readonly=True)
         store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock or WriterLock.acquire(path))
         try:
