@@ -288,7 +288,8 @@ def _run(
             args.listen,
             args.namespace,
         )
-        poet.run(args.iterations)
+        with progress.below_log(logging.getLogger()):
+            poet.run(args.iterations)
         log.info("reached --iterations %d; the run is complete in %s", args.iterations, args.db)
         return 0
     except KeyboardInterrupt:

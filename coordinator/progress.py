@@ -1,16 +1,34 @@
-"""Live progress of a run: a redrawn block on a terminal, one line per iteration in a log."""
+"""Live progress of a run: a block kept below the log on a terminal, one line per iteration elsewhere.
+
+On a terminal the block (on stdout) and the log (on stderr) share one screen, and the
+block is redrawn by moving the cursor up over the rows it covers.  Anything written in
+between would be erased or left behind as a stale row, so while ``Progress.below_log``
+is in effect every record of the given logger goes through the block: the block is
+erased, the record written by the logger's own handler, the block drawn again below
+it.  Log lines thus scroll above the block and stay.  Rows are counted at the
+terminal's width, so a wrapped line is erased whole.  Output that bypasses logging
+(such as local worker processes writing to the same terminal) is not coordinated.
+When stdout is not a terminal, each iteration is one plain line and the log is left
+alone: no escape codes.
+"""
 
 from __future__ import annotations
 
+import logging
+import math
+import os
 import sys
+import threading
 from collections import deque
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import TextIO
 
 from coordinator.poet import IterationSummary
 from coordinator.service import RolloutService
 
-_CLEAR_LINE = "\x1b[2K"
-_UP = "\x1b[{}A"
+_UP = "\x1b[{}F"  # to the start of the line that many rows up
+_ERASE_BELOW = "\x1b[J"  # clear from the cursor to the end of the screen
 
 
 def _duration(seconds: float) -> str:
@@ -18,6 +36,31 @@ def _duration(seconds: float) -> str:
     hours, rest = divmod(seconds, 3600)
     minutes, seconds = divmod(rest, 60)
     return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{seconds:02d}s"
+
+
+def _rows(line: str, columns: int) -> int:
+    """Terminal rows ``line`` takes when printed with a newline (0 columns: width unknown)."""
+    return max(1, math.ceil(len(line) / columns)) if columns > 0 else 1
+
+
+def _columns(stream: TextIO) -> int:
+    """The terminal's width, 0 if it does not say (a pseudo-terminal nobody sized)."""
+    try:
+        return os.get_terminal_size(stream.fileno()).columns
+    except OSError:
+        return 0
+
+
+class _AboveBlock(logging.Handler):
+    """Writes each record through ``inner`` (format, filters, stream) with the block out of the way."""
+
+    def __init__(self, inner: logging.Handler, progress: Progress) -> None:
+        super().__init__(inner.level)
+        self.inner = inner
+        self.progress = progress
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.progress._above(lambda: self.inner.handle(record))
 
 
 class Progress:
@@ -29,7 +72,9 @@ class Progress:
         self.stream = stream
         self.live = stream.isatty()
         self._recent: deque[float] = deque(maxlen=20)
-        self._drawn = 0
+        self._block: list[str] = []
+        self._rows = 0  # terminal rows the block covers now, above the cursor
+        self._lock = threading.RLock()  # records come from any thread
 
     def lines(self, summary: IterationSummary) -> list[str]:
         """The text for one iteration, first line being the log line's summary."""
@@ -55,12 +100,58 @@ class Progress:
 
     def __call__(self, summary: IterationSummary) -> None:
         lines = self.lines(summary)
+        with self._lock:
+            if not self.live:
+                self.stream.write(" | ".join([lines[0], lines[1].strip()]) + "\n")
+            else:
+                self._erase()
+                self._block = lines
+                self._draw()
+            self.stream.flush()
+
+    @contextmanager
+    def below_log(self, logger: logging.Logger) -> Iterator[None]:
+        """Keep the block below ``logger``'s records on a terminal (its handlers are wrapped meanwhile).
+
+        On exit the handlers are restored and the block stays on screen as last drawn;
+        whatever is written afterwards goes below it.
+        """
         if not self.live:
-            self.stream.write(" | ".join([lines[0], lines[1].strip()]) + "\n")
-        else:
-            if self._drawn:
-                self.stream.write(_UP.format(self._drawn))
-            for line in lines:
-                self.stream.write(_CLEAR_LINE + line + "\n")
-            self._drawn = len(lines)
-        self.stream.flush()
+            yield
+            return
+        handlers = list(logger.handlers)
+        wrapped = [_AboveBlock(handler, self) for handler in handlers]
+        self._swap(logger, handlers, wrapped)
+        try:
+            yield
+        finally:
+            self._swap(logger, wrapped, handlers)
+            with self._lock:
+                self._block, self._rows = [], 0
+
+    @staticmethod
+    def _swap(logger: logging.Logger, old: list[logging.Handler], new: list[logging.Handler]) -> None:
+        for handler in old:
+            logger.removeHandler(handler)
+        for handler in new:
+            logger.addHandler(handler)
+
+    def _above(self, write: Callable[[], None]) -> None:
+        """Run ``write`` (output to the terminal) with the block erased, then redraw the block."""
+        with self._lock:
+            self._erase()
+            self.stream.flush()  # the erase reaches the screen before what ``write`` sends elsewhere
+            write()
+            self._draw()
+            self.stream.flush()
+
+    def _erase(self) -> None:
+        if self._rows:
+            self.stream.write(_UP.format(self._rows) + _ERASE_BELOW)
+            self._rows = 0
+
+    def _draw(self) -> None:
+        columns = _columns(self.stream)
+        for line in self._block:
+            self.stream.write(line + "\n")
+        self._rows = sum(_rows(line, columns) for line in self._block)
