@@ -125,9 +125,10 @@ def format_status(report: dict[str, Any]) -> str:
         score = "   -   " if env["score"] is None else f"{env['score']:7.1f}"
         genes = ", ".join(f"{k}={v}" for k, v in env["encoding"].items() if v not in (None, 0.0))
         solved = "solved" if env["solved"] else "      "
+        parent = "-" if env["parent_id"] is None else env["parent_id"]
         lines.append(
             f"  {env['env_id']:4d} {env['status']:8s} score {score} {solved} "
-            f"seed {env['seed']} parent {env['parent_id']} created {env['created_iteration']}  "
+            f"seed {env['seed']} parent {parent} created {env['created_iteration']}  "
             f"{genes or 'flat'}"
         )
     t = report["transfers"]

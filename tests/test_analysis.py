@@ -149,6 +149,18 @@ def _last_snapshot(db: Path) -> tuple[int, int, float, int]:
     )[0]
 
 
+# ------------------------------------------------------------------ status
+
+
+def test_status_shows_each_environments_parent_and_a_dash_for_none(run: Run) -> None:
+    code, out, err = poet("status", "--db", run.db)
+    assert code == 0, err
+    shown = {int(m[1]): m[2] for m in re.finditer(r"^ +(\d+) .* parent (\S+) created ", out, re.MULTILINE)}
+    parents = _query(run.db, "SELECT env_id, parent_id FROM environments")
+    assert shown == {env_id: "-" if parent is None else str(parent) for env_id, parent in parents}
+    assert shown[0] == "-"
+
+
 # ------------------------------------------------------------------ report
 
 
