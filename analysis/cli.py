@@ -161,7 +161,7 @@ def _render(args: argparse.Namespace) -> str:
     recorded = (
         ""
         if walk.agent.score is None or walk.max_steps != walk.agent.max_steps
-        else (f" (recorded {walk.agent.score:.2f})")
+        else f" ({walk.agent.recorded()})"
     )
     return (
         f"wrote {args.out}: {walk.agent.describe()}, {walk.steps} steps, score {walk.score:.2f}{recorded}, "
@@ -173,7 +173,7 @@ def _export(args: argparse.Namespace) -> str:
     from analysis.export import export
 
     agent = export(args.db, args.env, args.iteration, args.out)
-    score = "" if agent.score is None else f", recorded score {agent.score:.2f}"
+    score = "" if agent.score is None else f", {agent.recorded()}"
     return f"wrote {args.out}: {agent.describe()}{score}"
 
 

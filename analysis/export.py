@@ -2,10 +2,15 @@
 
 The file holds ``theta`` (float64 controller parameters), ``encoding`` (the
 environment's genes as a JSON string), ``seed``, ``max_steps`` (the run's episode
-limit), ``env_id``, ``iteration``, ``moment`` ("start": the snapshot scored at the
-start of that iteration; "end": the pair's latest parameters, after it) and
-``score`` (the score recorded for exactly these parameters, NaN when none was).
-Every entry is a plain array, so ``np.load`` needs no pickle.  To run it:
+limit), ``env_id``, ``iteration``, ``moment``, ``score`` and ``score_iteration``.
+For a snapshot (``moment`` "start": the agent scored at the start of ``iteration``)
+``score`` is the score recorded for exactly these parameters, and ``score_iteration``
+is ``iteration``.  For the pair's latest parameters (``moment`` "end": after
+``iteration``; no evaluation has scored them yet) ``score`` is the pair's latest
+recorded score: that of the agent it had at the start of ``score_iteration``, which
+that iteration's ES step (or an accepted transfer) replaced by these parameters.
+``score`` is NaN and ``score_iteration`` -1 when nothing was recorded.  Every entry is
+a plain array, so ``np.load`` needs no pickle.  To run it:
 
     import json, gymnasium, numpy as np
     from worker.policy import BatchedPolicy  # importing worker registers the environment
@@ -16,9 +21,12 @@ Every entry is a plain array, so ``np.load`` needs no pickle.  To run it:
     while not done:
         obs, reward, terminated, truncated, info = env.step(policy.act(obs[None])[0])
         total, done = total + reward, terminated or truncated
-    print(f"score {total:.2f} (recorded {float(agent['score']):.2f}), reached end: {info['reached_end']}")
+    print(f"score {total:.2f}, reached end: {info['reached_end']}")
+    print(f"recorded {float(agent['score']):.2f} at the start of iteration {int(agent['score_iteration'])}")
 
-The episode is deterministic, so for a snapshot ``total`` equals the recorded score.
+The episode is deterministic, so for a snapshot ``total`` equals the recorded score;
+for the latest parameters ``total`` is their own score, which the run has not recorded
+(``score`` is that of the agent they replaced).
 """
 
 from __future__ import annotations
@@ -56,6 +64,9 @@ def _arrays(agent: Agent) -> dict[str, np.ndarray]:
         "iteration": np.array(-1 if agent.iteration is None else agent.iteration, dtype=np.int64),
         "moment": np.array(agent.moment),
         "score": np.array(math.nan if agent.score is None else agent.score, dtype=np.float64),
+        "score_iteration": np.array(
+            -1 if agent.score_iteration is None else agent.score_iteration, dtype=np.int64
+        ),
     }
 
 
@@ -86,6 +97,9 @@ def load_agent(path: Path) -> Agent:
 
 def _agent(data: np.lib.npyio.NpzFile) -> Agent:
     env_id, iteration, score = int(data["env_id"]), int(data["iteration"]), float(data["score"])
+    # Files written before score_iteration existed hold a score for snapshots only: their iteration's.
+    score_iteration = int(data["score_iteration"]) if "score_iteration" in data.files else iteration
+    recorded = not math.isnan(score)
     return Agent(
         theta=check_parameters(data["theta"].reshape(-1)),
         encoding=EnvEncoding.from_dict(json.loads(str(data["encoding"]))),
@@ -94,7 +108,8 @@ def _agent(data: np.lib.npyio.NpzFile) -> Agent:
         env_id=None if env_id < 0 else env_id,
         iteration=None if iteration < 0 else iteration,
         moment=str(data["moment"]),
-        score=None if math.isnan(score) else score,
+        score=score if recorded else None,
+        score_iteration=score_iteration if recorded else None,
     )
 
 

@@ -17,6 +17,7 @@ from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -45,10 +46,13 @@ def read_run(path: Path) -> Iterator[RunStore]:
 class Agent:
     """An agent's parameters with everything needed to run it on its environment.
 
-    ``moment`` is "start" for a snapshot (the agent scored at the start of
-    ``iteration``; ``score`` and ``steps`` are that recorded evaluation) and "end"
-    for a pair's latest parameters (after ``iteration``; no score was recorded for
-    them, so ``score`` is None).
+    ``moment`` is "start" for a snapshot: the agent scored at the start of
+    ``iteration``, so ``score`` and ``steps`` are the evaluation recorded for exactly
+    these parameters.  It is "end" for a pair's latest parameters (after
+    ``iteration``), which no evaluation has scored yet: ``score`` and ``steps`` are then
+    the pair's latest recorded evaluation, of the agent it had at the start of
+    ``score_iteration``, which that iteration's ES step (or an accepted transfer)
+    replaced by these parameters.  All three are None when nothing was recorded.
     """
 
     theta: np.ndarray
@@ -60,6 +64,7 @@ class Agent:
     moment: str
     score: float | None = None
     steps: int | None = None
+    score_iteration: int | None = None
 
     def describe(self) -> str:
         """A short human description, e.g. ``env 2 at the start of iteration 3``."""
@@ -68,6 +73,17 @@ class Agent:
             return where
         when = "at the start of" if self.moment == "start" else "after"
         return f"{where} {when} iteration {self.iteration}"
+
+    def recorded(self) -> str:
+        """The recorded score and whose it is, for the lines ``poet`` prints ("" if none)."""
+        if self.score is None:
+            return ""
+        if self.moment == "start":
+            return f"recorded {self.score:.2f}"
+        return (
+            f"latest recorded {self.score:.2f}: its agent at the start of iteration {self.score_iteration}, "
+            "before that iteration's ES step and transfers"
+        )
 
 
 def id_list(ids: Iterable[int]) -> str:
@@ -111,31 +127,35 @@ def _snapshot(store: RunStore, env_id: int, iteration: int) -> bytes:
     return row["theta"]
 
 
+def _evaluation(store: RunStore, env_id: int, iteration: int | None) -> dict[str, Any] | None:
+    """The score recorded for ``env_id`` at ``iteration`` (None: its latest), if any."""
+    if iteration is None:
+        sql, params = "SELECT * FROM scores WHERE env_id = ? ORDER BY iteration DESC LIMIT 1", [env_id]
+    else:
+        sql, params = "SELECT * FROM scores WHERE env_id = ? AND iteration = ?", [env_id, iteration]
+    return next(iter(store.db.query(sql, params)), None)
+
+
 def agent_from_run(store: RunStore, env_id: int, iteration: int | None = None) -> Agent:
     """The agent paired with ``env_id``: its latest parameters, or its snapshot at ``iteration``."""
     env = _environment(store, env_id)
-    common = {
-        "encoding": EnvEncoding.from_dict(json.loads(env["encoding"])),
-        "seed": env["seed"],
-        "max_steps": store.config.max_steps,
-        "env_id": env_id,
-    }
     if iteration is None:
         pair = next(iter(store.db.query("SELECT * FROM pairs WHERE env_id = ?", [env_id])))
-        theta = np.frombuffer(pair["theta"], dtype="<f8").copy()
-        return Agent(theta, iteration=pair["updated_iteration"], moment="end", **common)
-    theta = np.frombuffer(_snapshot(store, env_id, iteration), dtype="<f8").copy()
-    score = next(
-        iter(store.db.query("SELECT * FROM scores WHERE iteration = ? AND env_id = ?", [iteration, env_id])),
-        None,
-    )
+        theta, at, moment = pair["theta"], pair["updated_iteration"], "end"
+    else:
+        theta, at, moment = _snapshot(store, env_id, iteration), iteration, "start"
+    evaluation = _evaluation(store, env_id, iteration) or {}
     return Agent(
-        theta,
-        iteration=iteration,
-        moment="start",
-        score=None if score is None else score["score"],
-        steps=None if score is None else score["steps"],
-        **common,
+        np.frombuffer(theta, dtype="<f8").copy(),
+        EnvEncoding.from_dict(json.loads(env["encoding"])),
+        env["seed"],
+        store.config.max_steps,
+        env_id,
+        at,
+        moment,
+        score=evaluation.get("score"),
+        steps=evaluation.get("steps"),
+        score_iteration=evaluation.get("iteration"),
     )
 
 

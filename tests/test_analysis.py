@@ -30,7 +30,7 @@ from PIL import Image, ImageSequence
 
 from analysis import plots
 from analysis.cli import main
-from analysis.export import loader_snippet
+from analysis.export import load_agent, loader_snippet
 from analysis.render import expected_frames
 from analysis.run import read_run
 from analysis.summary import EnvSummary, summarize
@@ -316,15 +316,45 @@ def test_exported_snapshot_replays_its_recorded_score_with_the_documented_snippe
     assert json.loads(str(agent["encoding"])) == json.loads(encoding) and int(agent["seed"]) == seed
     assert int(agent["max_steps"]) == 60 and int(agent["iteration"]) == iteration
     assert str(agent["moment"]) == "start" and float(agent["score"]) == score
+    assert int(agent["score_iteration"]) == iteration
 
 
-def test_export_latest_agent(run: Run, tmp_path: Path) -> None:
-    assert poet("export", "--db", run.db, "--env", 2, "--out", tmp_path / "agent.npz")[0] == 0
-    ((theta, updated),) = _query(run.db, "SELECT theta, updated_iteration FROM pairs WHERE env_id = 2")
+PAIRS_IN = {"active": "archived_iteration IS NULL", "archived": "archived_iteration IS NOT NULL"}
+
+
+@pytest.mark.parametrize("state", PAIRS_IN)
+def test_export_latest_agent_carries_its_latest_recorded_score(run: Run, tmp_path: Path, state: str) -> None:
+    ((env_id,),) = _query(run.db, f"SELECT MIN(env_id) FROM environments WHERE {PAIRS_IN[state]}")
+    code, out, err = poet("export", "--db", run.db, "--env", env_id, "--out", tmp_path / "agent.npz")
+    assert code == 0, err
+    ((theta, updated),) = _query(
+        run.db, "SELECT theta, updated_iteration FROM pairs WHERE env_id = ?", env_id
+    )
+    ((score, scored_at),) = _query(
+        run.db, "SELECT score, iteration FROM scores WHERE env_id = ? ORDER BY iteration DESC LIMIT 1", env_id
+    )
+    # What the file documents: the latest parameters replaced the agent scored at scored_at, in that
+    # iteration (an archived pair's last update is its archiving, one iteration after its last score).
+    assert scored_at == (updated if state == "active" else updated - 1)
     with np.load(tmp_path / "agent.npz") as agent:
         np.testing.assert_array_equal(agent["theta"], np.frombuffer(theta, dtype="<f8"))
         assert str(agent["moment"]) == "end" and int(agent["iteration"]) == updated
-        assert math.isnan(float(agent["score"]))
+        assert float(agent["score"]) == score and int(agent["score_iteration"]) == scored_at
+    recorded = f"latest recorded {score:.2f}: its agent at the start of iteration {scored_at}, before"
+    assert f"env {env_id} after iteration {updated}, {recorded}" in out
+
+
+def test_an_agent_file_from_before_score_iteration_loads_with_its_snapshots_iteration(
+    run: Run, tmp_path: Path
+) -> None:
+    env_id, iteration, score, _ = _last_snapshot(run.db)
+    new = tmp_path / "new.npz"
+    assert poet("export", "--db", run.db, "--env", env_id, "--iteration", iteration, "--out", new)[0] == 0
+    with np.load(new) as data:
+        older = {key: data[key] for key in data.files if key != "score_iteration"}
+    np.savez(tmp_path / "old.npz", **older)
+    agent = load_agent(tmp_path / "old.npz")
+    assert (agent.score, agent.score_iteration) == (score, iteration)
 
 
 def test_export_made_while_the_run_was_going_matches_the_finished_snapshot(run: Run) -> None:
