@@ -15,6 +15,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import signal
 import sqlite3
@@ -29,7 +30,7 @@ import pytest
 from PIL import Image, ImageSequence
 
 from analysis import plots
-from analysis.cli import main
+from analysis.cli import main, parser
 from analysis.export import load_agent, loader_snippet
 from analysis.render import expected_frames
 from analysis.run import read_run
@@ -370,6 +371,27 @@ def test_export_help_prints_the_loader_snippet() -> None:
     assert code == 0
     assert loader_snippet().strip().splitlines()[0] in out
     assert 'gymnasium.make("poet/ObstacleCourse-v0"' in loader_snippet()
+
+
+def _readme_section(title: str) -> str:
+    text = (Path(__file__).parents[1] / "README.md").read_text(encoding="utf-8")
+    return text.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
+
+
+def test_readme_examples_name_what_a_fresh_default_run_has() -> None:
+    """Env 0 is the only environment before the first reproduction; snapshots come every
+    snapshot_interval iterations.  The examples must work from then on."""
+    section = _readme_section("Looking at a run")
+    commands = [shlex.split(line.split("#")[0]) for line in section.splitlines() if line.startswith("poet ")]
+    config = PoetConfig()
+    assert any("--iteration" in command for command in commands)
+    for command in commands:
+        args = parser().parse_args(command[1:])
+        assert getattr(args, "env", None) in (None, 0), command
+        iteration = getattr(args, "iteration", None)
+        assert iteration is None or iteration % config.snapshot_interval == 0, command
+        assert iteration is None or iteration < config.mutate_interval, command
+    assert loader_snippet().strip() in section
 
 
 # ------------------------------------------------------------------ bad inputs
