@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import queue
+import re
 import signal
 import subprocess
 import sys
@@ -51,6 +52,7 @@ from protocol.messages import (
 )
 from protocol.noise_table import NoiseTable
 from protocol.transport import SessionOptions
+from worker import client
 from worker.cli import parse_options
 from worker.client import REFUSED_EXIT
 from worker.perturbed import perturbed_rollouts
@@ -457,6 +459,88 @@ def test_ctrl_c_interrupts_a_worker_that_cannot_reach_its_coordinator(start: Lau
     assert program.finish(timeout=5) == 0
     assert time.monotonic() - began < 2.0
     assert "Traceback" not in program.output and "killing" not in program.output
+
+
+class FakeTime:
+    """``worker.client``'s clock and sleep: sleeping moves the clock on, nothing waits."""
+
+    def __init__(self) -> None:
+        self.now = 5000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def sleep(self, seconds: float) -> None:
+        self.now += seconds
+
+
+def offline_worker(monkeypatch: pytest.MonkeyPatch) -> tuple[client.Worker, FakeTime]:
+    clock = FakeTime()
+    monkeypatch.setattr(client, "time", clock)
+    options, _ = parse_options(["--connect", "tcp/127.0.0.1:7447", "--insecure"])
+    return client.Worker(options, "w-1", client.StopSignals()), clock
+
+
+def failing(
+    clock: FakeTime, tries: int, seconds: float, error: Exception, answer: object
+) -> Callable[..., object]:
+    """A stand-in for a network call that fails ``tries`` times, each after ``seconds``."""
+    calls = 0
+
+    def call(*args: object) -> object:
+        nonlocal calls
+        calls += 1
+        clock.now += seconds
+        if calls > tries:
+            return answer
+        raise error
+
+    return call
+
+
+def assert_reported_ever_less_often(lines: list[str], pattern: str, waited: float) -> None:
+    """Said again within 30 s, then after 20 and 40 s, then once a minute (each late by a retry at most)."""
+    times = [int(m[1]) for line in lines if (m := re.search(pattern, line))]
+    gaps = [b - a for a, b in zip(times, times[1:])]
+    late = 8  # one retry: a query's timeout and the longest backoff, and rounding
+    assert len(times) == len(lines) >= 6 and times[0] <= 30, times
+    assert all(i <= gap <= i + late for gap, i in zip(gaps, [20, 40] + [60] * len(gaps))), times
+    assert waited - times[-1] <= 60 + late, (waited, times)
+
+
+def test_a_worker_that_cannot_connect_repeats_its_waiting_line_with_the_time_waited(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    worker, clock = offline_worker(monkeypatch)
+    began = clock.now
+    session = object()
+    monkeypatch.setattr(client.zenoh, "open", failing(clock, 150, 1.0, zenoh.ZError("no route"), session))
+    worker._connect()
+    assert worker.session is session
+    lines = capsys.readouterr().err.splitlines()
+    assert "cannot reach the coordinator at tcp/127.0.0.1:7447 (no route): it is not running" in lines[1]
+    assert_reported_ever_less_often(
+        lines[2:],
+        r"still cannot reach the coordinator at \S+ after (\d+) s \(no route\); retrying",
+        clock.now - began,
+    )
+
+
+def test_a_worker_whose_coordinator_is_gone_repeats_its_waiting_line_with_the_time_waited(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    worker, clock = offline_worker(monkeypatch)
+    began = clock.now
+    answer = object()
+    no_answer = client.NoAnswer("no reply on poet/default/work")
+    monkeypatch.setattr(worker, "_ask", failing(clock, 100, client.WORK_TIMEOUT_S, no_answer, answer))
+    assert worker._ask_patiently("poet/default/work", None, RunInfo, client.WORK_TIMEOUT_S) is answer
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0].endswith(
+        "is unreachable (no reply on poet/default/work); retrying with backoff up to 2 s"
+    )
+    assert lines[-1].endswith("the coordinator at tcp/127.0.0.1:7447 answers again")
+    assert_reported_ever_less_often(lines[1:-1], r"; still retrying after (\d+) s$", clock.now - began)
 
 
 @pytest.mark.parametrize(

@@ -14,7 +14,8 @@ queryables (``protocol.keys``), so no compute ever runs inside a Zenoh callback:
 3. ``work`` in a loop: the last batch's results out, the next batch in.  A refusal
    (the coordinator restarted, or this worker's epoch is stale) means: hello again and
    drop the old epoch's results.  No reply at all (coordinator down or restarting)
-   means: keep the results, say so once, retry with backoff.
+   means: keep the results, retry with backoff, and say so (again, with the time
+   waited, ever less often: ``Waiting``).
 
 SIGTERM raises ``StopRequested`` in the main thread, which interrupts even a long
 lockstep rollout at once; the session is closed in ``finally`` (an unclosed session
@@ -74,6 +75,8 @@ WORK_TIMEOUT_S = 5.0
 BACKOFF_START_S = 0.25
 BACKOFF_MAX_S = 2.0
 REPORT_AFTER_MISSES = 2
+WAIT_REPORT_FIRST_S = 10.0  # a wait goes on: said again after this, then at doubling intervals
+WAIT_REPORT_MAX_S = 60.0  # ... but at most once a minute
 REFUSED_EXIT = 3
 STOP_RETRY_S = 0.1
 
@@ -173,6 +176,35 @@ class Backoff:
         self.delay = min(2 * self.delay, BACKOFF_MAX_S)
 
 
+class Waiting:
+    """When a worker that keeps retrying says so: at once, then ever less often, at most once a minute.
+
+    Retries come every couple of seconds; one line per retry would flood the log, and
+    one line in all leaves the user unsure, an hour later, whether the worker still
+    tries.  Each line after the first says how long the wait has lasted.
+    """
+
+    def __init__(self) -> None:
+        self.started = time.monotonic()
+        self.reports = 0
+        self._next = 0.0
+        self._interval = WAIT_REPORT_FIRST_S
+
+    @property
+    def seconds(self) -> float:
+        return time.monotonic() - self.started
+
+    def due(self) -> bool:
+        """Whether to say now that the wait goes on (counted in ``reports``)."""
+        elapsed = self.seconds
+        if elapsed < self._next:
+            return False
+        self._next = elapsed + self._interval
+        self._interval = min(2 * self._interval, WAIT_REPORT_MAX_S)
+        self.reports += 1
+        return True
+
+
 def host_name() -> str:
     """This machine's name as a key-safe word (letters, digits, '_', '.', '-')."""
     return re.sub(r"[^A-Za-z0-9_.\-]", "-", socket.gethostname())[:60] or "host"
@@ -247,21 +279,28 @@ class Worker:
         self.say(
             f"connecting to the coordinator at {self.options.connect} (namespace {self.options.namespace})"
         )
-        backoff, reported = Backoff(), False
+        backoff, waiting = Backoff(), Waiting()
         while True:
             try:
                 with self.stop.deferred():
                     self.session = zenoh.open(config)
                 return
             except zenoh.ZError as error:
-                if not reported:
-                    self.say(
-                        f"cannot reach the coordinator at {self.options.connect} ({zenoh_text(error)}): "
-                        f"it is not running, or it refuses this worker's {self._credentials()}; "
-                        f"retrying with backoff up to {BACKOFF_MAX_S:g} s (Ctrl-C to stop)"
-                    )
-                    reported = True
+                if waiting.due():
+                    self.say(self._unreachable(zenoh_text(error), waiting))
                 backoff.wait()
+
+    def _unreachable(self, error: str, waiting: Waiting) -> str:
+        if waiting.reports > 1:
+            return (
+                f"still cannot reach the coordinator at {self.options.connect} after {waiting.seconds:.0f} s "
+                f"({error}); retrying (Ctrl-C to stop)"
+            )
+        return (
+            f"cannot reach the coordinator at {self.options.connect} ({error}): "
+            f"it is not running, or it refuses this worker's {self._credentials()}; "
+            f"retrying with backoff up to {BACKOFF_MAX_S:g} s (Ctrl-C to stop)"
+        )
 
     def _credentials(self) -> str:
         session = self.options.session
@@ -451,13 +490,13 @@ class Worker:
         timeout: float,
         attachment: Message | None = None,
     ) -> Reply:
-        """``_ask`` until it gets an answer, backing off; an outage is reported once.
+        """``_ask`` until it gets an answer, backing off; an outage is reported as ``Waiting`` says.
 
         A single miss without a reply goes unreported: right after (re)connecting, Zenoh
         takes a moment to learn the coordinator's queryables.  A rejection is raised at once:
         repeating the same query would be rejected again.
         """
-        backoff, misses, reported = Backoff(), 0, False
+        backoff, misses, waiting = Backoff(), 0, Waiting()
         while True:
             try:
                 answer = self._ask(key, message, expected, timeout, attachment)
@@ -465,16 +504,19 @@ class Worker:
                 raise
             except NoAnswer as problem:
                 misses += 1
-                if not reported and (misses >= REPORT_AFTER_MISSES or isinstance(problem, BadReply)):
+                if (misses >= REPORT_AFTER_MISSES or isinstance(problem, BadReply)) and waiting.due():
                     what = "sent a bad reply" if isinstance(problem, BadReply) else "is unreachable"
                     self.say(
                         f"the coordinator at {self.options.connect} {what} ({problem}); "
-                        f"retrying with backoff up to {BACKOFF_MAX_S:g} s"
+                        + (
+                            f"retrying with backoff up to {BACKOFF_MAX_S:g} s"
+                            if waiting.reports == 1
+                            else f"still retrying after {waiting.seconds:.0f} s"
+                        )
                     )
-                    reported = True
                 backoff.wait()
                 continue
-            if reported:
+            if waiting.reports:
                 self.say(f"the coordinator at {self.options.connect} answers again")
             return answer
 
