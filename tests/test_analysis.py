@@ -15,6 +15,7 @@ import json
 import math
 import os
 import re
+import shlex
 import shutil
 import signal
 import sqlite3
@@ -29,8 +30,8 @@ import pytest
 from PIL import Image, ImageSequence
 
 from analysis import plots
-from analysis.cli import main
-from analysis.export import loader_snippet
+from analysis.cli import main, parser
+from analysis.export import load_agent, loader_snippet
 from analysis.render import expected_frames
 from analysis.run import read_run
 from analysis.summary import EnvSummary, summarize
@@ -147,6 +148,18 @@ def _last_snapshot(db: Path) -> tuple[int, int, float, int]:
         "SELECT s.env_id, s.iteration, c.score, c.steps FROM snapshots s JOIN scores c "
         "ON c.env_id = s.env_id AND c.iteration = s.iteration ORDER BY s.iteration DESC, s.env_id LIMIT 1",
     )[0]
+
+
+# ------------------------------------------------------------------ status
+
+
+def test_status_shows_each_environments_parent_and_a_dash_for_none(run: Run) -> None:
+    code, out, err = poet("status", "--db", run.db)
+    assert code == 0, err
+    shown = {int(m[1]): m[2] for m in re.finditer(r"^ +(\d+) .* parent (\S+) created ", out, re.MULTILINE)}
+    parents = _query(run.db, "SELECT env_id, parent_id FROM environments")
+    assert shown == {env_id: "-" if parent is None else str(parent) for env_id, parent in parents}
+    assert shown[0] == "-"
 
 
 # ------------------------------------------------------------------ report
@@ -304,15 +317,45 @@ def test_exported_snapshot_replays_its_recorded_score_with_the_documented_snippe
     assert json.loads(str(agent["encoding"])) == json.loads(encoding) and int(agent["seed"]) == seed
     assert int(agent["max_steps"]) == 60 and int(agent["iteration"]) == iteration
     assert str(agent["moment"]) == "start" and float(agent["score"]) == score
+    assert int(agent["score_iteration"]) == iteration
 
 
-def test_export_latest_agent(run: Run, tmp_path: Path) -> None:
-    assert poet("export", "--db", run.db, "--env", 2, "--out", tmp_path / "agent.npz")[0] == 0
-    ((theta, updated),) = _query(run.db, "SELECT theta, updated_iteration FROM pairs WHERE env_id = 2")
+PAIRS_IN = {"active": "archived_iteration IS NULL", "archived": "archived_iteration IS NOT NULL"}
+
+
+@pytest.mark.parametrize("state", PAIRS_IN)
+def test_export_latest_agent_carries_its_latest_recorded_score(run: Run, tmp_path: Path, state: str) -> None:
+    ((env_id,),) = _query(run.db, f"SELECT MIN(env_id) FROM environments WHERE {PAIRS_IN[state]}")
+    code, out, err = poet("export", "--db", run.db, "--env", env_id, "--out", tmp_path / "agent.npz")
+    assert code == 0, err
+    ((theta, updated),) = _query(
+        run.db, "SELECT theta, updated_iteration FROM pairs WHERE env_id = ?", env_id
+    )
+    ((score, scored_at),) = _query(
+        run.db, "SELECT score, iteration FROM scores WHERE env_id = ? ORDER BY iteration DESC LIMIT 1", env_id
+    )
+    # What the file documents: the latest parameters replaced the agent scored at scored_at, in that
+    # iteration (an archived pair's last update is its archiving, one iteration after its last score).
+    assert scored_at == (updated if state == "active" else updated - 1)
     with np.load(tmp_path / "agent.npz") as agent:
         np.testing.assert_array_equal(agent["theta"], np.frombuffer(theta, dtype="<f8"))
         assert str(agent["moment"]) == "end" and int(agent["iteration"]) == updated
-        assert math.isnan(float(agent["score"]))
+        assert float(agent["score"]) == score and int(agent["score_iteration"]) == scored_at
+    recorded = f"latest recorded {score:.2f}: its agent at the start of iteration {scored_at}, before"
+    assert f"env {env_id} after iteration {updated}, {recorded}" in out
+
+
+def test_an_agent_file_from_before_score_iteration_loads_with_its_snapshots_iteration(
+    run: Run, tmp_path: Path
+) -> None:
+    env_id, iteration, score, _ = _last_snapshot(run.db)
+    new = tmp_path / "new.npz"
+    assert poet("export", "--db", run.db, "--env", env_id, "--iteration", iteration, "--out", new)[0] == 0
+    with np.load(new) as data:
+        older = {key: data[key] for key in data.files if key != "score_iteration"}
+    np.savez(tmp_path / "old.npz", **older)
+    agent = load_agent(tmp_path / "old.npz")
+    assert (agent.score, agent.score_iteration) == (score, iteration)
 
 
 def test_export_made_while_the_run_was_going_matches_the_finished_snapshot(run: Run) -> None:
@@ -328,6 +371,27 @@ def test_export_help_prints_the_loader_snippet() -> None:
     assert code == 0
     assert loader_snippet().strip().splitlines()[0] in out
     assert 'gymnasium.make("poet/ObstacleCourse-v0"' in loader_snippet()
+
+
+def _readme_section(title: str) -> str:
+    text = (Path(__file__).parents[1] / "README.md").read_text(encoding="utf-8")
+    return text.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
+
+
+def test_readme_examples_name_what_a_fresh_default_run_has() -> None:
+    """Env 0 is the only environment before the first reproduction; snapshots come every
+    snapshot_interval iterations.  The examples must work from then on."""
+    section = _readme_section("Looking at a run")
+    commands = [shlex.split(line.split("#")[0]) for line in section.splitlines() if line.startswith("poet ")]
+    config = PoetConfig()
+    assert any("--iteration" in command for command in commands)
+    for command in commands:
+        args = parser().parse_args(command[1:])
+        assert getattr(args, "env", None) in (None, 0), command
+        iteration = getattr(args, "iteration", None)
+        assert iteration is None or iteration % config.snapshot_interval == 0, command
+        assert iteration is None or iteration < config.mutate_interval, command
+    assert loader_snippet().strip() in section
 
 
 # ------------------------------------------------------------------ bad inputs
