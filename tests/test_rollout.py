@@ -73,6 +73,28 @@ def test_lockstep_batches_give_each_rollout_its_own_result() -> None:
     assert len({r.steps for r in batch}) > 1, "all episodes the same length: lockstep ends untested"
 
 
+def test_rollout_batch_takes_encodings_as_dicts_like_rollout() -> None:
+    params = np.stack([initial_parameters(seed) for seed in range(3)])
+    as_dicts = [(COURSE.to_dict(), 1), ({"stump_height": [0.5, 1.0]}, 2), ({}, 3)]
+    parsed = [(EnvEncoding.from_dict(encoding), seed) for encoding, seed in as_dicts]
+    batch = rollout_batch(params, as_dicts, max_steps=200)
+    assert batch == rollout_batch(params, parsed, max_steps=200)
+    assert batch[0] == rollout(params[0], COURSE.to_dict(), 1, max_steps=200)
+
+
+@pytest.mark.parametrize(
+    ("envs", "message"),
+    [
+        ([({"stump_height": [2, 1]}, 0)], "stump_height"),
+        ([(COURSE, -1)], "seed"),
+        ([COURSE], "envs\\[0\\]: expected an \\(encoding, seed\\) pair"),
+    ],
+)
+def test_rollout_batch_names_a_bad_environment(envs: list, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        rollout_batch(initial_parameters(0)[None], envs, max_steps=10)
+
+
 def test_one_env_serves_every_row() -> None:
     params = np.stack([initial_parameters(seed) for seed in range(3)])
     assert rollout_batch(params, [(COURSE, 1)], 200) == rollout_batch(params, [(COURSE, 1)] * 3, 200)

@@ -17,7 +17,7 @@ import numpy as np
 
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker.env import DEFAULT_MAX_STEPS
+from worker.env import DEFAULT_MAX_STEPS, check_seed
 from worker.lockstep import EnvId, Lockstep
 from worker.policy import BatchedPolicy
 
@@ -39,19 +39,36 @@ def rollout(
     params: np.ndarray, encoding: EnvEncoding | dict, seed: int, max_steps: int = DEFAULT_MAX_STEPS
 ) -> RolloutResult:
     """One episode of the controller ``params`` on the environment (encoding, seed)."""
-    return rollout_batch(np.atleast_2d(params), [(EnvEncoding.from_dict(encoding), seed)], max_steps)[0]
+    return rollout_batch(np.atleast_2d(params), [(encoding, seed)], max_steps)[0]
+
+
+def env_ids(envs: Sequence[tuple[EnvEncoding | dict, int]]) -> list[EnvId]:
+    """(encoding, seed) pairs with each encoding parsed and each seed checked.
+
+    An encoding may be given as an ``EnvEncoding`` or in its dict form, as everywhere
+    else (``rollout``, the gymnasium environment); the lockstep groups walkers by
+    course, so it needs the hashable ``EnvEncoding``.
+    """
+    parsed = []
+    for index, env in enumerate(envs):
+        if not isinstance(env, (tuple, list)) or len(env) != 2:
+            raise ValueError(f"envs[{index}]: expected an (encoding, seed) pair, got {env!r}")
+        parsed.append((EnvEncoding.from_dict(env[0]), check_seed(env[1])))
+    return parsed
 
 
 def rollout_batch(
-    params: np.ndarray, envs: Sequence[EnvId], max_steps: int = DEFAULT_MAX_STEPS
+    params: np.ndarray, envs: Sequence[tuple[EnvEncoding | dict, int]], max_steps: int = DEFAULT_MAX_STEPS
 ) -> list[RolloutResult]:
     """Episodes of K parameter vectors (K, 2804), row k on ``envs[k]`` (or all on one env).
 
-    ``envs`` holds (encoding, seed) pairs; a single pair is used for every row.
+    ``envs`` holds (encoding, seed) pairs, each encoding an ``EnvEncoding`` or its dict
+    form; a single pair is used for every row.
     """
     if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
         raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
     policy = BatchedPolicy(params)  # checks the parameters before any world is built
+    envs = env_ids(envs)
     if len(envs) == 1 and len(policy) > 1:
         envs = list(envs) * len(policy)
     if len(envs) != len(policy):
@@ -68,7 +85,9 @@ def rollout_batch(
     ]
 
 
-def rollout_rows(params: np.ndarray, envs: Sequence[EnvId], max_steps: int) -> list[RolloutResult]:
+def rollout_rows(
+    params: np.ndarray, envs: Sequence[tuple[EnvEncoding | dict, int]], max_steps: int
+) -> list[RolloutResult]:
     """Episodes of every row (row k on ``envs[k]``), in lockstep groups of ``LOCKSTEP_WIDTH``."""
     results: list[RolloutResult] = []
     for start in range(0, len(params), LOCKSTEP_WIDTH):
