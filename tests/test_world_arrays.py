@@ -58,6 +58,27 @@ def test_memory_steps_are_the_bindings_bit_for_bit_while_walkers_drop_out() -> N
     assert memory_flags[:, :2].any(), "no leg ever touched the ground: contacts untested"
 
 
+def test_new_worlds_put_into_rows_step_as_through_the_binding() -> None:
+    memory_walkers, memory_flags = _walkers(4)
+    binding_walkers, binding_flags = _walkers(4)
+    memory = MemoryWorlds(memory_walkers, verified_layout())
+    binding = BindingWorlds(binding_walkers)
+    course = build_course(COURSE, 5)
+    rng = np.random.default_rng(3)
+    for step in range(240):
+        if step in (60, 150):  # new episodes in rows 1 and 3, on another course
+            rows = np.array([1, 3])
+            for worlds, flags in ((memory, memory_flags), (binding, binding_flags)):
+                flags[rows] = 0.0
+                worlds.replace(rows, [WalkerWorld(course, flags[row]) for row in rows])
+        actions = rng.uniform(-1, 1, size=(4, 4))
+        commands = np.concatenate([np.sign(actions) * 6.0, 80.0 * np.abs(actions)], axis=1)
+        ours, theirs = memory.step(commands), binding.step(commands)
+        np.testing.assert_array_equal(ours.view(np.uint32), theirs.view(np.uint32), err_msg=f"step {step}")
+        np.testing.assert_array_equal(memory_flags, binding_flags, err_msg=f"step {step}")
+    assert memory.worlds[1] is not memory_walkers[1] and memory.worlds[0] is memory_walkers[0]
+
+
 def _episode_in_the_environment(params: np.ndarray, max_steps: int) -> tuple[float, int, list[int]]:
     """Score and steps through the gymnasium environment, and the steps after which the walker slept."""
     env = gym.make("poet/ObstacleCourse-v0", encoding=EnvEncoding(), seed=1, max_steps=max_steps)

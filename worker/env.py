@@ -34,6 +34,16 @@ _OBS_LOW[14:] = -1.0
 _ZERO_ACTION = (0.0, 0.0, 0.0, 0.0)
 
 
+def observation_space() -> spaces.Box:
+    """Gymnasium's BipedalWalker observations: hull and joints (14), then 10 lidar fractions."""
+    return spaces.Box(_OBS_LOW, _OBS_HIGH, dtype=np.float32)
+
+
+def action_space() -> spaces.Box:
+    """The four motors' speed and torque, each in [-1, 1]."""
+    return spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+
+
 @lru_cache(maxsize=64)
 def course_and_windows(encoding: EnvEncoding, seed: int) -> tuple[Course, CourseWindows]:
     """The course of (encoding, seed) with its lidar windows, built once per process."""
@@ -46,6 +56,13 @@ def check_seed(seed: Any) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
         raise ValueError(f"seed: expected an integer in [0, 2**63), got {seed!r}")
     return int(seed)
+
+
+def check_max_steps(max_steps: Any) -> int:
+    """An episode step limit: a positive integer."""
+    if isinstance(max_steps, bool) or not isinstance(max_steps, (int, np.integer)) or max_steps < 1:
+        raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
+    return int(max_steps)
 
 
 def first_observation(episode: Episode, lidar: Lidar, course_index: int = 0) -> np.ndarray:
@@ -69,14 +86,13 @@ class ObstacleCourseEnv(gym.Env):
     ) -> None:
         self.encoding = EnvEncoding.from_dict({} if encoding is None else encoding)
         self.course_seed = check_seed(seed)
-        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-            raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
+        max_steps = check_max_steps(max_steps)
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode: only 'rgb_array' is supported, got {render_mode!r}")
         self.max_steps = max_steps
         self.render_mode = render_mode
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
-        self.observation_space = spaces.Box(_OBS_LOW, _OBS_HIGH, dtype=np.float32)
+        self.action_space = action_space()
+        self.observation_space = observation_space()
         self.episode: Episode | None = None
         self._renderer = None
         self._load_course()
@@ -117,8 +133,8 @@ class ObstacleCourseEnv(gym.Env):
         x, y, state, reward, terminated = self.episode.step(tuple(values.tolist()))
         fractions = self._lidar.cast_one(x, y)
         truncated = not terminated and self.episode.steps >= self.max_steps
-        self._last_lidar = fractions
         observation = np.array(state + fractions.tolist(), dtype=np.float32)
+        self._last_lidar = observation[14:]  # drawn as observed, after reset and steps alike
         return observation, reward, terminated, truncated, self._info()
 
     def _info(self) -> dict[str, Any]:

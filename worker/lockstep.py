@@ -13,6 +13,7 @@ gymnasium's observation is.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -50,38 +51,53 @@ _DIVISORS = np.ones(14)
 _DIVISORS[[5, 10, 7, 12]] = SPEED_HIP, SPEED_HIP, SPEED_KNEE, SPEED_KNEE
 
 
-class Lockstep:
-    """K episodes advanced together until every one has ended; then ``score`` etc. hold them.
+@dataclass
+class Advance:
+    """What one step of some rows gives: their observations and what their rewards need."""
 
-    Row k is ``policy``'s k-th controller on ``envs[k]``.
+    observations: np.ndarray  # (n, 24) float32, as gymnasium observes
+    x: np.ndarray  # hull x
+    hull_angle: np.ndarray  # as observed
+    magnitudes: np.ndarray  # |actions| clipped to 1 (the torque cost's)
+    flags: np.ndarray  # the contact flags after the step (``worker.contact_flags``)
+
+
+class WalkerRows:
+    """K walkers, each in its own world on its own course, driven and observed as arrays.
+
+    The physics half of a lockstep, shared by ``Lockstep`` (a policy's rollouts, rows
+    dropping out as their episodes end) and ``worker.vector_env`` (gymnasium's vector
+    API, rows restarted in place).  Every operation is row-wise, so a row's episode is
+    the same whichever rows are stepped beside it.
     """
 
-    def __init__(self, policy: BatchedPolicy, envs: Sequence[EnvId], max_steps: int) -> None:
+    def __init__(self, envs: Sequence[EnvId]) -> None:
+        self.contact_flags = np.zeros((len(envs), 3))
+        self.set_courses(envs)
+        self.worlds = world_arrays(
+            [WalkerWorld(self.courses[c], self.contact_flags[row]) for row, c in enumerate(self.course_index)]
+        )
+        self._selected = np.arange(len(envs))
+
+    def set_courses(self, envs: Sequence[EnvId]) -> None:
+        """Which course each row is on (its world is built by ``__init__`` or ``restart``)."""
         unique = list(dict.fromkeys(envs))
         built = [course_and_windows(encoding, seed) for encoding, seed in unique]
+        self.courses = [course for course, _ in built]
         self.lidar = Lidar([windows for _, windows in built])
         self.course_index = np.array([unique.index(env) for env in envs], dtype=np.int64)
-        k = len(envs)
-        self.max_steps = max_steps
-        self.contact_flags = np.zeros((k, 3))
-        self.worlds = world_arrays(
-            [WalkerWorld(built[c][0], self.contact_flags[row]) for row, c in enumerate(self.course_index)]
-        )
-        self.policy = policy
-        self.live = np.arange(k)
-        self.score = np.zeros(k)
-        self.steps = np.zeros(k, dtype=np.int64)
-        self.reached_end = np.zeros(k, dtype=bool)
-        self.observations = np.empty((k, 24), dtype=np.float32)
-        # Gymnasium's reset step: zero action, a reward baseline, nothing scored.
-        x, hull_angle, _, _ = self._advance(np.zeros((k, 4)))
-        self.prev_shaping = shaping(x, hull_angle)
 
-    def _advance(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Drive and step the live walkers, observe them.
+    def restart(self, rows: np.ndarray) -> None:
+        """New worlds for these rows: their next ``advance`` is a new episode's first step."""
+        self.contact_flags[rows] = 0.0
+        new = [WalkerWorld(self.courses[self.course_index[row]], self.contact_flags[row]) for row in rows]
+        self.worlds.replace(rows, new)
 
-        Returns hull x, hull angle, |actions| clipped to 1 and the contact flags.
-        """
+    def advance(self, rows: np.ndarray, actions: np.ndarray) -> Advance:
+        """Drive and step these rows' walkers (actions (n, 4), float64) once, observe them."""
+        if rows is not self._selected:
+            self.worlds.select(rows)
+            self._selected = rows
         commands = np.empty((len(actions), 8))
         speeds, torques = commands[:, :4], commands[:, 4:]
         np.sign(actions, out=speeds)
@@ -90,7 +106,7 @@ class Lockstep:
         magnitudes = np.minimum(np.abs(actions), 1.0)
         np.multiply(MOTORS_TORQUE, magnitudes, out=torques)
         box2d = self.worlds.step(commands)
-        flags = self.contact_flags[self.live]
+        flags = self.contact_flags[rows]
         state = np.empty((len(box2d), 14))
         state[:, _STATE_COLUMNS] = box2d[:, _BOX2D_COLUMNS]
         state[:, _CONTACTS] = flags[:, LEG_FLAGS]
@@ -98,29 +114,65 @@ class Lockstep:
         state[:, _KNEES] += 1.0
         state /= _DIVISORS
         x, y = box2d[:, HULL_X].astype(np.float64), box2d[:, HULL_Y].astype(np.float64)
-        self.observations[:, :14] = state
-        self.observations[:, 14:] = self.lidar.cast(self.course_index, x, y)
-        return x, state[:, _OBSERVED_HULL_ANGLE], magnitudes, flags
+        observations = np.empty((len(box2d), 24), dtype=np.float32)
+        observations[:, :14] = state
+        observations[:, 14:] = self.lidar.cast(self.course_index[rows], x, y)
+        return Advance(observations, x, state[:, _OBSERVED_HULL_ANGLE], magnitudes, flags)
+
+
+@dataclass
+class Outcome:
+    """One step's rewards, and which episodes it ended and how."""
+
+    reward: np.ndarray
+    shaping: np.ndarray  # the next step's baseline
+    fallen: np.ndarray
+    at_end: np.ndarray
+
+
+def outcome(step: Advance, prev_shaping: np.ndarray) -> Outcome:
+    """The rewards of a step from the episodes' previous shaping (``worker.episode``'s, as arrays)."""
+    now = shaping(step.x, step.hull_angle)
+    magnitudes = step.magnitudes
+    effort = magnitudes[:, 0] + magnitudes[:, 1] + magnitudes[:, 2] + magnitudes[:, 3]
+    reward = now - prev_shaping - TORQUE_COST * effort
+    fallen = (step.flags[:, HULL_FLAG] > 0) | (step.x < 0)
+    reward[fallen] = FALL_REWARD
+    return Outcome(reward, now, fallen, step.x > FINISH_X)
+
+
+class Lockstep:
+    """K episodes advanced together until every one has ended; then ``score`` etc. hold them.
+
+    Row k is ``policy``'s k-th controller on ``envs[k]``.
+    """
+
+    def __init__(self, policy: BatchedPolicy, envs: Sequence[EnvId], max_steps: int) -> None:
+        k = len(envs)
+        self.rows = WalkerRows(envs)
+        self.max_steps = max_steps
+        self.policy = policy
+        self.live = np.arange(k)
+        self.score = np.zeros(k)
+        self.steps = np.zeros(k, dtype=np.int64)
+        self.reached_end = np.zeros(k, dtype=bool)
+        # Gymnasium's reset step: zero action, a reward baseline, nothing scored.
+        first = self.rows.advance(self.live, np.zeros((k, 4)))
+        self.observations = first.observations
+        self.prev_shaping = shaping(first.x, first.hull_angle)
 
     def step(self) -> None:
         """Advance every live episode by one step, score it, and drop those that ended."""
-        x, hull_angle, magnitudes, flags = self._advance(self.policy.act(self.observations))
-        now = shaping(x, hull_angle)
-        effort = magnitudes[:, 0] + magnitudes[:, 1] + magnitudes[:, 2] + magnitudes[:, 3]
-        reward = now - self.prev_shaping - TORQUE_COST * effort
-        self.prev_shaping = now
-        fallen = (flags[:, HULL_FLAG] > 0) | (x < 0)
-        reward[fallen] = FALL_REWARD
-        at_end = x > FINISH_X
-        self.score[self.live] += reward
+        step = self.rows.advance(self.live, self.policy.act(self.observations))
+        result = outcome(step, self.prev_shaping)
+        self.observations, self.prev_shaping = step.observations, result.shaping
+        self.score[self.live] += result.reward
         self.steps[self.live] += 1
-        self.reached_end[self.live] |= at_end
-        ended = fallen | at_end | (self.steps[self.live] >= self.max_steps)
+        self.reached_end[self.live] |= result.at_end
+        ended = result.fallen | result.at_end | (self.steps[self.live] >= self.max_steps)
         if ended.any():
             keep = np.flatnonzero(~ended)
             self.live = self.live[keep]
-            self.worlds.select(self.live)
-            self.course_index = self.course_index[keep]
             self.observations = self.observations[keep]
             self.prev_shaping = self.prev_shaping[keep]
             self.policy = self.policy.rows(keep)

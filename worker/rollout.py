@@ -17,7 +17,7 @@ import numpy as np
 
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker.env import DEFAULT_MAX_STEPS, check_seed
+from worker.env import DEFAULT_MAX_STEPS, check_max_steps, check_seed
 from worker.lockstep import EnvId, Lockstep
 from worker.policy import BatchedPolicy
 
@@ -65,8 +65,7 @@ def rollout_batch(
     ``envs`` holds (encoding, seed) pairs, each encoding an ``EnvEncoding`` or its dict
     form; a single pair is used for every row.
     """
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
-        raise ValueError(f"max_steps: expected a positive integer, got {max_steps!r}")
+    max_steps = check_max_steps(max_steps)
     policy = BatchedPolicy(params)  # checks the parameters before any world is built
     envs = env_ids(envs)
     if len(envs) == 1 and len(policy) > 1:

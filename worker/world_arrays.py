@@ -13,12 +13,15 @@ Two ways to do it, with the same results bit for bit:
   when it was awake), before it can miss a step.
 * ``BindingWorlds`` makes the binding's calls, world by world: the fallback, and the
   reference ``MemoryWorlds`` is checked against once per process before it is used.
+
+Both step a selection of their rows (``select``: a lockstep's walkers whose episodes
+go on) and take new worlds into given rows (``replace``: the vector environment's
+resets), so that a row's episode never depends on what the other rows do.
 """
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from functools import cache
 
 import Box2D
@@ -35,13 +38,6 @@ HULL_ANGLE, HULL_SPIN, HULL_VX, HULL_VY, HULL_X, HULL_Y = range(6)
 _VERIFY_STEPS = 60
 
 
-def _addresses(
-    worlds: Sequence[WalkerWorld], objects_of: Callable[[WalkerWorld], Sequence[object]]
-) -> np.ndarray:
-    """(worlds, objects) addresses of the C++ objects ``objects_of`` picks in each world."""
-    return np.array([[address(o) for o in objects_of(w)] for w in worlds], dtype=np.int64)
-
-
 class BindingWorlds:
     """The worlds stepped one by one through the binding."""
 
@@ -51,7 +47,14 @@ class BindingWorlds:
 
     def select(self, rows: np.ndarray) -> None:
         """Step only these worlds from now on (the others' episodes ended)."""
+        self._rows = rows
         self._live = [self.worlds[row] for row in rows.tolist()]
+
+    def replace(self, rows: np.ndarray, worlds: Sequence[WalkerWorld]) -> None:
+        """Put new worlds in these rows (new episodes); the selection stays."""
+        for row, world in zip(rows.tolist(), worlds):
+            self.worlds[row] = world
+        self.select(self._rows)
 
     def step(self, commands: np.ndarray) -> np.ndarray:
         """Set the live worlds' motors (n, 8: speeds, then maximal torques), step each once.
@@ -71,32 +74,44 @@ class MemoryWorlds:
     """The worlds read and driven through their C++ objects' memory (see the module's docstring)."""
 
     def __init__(self, worlds: Sequence[WalkerWorld], layout: Layout) -> None:
+        self.layout = layout
         self.worlds = list(worlds)  # kept alive: the memory below is theirs
-        hulls = _addresses(self.worlds, lambda w: [w.hull])
-        ends = _addresses(self.worlds, lambda w: [j.bodyB for j in w.joints])
-        starts = _addresses(self.worlds, lambda w: [j.bodyA for j in w.joints])
-        joints = _addresses(self.worlds, lambda w: w.joints)
-        # Objects holding floats are aligned to 4 bytes or more (the C++ ABI), so every
-        # address is a whole number of float32 words from the lowest.
-        every = np.concatenate([hulls, ends, starts, joints], axis=1)
-        base = int(every.min())
-        last_word = int(every.max()) - base + max(dataclasses.astuple(layout))
-        self._memory = memory_view(base, last_word // 4 + 1)
+        self._fields = np.stack([self._field_addresses(world) for world in self.worlds])
+        self._references = np.zeros((len(self.worlds), 8), dtype=np.float32)
+        for row, world in enumerate(self.worlds):
+            self._references[row, :4] = [joint.GetReferenceAngle() for joint in world.joints]
+        self._view()
+        self.select(np.arange(len(self.worlds)))
+
+    def _field_addresses(self, world: WalkerWorld) -> np.ndarray:
+        """The byte addresses of the 22 words a step reads and the 8 it writes in ``world``.
+
+        Read: the hull's six fields, then the joints' end bodies' angles and spins, then
+        their start bodies' (so that ends minus starts is angles, then speeds).  Written:
+        the joints' motor speeds, then their maximal torques.
+        """
+        layout = self.layout
+        hull = address(world.hull)
+        ends = np.array([address(joint.bodyB) for joint in world.joints])
+        starts = np.array([address(joint.bodyA) for joint in world.joints])
+        joints = np.array([address(joint) for joint in world.joints])
         hull_fields = [layout.body_angle, layout.body_angular_velocity, layout.body_velocity_x,
                        layout.body_velocity_y, layout.body_position_x, layout.body_position_y]
-        # Gathered: the hull's six fields, then the joints' end bodies' angles and spins,
-        # then their start bodies' (so that ends minus starts is angles, then speeds).
-        self._reads = (np.concatenate([
-            hulls + np.array(hull_fields),
+        return np.concatenate([
+            hull + np.array(hull_fields),
             ends + layout.body_angle, ends + layout.body_angular_velocity,
             starts + layout.body_angle, starts + layout.body_angular_velocity,
-        ], axis=1) - base) // 4
-        self._writes = (np.concatenate(
-            [joints + layout.joint_motor_speed, joints + layout.joint_max_motor_torque], axis=1
-        ) - base) // 4
-        self._references = np.zeros((len(self.worlds), 8), dtype=np.float32)
-        self._references[:, :4] = [[j.GetReferenceAngle() for j in w.joints] for w in self.worlds]
-        self.select(np.arange(len(self.worlds)))
+            joints + layout.joint_motor_speed, joints + layout.joint_max_motor_torque,
+        ]).astype(np.int64)
+
+    def _view(self) -> None:
+        """One float32 view over the memory of every row's fields, and each field's word in it."""
+        # Objects holding floats are aligned to 4 bytes or more (the C++ ABI) and so are
+        # the fields' offsets, so every field is a whole number of float32 words from the lowest.
+        base = int(self._fields.min())
+        self._memory = memory_view(base, (int(self._fields.max()) - base) // 4 + 1)
+        words = (self._fields - base) // 4
+        self._reads, self._writes = words[:, :22], words[:, 22:]
 
     def select(self, rows: np.ndarray) -> None:
         """Step only these worlds from now on (the others' episodes ended)."""
@@ -104,6 +119,19 @@ class MemoryWorlds:
         self._live_reads, self._live_writes = self._reads[rows], self._writes[rows]
         self._live_references = self._references[rows]
         self._live_worlds = [self.worlds[row].world for row in rows.tolist()]
+
+    def replace(self, rows: np.ndarray, worlds: Sequence[WalkerWorld]) -> None:
+        """Put new worlds in these rows (new episodes); the selection stays.
+
+        Only the new worlds' addresses are looked up (a few microseconds each); the
+        view is then remade over all rows, since a new world may lie outside the old one.
+        """
+        for row, world in zip(rows.tolist(), worlds):
+            self.worlds[row] = world
+            self._fields[row] = self._field_addresses(world)
+            self._references[row, :4] = [joint.GetReferenceAngle() for joint in world.joints]
+        self._view()
+        self.select(self._rows)
 
     def step(self, commands: np.ndarray) -> np.ndarray:
         """Set the live worlds' motors (n, 8: speeds, then maximal torques), step each once.
