@@ -4,6 +4,8 @@
     poet report --db run.sqlite --out report/
     poet render --db run.sqlite --env ID [--iteration N] --out walk.gif
     poet render --agent agent.npz --out walk.gif
+    poet eval --db run.sqlite --env ID [--iteration N] [--suite S] [--seeds N] [--out eval.csv]
+    poet eval --agent agent.npz [--suite S] [--seeds N] [--out eval.csv]
     poet export --db run.sqlite --env ID [--iteration N] --out agent.npz
     poet backup --db run.sqlite --out copy.sqlite
 
@@ -19,10 +21,11 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from analysis.run import AnalysisError
+from analysis.run import Agent, AnalysisError, agent_from_run, check_output, read_run
 from coordinator.storage import StoreError
 
 DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
+DEFAULT_SEEDS = 5  # poet eval: episodes per test
 
 
 def _int_at_least(minimum: int) -> Callable[[str], int]:
@@ -79,6 +82,13 @@ def _report_parser(commands) -> None:
     p.add_argument("--out", required=True, type=Path, help="folder for index.html and its PNG plots")
 
 
+def _agent_source(p: argparse.ArgumentParser) -> None:
+    """--db with --env [--iteration], or --agent: where the agent comes from."""
+    _db(p, required=False)
+    _agent_choice(p, env_required=False)
+    p.add_argument("--agent", type=Path, help="an agent file from poet export (instead of --db and --env)")
+
+
 def _render_parser(commands) -> None:
     p = commands.add_parser(
         "render",
@@ -87,9 +97,7 @@ def _render_parser(commands) -> None:
         "or an exported --agent file, walking its course, to an animated GIF with no display. Only .gif "
         "is supported (no maintained MP4 encoder is among the dependencies).",
     )
-    _db(p, required=False)
-    _agent_choice(p, env_required=False)
-    p.add_argument("--agent", type=Path, help="an agent file from poet export (instead of --db and --env)")
+    _agent_source(p)
     p.add_argument("--out", required=True, type=Path, help="the .gif to write (only GIF is supported)")
     p.add_argument("--max-steps", type=_int_at_least(1), help="episode step limit (default: the run's)")
     p.add_argument(
@@ -101,6 +109,35 @@ def _render_parser(commands) -> None:
     p.add_argument(
         "--fps", type=_int_at_least(1), help="frames per second (default: real time, 50 / --every)"
     )
+
+
+def _eval_parser(commands) -> None:
+    from analysis import evaluate, suites
+
+    p = commands.add_parser(
+        "eval",
+        help="an agent's scores on a named test suite over N seeds: a table, and CSV",
+        description=f"{evaluate.__doc__}\nSuites: {', '.join(suites.SUITES)} ({suites.DEFAULT_SUITE} is all "
+        f"of them).\n\n{suites.__doc__}",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _agent_source(p)
+    p.add_argument(
+        "--suite", choices=list(suites.SUITES), default=suites.DEFAULT_SUITE, help="the tests (default: full)"
+    )
+    p.add_argument(
+        "--seeds",
+        type=_int_at_least(1),
+        default=DEFAULT_SEEDS,
+        help=f"seeds 0..N-1 per test (default {DEFAULT_SEEDS})",
+    )
+    p.add_argument(
+        "--max-steps",
+        type=_int_at_least(1),
+        help="step limit of every episode (default: 2000 on obstacle courses, gymnasium's own limits "
+        "for its walkers)",
+    )
+    p.add_argument("--out", type=Path, help="a .csv file for every episode's result")
 
 
 def _export_parser(commands) -> None:
@@ -137,7 +174,7 @@ def parser() -> argparse.ArgumentParser:
         prog="poet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     commands = p.add_subparsers(dest="command", required=True)
-    for add in (_status_parser, _report_parser, _render_parser, _export_parser, _backup_parser):
+    for add in (_status_parser, _report_parser, _render_parser, _eval_parser, _export_parser, _backup_parser):
         add(commands)
     return p
 
@@ -163,17 +200,22 @@ def _check_agent_source(args: argparse.Namespace) -> None:
         raise AnalysisError("give --db and --env (or --agent with an exported agent file)")
 
 
-def _render(args: argparse.Namespace) -> str:
+def _agent(args: argparse.Namespace) -> Agent:
+    """The agent that --agent, or --db with --env [--iteration], names."""
     from analysis.export import load_agent
-    from analysis.render import render, render_from_run
 
     _check_agent_source(args)
-    options = {"max_steps": args.max_steps, "every": args.every, "fps": args.fps}
     if args.agent is not None:
-        agent = load_agent(args.agent)
-        walk = render(agent, args.out, **options)
-    else:
-        walk = render_from_run(args.db, args.env, args.iteration, args.out, **options)
+        return load_agent(args.agent)
+    with read_run(args.db) as store:
+        return agent_from_run(store, args.env, args.iteration)
+
+
+def _render(args: argparse.Namespace) -> str:
+    from analysis.render import VIDEO_SUFFIXES, render
+
+    check_output(args.out, VIDEO_SUFFIXES, "a video")
+    walk = render(_agent(args), args.out, max_steps=args.max_steps, every=args.every, fps=args.fps)
     recorded = (
         ""
         if walk.agent.score is None or walk.max_steps != walk.agent.max_steps
@@ -183,6 +225,19 @@ def _render(args: argparse.Namespace) -> str:
         f"wrote {args.out}: {walk.agent.describe()}, {walk.steps} steps, score {walk.score:.2f}{recorded}, "
         f"reached end: {walk.reached_end}"
     )
+
+
+def _eval(args: argparse.Namespace) -> str:
+    from analysis.evaluate import evaluate, format_table, write_csv
+
+    if args.out is not None:
+        check_output(args.out, (".csv",), "an evaluation")
+    (evaluation,) = evaluate([_agent(args)], args.suite, args.seeds, args.max_steps)
+    lines = [format_table(evaluation)]
+    if args.out is not None:
+        write_csv([evaluation], args.out)
+        lines.append(f"wrote {args.out}: {len(evaluation.episodes)} episodes")
+    return "\n".join(lines)
 
 
 def _export(args: argparse.Namespace) -> str:
@@ -199,7 +254,14 @@ def _backup(args: argparse.Namespace) -> str:
     return backup(args.db, args.out).describe()
 
 
-COMMANDS = {"status": _status, "report": _report, "render": _render, "export": _export, "backup": _backup}
+COMMANDS = {
+    "status": _status,
+    "report": _report,
+    "render": _render,
+    "eval": _eval,
+    "export": _export,
+    "backup": _backup,
+}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,7 @@ import numpy as np
 from PIL import Image
 
 import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
-from analysis.run import Agent, agent_from_run, check_output, read_run, write_atomically
+from analysis.run import Agent, check_output, write_atomically
 from worker.policy import BatchedPolicy
 from worker.walker_world import FPS
 
@@ -83,19 +83,14 @@ def write_gif(walk: Walk, out: Path, fps: float) -> None:
     write_atomically(out, write)
 
 
+VIDEO_SUFFIXES = (".gif",)
+
+
 def render(
     agent: Agent, out: Path, every: int, max_steps: int | None = None, fps: float | None = None
 ) -> Walk:
     """Render ``agent`` on its course to the GIF ``out``; the episode's outcome is returned."""
-    check_output(out, (".gif",), "a video")
+    check_output(out, VIDEO_SUFFIXES, "a video")
     walk = Walk(agent, max_steps or agent.max_steps, every)
     write_gif(walk, out, fps or FPS / every)
     return walk
-
-
-def render_from_run(db: Path, env_id: int, iteration: int | None, out: Path, **options) -> Walk:
-    """``render`` for the agent of ``env_id`` in the run ``db`` (latest or at ``iteration``)."""
-    check_output(out, (".gif",), "a video")
-    with read_run(db) as store:
-        agent = agent_from_run(store, env_id, iteration)
-    return render(agent, out, **options)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from analysis import plots
 from analysis.run import AnalysisError, read_run
-from analysis.summary import EnvSummary, RunSummary, difficulty_counts, summarize
+from analysis.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
 from coordinator.environments import DIFFICULTY_CLASSES
 from protocol.encoding import SOLVED_SCORE
 
@@ -74,19 +74,6 @@ def _note(text: str) -> str:
 
 def _section(title: str, *parts: str) -> str:
     return f"<h2>{_e(title)}</h2>\n" + "\n".join(parts)
-
-
-def genes_text(env: EnvSummary) -> str:
-    """An encoding in words, e.g. ``roughness 0.52, gap 0.0-0.8``; ``flat`` when no gene is set."""
-    encoding = env.encoding
-    parts = [f"roughness {encoding.roughness:.2f}"] if encoding.roughness else []
-    for gene, name in (("stump_height", "stump"), ("gap_width", "gap"), ("step_height", "stairs")):
-        interval = getattr(encoding, gene)
-        if interval:
-            parts.append(f"{name} {interval[0]:.1f}-{interval[1]:.1f}")
-    if encoding.step_height is not None:
-        parts[-1] += f" x{encoding.step_number} steps"
-    return ", ".join(parts) or "flat"
 
 
 # ------------------------------------------------------------------ sections
@@ -240,7 +227,7 @@ def _environment_row(env: EnvSummary, out: Path) -> tuple[object, ...]:
         "-" if env.parent_id is None else env.parent_id,
         env.created,
         "-" if env.archived is None else env.archived,
-        f"{genes_text(env)} (seed {env.seed})",
+        f"{genes_text(env.encoding)} (seed {env.seed})",
         env.difficulty_class or "-",
         env.latest_score,
         env.best_score,

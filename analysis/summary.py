@@ -188,3 +188,15 @@ def difficulty_counts(envs: list[EnvSummary]) -> dict[str | None, int]:
     for env in envs:
         counts[env.difficulty_class] += 1
     return counts
+
+
+def genes_text(encoding: EnvEncoding) -> str:
+    """An encoding in words, e.g. ``roughness 0.52, gap 0.0-0.8``; ``flat`` when no gene is set."""
+    parts = [f"roughness {encoding.roughness:.2f}"] if encoding.roughness else []
+    for gene, name in (("stump_height", "stump"), ("gap_width", "gap"), ("step_height", "stairs")):
+        interval = getattr(encoding, gene)
+        if interval:
+            parts.append(f"{name} {interval[0]:.1f}-{interval[1]:.1f}")
+    if encoding.step_height is not None:
+        parts[-1] += f" x{encoding.step_number} steps"
+    return ", ".join(parts) or "flat"

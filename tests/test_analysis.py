@@ -10,6 +10,7 @@ loader snippet documented in ``analysis.export``.
 from __future__ import annotations
 
 import contextlib
+import csv
 import io
 import json
 import math
@@ -25,6 +26,7 @@ from dataclasses import dataclass
 from html.parser import HTMLParser
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from PIL import Image, ImageSequence
@@ -39,6 +41,8 @@ from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
+from worker.policy import BatchedPolicy
+from worker.rollout import rollout
 
 LIVE_AFTER_ITERATION = 3
 SMALL_RUN = [
@@ -373,6 +377,87 @@ def test_export_help_prints_the_loader_snippet() -> None:
     assert 'gymnasium.make("poet/ObstacleCourse-v0"' in loader_snippet()
 
 
+# ------------------------------------------------------------------ eval
+
+
+def _gymnasium_episode(theta: np.ndarray, gym_id: str, seed: int, max_steps: int) -> tuple[float, int]:
+    """Score and steps of the controller on gymnasium's own walker, stepped here directly."""
+    env = gym.make(gym_id, max_episode_steps=max_steps)
+    policy = BatchedPolicy(theta)
+    observation, _ = env.reset(seed=seed)
+    total, steps, done = 0.0, 0, False
+    while not done:
+        observation, reward, terminated, truncated, _ = env.step(policy.act(observation[None])[0])
+        total, steps, done = total + float(reward), steps + 1, terminated or truncated
+    return total, steps
+
+
+def _csv_rows(path: Path) -> list[dict[str, str]]:
+    with path.open(newline="", encoding="utf-8") as file:
+        return list(csv.DictReader(file))
+
+
+def test_eval_scores_an_agent_on_gymnasiums_walkers_and_on_its_genes(run: Run, tmp_path: Path) -> None:
+    out = tmp_path / "eval.csv"
+    code, text, err = poet(
+        "eval",
+        "--db",
+        run.db,
+        "--env",
+        0,
+        "--suite",
+        "gymnasium",
+        "--seeds",
+        2,
+        "--max-steps",
+        60,
+        "--out",
+        out,
+    )
+    assert code == 0, err
+    ((theta, encoding),) = _query(
+        run.db, "SELECT theta, encoding FROM pairs JOIN environments USING (env_id) WHERE env_id = 0"
+    )
+    theta = np.frombuffer(theta, dtype="<f8")
+    rows = _csv_rows(out)
+    tests = ("own genes", "BipedalWalker-v3", "BipedalWalkerHardcore-v3")
+    assert [(row["test"], int(row["seed"])) for row in rows] == [(t, s) for t in tests for s in (0, 1)]
+    for row in rows:
+        seed = int(row["seed"])
+        if row["group"] == "gymnasium":
+            expected = _gymnasium_episode(theta, row["test"], seed, 60)
+        else:
+            result = rollout(theta, json.loads(encoding), seed, 60)
+            expected = (result.reward, result.steps)
+        assert (float(row["score"]), int(row["steps"]), row["max_steps"]) == (*expected, "60"), row
+    hardcore = np.mean([float(row["score"]) for row in rows if row["test"] == tests[2]])
+    assert re.search(rf"^BipedalWalkerHardcore-v3 +gymnasium +{hardcore:.1f} ", text, re.MULTILINE), text
+    assert f"wrote {out}: 6 episodes" in text
+
+
+def test_eval_of_an_exported_agent_equals_eval_from_the_run(run: Run, tmp_path: Path) -> None:
+    env_id, iteration, _, _ = _last_snapshot(run.db)
+    agent = tmp_path / "agent.npz"
+    assert poet("export", "--db", run.db, "--env", env_id, "--iteration", iteration, "--out", agent)[0] == 0
+    options = ("--suite", "table2", "--seeds", 1, "--max-steps", 60)
+    from_run = poet(
+        "eval",
+        "--db",
+        run.db,
+        "--env",
+        env_id,
+        "--iteration",
+        iteration,
+        *options,
+        "--out",
+        tmp_path / "a.csv",
+    )
+    from_file = poet("eval", "--agent", agent, *options, "--out", tmp_path / "b.csv")
+    assert from_run[0] == from_file[0] == 0, from_run[2] + from_file[2]
+    assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
+    assert len(_csv_rows(tmp_path / "a.csv")) == 8  # own genes and Table 2's seven
+
+
 def _readme_section(title: str) -> str:
     text = (Path(__file__).parents[1] / "README.md").read_text(encoding="utf-8")
     return text.split(f"\n## {title}\n", 1)[1].split("\n## ", 1)[0]
@@ -454,6 +539,16 @@ BAD_INPUTS = {
     ),
     "render without env": (("render", "--db", "{db}", "--out", "{tmp}/w.gif"), "give --db and --env"),
     "bad env id": (("export", "--db", "{db}", "--env", "x", "--out", "{tmp}/a.npz"), "expected an integer"),
+    "eval suffix": (
+        ("eval", "--db", "{db}", "--env", "0", "--out", "{tmp}/e.txt"),
+        "an evaluation is written as .csv only (got .txt)",
+    ),
+    "eval agent and db": (
+        ("eval", "--agent", "{foreign}", "--db", "{db}", "--env", "0"),
+        "either --agent or --db",
+    ),
+    "eval unknown suite": (("eval", "--agent", "{foreign}", "--suite", "easy"), "invalid choice: 'easy'"),
+    "eval no seeds": (("eval", "--agent", "{foreign}", "--seeds", "0"), "expected an integer >= 1"),
 }
 
 
