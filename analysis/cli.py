@@ -7,6 +7,7 @@
     poet eval --db run.sqlite --env ID [--iteration N] [--suite S] [--seeds N] [--out eval.csv]
     poet eval --agent agent.npz [--suite S] [--seeds N] [--out eval.csv]
     poet export --db run.sqlite --env ID [--iteration N] --out agent.npz
+    poet export-metrics --db run.sqlite --out metrics/ [--tensorboard]
     poet backup --db run.sqlite --out copy.sqlite
 
 Bad inputs (a missing or foreign database, an unknown environment, an unusable
@@ -22,6 +23,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from analysis.run import Agent, AnalysisError, agent_from_run, check_output, read_run
+from coordinator.metrics import MetricsError
 from coordinator.storage import StoreError
 
 DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
@@ -154,6 +156,29 @@ def _export_parser(commands) -> None:
     p.add_argument("--out", required=True, type=Path, help="the .npz file to write")
 
 
+def _export_metrics_parser(commands) -> None:
+    from coordinator import metrics
+
+    p = commands.add_parser(
+        "export-metrics",
+        help="per-iteration metrics as CSV, and TensorBoard event files with --tensorboard",
+        description=metrics.__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _db(p)
+    p.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="the folder for metrics.csv and scores.csv (made if missing; its metrics files are replaced)",
+    )
+    p.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help=f"TensorBoard event files too (the tensorboard extra: {metrics.TENSORBOARD_EXTRA})",
+    )
+
+
 def _backup_parser(commands) -> None:
     from coordinator.storage import backup
 
@@ -174,7 +199,15 @@ def parser() -> argparse.ArgumentParser:
         prog="poet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     commands = p.add_subparsers(dest="command", required=True)
-    for add in (_status_parser, _report_parser, _render_parser, _eval_parser, _export_parser, _backup_parser):
+    for add in (
+        _status_parser,
+        _report_parser,
+        _render_parser,
+        _eval_parser,
+        _export_parser,
+        _export_metrics_parser,
+        _backup_parser,
+    ):
         add(commands)
     return p
 
@@ -248,6 +281,16 @@ def _export(args: argparse.Namespace) -> str:
     return f"wrote {args.out}: {agent.describe()}{score}"
 
 
+def _export_metrics(args: argparse.Namespace) -> str:
+    from coordinator.metrics import METRICS_CSV, SCORES_CSV, check_options, export_metrics
+
+    check_options(args.out, args.tensorboard)
+    with read_run(args.db) as store:
+        count = export_metrics(store, args.out, args.tensorboard)
+    events = " and TensorBoard event files" if args.tensorboard else ""
+    return f"wrote {args.out}: {count} iterations in {METRICS_CSV}, {SCORES_CSV}{events}"
+
+
 def _backup(args: argparse.Namespace) -> str:
     from coordinator.storage.backup import backup
 
@@ -260,6 +303,7 @@ COMMANDS = {
     "render": _render,
     "eval": _eval,
     "export": _export,
+    "export-metrics": _export_metrics,
     "backup": _backup,
 }
 
@@ -268,7 +312,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         print(COMMANDS[args.command](args))
-    except (StoreError, AnalysisError) as error:
+    except (StoreError, AnalysisError, MetricsError) as error:
         print(f"poet {args.command}: {error}", file=sys.stderr)
         return 2
     return 0

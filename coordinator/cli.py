@@ -21,6 +21,8 @@ from dataclasses import asdict, fields
 from pathlib import Path
 
 from coordinator.config import PRESETS, ConfigError, PoetConfig, build_config, load_toml
+from coordinator.metrics import LiveMetrics, MetricsError
+from coordinator.metrics import check_options as check_metrics_options
 from coordinator.poet import Poet
 from coordinator.progress import Progress
 from coordinator.security import SecretSource, security_summary, worker_command
@@ -134,6 +136,18 @@ def parser() -> argparse.ArgumentParser:
     security.add_argument(
         "--max-workers", type=int, default=DEFAULT_MAX_WORKERS, help="most worker processes the run admits"
     )
+    tracking = p.add_argument_group("tracking (see README, Looking at a run)")
+    tracking.add_argument(
+        "--metrics-dir",
+        type=Path,
+        metavar="DIR",
+        help="write per-iteration metrics (metrics.csv, scores.csv) there as iterations are committed",
+    )
+    tracking.add_argument(
+        "--tensorboard",
+        action="store_true",
+        help="TensorBoard event files in --metrics-dir too (needs the tensorboard extra)",
+    )
     group = p.add_argument_group("POET and ES settings (defaults: the preset's)")
     for f in fields(PoetConfig):
         kind = {"int": int, "float": float}.get(str(f.type), str)
@@ -189,6 +203,7 @@ def _check_args(args: argparse.Namespace) -> None:
         )
     if args.insecure and args.secret_file:
         raise ConfigError("--insecure and --secret-file: choose one")
+    check_metrics_options(args.metrics_dir, args.tensorboard)
 
 
 def _stop_on_sigterm() -> None:
@@ -252,7 +267,7 @@ def _start(args: argparse.Namespace) -> int:
         try:
             secret.keep()
             return _run(args, config, stored, service, secret, lock)
-        except (SecretError, StoreError, OSError) as error:
+        except (SecretError, StoreError, OSError, MetricsError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 1
         finally:
@@ -282,6 +297,11 @@ def _run(
     lock: WriterLock,
 ) -> int:
     store = _open_store(args, config, stored, lock)
+    try:
+        metrics = LiveMetrics(args.metrics_dir, args.tensorboard, store) if args.metrics_dir else None
+    except MetricsError:
+        store.close()
+        raise
     _announce(args, service, secret)
     workers = LocalWorkers(
         service.local_endpoint,
@@ -297,6 +317,8 @@ def _run(
     def on_iteration(summary) -> None:
         _keep_bans(store, service)
         store.set_live(service.worker_count, args.listen, security, dict(service.counters))
+        if metrics is not None:
+            metrics.update()
         progress(summary)
 
     poet: Poet | None = None
@@ -326,6 +348,8 @@ def _run(
         return 1
     finally:
         workers.stop()
+        if metrics is not None:
+            metrics.close()
         _close_store(store, service)
 
 

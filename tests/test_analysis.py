@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import csv
-import io
 import json
 import math
 import os
@@ -30,9 +29,10 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from PIL import Image, ImageSequence
+from poet_command import poet
 
 from analysis import plots
-from analysis.cli import main, parser
+from analysis.cli import parser
 from analysis.export import load_agent, loader_snippet
 from analysis.render import expected_frames
 from analysis.run import read_run
@@ -81,17 +81,6 @@ def _read_until_iteration(proc: subprocess.Popen, iteration: int) -> list[str]:
             return lines
     tail = "".join(lines)[-3000:]
     pytest.fail(f"coordinator ended before iteration {iteration}:\n{tail}")
-
-
-def poet(*args: object) -> tuple[int, str, str]:
-    """``poet ARGS`` in this process: (exit status, stdout, stderr)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        try:
-            code = main([str(arg) for arg in args])
-        except SystemExit as exit:  # argparse's usage errors
-            code = exit.code
-    return code, out.getvalue(), err.getvalue()
 
 
 @pytest.fixture(scope="module")
