@@ -3,7 +3,8 @@
     poet status --db run.sqlite [--json]
     poet report --db run.sqlite --out report/
     poet render --db run.sqlite --env ID [--iteration N] --out walk.gif
-    poet render --agent agent.npz --out walk.gif
+    poet render --agent agent.npz --out walk.mp4
+    poet render --db run.sqlite --active [--iteration N] --out pairs.mp4
     poet eval --db run.sqlite --env ID [--iteration N] [--suite S] [--seeds N] [--out eval.csv]
     poet eval --agent agent.npz [--suite S] [--seeds N] [--out eval.csv]
     poet export --db run.sqlite --env ID [--iteration N] --out agent.npz
@@ -22,7 +23,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from analysis.run import Agent, AnalysisError, agent_from_run, check_output, read_run
+from analysis.run import Agent, AnalysisError, active_agents, agent_from_run, check_output, read_run
 from coordinator.metrics import MetricsError
 from coordinator.storage import StoreError
 
@@ -92,15 +93,23 @@ def _agent_source(p: argparse.ArgumentParser) -> None:
 
 
 def _render_parser(commands) -> None:
+    from analysis import video
+
     p = commands.add_parser(
         "render",
-        help="a GIF of an agent walking its course (only .gif is supported)",
+        help="a GIF or MP4 of an agent walking its course, or of every active pair side by side",
         description="Renders the agent of --env (its latest parameters, or its snapshot at --iteration), "
-        "or an exported --agent file, walking its course, to an animated GIF with no display. Only .gif "
-        "is supported (no maintained MP4 encoder is among the dependencies).",
+        "or an exported --agent file, walking its course, with no display; or, with --active, every "
+        "active pair of the run (or every pair active at --iteration, from its snapshots) side by side "
+        f"in a grid. --out .gif needs nothing more; .mp4 needs the video extra: {video.VIDEO_EXTRA}.",
     )
     _agent_source(p)
-    p.add_argument("--out", required=True, type=Path, help="the .gif to write (only GIF is supported)")
+    p.add_argument(
+        "--active",
+        action="store_true",
+        help="every active pair side by side in a grid (with --db, not --env)",
+    )
+    p.add_argument("--out", required=True, type=Path, help="the .gif or .mp4 to write")
     p.add_argument("--max-steps", type=_int_at_least(1), help="episode step limit (default: the run's)")
     p.add_argument(
         "--every",
@@ -245,9 +254,12 @@ def _agent(args: argparse.Namespace) -> Agent:
 
 
 def _render(args: argparse.Namespace) -> str:
-    from analysis.render import VIDEO_SUFFIXES, render
+    from analysis.render import render
+    from analysis.video import check_video_output
 
-    check_output(args.out, VIDEO_SUFFIXES, "a video")
+    check_video_output(args.out)
+    if args.active:
+        return _render_active(args)
     walk = render(_agent(args), args.out, max_steps=args.max_steps, every=args.every, fps=args.fps)
     recorded = (
         ""
@@ -258,6 +270,22 @@ def _render(args: argparse.Namespace) -> str:
         f"wrote {args.out}: {walk.agent.describe()}, {walk.steps} steps, score {walk.score:.2f}{recorded}, "
         f"reached end: {walk.reached_end}"
     )
+
+
+def _render_active(args: argparse.Namespace) -> str:
+    from analysis.render import render_grid
+
+    if args.db is None or args.env is not None or args.agent is not None:
+        raise AnalysisError("--active: give --db (and optionally --iteration), not --env or --agent")
+    with read_run(args.db) as store:
+        agents = active_agents(store, args.iteration)
+    walks = render_grid(agents, args.out, max_steps=args.max_steps, every=args.every, fps=args.fps)
+    outcomes = "; ".join(
+        f"env {w.agent.env_id}: {w.steps} steps, score {w.score:.2f}, reached end: {w.reached_end}"
+        for w in walks
+    )
+    when = "latest agents" if args.iteration is None else f"snapshots at iteration {args.iteration}"
+    return f"wrote {args.out}: {len(walks)} pairs side by side ({when}); {outcomes}"
 
 
 def _eval(args: argparse.Namespace) -> str:

@@ -1,29 +1,37 @@
-"""``poet render``: an agent walking its course, as an animated GIF, with no display.
+"""``poet render``: agents walking their courses, as an animated GIF or an MP4, with no display.
 
 Frames come from the environment's own ``render()`` (pygame surfaces, gymnasium's
 600x400 view), so the video shows exactly the episode the run scores: the same
-course, the same deterministic controller, the same step limit.  Only GIF is
-written: no maintained MP4 encoder is among the project's dependencies, and GIF
-needs nothing beyond Pillow.  Every ``every``-th step becomes a frame (plus the
-first and the last), so a 2000-step episode stays a few hundred frames; the default
-frame rate plays it in real time.  Consecutive identical frames are merged by the
-GIF writer into one longer frame.
+course, the same deterministic controller, the same step limit.  Every ``every``-th
+step becomes a frame (plus the first and the last), so a 2000-step episode stays a
+few hundred frames; the default frame rate plays it in real time.  ``analysis.video``
+encodes them (MP4 needs the ``video`` extra).
+
+A grid puts several agents side by side (every active pair of a run): each tile is a
+walk at half size, labelled with its environment; a walk that ended holds its last
+frame until the longest one ends.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import math
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 
 import gymnasium
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageDraw
 
 import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
-from analysis.run import Agent, check_output, write_atomically
+from analysis.run import Agent
+from analysis.video import write_video
 from worker.policy import BatchedPolicy
-from worker.walker_world import FPS
+from worker.walker_world import FPS, VIEWPORT_H, VIEWPORT_W
+
+TILE = (VIEWPORT_W // 2, VIEWPORT_H // 2)  # (width, height) of a grid's tile
+LABEL = (0, 0, 0)
 
 
 @dataclass
@@ -71,26 +79,56 @@ def expected_frames(steps: int, every: int) -> int:
     return 1 + steps // every + (1 if steps % every else 0)
 
 
-def write_gif(walk: Walk, out: Path, fps: float) -> None:
-    """Encode ``walk``'s frames into the GIF ``out`` as they are produced (no RGB frames are kept)."""
-    images = (Image.fromarray(frame) for frame in walk.frames())
-    duration = round(1000.0 / fps)
-
-    def write(path: Path) -> None:
-        first = next(images)
-        first.save(path, format="GIF", save_all=True, append_images=images, duration=duration, loop=0)
-
-    write_atomically(out, write)
+def frame_rate(every: int, fps: int | None) -> Fraction:
+    """``fps``, or real time: the walker's 50 steps per second over a frame every ``every`` steps."""
+    return Fraction(fps) if fps else Fraction(FPS, every)
 
 
-VIDEO_SUFFIXES = (".gif",)
-
-
-def render(
-    agent: Agent, out: Path, every: int, max_steps: int | None = None, fps: float | None = None
-) -> Walk:
-    """Render ``agent`` on its course to the GIF ``out``; the episode's outcome is returned."""
-    check_output(out, VIDEO_SUFFIXES, "a video")
+def render(agent: Agent, out: Path, every: int, max_steps: int | None = None, fps: int | None = None) -> Walk:
+    """Render ``agent`` on its course to ``out`` (.gif or .mp4); the episode's outcome is returned."""
     walk = Walk(agent, max_steps or agent.max_steps, every)
-    write_gif(walk, out, fps or FPS / every)
+    write_video(walk.frames(), out, frame_rate(every, fps))
     return walk
+
+
+def grid_shape(count: int) -> tuple[int, int]:
+    """(rows, columns) of a grid for ``count`` tiles: as square as can be, wider than tall."""
+    columns = math.ceil(math.sqrt(count))
+    return math.ceil(count / columns), columns
+
+
+def _tile(frame: np.ndarray, label: str) -> Image.Image:
+    image = Image.fromarray(frame).resize(TILE, Image.Resampling.BOX)
+    ImageDraw.Draw(image).text((6, 4), label, fill=LABEL)
+    return image
+
+
+def grid_frames(walks: Sequence[Walk]) -> Iterator[np.ndarray]:
+    """Frames of every walk tiled in a grid, row by row; an ended walk holds its last frame."""
+    rows, columns = grid_shape(len(walks))
+    streams = [walk.frames() for walk in walks]
+    labels = [
+        walk.agent.describe() if walk.agent.env_id is None else f"env {walk.agent.env_id}" for walk in walks
+    ]
+    tiles: list[Image.Image | None] = [None] * len(walks)
+    canvas = Image.new("RGB", (columns * TILE[0], rows * TILE[1]), (255, 255, 255))
+    while True:
+        advanced = False
+        for i, stream in enumerate(streams):
+            frame = next(stream, None)
+            if frame is not None:
+                tiles[i], advanced = _tile(frame, labels[i]), True
+        if not advanced:
+            return
+        for i, tile in enumerate(tiles):
+            canvas.paste(tile, ((i % columns) * TILE[0], (i // columns) * TILE[1]))
+        yield np.asarray(canvas).copy()
+
+
+def render_grid(
+    agents: Sequence[Agent], out: Path, every: int, max_steps: int | None = None, fps: int | None = None
+) -> list[Walk]:
+    """Render ``agents`` side by side to ``out``; each walk's outcome is returned."""
+    walks = [Walk(agent, max_steps or agent.max_steps, every) for agent in agents]
+    write_video(grid_frames(walks), out, frame_rate(every, fps))
+    return walks

@@ -157,6 +157,22 @@ def agent_from_run(store: RunStore, env_id: int, iteration: int | None = None) -
     )
 
 
+def active_agents(store: RunStore, iteration: int | None = None) -> list[Agent]:
+    """Every active pair's latest agent, or the snapshots at ``iteration`` (of the pairs active then)."""
+    if iteration is None:
+        sql, params = "SELECT env_id FROM environments WHERE archived_iteration IS NULL ORDER BY env_id", []
+    else:
+        sql, params = "SELECT env_id FROM snapshots WHERE iteration = ? ORDER BY env_id", [iteration]
+    env_ids = [row[0] for row in store.db.execute(sql, params)]
+    if not env_ids:
+        taken = sorted({row[0] for row in store.db.execute("SELECT iteration FROM snapshots")})
+        what = "no environment yet" if iteration is None else f"no snapshot at iteration {iteration}"
+        raise AnalysisError(
+            f"{store.path}: {what} (snapshot iterations: {', '.join(map(str, taken)) or 'none'})"
+        )
+    return [agent_from_run(store, env_id, iteration) for env_id in env_ids]
+
+
 def check_output(path: Path, suffixes: tuple[str, ...], what: str) -> Path:
     """``path`` if it names a file with one of ``suffixes`` in an existing folder; else why not."""
     if path.suffix.lower() not in suffixes:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -32,6 +33,7 @@ from PIL import Image, ImageSequence
 from poet_command import poet
 
 from analysis import plots
+from analysis import render as render_module
 from analysis.cli import parser
 from analysis.export import load_agent, loader_snippet
 from analysis.render import expected_frames
@@ -289,6 +291,89 @@ def test_render_latest_agent_and_exported_agent_alike(run: Run, tmp_path: Path) 
     assert (tmp_path / "db.gif").read_bytes() == (tmp_path / "file.gif").read_bytes()
 
 
+NO_VIDEO_EXTRA = (
+    "the video extra is not installed (pip install -e '.[video]'): no MP4 was written and decoded"
+)
+
+
+def _mp4_frames(path: Path) -> list[np.ndarray]:
+    import av
+
+    with av.open(str(path)) as container:
+        return [frame.to_ndarray(format="rgb24") for frame in container.decode(video=0)]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("av") is None, reason=NO_VIDEO_EXTRA)
+def test_render_an_mp4_that_decodes_to_the_expected_frames(run: Run, tmp_path: Path) -> None:
+    env_id, iteration, score, steps = _last_snapshot(run.db)
+    mp4 = tmp_path / "walk.mp4"
+    code, out, err = poet(
+        "render", "--db", run.db, "--env", env_id, "--iteration", iteration, "--out", mp4, "--every", 3
+    )
+    assert code == 0, err
+    assert f"score {score:.2f} (recorded {score:.2f})" in out
+    frames = _mp4_frames(mp4)
+    assert len(frames) == expected_frames(steps, 3) and frames[0].shape == (400, 600, 3)
+    gif = tmp_path / "walk.gif"
+    assert (
+        poet("render", "--db", run.db, "--env", env_id, "--iteration", iteration, "--out", gif, "--every", 3)[
+            0
+        ]
+        == 0
+    )
+    first = _frames(gif)[0].astype(int)
+    assert np.abs(frames[0].astype(int) - first).mean() < 8, "the MP4's first frame is not the walk's"
+
+
+def test_mp4_without_the_extra_is_refused_in_one_line(
+    run: Run, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name: None)
+    code, out, err = poet("render", "--db", run.db, "--env", 0, "--out", tmp_path / "w.mp4")
+    assert code == 2 and "MP4 needs the video extra: pip install 'poet-zenoh[video]'" in err and out == ""
+
+
+def _episode_steps(db: Path, env_id: int, iteration: int | None) -> int:
+    """Steps of the pair's agent (latest, or its snapshot) on its course, from a rollout."""
+    if iteration is None:
+        ((theta,),) = _query(db, "SELECT theta FROM pairs WHERE env_id = ?", env_id)
+    else:
+        ((theta,),) = _query(
+            db, "SELECT theta FROM snapshots WHERE env_id = ? AND iteration = ?", env_id, iteration
+        )
+    ((encoding, seed),) = _query(db, "SELECT encoding, seed FROM environments WHERE env_id = ?", env_id)
+    return rollout(np.frombuffer(theta, dtype="<f8"), json.loads(encoding), seed, 60).steps
+
+
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+@pytest.mark.parametrize("iteration", [None, 3], ids=["latest", "snapshots"])
+def test_render_every_active_pair_side_by_side(
+    run: Run, tmp_path: Path, suffix: str, iteration: int | None
+) -> None:
+    if suffix == ".mp4" and importlib.util.find_spec("av") is None:
+        pytest.skip(NO_VIDEO_EXTRA)
+    where = (
+        "archived_iteration IS NULL"
+        if iteration is None
+        else f"env_id IN (SELECT env_id FROM snapshots WHERE iteration = {iteration})"
+    )
+    env_ids = [
+        row[0] for row in _query(run.db, f"SELECT env_id FROM environments WHERE {where} ORDER BY env_id")
+    ]
+    out = tmp_path / f"pairs{suffix}"
+    args = ("render", "--db", run.db, "--active", "--out", out, "--every", 4)
+    code, text, err = poet(*args, *(() if iteration is None else ("--iteration", iteration)))
+    assert code == 0, err
+    assert f"{len(env_ids)} pairs side by side" in text and len(env_ids) > 1
+    steps = [_episode_steps(run.db, env_id, iteration) for env_id in env_ids]
+    for env_id, n in zip(env_ids, steps):
+        assert f"env {env_id}: {n} steps" in text
+    frames = _mp4_frames(out) if suffix == ".mp4" else _frames(out)
+    rows, columns = render_module.grid_shape(len(env_ids))
+    assert len(frames) == max(expected_frames(n, 4) for n in steps)
+    assert frames[0].shape == (rows * 200, columns * 300, 3)
+
+
 # ------------------------------------------------------------------ export
 
 
@@ -492,9 +577,17 @@ BAD_INPUTS = {
         ("render", "--db", "{db}", "--env", "0", "--iteration", "1", "--out", "{tmp}/w.gif"),
         "no snapshot at iteration 1 (snapshot iterations of env 0: 0, 3;",
     ),
-    "mp4": (
-        ("render", "--db", "{db}", "--env", "0", "--out", "{tmp}/w.mp4"),
-        "a video is written as .gif only (got .mp4)",
+    "avi": (
+        ("render", "--db", "{db}", "--env", "0", "--out", "{tmp}/w.avi"),
+        "a video is written as .gif or .mp4 only (got .avi)",
+    ),
+    "active and env": (
+        ("render", "--db", "{db}", "--active", "--env", "0", "--out", "{tmp}/w.gif"),
+        "--active: give --db (and optionally --iteration), not --env or --agent",
+    ),
+    "active at no snapshot": (
+        ("render", "--db", "{db}", "--active", "--iteration", "1", "--out", "{tmp}/w.gif"),
+        "no snapshot at iteration 1 (snapshot iterations: 0, 3, 6)",
     ),
     "export suffix": (
         ("export", "--db", "{db}", "--env", "0", "--out", "{tmp}/a.txt"),

@@ -1,0 +1,80 @@
+"""RGB frames to a video file: GIF through Pillow, MP4 through PyAV (the optional ``video`` extra).
+
+Frames are encoded as they come, so no episode's frames are ever held in memory.
+GIF needs nothing beyond Pillow; it merges consecutive identical frames into one
+longer frame.  MP4 is H.264 (libx264, in PyAV's wheels; MPEG-4 part 2 where a build
+lacks it) in yuv420p at a constant frame rate: every frame is kept, and frame sizes
+must be even (600x400 and the grids' are).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from collections.abc import Iterable, Iterator
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from analysis.run import AnalysisError, check_output, write_atomically
+
+VIDEO_SUFFIXES = (".gif", ".mp4")
+VIDEO_EXTRA = "pip install 'poet-zenoh[video]' (PyAV)"
+MP4_CODECS = ("libx264", "mpeg4")
+
+
+def check_video_output(out: Path) -> Path:
+    """``out`` if a video can be written there: a .gif, or a .mp4 with the extra installed."""
+    check_output(out, VIDEO_SUFFIXES, "a video")
+    if out.suffix.lower() == ".mp4" and importlib.util.find_spec("av") is None:
+        raise AnalysisError(f"{out}: MP4 needs the video extra: {VIDEO_EXTRA}; or write a .gif")
+    return out
+
+
+def write_video(frames: Iterable[np.ndarray], out: Path, fps: Fraction) -> int:
+    """Encode ``frames`` (each (H, W, 3) uint8) into ``out`` by its suffix; returns how many there were."""
+    check_video_output(out)
+    counted = _Counted(frames)
+    write = _write_mp4 if out.suffix.lower() == ".mp4" else _write_gif
+    write_atomically(out, lambda path: write(iter(counted), path, fps))
+    return counted.count
+
+
+class _Counted:
+    """An iterable of frames that counts what it hands out."""
+
+    def __init__(self, frames: Iterable[np.ndarray]) -> None:
+        self.frames = frames
+        self.count = 0
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        for frame in self.frames:
+            self.count += 1
+            yield frame
+
+
+def _write_gif(frames: Iterator[np.ndarray], path: Path, fps: Fraction) -> None:
+    images = (Image.fromarray(frame) for frame in frames)
+    first = next(images)
+    duration = round(1000 / fps)
+    first.save(path, format="GIF", save_all=True, append_images=images, duration=duration, loop=0)
+
+
+def _write_mp4(frames: Iterator[np.ndarray], path: Path, fps: Fraction) -> None:
+    import av
+
+    first = next(frames)
+    codec = next(name for name in MP4_CODECS if name in av.codecs_available)
+    with av.open(str(path), mode="w", format="mp4") as container:
+        stream = container.add_stream(codec, rate=fps)
+        stream.height, stream.width = first.shape[:2]
+        stream.pix_fmt = "yuv420p"
+        for frame in _chain(first, frames):
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(frame, format="rgb24")))
+        container.mux(stream.encode(None))  # the frames the encoder still holds
+
+
+def _chain(first: np.ndarray, rest: Iterator[np.ndarray]) -> Iterator[np.ndarray]:
+    yield first
+    yield from rest
