@@ -1,7 +1,7 @@
 """``poet``: look at a run, running or finished (read-only access to its database).
 
     poet status --db run.sqlite [--json]
-    poet report --db run.sqlite --out report/
+    poet report --db run.sqlite --out report/ [--eval-suite S] [--eval-seeds N] [--max-solved N]
     poet render --db run.sqlite --env ID [--iteration N] --out walk.gif
     poet render --agent agent.npz --out walk.mp4
     poet render --db run.sqlite --active [--iteration N] --out pairs.mp4
@@ -29,6 +29,7 @@ from coordinator.storage import StoreError
 
 DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
 DEFAULT_SEEDS = 5  # poet eval: episodes per test
+DEFAULT_MAX_SOLVED = 12  # poet report: solved pairs shown walking and evaluated (a few seconds each)
 
 
 def _int_at_least(minimum: int) -> Callable[[str], int]:
@@ -74,15 +75,38 @@ def _status_parser(commands) -> None:
 
 
 def _report_parser(commands) -> None:
+    from analysis import suites
+
     p = commands.add_parser(
         "report",
         help="an HTML page with plots (opens from disk, no server)",
-        description="Writes OUT/index.html and its PNG plots: score curves, the environment tree with "
-        "transfers, rose plots of solved environments (Figure 5), Table 2 difficulty counts, transfer "
-        "statistics (4.3), a picture of the start of every course, config and throughput.",
+        description="Writes OUT/index.html and its images: score curves over the reproduction threshold "
+        "and the minimal criterion, the environment tree with transfers, rose plots of solved environments "
+        "(Figure 5), the solved environments' agents walking (animated GIFs) and on an eval suite (a table, "
+        "and eval.csv), Table 2 difficulty counts, transfer statistics (4.3), a picture of every whole "
+        "course, config and throughput.",
     )
     _db(p)
-    p.add_argument("--out", required=True, type=Path, help="folder for index.html and its PNG plots")
+    p.add_argument("--out", required=True, type=Path, help="folder for index.html and its images")
+    p.add_argument(
+        "--eval-suite",
+        choices=[*suites.SUITES, "none"],
+        default=suites.DEFAULT_SUITE,
+        help="the suite the solved agents are scored on (see poet eval; default full; none: no evaluation)",
+    )
+    p.add_argument(
+        "--eval-seeds",
+        type=_int_at_least(1),
+        default=1,
+        help="seeds 0..N-1 per test of the suite (default 1)",
+    )
+    p.add_argument(
+        "--max-solved",
+        type=_int_at_least(0),
+        default=DEFAULT_MAX_SOLVED,
+        help="solved environments shown walking and evaluated, most difficult first "
+        f"(default {DEFAULT_MAX_SOLVED})",
+    )
 
 
 def _agent_source(p: argparse.ArgumentParser) -> None:
@@ -231,7 +255,8 @@ def _status(args: argparse.Namespace) -> str:
 def _report(args: argparse.Namespace) -> str:
     from analysis.report import write_report
 
-    return f"wrote {write_report(args.db, args.out)}"
+    suite = None if args.eval_suite == "none" else args.eval_suite
+    return f"wrote {write_report(args.db, args.out, suite, args.eval_seeds, args.max_solved)}"
 
 
 def _check_agent_source(args: argparse.Namespace) -> None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,11 +21,13 @@ from matplotlib.ticker import MaxNLocator
 
 from analysis.summary import EnvSummary, PairTransfer
 from protocol.encoding import MAXIMA, SOLVED_SCORE, EnvEncoding
-from worker.course import build_course
-from worker.render import GROUND, OBSTACLE, OBSTACLE_EDGE, SKY
+from worker.course import FINISH_X, TERRAIN_STEP, Course, build_course
+from worker.render import FLAG, GROUND, OBSTACLE, OBSTACLE_EDGE, SKY
 
 DPI = 100
-COURSE_SAMPLE_M = 25.0
+COURSE_PANELS = 4  # the whole course (93 m) in four rows of some 23 m: each readable, none a strip
+COURSE_WIDTH_IN = 11.0
+MIN_PANEL_M = 3.0
 MAX_ROSES = 36
 ROSE_COLUMNS = 6
 ROSE_AXES = (
@@ -54,27 +57,51 @@ def _env_colors(envs: Sequence[EnvSummary]) -> dict[int, str]:
 # ------------------------------------------------------------------ score curves
 
 
-def score_curves(envs: Sequence[EnvSummary], path: Path) -> str:
-    """Every pair's recorded score against iteration; archived pairs dashed."""
+@dataclass(frozen=True)
+class Thresholds:
+    """The score levels a run's selection uses: reproduction, and the minimal criterion's band."""
+
+    reproduction: float
+    mc_lower: float
+    mc_upper: float
+
+
+def score_figure(envs: Sequence[EnvSummary], thresholds: Thresholds) -> Figure:
+    """Every pair's recorded score against iteration, archived pairs dashed, over the run's thresholds."""
     figure = Figure(figsize=(9, 4.5), layout="constrained")
     ax = figure.add_subplot()
     colors = _env_colors(envs)
+    ax.axhspan(
+        thresholds.mc_lower,
+        thresholds.mc_upper,
+        color="tab:green",
+        alpha=0.1,
+        label=f"minimal criterion [{thresholds.mc_lower:g}, {thresholds.mc_upper:g}]",
+    )
+    ax.axhline(
+        thresholds.reproduction,
+        color="tab:red",
+        linewidth=1.0,
+        linestyle="--",
+        label=f"reproduction threshold ({thresholds.reproduction:g})",
+    )
+    ax.axhline(SOLVED_SCORE, color="gray", linewidth=0.8, linestyle=":", label=f"solved ({SOLVED_SCORE:g})")
     for env in envs:
         iterations, scores = zip(*env.scores)
         style = "--" if env.archived is not None else "-"
         marker = "." if len(iterations) < 30 else None
         ax.plot(iterations, scores, style, marker=marker, color=colors[env.env_id], label=f"env {env.env_id}")
-    top = max(score for env in envs for _, score in env.scores)
-    if top >= SOLVED_SCORE / 2:
-        ax.axhline(
-            SOLVED_SCORE, color="gray", linewidth=0.8, linestyle=":", label=f"solved ({SOLVED_SCORE:g})"
-        )
     ax.set_xlabel("iteration")
     ax.set_ylabel("score (agent at the start of the iteration)")
     ax.grid(alpha=0.3)
     if len(envs) <= 20:
-        ax.legend(fontsize="small", ncols=2, loc="best")
-    return _save(figure, path)
+        ax.legend(fontsize="small", ncols=2, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return figure
+
+
+def score_curves(envs: Sequence[EnvSummary], thresholds: Thresholds, path: Path) -> str:
+    """``score_figure`` as a PNG."""
+    return _save(score_figure(envs, thresholds), path)
 
 
 # ------------------------------------------------------------------ environment tree
@@ -236,33 +263,55 @@ def rose_plots(envs: Sequence[EnvSummary], path: Path) -> str:
     return _save(figure, path)
 
 
-# ------------------------------------------------------------------ course samples
+# ------------------------------------------------------------------ courses
 
 
-def course_sample(env: EnvSummary, path: Path) -> str:
-    """The first ``COURSE_SAMPLE_M`` metres of an environment's course geometry."""
-    course = build_course(env.encoding, env.seed)
-    ground = [(x, y) for x, y in course.ground if x <= COURSE_SAMPLE_M + 1.0]
-    obstacles = [
-        shape.vertices
-        for shape in course.shapes
-        if shape.kind != "ground" and min(x for x, _ in shape.vertices) < COURSE_SAMPLE_M
-    ]
-    heights = [y for _, y in ground] + [y for vertices in obstacles for _, y in vertices]
-    bottom, top = min(heights) - 0.5, max(heights) + 1.0
-    width = 7.0  # inches; the height keeps metres square
-    figure = Figure(figsize=(width, 0.6 + width * (top - bottom) / COURSE_SAMPLE_M), layout="constrained")
-    ax = figure.add_subplot(facecolor=_rgb(SKY))
-    xs, ys = zip(*ground)
-    ax.fill_between(xs, ys, bottom, color=_rgb(GROUND))
-    for vertices in obstacles:
-        ax.add_patch(Polygon(vertices, facecolor=_rgb(OBSTACLE), edgecolor=_rgb(OBSTACLE_EDGE)))
-    ax.set_xlim(0, COURSE_SAMPLE_M)
-    ax.set_ylim(bottom, top)
-    ax.set_aspect("equal")
-    ax.tick_params(labelsize=7)
-    ax.set_xlabel("metres", fontsize=7)
-    return _save(figure, path)
+def _panel_heights(course: Course, spans: Sequence[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Each panel's (bottom, top) in metres: its ground and obstacles, with room for the walker."""
+    limits = []
+    for left, right in spans:
+        heights = [y for x, y in course.ground if left - TERRAIN_STEP <= x <= right + TERRAIN_STEP]
+        for shape in course.shapes:
+            xs = [x for x, _ in shape.vertices]
+            if shape.kind != "ground" and max(xs) >= left and min(xs) <= right:
+                heights += [y for _, y in shape.vertices]
+        bottom, top = min(heights) - 0.5, max(heights) + 2.0
+        limits.append((bottom, max(top, bottom + MIN_PANEL_M)))
+    return limits
+
+
+def course_figure(encoding: EnvEncoding, seed: int) -> Figure:
+    """The whole course, in ``COURSE_PANELS`` stacked panels drawn at one scale (metres square)."""
+    course = build_course(encoding, seed)
+    length = course.ground[-1][0]
+    width = length / COURSE_PANELS
+    spans = [(i * width, (i + 1) * width) for i in range(COURSE_PANELS)]
+    limits = _panel_heights(course, spans)
+    ratios = [top - bottom for bottom, top in limits]
+    inches = COURSE_WIDTH_IN * sum(ratios) / width + 0.45 * COURSE_PANELS
+    figure = Figure(figsize=(COURSE_WIDTH_IN, inches), layout="constrained")
+    axes = figure.subplots(COURSE_PANELS, 1, gridspec_kw={"height_ratios": ratios})
+    xs, ys = zip(*course.ground)
+    obstacles = [shape.vertices for shape in course.shapes if shape.kind != "ground"]
+    for ax, (left, right), (bottom, top) in zip(axes, spans, limits):
+        ax.set_facecolor(_rgb(SKY))
+        ax.fill_between(xs, ys, bottom - 1.0, color=_rgb(GROUND))
+        for vertices in obstacles:
+            ax.add_patch(Polygon(vertices, facecolor=_rgb(OBSTACLE), edgecolor=_rgb(OBSTACLE_EDGE)))
+        if left <= FINISH_X <= right:
+            ax.axvline(FINISH_X, color=_rgb(FLAG), linewidth=1.5)
+            ax.text(FINISH_X, top, " finish", color=_rgb(FLAG), va="top", fontsize=7)
+        ax.set_xlim(left, right)
+        ax.set_ylim(bottom, top)
+        ax.set_aspect("equal")
+        ax.tick_params(labelsize=7)
+    axes[-1].set_xlabel("metres", fontsize=7)
+    return figure
+
+
+def course_picture(env: EnvSummary, path: Path) -> str:
+    """``course_figure`` of an environment as a PNG."""
+    return _save(course_figure(env.encoding, env.seed), path)
 
 
 # ------------------------------------------------------------------ throughput

@@ -7,11 +7,17 @@ taken from the database is HTML-escaped.  The data is read in one read-only
 snapshot (see ``analysis.run``), so a report of a running run is a consistent
 picture of its last committed iteration and never holds up the coordinator.
 
-Sections: run summary; score curves of every pair; the environment tree (lifelines,
-parent -> child edges, accepted transfers, archived pairs); rose plots of the solved
-environments (paper Figure 5); Table 2 difficulty classes; transfer statistics
-(§4.3); every environment with a picture of the start of its course; config and
-throughput.
+Sections: run summary; score curves of every pair over the reproduction threshold
+and the minimal criterion's band; the environment tree (lifelines, parent -> child
+edges, accepted transfers, archived pairs); rose plots of the solved environments
+(paper Figure 5); the solved environments' agents walking their courses (animated
+GIFs) and their scores on an eval suite (``analysis.evaluate``); Table 2 difficulty
+classes; transfer statistics (§4.3); every environment, and a picture of each whole
+course; config and throughput.
+
+Walks and evaluations are of the solved pairs' latest agents, most difficult first,
+at most ``max_solved`` of them, with the run's episode limit; they are the report's
+slow part (a few seconds per agent).
 """
 
 from __future__ import annotations
@@ -19,10 +25,13 @@ from __future__ import annotations
 import html
 import time
 from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 from analysis import plots
-from analysis.run import AnalysisError, read_run
+from analysis.evaluate import Evaluation, TestSummary, evaluate, write_csv
+from analysis.render import Walk, render
+from analysis.run import Agent, AnalysisError, agent_from_run, read_run
 from analysis.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
 from coordinator.environments import DIFFICULTY_CLASSES
 from protocol.encoding import SOLVED_SCORE
@@ -32,8 +41,12 @@ body { font-family: sans-serif; margin: 1.5em auto; max-width: 1100px; color: #2
 h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 2em; border-bottom: 1px solid #ccc; }
 table { border-collapse: collapse; margin: 0.5em 0; } td, th { padding: 2px 8px; border: 1px solid #ddd; }
 th { background: #f3f3f3; text-align: left; } td.n { text-align: right; font-variant-numeric: tabular-nums; }
-img { max-width: 100%; } p.note { color: #555; }
+img { max-width: 100%; } p.note { color: #555; } h3 { font-size: 1em; margin: 1.2em 0 0.3em; }
+div.walks { display: flex; flex-wrap: wrap; gap: 10px; }
+figure.walk { margin: 0; width: 360px; } figure.walk img { width: 360px; }
+figcaption { font-size: 0.85em; color: #444; }
 """
+WALK_EVERY = 4  # a walk's frames: one every 4 steps (12.5 a second of the walker's 50)
 SOLVED_MEANING = f"reached the far end with a score of at least {SOLVED_SCORE:g} at some recorded iteration"
 
 
@@ -109,15 +122,27 @@ def _summary(run: RunSummary) -> str:
     return _section("Summary", _table(("", "count"), rows), _note(f"Solved: {SOLVED_MEANING}."))
 
 
+def thresholds(run: RunSummary) -> plots.Thresholds:
+    """The run's reproduction threshold and minimal criterion, as configured."""
+    config = run.config
+    return plots.Thresholds(config["repro_threshold"], config["mc_lower"], config["mc_upper"])
+
+
 def _scores(run: RunSummary, out: Path) -> str:
     scored = [env for env in run.environments if env.scores]
     if not scored:
         return _section("Score curves", _note("No scores recorded yet."))
-    name = plots.score_curves(scored, out / "scores.png")
+    levels = thresholds(run)
+    name = plots.score_curves(scored, levels, out / "scores.png")
     return _section(
         "Score curves",
         _img(name, "score of every pair against iteration"),
-        _note("Each pair's score is that of its agent at the start of the iteration; archived pairs dashed."),
+        _note(
+            "Each pair's score is that of its agent at the start of the iteration; archived pairs dashed. "
+            f"Dashed red: the reproduction threshold ({levels.reproduction:g}), the score a pair needs to "
+            f"reproduce; shaded green: the minimal criterion [{levels.mc_lower:g}, {levels.mc_upper:g}] "
+            f"a child must meet; dotted: solved ({SOLVED_SCORE:g}, at the far end)."
+        ),
     )
 
 
@@ -201,10 +226,10 @@ def _transfers(run: RunSummary) -> str:
     )
 
 
-def _environments(run: RunSummary, out: Path) -> str:
+def _environments(run: RunSummary) -> str:
     if not run.environments:
         return _section("Environments", _note("No environment recorded yet."))
-    rows = [_environment_row(env, out) for env in run.environments]
+    rows = [_environment_row(env) for env in run.environments]
     headers = (
         "env",
         "parent",
@@ -215,13 +240,12 @@ def _environments(run: RunSummary, out: Path) -> str:
         "latest score",
         "best score",
         "first solved",
-        f"first {plots.COURSE_SAMPLE_M:g} m of the course",
+        "course",
     )
     return _section("Environments", _table(headers, rows))
 
 
-def _environment_row(env: EnvSummary, out: Path) -> tuple[object, ...]:
-    picture = plots.course_sample(env, out / f"course-{env.env_id}.png")
+def _environment_row(env: EnvSummary) -> tuple[object, ...]:
     return (
         env.env_id,
         "-" if env.parent_id is None else env.parent_id,
@@ -232,8 +256,76 @@ def _environment_row(env: EnvSummary, out: Path) -> tuple[object, ...]:
         env.latest_score,
         env.best_score,
         "-" if env.first_solved is None else env.first_solved,
-        _img(picture, f"course of env {env.env_id}"),
+        Markup(f'<a href="#course-{env.env_id}">picture</a>'),
     )
+
+
+def _courses(run: RunSummary, out: Path) -> str:
+    if not run.environments:
+        return ""
+    parts = [
+        _note(
+            f"Each course whole, in {plots.COURSE_PANELS} rows from the start (top left) to the far end, "
+            "in metres at one scale; the red line is the finish."
+        )
+    ]
+    for env in run.environments:
+        picture = plots.course_picture(env, out / f"course-{env.env_id}.png")
+        title = f"env {env.env_id}: {genes_text(env.encoding)} (seed {env.seed})"
+        parts.append(
+            f'<h3 id="course-{env.env_id}">{_e(title)}</h3>\n{_img(picture, f"course of env {env.env_id}")}'
+        )
+    return _section("Courses", *parts)
+
+
+def _walks(solved: Sequence[SolvedAgent], shown: str) -> str:
+    if not solved:
+        return ""
+    cells = "".join(
+        f'<figure class="walk">{_img(agent.gif, f"env {agent.env.env_id} walking")}<figcaption>'
+        f"{_e(_walk_caption(agent))}</figcaption></figure>"
+        for agent in solved
+    )
+    note = _note(
+        f"{shown}: each latest agent's episode on its own course, a frame every {WALK_EVERY} steps, in real "
+        "time."
+    )
+    return _section("Solved environments walking", note, f'<div class="walks">{cells}</div>')
+
+
+def _walk_caption(agent: SolvedAgent) -> str:
+    walk = agent.walk
+    end = "reached the end" if walk.reached_end else "did not reach the end"
+    level = agent.env.difficulty_class or "below challenging"
+    return f"env {agent.env.env_id} ({level}): score {walk.score:.1f}, {walk.steps} steps, {end}"
+
+
+def _evaluation(solved: Sequence[SolvedAgent], shown: str, csv_name: str | None) -> str:
+    evaluated = [agent for agent in solved if agent.evaluation is not None]
+    if not evaluated:
+        return ""
+    first = evaluated[0].evaluation
+    summaries = [agent.evaluation.summaries() for agent in evaluated]
+    headers = ("test", "group", *(f"env {agent.env.env_id}" for agent in evaluated))
+    rows = [
+        (test.test.name, test.test.group, *(_eval_cell(agent_tests[i]) for agent_tests in summaries))
+        for i, test in enumerate(summaries[0])
+    ]
+    seeds = "seed 0" if first.seeds == 1 else f"seeds 0-{first.seeds - 1}"
+    limit = first.episodes[0].max_steps
+    note = _note(
+        f"{shown}: each latest agent's mean score on every test of the suite {first.suite!r} ({seeds}; "
+        f"episodes of at most {limit} steps, the run's limit); * every episode solved the test (reached "
+        f"the end with at least {SOLVED_SCORE:g}), (k/n): k of n episodes did."
+    )
+    link = f'<p><a href="{_e(csv_name)}">every episode as CSV</a></p>' if csv_name else ""
+    return _section("Solved environments on the eval suite", note, _table(headers, rows), link)
+
+
+def _eval_cell(summary: TestSummary) -> str:
+    n = len(summary.episodes)
+    mark = " *" if summary.solved == n else (f" ({summary.solved}/{n})" if summary.solved else "")
+    return f"{summary.mean:,.1f}{mark}"
 
 
 def _config(run: RunSummary, out: Path) -> str:
@@ -259,17 +351,24 @@ def _config(run: RunSummary, out: Path) -> str:
     )
 
 
-def page(run: RunSummary, out: Path) -> str:
-    """The whole page; the plots it links are written into ``out`` on the way."""
+def page(run: RunSummary, out: Path, solved: Sequence[SolvedAgent] = (), eval_csv: str | None = None) -> str:
+    """The whole page; the plots it links are written into ``out`` on the way.
+
+    ``solved`` are the solved pairs shown walking and evaluated (``solved_agents``).
+    """
+    shown = f"{len(solved)} of {len(run.solved)} solved environments, most difficult first"
     sections = [
         _header(run),
         _summary(run),
         _scores(run, out),
         _tree(run, out),
         _roses(run, out),
+        _walks(solved, shown),
+        _evaluation(solved, shown, eval_csv),
         _difficulty(run),
         _transfers(run),
-        _environments(run, out),
+        _environments(run),
+        _courses(run, out),
         _config(run, out),
     ]
     body = "\n".join(sections)
@@ -290,14 +389,56 @@ def _output_folder(out: Path) -> Path:
     return out
 
 
-def write_report(db: Path, out: Path) -> Path:
-    """Write ``out/index.html`` and its plots for the run ``db``; returns the page's path."""
+@dataclass(frozen=True)
+class SolvedAgent:
+    """A solved pair's latest agent, walking its course (``gif``) and on the eval suite."""
+
+    env: EnvSummary
+    walk: Walk
+    gif: str
+    evaluation: Evaluation | None
+
+
+def most_difficult_solved(run: RunSummary, limit: int) -> list[EnvSummary]:
+    """The solved environments in the order the report shows them: most difficult first."""
+    return sorted(run.solved, key=lambda env: (-env.difficulty, env.env_id))[:limit]
+
+
+def solved_agents(
+    agents: Sequence[Agent], envs: Sequence[EnvSummary], out: Path, eval_suite: str | None, eval_seeds: int
+) -> list[SolvedAgent]:
+    """Walk each agent to a GIF in ``out`` and score it on ``eval_suite`` (None: no evaluation)."""
+    evaluations = (
+        evaluate(agents, eval_suite, eval_seeds, agents[0].max_steps)
+        if eval_suite and agents
+        else [None] * len(agents)
+    )
+    solved = []
+    for agent, env, evaluation in zip(agents, envs, evaluations):
+        gif = f"walk-{env.env_id}.gif"
+        walk = render(agent, out / gif, every=WALK_EVERY)
+        solved.append(SolvedAgent(env, walk, gif, evaluation))
+    return solved
+
+
+def write_report(db: Path, out: Path, eval_suite: str | None, eval_seeds: int, max_solved: int) -> Path:
+    """Write ``out/index.html`` and its plots for the run ``db``; returns the page's path.
+
+    ``eval_suite`` None evaluates nothing; ``max_solved`` caps the solved pairs shown walking and evaluated.
+    """
     with read_run(db) as store:
         run = summarize(store)
+        chosen = most_difficult_solved(run, max_solved)
+        agents = [agent_from_run(store, env.env_id) for env in chosen]
     _output_folder(out)
+    solved = solved_agents(agents, chosen, out, eval_suite, eval_seeds)
+    eval_csv = None
+    if any(agent.evaluation is not None for agent in solved):
+        eval_csv = "eval.csv"
+        write_csv([agent.evaluation for agent in solved], out / eval_csv)
     index = out / "index.html"
     try:
-        index.write_text(page(run, out), encoding="utf-8")
+        index.write_text(page(run, out, solved, eval_csv), encoding="utf-8")
     except OSError as error:
         raise AnalysisError(f"{out}: cannot write the report ({error.strerror or error})") from None
     return index

@@ -2,9 +2,10 @@
 
 Frames are encoded as they come, so no episode's frames are ever held in memory.
 GIF needs nothing beyond Pillow; it merges consecutive identical frames into one
-longer frame.  MP4 is H.264 (libx264, in PyAV's wheels; MPEG-4 part 2 where a build
-lacks it) in yuv420p at a constant frame rate: every frame is kept, and frame sizes
-must be even (600x400 and the grids' are).
+longer frame.  Its colours are exact up to 256 a frame (a walk has about a dozen; a
+grid's scaled tiles have more, which are approximated).  MP4 is H.264 (libx264, in
+PyAV's wheels; MPEG-4 part 2 where a build lacks it) in yuv420p at a constant frame
+rate: every frame is kept, and frame sizes must be even (600x400 and the grids' are).
 """
 
 from __future__ import annotations
@@ -55,7 +56,12 @@ class _Counted:
 
 
 def _write_gif(frames: Iterator[np.ndarray], path: Path, fps: Fraction) -> None:
-    images = (Image.fromarray(frame) for frame in frames)
+    # Fast octree quantization: a walk's frames have a dozen colours, which it keeps
+    # exactly, in a sixth of the time of Pillow's default median cut (2.4 against 14 ms).
+    images = (
+        Image.fromarray(frame).quantize(256, method=Image.Quantize.FASTOCTREE, dither=Image.Dither.NONE)
+        for frame in frames
+    )
     first = next(images)
     duration = round(1000 / fps)
     first.save(path, format="GIF", save_all=True, append_images=images, duration=duration, loop=0)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import html
 import importlib.util
 import json
 import math
@@ -29,11 +30,13 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from matplotlib.backends.backend_agg import FigureCanvasAgg
 from PIL import Image, ImageSequence
 from poet_command import poet
 
-from analysis import plots
+from analysis import plots, suites
 from analysis import render as render_module
+from analysis import report as report_module
 from analysis.cli import parser
 from analysis.export import load_agent, loader_snippet
 from analysis.render import expected_frames
@@ -43,6 +46,7 @@ from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
+from worker.course import build_course
 from worker.policy import BatchedPolicy
 from worker.rollout import rollout
 
@@ -216,18 +220,80 @@ def _copy_run(db: Path, copy: Path, change: str | None = None) -> Path:
     return copy
 
 
-def test_report_of_a_run_with_a_solved_environment(run: Run, tmp_path: Path) -> None:
-    copy = _copy_run(
+SOLVED_ENV = 2
+
+
+def _solved_copy(run: Run, folder: Path) -> Path:
+    """A copy of the run in which env 2 is solved at every recorded iteration."""
+    return _copy_run(
         run.db,
-        tmp_path / "solved.sqlite",
-        "UPDATE scores SET score = 300.0, reached_end = 1 WHERE env_id = 2",
+        folder / "solved.sqlite",
+        f"UPDATE scores SET score = 300.0, reached_end = 1 WHERE env_id = {SOLVED_ENV}",
     )
-    code, _, err = poet("report", "--db", copy, "--out", tmp_path / "report")
+
+
+def test_report_of_a_run_with_a_solved_environment(run: Run, tmp_path: Path) -> None:
+    copy = _solved_copy(run, tmp_path)
+    report = tmp_path / "report"
+    code, _, err = poet("report", "--db", copy, "--out", report)
+    assert code == 0, err
+    page = (report / "index.html").read_text(encoding="utf-8")
+    assert "roses.png" in image_sources(page)
+    assert_real_png(report / "roses.png")
+    assert '<td>below challenging</td><td class="n">1</td>' in page
+    # The solved pair's latest agent walks its course ...
+    steps = _episode_steps(run.db, SOLVED_ENV, None)
+    assert f"walk-{SOLVED_ENV}.gif" in image_sources(page)
+    assert len(_frames(report / f"walk-{SOLVED_ENV}.gif")) == expected_frames(steps, report_module.WALK_EVERY)
+    assert f"env {SOLVED_ENV} (below challenging): score " in page and f", {steps} steps, " in page
+    # ... and is scored on the full suite, at the run's episode limit.
+    rows = _csv_rows(report / "eval.csv")
+    assert {row["env_id"] for row in rows} == {str(SOLVED_ENV)} and {row["max_steps"] for row in rows} == {
+        "60"
+    }
+    assert [row["test"] for row in rows] == [suites.OWN] + [test.name for test in suites.SUITES["full"]]
+    ((theta, encoding),) = _query(
+        run.db,
+        "SELECT theta, encoding FROM pairs JOIN environments USING (env_id) WHERE env_id = ?",
+        SOLVED_ENV,
+    )
+    own = rollout(np.frombuffer(theta, dtype="<f8"), json.loads(encoding), 0, 60)
+    assert float(rows[0]["score"]) == own.reward
+    for row in rows:
+        assert (
+            f"<td>{html.escape(row['test'])}</td><td>{row['group']}</td><td>{float(row['score']):,.1f}</td>"
+            in page
+        )
+    assert '<a href="eval.csv">' in page
+
+
+def test_report_shows_the_runs_thresholds_and_every_whole_course(run: Run, tmp_path: Path) -> None:
+    code, _, err = poet("report", "--db", run.db, "--out", tmp_path / "report")
     assert code == 0, err
     page = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
-    assert "roses.png" in image_sources(page)
-    assert_real_png(tmp_path / "report" / "roses.png")
-    assert '<td>below challenging</td><td class="n">1</td>' in page
+    config = PoetConfig.from_json(_query(run.db, "SELECT value FROM meta WHERE key = 'config'")[0][0])
+    assert f"reproduction threshold ({config.repro_threshold:g})" in page
+    assert f"minimal criterion [{config.mc_lower:g}, {config.mc_upper:g}]" in page
+    for (env_id,) in _query(run.db, "SELECT env_id FROM environments"):
+        assert f'href="#course-{env_id}"' in page and f'<h3 id="course-{env_id}">env {env_id}: ' in page
+        with Image.open(tmp_path / "report" / f"course-{env_id}.png") as picture:
+            assert picture.width >= 1000
+    assert "Solved environments walking" not in page and not (tmp_path / "report" / "eval.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "walks", "evaluated"),
+    [(("--eval-suite", "none"), True, False), (("--max-solved", 0), False, False)],
+)
+def test_report_without_evaluation_or_walks(
+    run: Run, tmp_path: Path, flags: tuple, walks: bool, evaluated: bool
+) -> None:
+    code, _, err = poet("report", "--db", _solved_copy(run, tmp_path), "--out", tmp_path / "report", *flags)
+    assert code == 0, err
+    page = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
+    assert ("<h2>Solved environments walking" in page) == walks
+    assert ("<h2>Solved environments on the eval suite" in page) == evaluated
+    assert (tmp_path / "report" / "eval.csv").exists() == evaluated
 
 
 def test_report_of_a_run_with_no_iteration_yet(tmp_path: Path) -> None:
@@ -248,6 +314,50 @@ def test_rose_plot_vertices_are_normalised_by_table_1_maxima(tmp_path: Path) -> 
     np.testing.assert_allclose(plots.rose_values(envs[0]), [0.5, 0.2, 0.7, 0.2, 0.6])
     np.testing.assert_allclose(plots.rose_values(envs[1]), [0.0, 0.0, 0.0, 0.08, 0.52])
     assert_real_png(tmp_path / plots.rose_plots(envs, tmp_path / "roses.png"))
+
+
+def _summaries() -> list[EnvSummary]:
+    scored = [(0, -40.0), (1, 120.0), (2, 260.0)]
+    return [
+        EnvSummary(0, EnvEncoding(), 1, None, 0, None, None, scored, 2),
+        EnvSummary(1, EnvEncoding(), 2, 0, 1, 2, None, scored[1:]),
+    ]
+
+
+def test_score_plot_draws_the_reproduction_threshold_and_the_mc_band() -> None:
+    figure = plots.score_figure(
+        _summaries(), plots.Thresholds(reproduction=200.0, mc_lower=50.0, mc_upper=300.0)
+    )
+    (ax,) = figure.axes
+    drawn = {artist.get_label(): artist for artist in ax.get_children()}
+    band = drawn["minimal criterion [50, 300]"]
+    assert (band.get_y(), band.get_y() + band.get_height()) == (50.0, 300.0)
+    assert list(drawn["reproduction threshold (200)"].get_ydata()) == [200.0, 200.0]
+    assert list(drawn["solved (230)"].get_ydata()) == [230.0, 230.0]
+    legend = [text.get_text() for text in ax.get_legend().get_texts()]
+    assert "reproduction threshold (200)" in legend and "minimal criterion [50, 300]" in legend
+
+
+def test_a_course_picture_shows_the_whole_course_at_one_scale() -> None:
+    # High stairs: the panels' height ranges differ (3 to 16 m), so each needs its own height.
+    encoding = EnvEncoding.from_dict(
+        {"roughness": 1.0, "stump_height": [0.5, 1.0], "step_height": [2.0, 3.0], "step_number": 6}
+    )
+    course = build_course(encoding, 3)
+    figure = plots.course_figure(encoding, 3)
+    axes = figure.axes
+    spans = [ax.get_xlim() for ax in axes]
+    assert len(axes) == plots.COURSE_PANELS and spans[0][0] == 0.0 and spans[-1][1] == course.ground[-1][0]
+    assert all(a[1] == b[0] for a, b in zip(spans, spans[1:])), "the panels leave out part of the course"
+    for shape in course.shapes:
+        xs, ys = zip(*shape.vertices)
+        for ax, (left, right) in zip(axes, spans):
+            bottom, top = ax.get_ylim()
+            if max(xs) > left and min(xs) < right:
+                assert bottom <= min(ys) and max(ys) <= top, f"a {shape.kind} is cut off"
+    # Drawn at one scale (metres square), no panel is squeezed: each spans nearly the figure's width.
+    FigureCanvasAgg(figure).draw()
+    assert all(ax.get_aspect() == 1.0 and ax.get_position().width > 0.85 for ax in axes)
 
 
 def test_html_escapes_text_from_the_database(run: Run, tmp_path: Path) -> None:
@@ -728,7 +838,7 @@ def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
             "Chromium is not installed (Debian package 'chromium'): the page was not opened in a browser"
         )
     report = tmp_path / "report"
-    assert poet("report", "--db", run.db, "--out", report)[0] == 0
+    assert poet("report", "--db", _solved_copy(run, tmp_path), "--out", report)[0] == 0
     index = report / "index.html"
     result = _run_chromium(
         [
@@ -744,3 +854,12 @@ def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
     for name in dom_images:
         assert (report / name).stat().st_size > 0
     assert console_errors(result.stderr) == []
+    # The report's parts as the browser built them: walks, the eval table, thresholds, whole courses.
+    dom = result.stdout
+    assert f"walk-{SOLVED_ENV}.gif" in dom_images and "scores.png" in dom_images
+    for heading in ("Solved environments walking", "Solved environments on the eval suite", "Courses"):
+        assert f"<h2>{heading}</h2>" in dom, heading
+    assert "<td>BipedalWalkerHardcore-v3</td>" in dom and '<a href="eval.csv">' in dom
+    assert "reproduction threshold" in dom and "minimal criterion [" in dom
+    (env_count,) = _query(run.db, "SELECT COUNT(*) FROM environments")[0]
+    assert all(f'id="course-{i}"' in dom and f"course-{i}.png" in dom_images for i in range(env_count))
