@@ -29,7 +29,7 @@ import numpy as np
 from gymnasium.envs.box2d import bipedal_walker
 
 from analysis.run import Agent, write_atomically
-from analysis.suites import Test, suite
+from analysis.suites import SuiteTest, suite
 from analysis.summary import genes_text
 from protocol.encoding import SOLVED_SCORE
 from worker.env import DEFAULT_MAX_STEPS
@@ -49,7 +49,7 @@ CSV_COLUMNS = (
 class EpisodeResult:
     """One episode of an agent on one test at one seed."""
 
-    test: Test
+    test: SuiteTest
     seed: int
     max_steps: int
     score: float
@@ -62,10 +62,10 @@ class EpisodeResult:
 
 
 @dataclass(frozen=True)
-class TestSummary:
+class SuiteTestSummary:
     """One test's episodes, summarized."""
 
-    test: Test
+    test: SuiteTest
     episodes: tuple[EpisodeResult, ...]
 
     @property
@@ -102,14 +102,14 @@ class Evaluation:
     seeds: int
     episodes: tuple[EpisodeResult, ...]
 
-    def summaries(self) -> list[TestSummary]:
-        by_test: dict[Test, list[EpisodeResult]] = {}
+    def summaries(self) -> list[SuiteTestSummary]:
+        by_test: dict[SuiteTest, list[EpisodeResult]] = {}
         for episode in self.episodes:
             by_test.setdefault(episode.test, []).append(episode)
-        return [TestSummary(test, tuple(episodes)) for test, episodes in by_test.items()]
+        return [SuiteTestSummary(test, tuple(episodes)) for test, episodes in by_test.items()]
 
 
-def test_max_steps(test: Test, max_steps: int | None) -> int:
+def episode_limit(test: SuiteTest, max_steps: int | None) -> int:
     """A test's step limit: ``max_steps`` if given, else gymnasium's for its walkers and 2000 for ours."""
     if max_steps is not None:
         return max_steps
@@ -119,7 +119,7 @@ def test_max_steps(test: Test, max_steps: int | None) -> int:
 
 
 def gymnasium_episodes(
-    theta: np.ndarray, test: Test, seeds: Sequence[int], max_steps: int
+    theta: np.ndarray, test: SuiteTest, seeds: Sequence[int], max_steps: int
 ) -> list[EpisodeResult]:
     """Episodes of the controller on gymnasium's own walker ``test.gym_id``, one per seed."""
     env = gymnasium.make(test.gym_id, max_episode_steps=max_steps)
@@ -156,7 +156,7 @@ def evaluate(
         if test.gym_id is None
         for seed in range(seeds)
     ]
-    courses: dict[tuple[int, Test, int], EpisodeResult] = {}
+    courses: dict[tuple[int, SuiteTest, int], EpisodeResult] = {}
     if rows:
         limit = max_steps or DEFAULT_MAX_STEPS
         params = np.stack([agents[a].theta for a, _, _ in rows])
@@ -173,7 +173,7 @@ def evaluate(
                 episodes += [courses[a, test, seed] for seed in range(seeds)]
             else:
                 episodes += gymnasium_episodes(
-                    agent.theta, test, range(seeds), test_max_steps(test, max_steps)
+                    agent.theta, test, range(seeds), episode_limit(test, max_steps)
                 )
         evaluations.append(Evaluation(agent, suite_name, seeds, tuple(episodes)))
     return evaluations
@@ -182,7 +182,7 @@ def evaluate(
 # ------------------------------------------------------------------ output
 
 
-def _course(test: Test) -> str:
+def _course(test: SuiteTest) -> str:
     return test.gym_id or json.dumps(test.encoding.to_dict(), sort_keys=True)
 
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from analysis import plots
-from analysis.evaluate import Evaluation, TestSummary, evaluate, write_csv
+from analysis.evaluate import Evaluation, SuiteTestSummary, evaluate, write_csv
 from analysis.render import Walk, render
 from analysis.run import Agent, AnalysisError, agent_from_run, read_run
 from analysis.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
@@ -322,7 +322,7 @@ def _evaluation(solved: Sequence[SolvedAgent], shown: str, csv_name: str | None)
     return _section("Solved environments on the eval suite", note, _table(headers, rows), link)
 
 
-def _eval_cell(summary: TestSummary) -> str:
+def _eval_cell(summary: SuiteTestSummary) -> str:
     n = len(summary.episodes)
     mark = " *" if summary.solved == n else (f" ({summary.solved}/{n})" if summary.solved else "")
     return f"{summary.mean:,.1f}{mark}"

@@ -31,7 +31,7 @@ OWN = "own genes"
 
 
 @dataclass(frozen=True)
-class Test:
+class SuiteTest:
     """One family of courses: ``encoding`` at every seed, or the gymnasium walker ``gym_id``."""
 
     name: str
@@ -40,8 +40,8 @@ class Test:
     gym_id: str | None = None
 
 
-def _poet(name: str, group: str, **genes: object) -> Test:
-    return Test(name, group, encoding=EnvEncoding.from_dict(genes))
+def _poet(name: str, group: str, **genes: object) -> SuiteTest:
+    return SuiteTest(name, group, encoding=EnvEncoding.from_dict(genes))
 
 
 _STUMPS = (1.2, 2.4)  # Table 2's thresholds as tops of ranges, with the bottom at half the top
@@ -49,8 +49,8 @@ _GAPS = (3.0, 6.0)
 _ROUGH = 4.5
 
 GYMNASIUM = (
-    Test("BipedalWalker-v3", "gymnasium", gym_id="BipedalWalker-v3"),
-    Test("BipedalWalkerHardcore-v3", "gymnasium", gym_id="BipedalWalkerHardcore-v3"),
+    SuiteTest("BipedalWalker-v3", "gymnasium", gym_id="BipedalWalker-v3"),
+    SuiteTest("BipedalWalkerHardcore-v3", "gymnasium", gym_id="BipedalWalkerHardcore-v3"),
 )
 TABLE2 = (
     _poet("challenging: stumps", "table2", stump_height=_STUMPS),
@@ -70,7 +70,7 @@ EXTREME = (
     _poet("extreme: high, narrow", "extreme", roughness=5.0, stump_height=(2.6, 3.0), gap_width=(6.4, 7.2)),
     _poet("extreme: wide ranges", "extreme", roughness=6.0, stump_height=(0.4, 3.4), gap_width=(0.8, 8.0)),
 )
-SUITES: dict[str, tuple[Test, ...]] = {
+SUITES: dict[str, tuple[SuiteTest, ...]] = {
     "full": GYMNASIUM + TABLE2 + SINGLE + EXTREME,
     "gymnasium": GYMNASIUM,
     "table2": TABLE2,
@@ -80,6 +80,6 @@ SUITES: dict[str, tuple[Test, ...]] = {
 DEFAULT_SUITE = "full"
 
 
-def suite(name: str, own: EnvEncoding) -> tuple[Test, ...]:
+def suite(name: str, own: EnvEncoding) -> tuple[SuiteTest, ...]:
     """The tests of suite ``name``, after the agent's own genes ``own``."""
-    return (Test(OWN, "own", encoding=own), *SUITES[name])
+    return (SuiteTest(OWN, "own", encoding=own), *SUITES[name])

@@ -1,9 +1,11 @@
-"""``poet ARGS`` run in the test's own process, for the analysis command's tests."""
+"""``poet ARGS`` run in the test's own process, and its CSV files read, for the analysis command's tests."""
 
 from __future__ import annotations
 
 import contextlib
+import csv
 import io
+from pathlib import Path
 
 from analysis.cli import main
 
@@ -17,3 +19,9 @@ def poet(*args: object) -> tuple[int, str, str]:
         except SystemExit as exit:  # argparse's usage errors
             code = exit.code
     return code, out.getvalue(), err.getvalue()
+
+
+def csv_rows(path: Path) -> list[dict[str, str]]:
+    """The rows of a CSV file ``poet`` wrote, by column name."""
+    with path.open(newline="", encoding="utf-8") as file:
+        return list(csv.DictReader(file))

@@ -10,7 +10,6 @@ loader snippet documented in ``analysis.export``.
 from __future__ import annotations
 
 import contextlib
-import csv
 import html
 import importlib.util
 import json
@@ -32,7 +31,7 @@ import numpy as np
 import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from PIL import Image, ImageSequence
-from poet_command import poet
+from poet_command import csv_rows, poet
 
 from analysis import plots, suites
 from analysis import render as render_module
@@ -247,7 +246,7 @@ def test_report_of_a_run_with_a_solved_environment(run: Run, tmp_path: Path) -> 
     assert len(_frames(report / f"walk-{SOLVED_ENV}.gif")) == expected_frames(steps, report_module.WALK_EVERY)
     assert f"env {SOLVED_ENV} (below challenging): score " in page and f", {steps} steps, " in page
     # ... and is scored on the full suite, at the run's episode limit.
-    rows = _csv_rows(report / "eval.csv")
+    rows = csv_rows(report / "eval.csv")
     assert {row["env_id"] for row in rows} == {str(SOLVED_ENV)} and {row["max_steps"] for row in rows} == {
         "60"
     }
@@ -576,11 +575,6 @@ def _gymnasium_episode(theta: np.ndarray, gym_id: str, seed: int, max_steps: int
     return total, steps
 
 
-def _csv_rows(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="", encoding="utf-8") as file:
-        return list(csv.DictReader(file))
-
-
 def test_eval_scores_an_agent_on_gymnasiums_walkers_and_on_its_genes(run: Run, tmp_path: Path) -> None:
     out = tmp_path / "eval.csv"
     code, text, err = poet(
@@ -603,7 +597,7 @@ def test_eval_scores_an_agent_on_gymnasiums_walkers_and_on_its_genes(run: Run, t
         run.db, "SELECT theta, encoding FROM pairs JOIN environments USING (env_id) WHERE env_id = 0"
     )
     theta = np.frombuffer(theta, dtype="<f8")
-    rows = _csv_rows(out)
+    rows = csv_rows(out)
     tests = ("own genes", "BipedalWalker-v3", "BipedalWalkerHardcore-v3")
     assert [(row["test"], int(row["seed"])) for row in rows] == [(t, s) for t in tests for s in (0, 1)]
     for row in rows:
@@ -639,7 +633,7 @@ def test_eval_of_an_exported_agent_equals_eval_from_the_run(run: Run, tmp_path: 
     from_file = poet("eval", "--agent", agent, *options, "--out", tmp_path / "b.csv")
     assert from_run[0] == from_file[0] == 0, from_run[2] + from_file[2]
     assert (tmp_path / "a.csv").read_bytes() == (tmp_path / "b.csv").read_bytes()
-    assert len(_csv_rows(tmp_path / "a.csv")) == 8  # own genes and Table 2's seven
+    assert len(csv_rows(tmp_path / "a.csv")) == 8  # own genes and Table 2's seven
 
 
 def _readme_section(title: str) -> str:

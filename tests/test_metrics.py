@@ -7,7 +7,6 @@ folder must then hold every iteration, as ``poet export-metrics`` writes them.
 
 from __future__ import annotations
 
-import csv
 import importlib.util
 import json
 from collections import Counter
@@ -16,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from poet_command import poet
+from poet_command import csv_rows, poet
 from small_run import ITERATIONS, coordinator, finish, finish_failing
 
 from analysis.run import read_run
@@ -47,14 +46,9 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
     db, live = root / "run.sqlite", root / "live"
     tracking = ["--metrics-dir", str(live), *(["--tensorboard"] if HAS_WRITER else [])]
     finish(coordinator(db, root / "cache", "--iterations", str(FIRST_LEG), *tracking))
-    assert len(_csv(live / "metrics.csv")) == FIRST_LEG
+    assert len(csv_rows(live / "metrics.csv")) == FIRST_LEG
     finish(coordinator(db, root / "cache", *tracking))
     return Run(db, live, root)
-
-
-def _csv(path: Path) -> list[dict[str, str]]:
-    with path.open(newline="", encoding="utf-8") as file:
-        return list(csv.DictReader(file))
 
 
 def _rows(db: Path, sql: str) -> list[tuple]:
@@ -103,7 +97,7 @@ def test_csv_rows_match_the_database(run: Run, tmp_path: Path) -> None:
     code, out, err = poet("export-metrics", "--db", run.db, "--out", tmp_path / "m")
     assert code == 0, err
     assert f"wrote {tmp_path / 'm'}: {ITERATIONS} iterations" in out
-    rows = _csv(tmp_path / "m" / "metrics.csv")
+    rows = csv_rows(tmp_path / "m" / "metrics.csv")
     assert tuple(rows[0]) == METRICS_COLUMNS and [int(r["iteration"]) for r in rows] == list(
         range(ITERATIONS)
     )
@@ -122,7 +116,7 @@ def test_csv_rows_match_the_database(run: Run, tmp_path: Path) -> None:
     }
     assert all(totals.values()), f"nothing admitted or transferred: the counts are untested ({totals})"
     db_scores = _rows(run.db, "SELECT iteration, env_id, score, steps, reached_end FROM scores ORDER BY 1, 2")
-    written = _csv(tmp_path / "m" / "scores.csv")
+    written = csv_rows(tmp_path / "m" / "scores.csv")
     assert [(int(r["iteration"]), int(r["env_id"]), float(r["score"]), int(r["steps"]), int(r["reached_end"]))
             for r in written] == db_scores  # fmt: skip
 
@@ -144,17 +138,17 @@ def _scalars(folder: Path) -> dict[str, list[tuple[float, int, float]]]:
 
 
 @pytest.mark.skipif(not (HAS_WRITER and HAS_READER), reason=NO_TENSORBOARD)
-def test_tensorboard_event_files_read_back_as_the_csv(run: Run, tmp_path: Path) -> None:
+def test_tensorboard_event_files_read_back_as_thecsv_rows(run: Run, tmp_path: Path) -> None:
     code, out, err = poet("export-metrics", "--db", run.db, "--out", tmp_path / "m", "--tensorboard")
     assert code == 0 and "TensorBoard event files" in out, err
     scalars = _scalars(tmp_path / "m")
-    rows = _csv(tmp_path / "m" / "metrics.csv")
+    rows = csv_rows(tmp_path / "m" / "metrics.csv")
     for column, tag in metrics_module.TENSORBOARD_TAGS.items():
         expected = [
             (float(r["finished_at"]), int(r["iteration"]), float(np.float32(float(r[column])))) for r in rows
         ]
         assert scalars[tag] == expected, tag
-    for r in _csv(tmp_path / "m" / "scores.csv"):
+    for r in csv_rows(tmp_path / "m" / "scores.csv"):
         point = (int(r["iteration"]), float(np.float32(float(r["score"]))))
         assert point in [(step, value) for _, step, value in scalars[f"score/env_{r['env_id']}"]]
     assert _scalars(run.live) == scalars  # what the coordinator wrote live, across its restart

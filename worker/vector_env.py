@@ -135,6 +135,8 @@ class ObstacleCourseVectorEnv(VectorEnv):
     def _reset_seeds(self, seed: int | Sequence[int | None] | None) -> list[int | None]:
         if seed is None:
             return [None] * self.num_envs
+        if isinstance(seed, np.ndarray):
+            seed = seed.tolist()
         if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
             return [check_seed(seed + i) for i in range(self.num_envs)]
         seeds = _per_row("seed", list(seed) if isinstance(seed, Sequence) else seed, self.num_envs)
