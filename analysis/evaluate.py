@@ -158,7 +158,7 @@ def evaluate(
     ]
     courses: dict[tuple[int, SuiteTest, int], EpisodeResult] = {}
     if rows:
-        limit = max_steps or DEFAULT_MAX_STEPS
+        limit = episode_limit(rows[0][1], max_steps)  # the same for every obstacle course
         params = np.stack([agents[a].theta for a, _, _ in rows])
         outcomes = rollout_rows(params, [(test.encoding, seed) for _, test, seed in rows], limit)
         for (a, test, seed), outcome in zip(rows, outcomes):
