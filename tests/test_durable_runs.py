@@ -166,6 +166,27 @@ def test_a_full_disk_pauses_the_run_until_space_returns(full_run: tuple[Path, st
         assert digest(db) == digest(full_run[0])
 
 
+def test_a_run_stopped_while_its_disk_is_full_names_what_it_keeps(
+    full_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    with _tmpfs(tmp_path / "small", "8m") as disk:
+        db = disk / "run.sqlite"
+        proc = coordinator(db, tmp_path / "cache")
+        try:
+            next_iteration(proc, 2)
+            _fill(disk / "filler")
+            next_line(proc, "disk full: cannot write")
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            output, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 130, output
+        kept = _last_committed(db)
+        assert f"interrupted; {db} keeps iterations up to {kept}" in output and "Traceback" not in output
+        (disk / "filler").unlink()
+        finish(coordinator(db, tmp_path / "cache"))
+        assert digest(db) == digest(full_run[0])
+
+
 def test_a_read_only_mount_is_named_and_still_readable(full_run: tuple[Path, str], tmp_path: Path) -> None:
     with _tmpfs(tmp_path / "ro", "8m") as disk:
         db = disk / "run.sqlite"
