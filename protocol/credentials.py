@@ -75,12 +75,20 @@ def readable_by_others(path: Path) -> bool:
 
 
 def write_secret_file(path: Path, secret: str) -> None:
-    """Create ``path`` holding ``secret``, readable by its owner only; never overwrites."""
+    """Create ``path`` holding ``secret``, readable by its owner only; never overwrites.
+
+    A write that fails (a full disk) removes the file again: an empty secret file would
+    make the next start fail on it.
+    """
     descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    with os.fdopen(descriptor, "w", encoding="ascii") as file:
-        file.write(secret + "\n")
-        file.flush()
-        os.fsync(file.fileno())
+    try:
+        with os.fdopen(descriptor, "w", encoding="ascii") as file:
+            file.write(secret + "\n")
+            file.flush()
+            os.fsync(file.fileno())
+    except OSError:
+        path.unlink(missing_ok=True)
+        raise
 
 
 def secret_from_environment(secret_file: str | None, environ: dict[str, str] | None = None) -> str | None:

@@ -187,6 +187,14 @@ def test_a_run_stopped_while_its_disk_is_full_names_what_it_keeps(
         assert digest(db) == digest(full_run[0])
 
 
+def test_a_run_that_cannot_start_on_a_full_disk_leaves_nothing_behind(tmp_path: Path) -> None:
+    with _tmpfs(tmp_path / "full", "1m") as disk:
+        _fill(disk / "filler")
+        output = finish_failing(coordinator(disk / "run.sqlite", tmp_path / "cache"), code=1)
+        assert "No space left on device" in output or "database or disk is full" in output
+        assert sorted(p.name for p in disk.iterdir()) == ["filler"]
+
+
 def test_a_read_only_mount_is_named_and_still_readable(full_run: tuple[Path, str], tmp_path: Path) -> None:
     with _tmpfs(tmp_path / "ro", "8m") as disk:
         db = disk / "run.sqlite"

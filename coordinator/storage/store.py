@@ -179,11 +179,15 @@ class RunStore:
                     pk="key",
                 )
 
+        store.wait_for_space = False  # nothing is computed yet: a full disk fails at once
         try:
             store._write(write, "the new run")
         except StoreError:
             store.close()
+            for file in [path, *companions(path)]:  # a half-made file would block the next start
+                file.unlink(missing_ok=True)
             raise
+        store.wait_for_space = True
         return store
 
     @classmethod
@@ -216,6 +220,7 @@ class RunStore:
                     raise
             return cls(path, sqlite_utils.Database(conn), readonly=True)
         store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock or WriterLock.acquire(path))
+        store.wait_for_space = False  # nothing is computed yet (and an upgrade is not retried)
         try:
             store._write(store.db.enable_wal, "the journal mode")
             if version < SCHEMA_VERSION:
@@ -231,6 +236,7 @@ class RunStore:
         except BaseException:
             store.close()
             raise
+        store.wait_for_space = True
         return store
 
     @staticmethod
