@@ -8,7 +8,7 @@ the scores to these functions.
 One reproduction step (MUTATE_ENVS, paper supplement) composes as::
 
     parents = choose_parents(eligible_parents(scores), max_children, rng)
-    children = [mutate(encoding_of[p], rng, obstacles) for p in parents]
+    children = [mutate(encoding_of[p], rng, obstacles, mutated_types) for p in parents]
     duplicates = duplicate_flags(children, active_and_archived)
     # evaluate the parent's agent on every non-duplicate child (None for duplicates)
     screened = screen_children(duplicates, parent_scores)
@@ -31,6 +31,7 @@ import numpy as np
 
 from protocol.encoding import (
     GENE_KEYS,
+    GENE_VECTOR_NAMES,
     INITIAL_VALUES,
     MAXIMA,
     MUTATION_STEPS,
@@ -46,21 +47,40 @@ DEFAULT_MC_UPPER = 300.0
 DEFAULT_REPRO_THRESHOLD = 200.0
 DEFAULT_NOVELTY_K = 5
 
-# "independently picking ... some or all the available parameters": each allowed gene is
-# picked with this probability, and the draw is repeated until at least one gene is picked.
-GENE_PICK_PROBABILITY = 0.5
+# How the obstacle types a child mutates are picked (``--mutated-types``).  "some" is the
+# paper's "independently picking ... some or all": each allowed type with probability 1/2,
+# redrawn until at least one is picked.  "all" mutates every allowed type every time, as the
+# authors' code does.
+MUTATED_TYPES = ("some", "all")
+TYPE_PICK_PROBABILITY = 0.5
 
 # Interval genes live on a grid of their mutation step; rounding after every move keeps a
 # value reached by different paths the same float, so duplicate detection by equality works.
 _GRID_DECIMALS = 10
 
-# Obstacle names of the ``--obstacles`` setting and the genes each one lets mutate.
+# Obstacle names of the ``--obstacles`` setting and the genes of each.  Types, not genes, are
+# picked, so stairs (two genes) are picked as often as any other type.
 OBSTACLE_GENES: dict[str, tuple[str, ...]] = {
     "roughness": ("roughness",),
     "stump": ("stump_height",),
     "gap": ("gap_width",),
     "stairs": ("step_height", "step_number"),
 }
+
+# Novelty measures every gene in its mean mutation step (Table 1: 0.2 for stump and step
+# heights, 0.4 for gap widths, 1 for the step number, 0.3 = the mean of uniform(0, 0.6) for
+# roughness), so one mutation moves a child about one unit whichever gene it moves.
+NOVELTY_UNITS = np.array(
+    [
+        ROUGHNESS_STEP_MAX / 2
+        if name == "roughness"
+        else MUTATION_STEPS[name.removesuffix("_lo").removesuffix("_hi")]
+        for name in GENE_VECTOR_NAMES
+    ]
+)
+_STEP_NUMBER_ENTRY = GENE_VECTOR_NAMES.index("step_number")
+
+GeneValue = float | int | Interval | None
 
 # Fates recorded for parents (NOT_ELIGIBLE) and children (all others).
 NOT_ELIGIBLE = "not_eligible"
@@ -82,12 +102,12 @@ DIFFICULTY_CLASSES: tuple[str | None, ...] = (
 )
 
 
-# --- which genes may mutate -------------------------------------------------------------------
+# --- which obstacle types may mutate ----------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class ObstacleSet:
-    """The obstacle types whose genes may mutate in a run (a run setting; default all)."""
+    """The obstacle types that may mutate in a run (a run setting; default all four)."""
 
     names: frozenset[str] = frozenset(OBSTACLE_GENES)
 
@@ -103,14 +123,13 @@ class ObstacleSet:
         object.__setattr__(self, "names", names)
 
     @property
-    def genes(self) -> tuple[str, ...]:
-        """The genes that may mutate, in ``GENE_KEYS`` order (the order random draws use)."""
-        allowed = {gene for name in self.names for gene in OBSTACLE_GENES[name]}
-        return tuple(gene for gene in GENE_KEYS if gene in allowed)
+    def types(self) -> tuple[str, ...]:
+        """The allowed types in ``OBSTACLE_GENES`` order (the order random draws use)."""
+        return tuple(name for name in OBSTACLE_GENES if name in self.names)
 
     def __str__(self) -> str:
         """The canonical ``--obstacles`` text, so equal sets are stored as equal strings."""
-        return ",".join(name for name in OBSTACLE_GENES if name in self.names)
+        return ",".join(self.types)
 
 
 ALL_OBSTACLES = ObstacleSet()
@@ -129,78 +148,73 @@ def parse_obstacles(text: str) -> ObstacleSet:
 # --- mutation (§4.2, Table 1) -----------------------------------------------------------------
 
 
-def mutate(parent: EnvEncoding, rng: StableRandom, allowed: ObstacleSet = ALL_OBSTACLES) -> EnvEncoding:
-    """A child of ``parent``: some or all allowed genes mutated per Table 1.
+def mutate(
+    parent: EnvEncoding, rng: StableRandom, allowed: ObstacleSet = ALL_OBSTACLES, mutated_types: str = "some"
+) -> EnvEncoding:
+    """A child of ``parent``: every picked obstacle type takes one mutation step of Table 1.
 
-    Random draws, in order: the gene picks (one ``random()`` per allowed gene, repeated until
-    one is picked), then each picked gene's draws in ``GENE_KEYS`` order.  A child can still
-    equal its parent when every picked gene is pinned at a bound; the duplicate screen drops it.
+    A picked type that the parent lacks starts at Table 1's initial values (stairs: both
+    genes at once).  Otherwise one of its genes "either adds or subtracts" its step: the move
+    is drawn uniformly among that type's one-step moves that keep every gene in range
+    (``_moves``).  Every gene in range has such a move, so a picked type always changes.
+    Random draws, in order: the type picks (``_pick_types``), then for each picked type in
+    ``OBSTACLE_GENES`` order roughness's step size and one choice among the valid moves; a
+    type that starts draws nothing.
     """
     values = {gene: getattr(parent, gene) for gene in GENE_KEYS}
-    for gene in _pick_genes(allowed.genes, rng):
-        if gene == "roughness":
-            values[gene] = _mutate_roughness(values[gene], rng)
-        elif gene == "step_number":
-            values[gene] = _mutate_step_number(values[gene], rng)
-        else:
-            values[gene] = _mutate_interval(gene, values[gene], rng)
-    if values["step_number"] is not None and values["step_height"] is None:
-        # A stair count without a stair height is not a valid encoding: stairs appear whole.
-        values["step_height"] = INITIAL_VALUES["step_height"]
+    for name in _pick_types(allowed, mutated_types, rng):
+        values.update(_mutate_type(name, values, rng))
     return EnvEncoding(**values)
 
 
-def _pick_genes(genes: Sequence[str], rng: StableRandom) -> tuple[str, ...]:
-    """Each gene independently with probability 1/2, redrawn until at least one is picked."""
+def _pick_types(allowed: ObstacleSet, mutated_types: str, rng: StableRandom) -> tuple[str, ...]:
+    """The types to mutate: all of them, or each with probability 1/2 until one is picked."""
+    if mutated_types == "all":
+        return allowed.types
+    if mutated_types != "some":
+        raise ValueError(f"mutated types must be one of {', '.join(MUTATED_TYPES)}, got {mutated_types!r}")
     while True:
-        picked = tuple(gene for gene in genes if rng.random() < GENE_PICK_PROBABILITY)
+        picked = tuple(name for name in allowed.types if rng.random() < TYPE_PICK_PROBABILITY)
         if picked:
             return picked
 
 
-def _random_sign(rng: StableRandom) -> int:
-    return 1 if rng.random() < 0.5 else -1
+def _mutate_type(name: str, values: Mapping[str, GeneValue], rng: StableRandom) -> dict[str, GeneValue]:
+    """The genes of type ``name`` that change: its initial values, or one gene's one-step move."""
+    genes = OBSTACLE_GENES[name]
+    if name != "roughness" and values[genes[0]] is None:
+        return {gene: INITIAL_VALUES[gene] for gene in genes}
+    moves = [move for gene in genes for move in _moves(gene, values[gene], rng)]
+    gene, value = moves[rng.integers(0, len(moves))]
+    return {gene: value}
 
 
-def _mutate_roughness(value: float, rng: StableRandom) -> float:
-    """0 (flat) starts at U(0, 0.6); otherwise add or subtract U(0, 0.6), clipped to [0, 10]."""
-    if value == 0.0:
-        return rng.uniform(0.0, ROUGHNESS_STEP_MAX)
-    sign = _random_sign(rng)
-    return min(max(value + sign * rng.uniform(0.0, ROUGHNESS_STEP_MAX), 0.0), MAXIMA["roughness"])
+def _moves(gene: str, value: GeneValue, rng: StableRandom) -> list[tuple[str, GeneValue]]:
+    """``(gene, new value)`` for each one-step move of ``gene`` that stays in range.
 
-
-def _mutate_interval(gene: str, interval: Interval | None, rng: StableRandom) -> Interval:
-    """Absent starts at Table 1's initial interval; else lo and hi each move by -step, 0 or +step.
-
-    The two moves are redrawn while both are 0.  Each end is clipped to [0, max]; when the lo
-    end passes the hi end the pair is sorted, which keeps both ends on the step grid.
+    Roughness adds or subtracts one uniform(0, 0.6) step (drawn here) within [0, 10]; from
+    flat ground only the addition is valid, which is Table 1's initial uniform(0, 0.6).  The
+    step number adds or subtracts 1 within [1, 9].  An interval moves its lo or its hi end by
+    one step, keeping ``0 <= lo <= hi <= max``.
     """
-    if interval is None:
-        return INITIAL_VALUES[gene]
-    step, top = MUTATION_STEPS[gene], MAXIMA[gene]
-    lo_move, hi_move = _interval_moves(rng)
-    lo = _moved(interval[0], lo_move * step, top)
-    hi = _moved(interval[1], hi_move * step, top)
-    return (min(lo, hi), max(lo, hi))
+    top = MAXIMA[gene]
+    if gene == "roughness":
+        step = rng.uniform(0.0, ROUGHNESS_STEP_MAX)
+        return [(gene, moved) for moved in (value + step, value - step) if 0.0 <= moved <= top]
+    if gene == "step_number":
+        return [(gene, moved) for moved in (value + 1, value - 1) if 1 <= moved <= top]
+    step, (lo, hi) = MUTATION_STEPS[gene], value
+    candidates = (
+        (_on_grid(lo - step), hi),
+        (_on_grid(lo + step), hi),
+        (lo, _on_grid(hi - step)),
+        (lo, _on_grid(hi + step)),
+    )
+    return [(gene, (a, b)) for a, b in candidates if 0.0 <= a <= b <= top]
 
 
-def _interval_moves(rng: StableRandom) -> tuple[int, int]:
-    while True:
-        lo_move, hi_move = rng.integers(-1, 2), rng.integers(-1, 2)
-        if lo_move or hi_move:
-            return lo_move, hi_move
-
-
-def _moved(value: float, delta: float, top: float) -> float:
-    return min(max(round(value + delta, _GRID_DECIMALS), 0.0), top)
-
-
-def _mutate_step_number(value: int | None, rng: StableRandom) -> int:
-    """Absent starts at 1; otherwise +1 or -1, clipped to [1, 9]."""
-    if value is None:
-        return int(INITIAL_VALUES["step_number"])
-    return min(max(value + _random_sign(rng), 1), int(MAXIMA["step_number"]))
+def _on_grid(value: float) -> float:
+    return round(value, _GRID_DECIMALS)
 
 
 # --- duplicates and the minimal criterion -------------------------------------------------------
@@ -252,15 +266,30 @@ def novelties(
 ) -> list[float]:
     """Each candidate's novelty against ``others`` (all active and archived environments).
 
-    Novelty is the mean L2 distance between gene vectors to the k nearest others (all of them
-    when fewer than k); with no others every candidate is maximally novel (``inf``).
+    Novelty is the mean L2 distance between ``novelty_vector``s to the k nearest others (all
+    of them when fewer than k); with no others every candidate is maximally novel (``inf``).
     """
     if k < 1:
         raise ValueError(f"k must be at least 1, got {k}")
     if not others:
         return [math.inf] * len(candidates)
-    matrix = np.array([other.gene_vector() for other in others])
-    return [_mean_nearest(candidate.gene_vector(), matrix, k) for candidate in candidates]
+    matrix = np.array([novelty_vector(other) for other in others])
+    return [_mean_nearest(novelty_vector(candidate), matrix, k) for candidate in candidates]
+
+
+def novelty_vector(encoding: EnvEncoding) -> np.ndarray:
+    """The gene vector in ``NOVELTY_UNITS``, the step number counted from Table 1's initial 1.
+
+    A course without stairs counts as one step of height 0, so the step number adds nothing
+    until a staircase gets its second step: a first stump, gap or staircase is 2 units from
+    flat ground (the top of Table 1's initial interval is two steps), a first roughness
+    uniform(0, 2).  Unscaled, a first staircase was 1.08 from flat ground against a gap's
+    0.8 and a stump's 0.4, and stairs children won every novelty ranking.
+    """
+    vector = encoding.gene_vector()
+    if encoding.step_number is None:
+        vector[_STEP_NUMBER_ENTRY] = INITIAL_VALUES["step_number"]
+    return vector / NOVELTY_UNITS
 
 
 def novelty(candidate: EnvEncoding, others: Sequence[EnvEncoding], k: int = DEFAULT_NOVELTY_K) -> float:

@@ -16,6 +16,7 @@ from coordinator.environments import (
     FAILED_MC_AFTER_TRANSFER,
     FATES,
     NOT_ELIGIBLE,
+    OBSTACLE_GENES,
     OVER_CAP,
     ObstacleSet,
     choose_parents,
@@ -38,27 +39,29 @@ from coordinator.environments import (
 from protocol.encoding import FLAT, GENE_KEYS, MAXIMA, MUTATION_STEPS, EnvEncoding
 from protocol.stable_random import StableRandom
 
-# random() values that StableRandom.integers(-1, 2) maps to -1, 0 and +1.
-DOWN, STAY, UP = 0.1, 0.5, 0.9
-PICK, SKIP = 0.1, 0.9  # a gene pick draw below / above 1/2
-PLUS, MINUS = 0.2, 0.7  # a sign draw: below 1/2 adds
+PICK, SKIP = 0.1, 0.9  # a type pick draw below / above 1/2
 
 STUMP = parse_obstacles("stump")
 GAP = parse_obstacles("gap")
 ROUGH = parse_obstacles("roughness")
 STAIRS = parse_obstacles("stairs")
+TYPE_OF = {gene: name for name, genes in OBSTACLE_GENES.items() for gene in genes}
 
-# No gene of MIDDLE sits at a bound, so every picked gene visibly changes.
+# No gene of MIDDLE sits at a bound, so every picked type has all of its moves.
 MIDDLE = EnvEncoding(
     roughness=2.0, stump_height=(1.0, 2.0), gap_width=(2.0, 4.0), step_height=(1.0, 2.0), step_number=5
 )
 
 
 class ScriptedRandom:
-    """Hands out a fixed list of random() values, mapped to uniform/integers as StableRandom does."""
+    """Hands out a fixed list of random() values, mapped to uniform/integers as StableRandom does.
+
+    ``ranges`` records the size of every ``integers`` draw: how many moves a choice had.
+    """
 
     def __init__(self, values: list[float]) -> None:
         self._values = list(values)
+        self.ranges: list[int] = []
 
     def random(self) -> float:
         if not self._values:
@@ -69,35 +72,66 @@ class ScriptedRandom:
         return low + (high - low) * self.random()
 
     def integers(self, low: int, high: int) -> int:
+        self.ranges.append(high - low)
         return low + math.floor(self.random() * (high - low))
 
     def assert_done(self) -> None:
         assert self._values == [], f"unused scripted draws {self._values}"
 
 
-def scripted_mutate(parent: EnvEncoding, allowed: ObstacleSet, values: list[float]) -> EnvEncoding:
+def choice(index: int, count: int) -> float:
+    """The random() value with which ``integers(0, count)`` gives ``index``."""
+    return (index + 0.5) / count
+
+
+def scripted_mutate(
+    parent: EnvEncoding, allowed: ObstacleSet, values: list[float], mutated_types: str = "some"
+) -> EnvEncoding:
     rng = ScriptedRandom(values)
-    child = mutate(parent, rng, allowed)  # type: ignore[arg-type]
+    child = mutate(parent, rng, allowed, mutated_types)  # type: ignore[arg-type]
     rng.assert_done()
     return child
+
+
+def reachable(parent: EnvEncoding, allowed: ObstacleSet, before: list[float]) -> list[EnvEncoding]:
+    """Every child of the last choice after the draws ``before``, in the order of its moves."""
+    probe = ScriptedRandom([*before, 0.0])
+    mutate(parent, probe, allowed)  # type: ignore[arg-type]
+    count = probe.ranges[-1]
+    return [scripted_mutate(parent, allowed, [*before, choice(i, count)]) for i in range(count)]
 
 
 def changed_genes(parent: EnvEncoding, child: EnvEncoding) -> set[str]:
     return {gene for gene in GENE_KEYS if getattr(parent, gene) != getattr(child, gene)}
 
 
+def present_types(encoding: EnvEncoding) -> set[str]:
+    return {name for name, genes in OBSTACLE_GENES.items() if getattr(encoding, genes[0]) not in (None, 0.0)}
+
+
+def step_count(gene: str, old, new) -> list[float]:
+    """How many mutation steps each changed entry of one gene moved (roughness: 1 if below 0.6)."""
+    if gene == "roughness":
+        delta = abs(new - old)
+        return [] if delta == 0 else [1.0 if delta < 0.6 else delta]
+    if gene == "step_number":
+        return [float(abs(new - old))] if new != old else []
+    step = MUTATION_STEPS[gene]
+    return [round(abs(a - b) / step, 9) for a, b in zip(old, new) if a != b]
+
+
 # --- obstacle sets ---------------------------------------------------------------------------------
 
 
-def test_default_obstacle_set_allows_every_gene() -> None:
-    assert ObstacleSet().genes == GENE_KEYS
+def test_default_obstacle_set_allows_every_type() -> None:
+    assert ObstacleSet().types == ("roughness", "stump", "gap", "stairs")
     assert ALL_OBSTACLES == parse_obstacles("roughness,stump,gap,stairs")
 
 
-def test_parse_obstacles_maps_names_to_genes_in_gene_order() -> None:
+def test_parse_obstacles_keeps_the_types_in_canonical_order() -> None:
     paper_second_experiment = parse_obstacles(" stump, gap ,roughness")
-    assert paper_second_experiment.genes == ("roughness", "stump_height", "gap_width")
-    assert STAIRS.genes == ("step_height", "step_number")
+    assert paper_second_experiment.types == ("roughness", "stump", "gap")
+    assert STAIRS.types == ("stairs",)
     assert str(paper_second_experiment) == "roughness,stump,gap"
     assert parse_obstacles(str(paper_second_experiment)) == paper_second_experiment
 
@@ -127,31 +161,18 @@ def test_empty_obstacle_set_is_refused() -> None:
 # --- mutation: first mutations -----------------------------------------------------------------------
 
 
-def test_first_mutation_sets_table_1_initial_intervals() -> None:
+def test_first_mutation_sets_table_1_initial_values() -> None:
     assert scripted_mutate(FLAT, STUMP, [PICK]) == EnvEncoding(stump_height=(0.0, 0.4))
     assert scripted_mutate(FLAT, GAP, [PICK]) == EnvEncoding(gap_width=(0.0, 0.8))
-    assert scripted_mutate(FLAT, STAIRS, [PICK, SKIP]) == EnvEncoding(step_height=(0.0, 0.4))
+    # Stairs start whole: both of their genes at once, no further draw.
+    assert scripted_mutate(FLAT, STAIRS, [PICK]) == EnvEncoding(step_height=(0.0, 0.4), step_number=1)
 
 
 def test_first_roughness_mutation_is_uniform_up_to_0_6() -> None:
-    assert scripted_mutate(FLAT, ROUGH, [PICK, 0.5]).roughness == pytest.approx(0.3)
+    assert scripted_mutate(FLAT, ROUGH, [PICK, 0.5, choice(0, 1)]).roughness == pytest.approx(0.3)
     values = [mutate(FLAT, StableRandom(seed), ROUGH).roughness for seed in range(300)]
     assert all(0.0 <= value < 0.6 for value in values)
     assert min(values) < 0.05 and max(values) > 0.55
-
-
-def test_step_number_alone_brings_the_initial_step_height() -> None:
-    child = scripted_mutate(FLAT, STAIRS, [SKIP, PICK])
-    assert child == EnvEncoding(step_height=(0.0, 0.4), step_number=1)
-
-
-def test_stairs_without_a_step_number_have_the_initial_one_and_move_from_it() -> None:
-    parent = EnvEncoding(step_height=(0.6, 1.0))
-    assert parent == EnvEncoding(step_height=(0.6, 1.0), step_number=1)
-    assert scripted_mutate(parent, STAIRS, [SKIP, PICK, PLUS]) == EnvEncoding(
-        step_height=(0.6, 1.0), step_number=2
-    )
-    assert scripted_mutate(parent, STAIRS, [SKIP, PICK, MINUS]) == parent  # clipped at 1: a duplicate
 
 
 # --- mutation: later mutations -------------------------------------------------------------------------
@@ -159,13 +180,12 @@ def test_stairs_without_a_step_number_have_the_initial_one_and_move_from_it() ->
 
 def test_roughness_adds_or_subtracts_a_uniform_step() -> None:
     parent = EnvEncoding(roughness=2.0)
-    assert scripted_mutate(parent, ROUGH, [PICK, PLUS, 0.5]).roughness == pytest.approx(2.3)
-    assert scripted_mutate(parent, ROUGH, [PICK, MINUS, 0.5]).roughness == pytest.approx(1.7)
+    assert [child.roughness for child in reachable(parent, ROUGH, [PICK, 0.5])] == pytest.approx([2.3, 1.7])
 
 
-def test_roughness_is_clipped_to_0_and_10() -> None:
-    assert scripted_mutate(EnvEncoding(roughness=9.9), ROUGH, [PICK, PLUS, 0.5]).roughness == 10.0
-    assert scripted_mutate(EnvEncoding(roughness=0.1), ROUGH, [PICK, MINUS, 0.5]).roughness == 0.0
+def test_a_roughness_move_out_of_0_to_10_is_not_taken() -> None:
+    assert [c.roughness for c in reachable(EnvEncoding(roughness=9.9), ROUGH, [PICK, 0.5])] == [9.6]
+    assert [c.roughness for c in reachable(EnvEncoding(roughness=0.1), ROUGH, [PICK, 0.5])] == [0.4]
 
 
 def test_roughness_steps_stay_below_0_6_in_both_directions() -> None:
@@ -175,53 +195,62 @@ def test_roughness_steps_stay_below_0_6_in_both_directions() -> None:
     assert sum(delta > 0 for delta in deltas) > 150 and sum(delta < 0 for delta in deltas) > 150
 
 
-def test_interval_ends_move_by_exactly_one_step() -> None:
-    parent = EnvEncoding(stump_height=(0.4, 1.0), gap_width=(0.8, 2.0))
-    assert scripted_mutate(parent, STUMP, [PICK, UP, UP]).stump_height == (0.6, 1.2)
-    assert scripted_mutate(parent, STUMP, [PICK, DOWN, STAY]).stump_height == (0.2, 1.0)
-    assert scripted_mutate(parent, GAP, [PICK, STAY, UP]).gap_width == (0.8, 2.4)
-    assert scripted_mutate(parent, GAP, [PICK, UP, DOWN]).gap_width == (1.2, 1.6)
+def test_an_interval_moves_one_end_by_exactly_one_step() -> None:
+    assert reachable(EnvEncoding(stump_height=(0.4, 1.0)), STUMP, [PICK]) == [
+        EnvEncoding(stump_height=(0.2, 1.0)),
+        EnvEncoding(stump_height=(0.6, 1.0)),
+        EnvEncoding(stump_height=(0.4, 0.8)),
+        EnvEncoding(stump_height=(0.4, 1.2)),
+    ]
+    gaps = [child.gap_width for child in reachable(EnvEncoding(gap_width=(0.8, 2.0)), GAP, [PICK])]
+    assert gaps == [(0.4, 2.0), (1.2, 2.0), (0.8, 1.6), (0.8, 2.4)]
 
 
-def test_interval_moves_are_redrawn_while_both_stay() -> None:
-    parent = EnvEncoding(stump_height=(0.4, 1.0))
-    child = scripted_mutate(parent, STUMP, [PICK, STAY, STAY, STAY, STAY, DOWN, STAY])
-    assert child.stump_height == (0.2, 1.0)
+def test_interval_moves_that_break_0_lo_hi_max_are_not_taken() -> None:
+    def stumps(lo: float, hi: float) -> list[tuple[float, float]]:
+        return [child.stump_height for child in reachable(EnvEncoding(stump_height=(lo, hi)), STUMP, [PICK])]
+
+    assert stumps(0.0, 0.4) == [(0.2, 0.4), (0.0, 0.2), (0.0, 0.6)]
+    assert stumps(0.6, 0.6) == [(0.4, 0.6), (0.6, 0.8)]
+    assert stumps(4.8, 5.0) == [(4.6, 5.0), (5.0, 5.0), (4.8, 4.8)]
+    assert stumps(5.0, 5.0) == [(4.8, 5.0)]
+    assert stumps(0.0, 0.0) == [(0.0, 0.2)]
+    gaps = [child.gap_width for child in reachable(EnvEncoding(gap_width=(9.6, 10.0)), GAP, [PICK])]
+    assert gaps == [(9.2, 10.0), (10.0, 10.0), (9.6, 9.6)]
 
 
-def test_interval_ends_are_clipped_at_the_maximum_and_at_0() -> None:
-    top = scripted_mutate(EnvEncoding(stump_height=(4.8, 5.0)), STUMP, [PICK, UP, UP])
-    assert top.stump_height == (5.0, 5.0)
-    top = scripted_mutate(EnvEncoding(gap_width=(9.6, 10.0)), GAP, [PICK, STAY, UP])
-    assert top.gap_width == (9.6, 10.0)
-    bottom = scripted_mutate(EnvEncoding(stump_height=(0.0, 0.4)), STUMP, [PICK, DOWN, DOWN])
-    assert bottom.stump_height == (0.0, 0.2)
-
-
-def test_crossing_ends_are_sorted_so_lo_stays_below_hi() -> None:
-    parent = EnvEncoding(step_height=(0.6, 0.6))
-    assert scripted_mutate(parent, STAIRS, [PICK, SKIP, UP, DOWN]).step_height == (0.4, 0.8)
-    parent = EnvEncoding(gap_width=(1.2, 1.2))
-    assert scripted_mutate(parent, GAP, [PICK, UP, STAY]).gap_width == (1.2, 1.6)
-
-
-def test_step_number_moves_by_one_within_1_and_9() -> None:
+def test_stairs_move_one_of_their_genes_and_the_step_number_stays_in_1_to_9() -> None:
     def stairs(number: int) -> EnvEncoding:
         return EnvEncoding(step_height=(0.0, 0.4), step_number=number)
 
-    assert scripted_mutate(stairs(3), STAIRS, [SKIP, PICK, PLUS]).step_number == 4
-    assert scripted_mutate(stairs(3), STAIRS, [SKIP, PICK, MINUS]).step_number == 2
-    assert scripted_mutate(stairs(9), STAIRS, [SKIP, PICK, PLUS]).step_number == 9
-    assert scripted_mutate(stairs(1), STAIRS, [SKIP, PICK, MINUS]).step_number == 1
+    heights = [(0.2, 0.4), (0.0, 0.2), (0.0, 0.6)]
+    moved = [EnvEncoding(step_height=height, step_number=3) for height in heights]
+    assert reachable(stairs(3), STAIRS, [PICK]) == [*moved, stairs(4), stairs(2)]
+    assert [child.step_number for child in reachable(stairs(9), STAIRS, [PICK])] == [9, 9, 9, 8]
+    assert [child.step_number for child in reachable(stairs(1), STAIRS, [PICK])] == [1, 1, 1, 2]
 
 
 def test_grid_values_do_not_drift_along_mutation_paths() -> None:
-    up_twelve = EnvEncoding(stump_height=(0.0, 0.4))
+    hi_up = [PICK, choice(2, 3)]  # from (0, x): lo up, hi down, hi up
+    up_ten = EnvEncoding(stump_height=(0.0, 0.4))
     for _ in range(10):
-        up_twelve = scripted_mutate(up_twelve, STUMP, [PICK, STAY, UP])
-    assert up_twelve.stump_height == (0.0, 2.4)
-    back = scripted_mutate(scripted_mutate(up_twelve, STUMP, [PICK, UP, UP]), STUMP, [PICK, DOWN, DOWN])
-    assert back == up_twelve and hash(back) == hash(up_twelve)
+        up_ten = scripted_mutate(up_ten, STUMP, hi_up)
+    assert up_ten.stump_height == (0.0, 2.4)
+    down = scripted_mutate(scripted_mutate(up_ten, STUMP, hi_up), STUMP, [PICK, choice(1, 3)])
+    assert down == up_ten and hash(down) == hash(up_ten)
+
+
+def test_every_picked_type_moves_one_gene_by_exactly_one_step() -> None:
+    """10,000 children of MIDDLE (no gene at a bound): each changed type changed exactly one
+    gene by exactly one step, and nothing else changed.  (Today's main moved both ends of an
+    interval by -step, 0 or +step each.)"""
+    rng = StableRandom(21)
+    for _ in range(10_000):
+        child = mutate(MIDDLE, rng)
+        for name, genes in OBSTACLE_GENES.items():
+            moves = [step_count(gene, getattr(MIDDLE, gene), getattr(child, gene)) for gene in genes]
+            assert sum(moves, []) in ([], [1.0]), (name, MIDDLE, child)
+    # Roughness moves by uniform(0, 0.6): its "one step" is checked above as a nonzero move.
 
 
 def test_random_walks_stay_valid_and_on_the_step_grid() -> None:
@@ -237,16 +266,17 @@ def test_random_walks_stay_valid_and_on_the_step_grid() -> None:
             assert 0.0 <= interval[0] <= interval[1] <= MAXIMA[gene]
             assert all(value == round(round(value / step) * step, 10) for value in interval)
             if old is not None:
-                assert {round(abs(a - b) / step, 9) for a, b in zip(sorted(old), interval)} <= {0.0, 1.0}
+                assert step_count(gene, old, interval) in ([], [1.0])
         if child.step_number is not None:
             assert 1 <= child.step_number <= 9 and child.step_height is not None
+        assert child != encoding
         encoding = child
 
 
-# --- mutation: which genes change -----------------------------------------------------------------------
+# --- mutation: which types change -----------------------------------------------------------------------
 
 
-def test_disallowed_genes_never_change() -> None:
+def test_disallowed_types_never_change() -> None:
     allowed = parse_obstacles("stump,gap")
     for seed in range(300):
         child = mutate(MIDDLE, StableRandom(seed), allowed)
@@ -258,19 +288,36 @@ def test_disallowed_genes_never_change() -> None:
         assert child.step_height is None and child.step_number is None
 
 
-def test_each_allowed_gene_is_picked_about_half_the_time_and_often_several() -> None:
+def test_each_obstacle_type_is_picked_equally_often() -> None:
+    """Over 10,000 children of flat ground with all four types allowed, every type appears in
+    P(picked | at least one of four picked) = 0.5 / (1 - 1/16) = 0.533 of them.  One binomial
+    standard deviation is 0.005; the bounds are 5 of them, and the seed is fixed (the run is
+    deterministic), so the test cannot flake.  Stairs, two genes, used to appear in 0.77."""
+    draws = 10_000
+    rng = StableRandom(5)
     counts: Counter[str] = Counter()
     sizes: Counter[int] = Counter()
-    draws = 2000
-    rng = StableRandom(5)
     for _ in range(draws):
-        changed = changed_genes(MIDDLE, mutate(MIDDLE, rng))
-        counts.update(changed)
-        sizes[len(changed)] += 1
-    # P(picked | at least one of five picked) = 0.5 / (1 - 1/32) = 0.516.
-    assert set(counts) == set(GENE_KEYS)
-    assert all(0.46 < counts[gene] / draws < 0.57 for gene in GENE_KEYS), counts
-    assert sizes[0] == 0 and sizes[1] > 200 and sizes[5] > 20 and sum(sizes[n] for n in (2, 3, 4)) > 1000
+        present = present_types(mutate(FLAT, rng))
+        counts.update(present)
+        sizes[len(present)] += 1
+    assert set(counts) == set(OBSTACLE_GENES)
+    assert all(abs(counts[name] / draws - 0.5 / (1 - 1 / 16)) < 0.025 for name in OBSTACLE_GENES), counts
+    assert sizes[0] == 0 and all(sizes[n] > 100 for n in (1, 2, 3, 4)), sizes
+
+
+def test_mutated_types_all_mutates_every_allowed_type_without_pick_draws() -> None:
+    # The only draws: roughness's step and its one valid move (up); the other types start.
+    child = scripted_mutate(FLAT, ALL_OBSTACLES, [0.5, choice(0, 1)], "all")
+    assert child == EnvEncoding(
+        roughness=0.3, stump_height=(0.0, 0.4), gap_width=(0.0, 0.8), step_height=(0.0, 0.4), step_number=1
+    )
+    rng = StableRandom(8)
+    for _ in range(200):
+        changed = changed_genes(MIDDLE, mutate(MIDDLE, rng, ALL_OBSTACLES, "all"))
+        assert {TYPE_OF[gene] for gene in changed} == set(OBSTACLE_GENES)
+    with pytest.raises(ValueError, match="mutated types must be one of some, all, got 'most'"):
+        mutate(FLAT, StableRandom(0), ALL_OBSTACLES, "most")
 
 
 def test_same_seed_gives_the_same_children() -> None:
@@ -318,24 +365,42 @@ def test_screen_children_refuses_missing_scores() -> None:
 
 
 def test_novelty_is_the_mean_distance_to_the_k_nearest() -> None:
-    candidate = EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0))  # gene vector (3, 0, 4, 0, ...)
+    # In units of mean mutation steps (roughness 0.3, stump 0.2, gap 0.4, step height 0.2):
+    candidate = EnvEncoding(roughness=0.9, stump_height=(0.0, 0.8))  # (3, 0, 4, 0, ...)
     others = [
         FLAT,  # distance 5
-        EnvEncoding(roughness=3.0),  # 4
-        EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0), gap_width=(0.0, 1.0)),  # 1
-        EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0), step_height=(2.0, 2.0), step_number=1),  # 3
-        EnvEncoding(roughness=9.0, stump_height=(0.0, 4.0), gap_width=(8.0, 8.0)),  # sqrt(36 + 128) = 12.8
-        EnvEncoding(roughness=3.0, stump_height=(0.0, 4.0), gap_width=(0.0, 2.0)),  # 2
+        EnvEncoding(roughness=0.9),  # 4
+        EnvEncoding(roughness=0.9, stump_height=(0.0, 0.8), gap_width=(0.0, 0.4)),  # 1
+        EnvEncoding(roughness=0.9, stump_height=(0.0, 0.8), step_height=(0.0, 0.6), step_number=1),  # 3
+        EnvEncoding(roughness=2.7, stump_height=(0.0, 0.8), gap_width=(3.2, 3.2)),  # sqrt(36 + 128) = 12.8
+        EnvEncoding(roughness=0.9, stump_height=(0.0, 0.8), gap_width=(0.0, 0.8)),  # 2
     ]
-    assert novelty(candidate, others, k=1) == 1.0
-    assert novelty(candidate, others, k=3) == 2.0
-    assert novelty(candidate, others) == 3.0  # k = 5: (1 + 2 + 3 + 4 + 5) / 5
+    assert novelty(candidate, others, k=1) == pytest.approx(1.0)
+    assert novelty(candidate, others, k=3) == pytest.approx(2.0)
+    assert novelty(candidate, others) == pytest.approx(3.0)  # k = 5: (1 + 2 + 3 + 4 + 5) / 5
     assert novelty(candidate, others, k=6) == pytest.approx((15 + math.sqrt(164)) / 6)
 
 
 def test_novelty_with_fewer_than_k_others_uses_all_of_them() -> None:
-    candidate = EnvEncoding(roughness=4.0)
-    assert novelty(candidate, [FLAT, EnvEncoding(roughness=2.0)], k=5) == 3.0
+    candidate = EnvEncoding(roughness=1.2)  # 4 units
+    assert novelty(candidate, [FLAT, EnvEncoding(roughness=0.6)], k=5) == 3.0
+
+
+def test_novelty_measures_every_gene_in_its_mean_mutation_step() -> None:
+    """A first stump, gap or staircase is 2 units from flat ground (two steps up to the top of
+    Table 1's initial interval); a further step of any gene is one unit.  Raw gene values gave
+    a first staircase 1.08, a gap 0.8, a stump 0.4: stairs children won every ranking."""
+    stump = EnvEncoding(stump_height=(0.0, 0.4))
+    gap = EnvEncoding(gap_width=(0.0, 0.8))
+    stairs = EnvEncoding(step_height=(0.0, 0.4), step_number=1)
+    assert novelties([stump, gap, stairs, EnvEncoding(roughness=0.6)], [FLAT]) == [2.0, 2.0, 2.0, 2.0]
+    second_step = EnvEncoding(step_height=(0.0, 0.4), step_number=2)
+    assert novelty(second_step, [stairs]) == 1.0
+    assert novelty(EnvEncoding(gap_width=(0.0, 1.2)), [gap]) == pytest.approx(1.0)
+    assert novelty(EnvEncoding(stump_height=(0.2, 0.4)), [stump]) == pytest.approx(1.0)
+    assert novelty(EnvEncoding(roughness=0.3), [FLAT]) == 1.0
+    # First children of every type tie, so creation order (not the type) decides.
+    assert rank_by_novelty([stump, gap, stairs], [FLAT]) == [0, 1, 2]
 
 
 def test_novelty_with_no_others_is_infinite() -> None:
@@ -348,12 +413,6 @@ def test_novelty_refuses_k_below_1() -> None:
         novelty(FLAT, [FLAT], k=0)
 
 
-def test_novelty_counts_every_gene_unnormalized() -> None:
-    stairs = EnvEncoding(step_height=(1.0, 1.0), step_number=2)  # sqrt(1 + 1 + 4)
-    assert novelty(stairs, [FLAT]) == pytest.approx(math.sqrt(6.0))
-    assert novelty(EnvEncoding(gap_width=(3.0, 3.0)), [FLAT]) == pytest.approx(math.sqrt(18.0))
-
-
 def test_novelties_agree_with_novelty() -> None:
     candidates = [FLAT, MIDDLE, EnvEncoding(roughness=1.0)]
     others = [EnvEncoding(roughness=0.5), EnvEncoding(gap_width=(0.0, 0.8))]
@@ -363,11 +422,11 @@ def test_novelties_agree_with_novelty() -> None:
 def test_rank_by_novelty_breaks_ties_by_creation_order() -> None:
     others = [FLAT]
     candidates = [
-        EnvEncoding(roughness=1.0),
-        EnvEncoding(roughness=2.0),
-        EnvEncoding(stump_height=(0.0, 1.0)),  # also 1.0 from FLAT
-        EnvEncoding(gap_width=(0.0, 2.0)),  # also 2.0
-        EnvEncoding(roughness=0.5),
+        EnvEncoding(roughness=0.3),  # 1 unit from FLAT
+        EnvEncoding(roughness=0.6),  # 2
+        EnvEncoding(stump_height=(0.0, 0.2)),  # also 1
+        EnvEncoding(gap_width=(0.0, 0.8)),  # also 2
+        EnvEncoding(roughness=0.15),  # 0.5
     ]
     assert rank_by_novelty(candidates, others) == [1, 3, 0, 2, 4]
     assert rank_by_novelty(candidates, []) == [0, 1, 2, 3, 4]
@@ -530,5 +589,5 @@ def test_difficulty_classes_of_table_2() -> None:
 def test_mutated_grid_values_reach_the_difficulty_thresholds_exactly() -> None:
     gap = EnvEncoding(gap_width=(0.0, 0.8))
     for _ in range(13):
-        gap = scripted_mutate(gap, GAP, [PICK, STAY, UP])
+        gap = scripted_mutate(gap, GAP, [PICK, choice(2, 3)])  # hi up (lo up, hi down, hi up)
     assert gap.gap_width == (0.0, 6.0) and difficulty(gap) == 1
