@@ -286,14 +286,15 @@ def _adam_step(
     return theta - scale * m / (np.sqrt(v) + config.epsilon), m, v
 
 
-def _step_theta(
+def _checked_gradient(
     theta: np.ndarray,
     state: OptimizerState,
     offsets: np.ndarray,
     returns: np.ndarray,
     table: NoiseTable,
     config: ESConfig,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray]:
+    """``theta`` checked, and the ES gradient of its rollouts with ``state.sigma``."""
     theta = check_parameters(theta)
     if theta.ndim != 1:
         raise ValueError(f"theta must be one parameter vector, got shape {theta.shape}")
@@ -302,7 +303,19 @@ def _step_theta(
         raise ValueError(
             f"expected {config.pairs} offsets (population {config.population}), got {offsets.size}"
         )
-    return _adam_step(theta, state, es_gradient(offsets, returns, state.sigma, table), config)
+    return theta, es_gradient(offsets, returns, state.sigma, table)
+
+
+def _step_theta(
+    theta: np.ndarray,
+    state: OptimizerState,
+    offsets: np.ndarray,
+    returns: np.ndarray,
+    table: NoiseTable,
+    config: ESConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    theta, gradient = _checked_gradient(theta, state, offsets, returns, table, config)
+    return _adam_step(theta, state, gradient, config)
 
 
 def es_update(
@@ -328,6 +341,11 @@ def es_update(
     return UpdateResult(new_theta, new_state)
 
 
+# A transfer proposal from a source's theta, a target's optimizer state, the offsets and
+# returns of the source's rollouts on the target, the table and the settings.
+Proposer = Callable[[np.ndarray, OptimizerState, np.ndarray, np.ndarray, NoiseTable, ESConfig], np.ndarray]
+
+
 def propose(
     theta: np.ndarray,
     target_state: OptimizerState,
@@ -336,11 +354,32 @@ def propose(
     table: NoiseTable,
     config: ESConfig,
 ) -> np.ndarray:
-    """EVALUATE_CANDIDATES' ``theta + ES_STEP``: a source's theta stepped with a target's optimizer.
+    """A main-loop transfer's proposal: a source's theta stepped with the target's optimizer.
 
-    ``returns`` come from rollouts of ``theta`` on the target's environment with the
-    target's sigma.  The result is exactly the theta ``es_update`` would give; the
-    target's state is only read (the reference's ``propose`` used step count ``t``
-    rather than ``t + 1`` for Adam's bias correction, which is undefined at ``t = 0``).
+    The paper's ``theta + ES_STEP`` here is an Adam step with the target's state, as the
+    authors' run scripts make it (``--propose_with_adam``); a child's transfer test uses
+    ``propose_plain`` instead.  ``returns`` come from rollouts of ``theta`` on the target's
+    environment with the target's sigma.  The result is exactly the theta ``es_update``
+    would give; the target's state is only read (the reference's ``propose`` used step
+    count ``t`` rather than ``t + 1`` for Adam's bias correction, undefined at ``t = 0``).
     """
     return _step_theta(theta, target_state, offsets, returns, table, config)[0]
+
+
+def propose_plain(
+    theta: np.ndarray,
+    state: OptimizerState,
+    offsets: np.ndarray,
+    returns: np.ndarray,
+    table: NoiseTable,
+    config: ESConfig,
+) -> np.ndarray:
+    """A child's transfer-test proposal: ``theta + lr * (gradient - l2 * theta)``, no Adam.
+
+    The paper's ``theta + ES_STEP`` is a plain gradient step, and the authors' code proposes
+    so there (``propose_with_adam=False``; the L2 term is theirs).  An Adam step from a fresh
+    state would move every weight by about the learning rate whatever its gradient.
+    ``state`` is the child's fresh one: its learning rate and sigma are the initial ones.
+    """
+    theta, gradient = _checked_gradient(theta, state, offsets, returns, table, config)
+    return theta + state.learning_rate * (gradient - config.l2_coeff * theta)

@@ -8,18 +8,18 @@ Each iteration ``t``:
    with a new seed; duplicates of any active, archived or earlier child environment
    are dropped; the parent's agent must satisfy the minimal criterion on the child;
    the rest are ranked by novelty; in that order each child gets the transfer test
-   (EVALUATE_CANDIDATES over all current agents) and must satisfy the MC again; at most
+   (EVALUATE_CANDIDATES over all current agents, its proposals plain gradient steps
+   with the child's fresh settings) and must satisfy the MC again; at most
    ``max_admitted`` are admitted; the oldest pairs beyond ``capacity`` are archived;
-2. one ES step for every active pair (and an evaluation of its current agent: the
-   score recorded for iteration ``t``);
+2. one ES step for every active pair (and, in the same round trip, an evaluation of
+   its current agent theta_t: the score recorded for iteration ``t``);
 3. if there are several pairs and ``t % transfer_interval == 0``: transfers
    (EVALUATE_CANDIDATES): every other agent is tried on each target directly and as
-   a proposal (one ES step on the target with the target's optimizer settings); the
-   best replaces the target's agent only if it scores higher, and the target's
-   optimizer is reset.  All targets are tried against the same agents (every
-   theta_{t+1} before any replacement), so the round runs in parallel; the
-   pseudocode's in-place loop would let a later target see an earlier target's
-   newly transferred agent.
+   a proposal (one Adam step with the target's optimizer state); the best replaces
+   the target's agent only if it scores higher, and the target's optimizer is reset.
+   All targets are tried against the same agents (every theta_{t+1} before any
+   replacement), so the round runs in parallel; the pseudocode's in-place loop would
+   let a later target see an earlier target's newly transferred agent.
 
 Each phase submits all of its rollouts at once, so workers stay busy across pairs.
 Every random draw comes from one seeded generator in a fixed order and every rollout
@@ -41,7 +41,7 @@ import numpy as np
 from coordinator import environments
 from coordinator.commits import PendingCommits
 from coordinator.config import PoetConfig
-from coordinator.es import OptimizerState, es_update, fresh_state, propose
+from coordinator.es import OptimizerState, Proposer, es_update, fresh_state, propose, propose_plain
 from coordinator.job_plan import JobPlan
 from coordinator.service import ResultsRevoked, RolloutService
 from coordinator.store import IterationRecord, Pair, RunState, RunStore, encoding_json
@@ -250,12 +250,17 @@ class Poet:
     # ------------------------------------------------------------ EVALUATE_CANDIDATES
 
     def _evaluate_candidates(
-        self, targets: Sequence[tuple[EnvSpec, OptimizerState, int | None]], sources: Sequence[Pair]
+        self,
+        targets: Sequence[tuple[EnvSpec, OptimizerState, int | None]],
+        sources: Sequence[Pair],
+        proposer: Proposer = propose,
     ) -> list[list[Candidate]]:
         """For each target (env, optimizer, own env id): every other source, direct and proposed.
 
         Two rounds: direct evaluations and the proposals' ES rollouts together, then
         the proposals' evaluations.  Candidates come in source order, direct first.
+        ``proposer`` turns a source's rollouts into its proposal: an Adam step with the
+        target's state for main-loop transfers, a plain gradient step for a child's test.
         """
         max_steps = self.config.max_steps
         plan = JobPlan(self.service, self.config.pairs_per_job)
@@ -271,7 +276,7 @@ class Poet:
         proposals = JobPlan(self.service, self.config.pairs_per_job)
         proposed = []
         for _, env, optimizer, source, _, offsets, mirrored in pending:
-            theta = propose(source.theta, optimizer, offsets, plan.returns(mirrored), self.table, self.es)
+            theta = proposer(source.theta, optimizer, offsets, plan.returns(mirrored), self.table, self.es)
             proposed.append((theta, proposals.evaluate(theta, env, max_steps)))
         self._run(proposals)
         results: list[list[Candidate]] = [[] for _ in targets]
@@ -411,7 +416,9 @@ class Poet:
             i := environments.next_to_transfer(ranked, scores, self.config.max_admitted, lower, upper)
         ) is not None:
             child = children[i]
-            (candidates,) = self._evaluate_candidates([(child.env, child.optimizer, None)], active)
+            (candidates,) = self._evaluate_candidates(
+                [(child.env, child.optimizer, None)], active, propose_plain
+            )
             best = self._best(candidates)
             child.best = best
             scores.append(best.score)

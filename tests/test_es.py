@@ -23,6 +23,7 @@ from coordinator.es import (
     es_update,
     fresh_state,
     propose,
+    propose_plain,
 )
 from coordinator.service.scheduler import Scheduler
 from protocol.controller import PARAMETER_COUNT, ParameterError, initial_parameters
@@ -299,6 +300,21 @@ def test_proposal_matches_the_update_and_changes_no_state(table: NoiseTable) -> 
         target_state.m[0] = 1.0
     fresh_proposal = propose(source_theta, fresh_state(CONFIG), offsets, returns, table, CONFIG)
     assert np.isfinite(fresh_proposal).all() and not np.array_equal(fresh_proposal, source_theta)
+
+
+def test_plain_proposal_is_a_gradient_step_with_l2(table: NoiseTable) -> None:
+    """A child's transfer test: ``theta + lr * (gradient - l2 * theta)``, for a known gradient.
+
+    One mirrored pair whose plus side wins has ranks (0.5, -0.5), so the gradient is exactly
+    ``eps / sigma``.  Adam from a fresh state would move every weight by about lr instead."""
+    config = ESConfig(population=2)
+    state = dataclasses.replace(fresh_state(config), learning_rate=0.02, sigma=0.05)
+    theta, offsets = initial_parameters(3), np.array([1234])
+    gradient = table.perturbation(1234).astype(np.float64) / 0.05
+    proposal = propose_plain(theta, state, offsets, np.array([[2.0, 1.0]]), table, config)
+    np.testing.assert_allclose(proposal, theta + 0.02 * (gradient - 0.01 * theta), rtol=0, atol=1e-15)
+    adam = propose(theta, state, offsets, np.array([[2.0, 1.0]]), table, config)
+    assert np.abs(adam - theta).min() > 0.019 and not np.allclose(proposal, adam)
 
 
 def test_inputs_are_not_modified(table: NoiseTable) -> None:
