@@ -20,7 +20,15 @@ import sys
 from dataclasses import asdict, fields
 from pathlib import Path
 
-from coordinator.config import PRESETS, ConfigError, PoetConfig, build_config, load_toml
+from coordinator.config import (
+    PRESETS,
+    ConfigError,
+    PoetConfig,
+    build_config,
+    load_toml,
+    predates_message,
+    settings_added_since,
+)
 from coordinator.poet import Poet
 from coordinator.progress import Progress
 from coordinator.security import SecretSource, security_summary, worker_command
@@ -59,6 +67,8 @@ _HELP = {
     "transfer_interval": "iterations between transfer rounds (N_transfer)",
     "novelty_k": "nearest neighbours in the novelty score",
     "obstacles": "obstacle types that may appear: any of roughness,stump,gap,stairs",
+    "mutated_types": "obstacle types a child mutates: 'some' (each with probability 1/2, the paper) "
+    "or 'all' (the authors' code)",
     "learning_rate": "ES (Adam) initial learning rate",
     "learning_rate_decay": "learning-rate decay per step",
     "learning_rate_floor": "lowest learning rate",
@@ -141,21 +151,27 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _stored_run(path: Path) -> tuple[PoetConfig | None, tuple[Ban, ...]]:
-    """The config and banned workers of an existing run (the file is only read); None, () for a new run."""
+def _stored_run(path: Path) -> tuple[PoetConfig | None, list[str], tuple[Ban, ...]]:
+    """An existing run's config, the settings it predates and its banned workers (the file is
+    only read); None, [], () for a new run."""
     if not path.exists():
-        return None, ()
+        return None, [], ()
     store = RunStore.open(path, readonly=True)
     try:
-        return store.config, tuple(Ban(**row) for row in store.bans())
+        bans = tuple(Ban(**row) for row in store.bans())
+        return store.config, settings_added_since(store.config_json), bans
     finally:
         store.close()
 
 
-def _config(args: argparse.Namespace, stored: PoetConfig | None) -> PoetConfig:
+def _config(args: argparse.Namespace, stored: PoetConfig | None, predates: list[str]) -> PoetConfig:
     flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
     toml = load_toml(args.config) if args.config else {}
     explicit = args.preset is not None or bool(toml) or any(v is not None for v in flags.values())
+    if predates:
+        if not args.override_config:
+            raise ConfigError(predates_message(args.db, predates))
+        log.warning("--override-config: %s goes on under this version's rules", args.db)
     if stored is not None and not explicit:
         return stored
     config = build_config(args.preset, toml, flags, base=stored)
@@ -223,8 +239,8 @@ def _start(args: argparse.Namespace) -> int:
     """Check everything, open the table and the endpoint, then run; see the module docstring."""
     try:
         _check_args(args)
-        stored, bans = _stored_run(args.db)
-        config = _config(args, stored)
+        stored, predates, bans = _stored_run(args.db)
+        config = _config(args, stored, predates)
         secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
         options = _session_options(args, secret)
     except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
@@ -247,7 +263,7 @@ def _start(args: argparse.Namespace) -> int:
         return 1
     try:
         secret.keep()
-        return _run(args, config, stored, service, secret)
+        return _run(args, config, stored, bool(predates), service, secret)
     except (SecretError, OSError) as error:
         print(f"poet-coordinator: {error}", file=sys.stderr)
         return 1
@@ -256,10 +272,15 @@ def _start(args: argparse.Namespace) -> int:
 
 
 def _run(
-    args, config: PoetConfig, stored: PoetConfig | None, service: RolloutService, secret: SecretSource
+    args,
+    config: PoetConfig,
+    stored: PoetConfig | None,
+    predates: bool,
+    service: RolloutService,
+    secret: SecretSource,
 ) -> int:
     store = RunStore.open(args.db) if stored is not None else RunStore.create(args.db, config)
-    if stored is not None and config != stored:
+    if stored is not None and (config != stored or predates):
         store.replace_config(config)
     _announce(args, service, secret)
     workers = LocalWorkers(

@@ -18,7 +18,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from coordinator.environments import parse_obstacles
+from coordinator.environments import MUTATED_TYPES, parse_obstacles
 from coordinator.es import ESConfig
 from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 
@@ -44,6 +44,7 @@ class PoetConfig:
     transfer_interval: int = 25
     novelty_k: int = 5
     obstacles: str = "roughness,stump,gap,stairs"
+    mutated_types: str = "some"
     # The ES settings' defaults are ESConfig's (the paper's), stated once there.
     learning_rate: float = ESConfig.learning_rate
     learning_rate_decay: float = ESConfig.learning_rate_decay
@@ -98,6 +99,10 @@ class PoetConfig:
                 raise ConfigError(f"{_flag(name)}: must be in (0, 1], got {getattr(self, name)!r}")
         if not 2 * 2804 <= self.noise_size <= MAX_SIZE:
             raise ConfigError(f"--noise-size: must be in [{2 * 2804}, 2**31], got {self.noise_size}")
+        if self.mutated_types not in MUTATED_TYPES:
+            raise ConfigError(
+                f"--mutated-types: must be one of {', '.join(MUTATED_TYPES)}, got {self.mutated_types!r}"
+            )
         try:
             # Canonical order, so that "gap,stump" and "stump,gap" are the same run.
             object.__setattr__(self, "obstacles", str(parse_obstacles(self.obstacles)))
@@ -126,6 +131,7 @@ class PoetConfig:
 
     @classmethod
     def from_json(cls, text: str) -> PoetConfig:
+        """A stored config; settings it predates (``settings_added_since``) take their defaults."""
         return cls(**json.loads(text))
 
     def differences(self, other: PoetConfig) -> list[str]:
@@ -135,6 +141,31 @@ class PoetConfig:
             for f in fields(self)
             if getattr(self, f.name) != getattr(other, f.name)
         ]
+
+
+# Settings added since runs were first stored, each with what a run stored before it did.
+# Such a run would not go on as it began, so resuming it needs --override-config (cli.py);
+# readers (status, report) show it with the setting's default.
+ADDED_SETTINGS: dict[str, str] = {
+    "mutated_types": "its children mutated genes, not obstacle types, each interval end by -step, 0 "
+    "or +step; novelty counted raw gene values; a child's transfer test proposed an Adam step",
+}
+
+
+def settings_added_since(stored_json: str) -> list[str]:
+    """The settings of ``ADDED_SETTINGS`` that a stored config (its JSON) lacks."""
+    stored = json.loads(stored_json)
+    return [name for name in ADDED_SETTINGS if name not in stored]
+
+
+def predates_message(db: Path, added: list[str]) -> str:
+    """One line saying why a run stored before ``added`` settings existed is not resumed as is."""
+    changes = "; ".join(f"before {_flag(name)}, {ADDED_SETTINGS[name]}" for name in added)
+    return (
+        f"{db} was made by an earlier version ({changes}). This version would go on differently: "
+        "finish the run with the version that began it, or add --override-config to go on under this "
+        "version's rules"
+    )
 
 
 # The default preset: POET's algorithm and ES settings, less work per iteration.

@@ -457,7 +457,9 @@ class Poet:
         """``max_children`` mutants of uniformly chosen parents, each with a new seed."""
         children = []
         for parent in environments.choose_parents(parents, self.config.max_children, self.rng):
-            encoding = environments.mutate(by_id[parent].encoding, self.rng, self.allowed)
+            encoding = environments.mutate(
+                by_id[parent].encoding, self.rng, self.allowed, self.config.mutated_types
+            )
             children.append(_Child(parent, encoding, self.rng.integers(0, SEED_RANGE), fresh_state(self.es)))
         return children
 

@@ -276,7 +276,12 @@ class RunStore:
 
     @property
     def config(self) -> PoetConfig:
-        return PoetConfig.from_json(self.db["meta"].get("config")["value"])
+        return PoetConfig.from_json(self.config_json)
+
+    @property
+    def config_json(self) -> str:
+        """The config as stored (it may predate settings: ``config.settings_added_since``)."""
+        return self.db["meta"].get("config")["value"]
 
     def last_iteration(self) -> int | None:
         """The last committed iteration, or None before the first."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import subprocess
@@ -34,6 +35,12 @@ def test_paper_preset_is_the_paper() -> None:
     assert (paper.repro_threshold, paper.mc_lower, paper.mc_upper) == (200, 50, 300)
     assert (paper.mutate_interval, paper.transfer_interval, paper.novelty_k) == (200, 25, 5)
     assert (paper.learning_rate, paper.sigma, paper.l2_coeff) == (0.01, 0.1, 0.01)
+    assert paper.mutated_types == "some"
+
+
+def test_mutated_types_is_a_setting() -> None:
+    assert build_config("default", {}, {}).mutated_types == "some"
+    assert build_config("default", {}, {"mutated_types": "all"}).mutated_types == "all"
 
 
 def test_flags_override_toml_override_preset(tmp_path: Path) -> None:
@@ -52,6 +59,7 @@ def test_flags_override_toml_override_preset(tmp_path: Path) -> None:
         ({"capacity": 0}, "--capacity"),
         ({"sigma_decay": 1.5}, "--sigma-decay"),
         ({"population": "many"}, "--population: expected int"),
+        ({"mutated_types": "most"}, "--mutated-types: must be one of some, all, got 'most'"),
     ],
 )
 def test_bad_settings_name_the_flag(settings: dict, message: str) -> None:
@@ -97,6 +105,7 @@ def test_taken_endpoint_exits_before_touching_the_database(tmp_path: Path) -> No
         (["--listen", "tcp/127.0.0.1:7447", "--local-workers", "-1"], "--local-workers"),
         (["--listen", "tcp/127.0.0.1:7447", "--namespace", "a b"], "namespace"),
         (["--listen", "tcp/127.0.0.1:7447", "--population", "9"], "--population: must be even"),
+        (["--listen", "tcp/127.0.0.1:7447", "--mutated-types", "every"], "--mutated-types: must be one of"),
     ],
 )
 def test_bad_arguments_exit_2_without_a_database(tmp_path: Path, args: list[str], message: str) -> None:
@@ -177,3 +186,26 @@ def test_a_resumed_run_reads_its_bans(tmp_path: Path) -> None:
     store.close()
     resumed = _run(*common, cwd=tmp_path)
     assert resumed.returncode == 0 and "Traceback" not in resumed.stderr, resumed.stderr
+
+
+def test_a_run_stored_before_mutated_types_is_resumed_only_with_override_config(tmp_path: Path) -> None:
+    """A database whose config predates --mutated-types was made under other rules (mutation by
+    gene, raw novelty, Adam child proposals): resuming it as if nothing changed is refused, in
+    one line, with the database untouched; --override-config goes on and records the new key."""
+    common = ["--db", "run.sqlite", "--listen", free_endpoint(), "--local-workers", "0", "--iterations", "0"]
+    common += ["--noise-size", "65536"]
+    assert _run(*common, cwd=tmp_path).returncode == 0
+    store = RunStore.open(tmp_path / "run.sqlite")
+    stored = json.loads(store.config_json)
+    del stored["mutated_types"]
+    store.db["meta"].upsert({"key": "config", "value": json.dumps(stored)}, pk="key")
+    store.close()
+    before = (tmp_path / "run.sqlite").read_bytes()
+    refused = _run(*common, cwd=tmp_path)
+    assert refused.returncode == 2, refused.stderr
+    (line,) = [line for line in refused.stderr.splitlines() if line.startswith("poet-coordinator:")]
+    assert "made by an earlier version (before --mutated-types" in line and "--override-config" in line
+    assert "Traceback" not in refused.stderr and (tmp_path / "run.sqlite").read_bytes() == before
+    resumed = _run(*common, "--override-config", cwd=tmp_path)
+    assert resumed.returncode == 0, resumed.stderr
+    assert _run(*common, cwd=tmp_path).returncode == 0  # the new key is stored now
