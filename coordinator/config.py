@@ -1,9 +1,10 @@
 """A POET run's configuration: every number of the paper, with presets, TOML and flags.
 
-``--preset paper`` is exactly the paper (§4.1-4.2 and the supplement).  The default
-preset keeps the paper's algorithm and ES settings but shrinks the work per
-iteration so that one 2-core machine shows POET working within an hour (see
-README.md for what it changes and what a user sees).  Values come, in increasing
+``--preset paper`` is the paper's main experiment (§4.1-4.3 and the supplement: stumps,
+gaps and roughness; README.md lists where it differs from the paper and from the
+authors' code).  The default preset keeps the paper's algorithm, obstacles and ES
+settings but shrinks the work per iteration so that one 2-core machine shows POET
+working within an hour (see README.md for what it changes and what a user sees).  Values come, in increasing
 priority, from the preset, a TOML file (``--config run.toml``, same names as the
 fields below, with ``-`` or ``_``) and command-line flags.
 """
@@ -43,7 +44,8 @@ class PoetConfig:
     mutate_interval: int = 200
     transfer_interval: int = 25
     novelty_k: int = 5
-    obstacles: str = "roughness,stump,gap,stairs"
+    # The paper's multi-obstacle experiments (§4.3, Table 2, Figure 5): no stairs.
+    obstacles: str = "roughness,stump,gap"
     mutated_types: str = "some"
     # The ES settings' defaults are ESConfig's (the paper's), stated once there.
     learning_rate: float = ESConfig.learning_rate

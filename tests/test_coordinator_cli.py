@@ -35,11 +35,13 @@ def test_paper_preset_is_the_paper() -> None:
     assert (paper.repro_threshold, paper.mc_lower, paper.mc_upper) == (200, 50, 300)
     assert (paper.mutate_interval, paper.transfer_interval, paper.novelty_k) == (200, 25, 5)
     assert (paper.learning_rate, paper.sigma, paper.l2_coeff) == (0.01, 0.1, 0.01)
-    assert paper.mutated_types == "some"
+    # The paper's multi-obstacle experiments: gaps, roughness and stumps, no stairs.
+    assert (paper.obstacles, paper.mutated_types) == ("roughness,stump,gap", "some")
 
 
-def test_mutated_types_is_a_setting() -> None:
-    assert build_config("default", {}, {}).mutated_types == "some"
+def test_default_preset_has_the_papers_obstacles_and_mutation() -> None:
+    default = build_config("default", {}, {})
+    assert (default.obstacles, default.mutated_types) == ("roughness,stump,gap", "some")
     assert build_config("default", {}, {"mutated_types": "all"}).mutated_types == "all"
 
 
