@@ -125,7 +125,11 @@ class _CourseBuilder:
         self.y = span[-1]
 
     def fits(self, kind: str) -> bool:
-        """Whether the longest instance of ``kind`` ends before the finish line."""
+        """Whether the longest instance of ``kind`` ends before the finish line.
+
+        One that would not is skipped (the authors' code places it): the episode ends at the
+        finish, so the walker would never have to cross it whole.
+        """
         if kind == "stump_height":
             longest = 2
         elif kind == "gap_width":
