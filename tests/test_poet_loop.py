@@ -20,7 +20,7 @@ from benchmarks.standin_worker import fake_rewards
 from coordinator.config import build_config
 from coordinator.es import es_gradient, propose
 from coordinator.poet import Poet
-from coordinator.store import RunStore
+from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec, Job, JobResult, params_hash
 from protocol.noise_table import NoiseTable
