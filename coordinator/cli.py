@@ -20,7 +20,15 @@ import sys
 from dataclasses import asdict, fields
 from pathlib import Path
 
-from coordinator.config import PRESETS, ConfigError, PoetConfig, build_config, load_toml
+from coordinator.config import (
+    PRESETS,
+    ConfigError,
+    PoetConfig,
+    build_config,
+    load_toml,
+    predates_message,
+    settings_added_since,
+)
 from coordinator.metrics import LiveMetrics, MetricsError
 from coordinator.metrics import check_options as check_metrics_options
 from coordinator.poet import Poet
@@ -61,6 +69,8 @@ _HELP = {
     "transfer_interval": "iterations between transfer rounds (N_transfer)",
     "novelty_k": "nearest neighbours in the novelty score",
     "obstacles": "obstacle types that may appear: any of roughness,stump,gap,stairs",
+    "mutated_types": "obstacle types a child mutates: 'some' (each with probability 1/2, the paper) "
+    "or 'all' (the authors' code)",
     "learning_rate": "ES (Adam) initial learning rate",
     "learning_rate_decay": "learning-rate decay per step",
     "learning_rate_floor": "lowest learning rate",
@@ -155,21 +165,27 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _stored_run(path: Path) -> tuple[PoetConfig | None, tuple[Ban, ...]]:
-    """The config and banned workers of an existing run (the file is only read); None, () for a new run."""
+def _stored_run(path: Path) -> tuple[PoetConfig | None, list[str], tuple[Ban, ...]]:
+    """An existing run's config, the settings it predates and its banned workers (the file is
+    only read); None, [], () for a new run."""
     if not path.exists():
-        return None, ()
+        return None, [], ()
     store = RunStore.open(path, readonly=True, before_resume=True)
     try:
-        return store.config, tuple(Ban(**row) for row in store.bans())
+        bans = tuple(Ban(**row) for row in store.bans())
+        return store.config, settings_added_since(store.config_json), bans
     finally:
         store.close()
 
 
-def _config(args: argparse.Namespace, stored: PoetConfig | None) -> PoetConfig:
+def _config(args: argparse.Namespace, stored: PoetConfig | None, predates: list[str]) -> PoetConfig:
     flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
     toml = load_toml(args.config) if args.config else {}
     explicit = args.preset is not None or bool(toml) or any(v is not None for v in flags.values())
+    if predates:
+        if not args.override_config:
+            raise ConfigError(predates_message(args.db, predates))
+        log.warning("--override-config: %s goes on under this version's rules", args.db)
     if stored is not None and not explicit:
         return stored
     config = build_config(args.preset, toml, flags, base=stored)
@@ -240,10 +256,10 @@ def _start(args: argparse.Namespace) -> int:
     try:
         try:
             _check_args(args)
-            stored, bans = _stored_run(args.db)
+            stored, predates, bans = _stored_run(args.db)
             check_writable(args.db)
             lock = WriterLock.acquire(args.db)
-            config = _config(args, stored)
+            config = _config(args, stored, predates)
             secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
             options = _session_options(args, secret)
         except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
@@ -266,7 +282,7 @@ def _start(args: argparse.Namespace) -> int:
             return 1
         try:
             secret.keep()
-            return _run(args, config, stored, service, secret, lock)
+            return _run(args, config, stored, bool(predates), service, secret, lock)
         except (SecretError, StoreError, OSError, MetricsError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 1
@@ -278,12 +294,13 @@ def _start(args: argparse.Namespace) -> int:
 
 
 def _open_store(
-    args: argparse.Namespace, config: PoetConfig, stored: PoetConfig | None, lock: WriterLock
+    args: argparse.Namespace, config: PoetConfig, stored: PoetConfig | None, predates: bool, lock: WriterLock
 ) -> RunStore:
+    """The run's database for writing: created, or opened with the config it now runs under."""
     if stored is None:
         return RunStore.create(args.db, config, lock)
     store = RunStore.open(args.db, lock=lock)
-    if config != stored:
+    if config != stored or predates:
         store.replace_config(config)
     return store
 
@@ -292,11 +309,12 @@ def _run(
     args,
     config: PoetConfig,
     stored: PoetConfig | None,
+    predates: bool,
     service: RolloutService,
     secret: SecretSource,
     lock: WriterLock,
 ) -> int:
-    store = _open_store(args, config, stored, lock)
+    store = _open_store(args, config, stored, predates, lock)
     try:
         metrics = LiveMetrics(args.metrics_dir, args.tensorboard, store) if args.metrics_dir else None
     except MetricsError:
