@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterator, Sequence
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from instant_service import InstantService
 
 from benchmarks.standin_worker import fake_rewards
 from coordinator.config import build_config
@@ -22,7 +22,7 @@ from coordinator.es import es_gradient, propose
 from coordinator.poet import Poet
 from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
-from protocol.messages import EnvSpec, Job, JobResult, params_hash
+from protocol.messages import EnvSpec, Job, params_hash
 from protocol.noise_table import NoiseTable
 
 # Every child passes the MC (stand-in scores are 32-128) and every agent may reproduce; a
@@ -45,52 +45,6 @@ CONFIG = build_config(
     },
 )
 ITERATIONS = 3
-
-
-class InstantService:
-    """What the loop asks of the rollout service, answered at once with ``fake_rewards``."""
-
-    worker_count = 1
-    remote_workers = 0
-    result_mark = 0
-    verifier = SimpleNamespace(fraction=0.0)
-
-    def __init__(self) -> None:
-        self.params: dict[str, np.ndarray] = {}
-        self.batches: list[list[Job]] = []  # one per round trip (JobPlan.run)
-
-    def add_params(self, theta: np.ndarray) -> str:
-        name = params_hash(theta)
-        self.params[name] = np.array(theta, dtype=np.float64)
-        return name
-
-    def release_params(self, name: str) -> None:
-        pass
-
-    def run(self, jobs: Sequence[Job]) -> list[JobResult]:
-        self.batches.append(list(jobs))
-        results = []
-        for job in jobs:
-            rewards = fake_rewards(job)
-            count = len(rewards)
-            results.append(JobResult(job.job_id, rewards, np.ones(count, "<i4"), np.zeros(count, bool), 0.0))
-        return results
-
-    def vouched_through(self, mark: int) -> bool:
-        return True
-
-    def request_vouch(self, mark: int) -> None:
-        pass
-
-    def wait_vouched(self, mark: int) -> None:
-        pass
-
-    def rewound(self) -> None:
-        pass
-
-    @property
-    def jobs(self) -> list[Job]:
-        return [job for batch in self.batches for job in batch]
 
 
 def mirrored_requests(jobs: Sequence[Job]) -> Iterator[tuple[EnvSpec, str, float, np.ndarray, np.ndarray]]:
