@@ -1,4 +1,4 @@
-"""Course generation: identity, obstacle presence and sizes."""
+"""Course generation: seeds, obstacle presence and sizes (one course is pinned in test_golden.py)."""
 
 from __future__ import annotations
 
@@ -16,13 +16,14 @@ from worker.course import (
 )
 
 ALL = EnvEncoding.from_dict(
-    {"roughness": 1.0, "stump_height": [0.5, 1.5], "gap_width": [1.0, 3.0], "step_height": [0.2, 0.6],
-     "step_number": 3}
+    {
+        "roughness": 1.0,
+        "stump_height": [0.5, 1.5],
+        "gap_width": [1.0, 3.0],
+        "step_height": [0.2, 0.6],
+        "step_number": 3,
+    }
 )
-
-
-def test_same_encoding_and_seed_same_course() -> None:
-    assert build_course(ALL, 11) == build_course(ALL, 11)
 
 
 def test_different_seeds_different_courses() -> None:

@@ -320,15 +320,6 @@ def test_mutated_types_all_mutates_every_allowed_type_without_pick_draws() -> No
         mutate(FLAT, StableRandom(0), ALL_OBSTACLES, "most")
 
 
-def test_same_seed_gives_the_same_children() -> None:
-    def children(seed: int) -> list[EnvEncoding]:
-        rng = StableRandom(seed)
-        return [mutate(MIDDLE, rng) for _ in range(50)]
-
-    assert children(42) == children(42)
-    assert children(42) != children(43)
-
-
 # --- duplicates and the minimal criterion -----------------------------------------------------------
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import _thread
 import logging
+import math
 import random
 import threading
 import time
@@ -283,11 +284,16 @@ def test_listen_endpoint_taken_or_malformed(service: RolloutService, table: Nois
         RolloutService("tcp/127.0.0.1:99999", table, OPTIONS, namespace=NS).start()
 
 
-def test_fake_rewards_are_deterministic() -> None:
+def test_fake_rewards_are_a_function_of_the_job() -> None:
+    """The stand-in's rewards, which these tests' expected returns assume: 100 sin(offset) and its
+    negation per mirrored pair; an evaluation scores its env seed mod 97 plus its params' length."""
     from protocol.messages import EnvSpec, Job
 
-    job = Job(1, "mirrored", "h", EnvSpec(ENV, 0), 10, 0.1, np.array([3, 4]))
-    np.testing.assert_array_equal(fake_rewards(job), fake_rewards(job))
+    mirrored = Job(1, "mirrored", "h", EnvSpec(ENV, 0), 10, 0.1, np.array([3, 4]))
+    plus_3, plus_4 = 100 * math.sin(3.0), 100 * math.sin(4.0)
+    # NumPy's sin may differ from libm's in the last bit on some CPUs.
+    np.testing.assert_allclose(fake_rewards(mirrored), [plus_3, -plus_3, plus_4, -plus_4], rtol=1e-15)
+    assert fake_rewards(Job(2, "eval", "ab" * 16, EnvSpec(ENV, 200), 10)).tolist() == [200 % 97 + 32]
 
 
 def test_a_worker_computing_episodes_differently_is_refused(service: RolloutService) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import sqlite3
+import struct
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -132,9 +134,13 @@ def test_create_refuses_an_existing_file(store: RunStore) -> None:
         RunStore.create(store.path, CONFIG)
 
 
-def test_fresh_state_bytes_are_stable() -> None:
-    config = ESConfig(population=8)
-    assert fresh_state(config).to_bytes() == fresh_state(config).to_bytes()
+def test_fresh_state_bytes_follow_the_documented_layout() -> None:
+    """ "PES", format 1, 4 pad bytes, 2804 parameters, step 0, lr 0.01 and sigma 0.1 (little-endian),
+    zero Adam moments, then the CRC32 of all of it: the bytes every stored run holds."""
+    header = b"PES\x01" + bytes(4) + struct.pack("<I", 2804) + bytes(8) + struct.pack("<dd", 0.01, 0.1)
+    body = header + bytes(2 * 2804 * 8)
+    expected = body + struct.pack("<I", zlib.crc32(body))
+    assert fresh_state(ESConfig(population=8)).to_bytes() == expected
 
 
 def test_a_second_writer_is_refused_while_readers_are_welcome(store: RunStore) -> None:
