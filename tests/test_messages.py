@@ -1,0 +1,626 @@
+"""The wire messages: every type round-trips, and every check of every field names the field.
+
+Valid messages are written out below as the maps another implementation would send (the wire
+form, ``protocol/messages.py``'s docstring); each bad case changes one field of one of them
+and must be refused with the exact text naming that field, so a check that goes missing, or
+that starts blaming another field, fails its own case.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from protocol.controller import PARAMETER_COUNT
+from protocol.encoding import EnvEncoding
+from protocol.messages import (
+    PROTOCOL_VERSION,
+    EnvSpec,
+    Hello,
+    HelloReply,
+    Job,
+    JobBatch,
+    JobFailure,
+    JobResult,
+    ParamsReply,
+    ParamsRequest,
+    ProtocolError,
+    ResultBatch,
+    RunInfo,
+    WorkRequest,
+    decode,
+    encode,
+    params_hash,
+)
+
+MAX_INT = 2**63 - 1
+THETA = np.linspace(-1.0, 1.0, PARAMETER_COUNT)
+SESSION = "5e" * 16
+CHECKSUM = "ab" * 32
+KEY_CHARACTERS = "must be non-empty, without '/', '*', '$', '#', '?' or spaces"
+
+
+def f64(*values: float) -> bytes:
+    return np.array(values, dtype="<f8").tobytes()
+
+
+def i32(*values: int) -> bytes:
+    return np.array(values, dtype="<i4").tobytes()
+
+
+# ------------------------------------------------------------------ valid wire maps
+
+# An encoding travels with every gene named, absent ones as None (EnvEncoding.to_dict).
+NO_OBSTACLES = {
+    "roughness": 0.0,
+    "stump_height": None,
+    "gap_width": None,
+    "step_height": None,
+    "step_number": None,
+}
+
+MIRRORED_JOB = {
+    "id": 7,
+    "kind": "mirrored",
+    "params": "ab" * 16,
+    "env": {"encoding": {**NO_OBSTACLES, "stump_height": [0.2, 0.4]}, "seed": 3},
+    "max_steps": 100,
+    "sigma": 0.1,
+    "offsets": np.array([5, 9], dtype="<i8").tobytes(),
+}
+EVAL_JOB = {
+    "id": 8,
+    "kind": "eval",
+    "params": "cd" * 16,
+    "env": {"encoding": NO_OBSTACLES, "seed": 4},
+    "max_steps": 2000,
+    "sigma": 0.0,
+    "offsets": b"",
+}
+RESULT = {
+    "id": 7,
+    "rewards": f64(1.5, -2.0, 3.25, 0.0),
+    "steps": i32(10, 20, 30, 40),
+    "reached_end": bytes([0, 1, 0, 0]),
+    "elapsed": 0.5,
+}
+WIRE: dict[str, dict[str, Any]] = {
+    "run_info": {
+        "v": 2,
+        "type": "run_info",
+        "protocol": 2,
+        "noise_seed": 0,
+        "noise_size": 2**18,
+        "noise_checksum": CHECKSUM,
+        "epoch": "e1",
+    },
+    "hello": {
+        "v": 2,
+        "type": "hello",
+        "worker_id": "host-12-abc",
+        "protocol": 2,
+        "package": "0.1.0",
+        "noise_checksum": CHECKSUM,
+        "fingerprint": "f" * 32,
+        "host": "host",
+        "nonce": "0123456789abcdef" * 2,
+        "local_key": "",
+        "session": "",
+    },
+    "hello_reply": {
+        "v": 2,
+        "type": "hello_reply",
+        "accepted": True,
+        "final": False,
+        "reason": "",
+        "epoch": "e1",
+        "session": SESSION,
+        "proof": "cd" * 32,
+    },
+    "jobs": {"v": 2, "type": "jobs", "epoch": "e1", "jobs": [MIRRORED_JOB, EVAL_JOB], "refused": ""},
+    "work": {
+        "v": 2,
+        "type": "work",
+        "worker_id": "host-12-abc",
+        "epoch": "e1",
+        "session": SESSION,
+        "want": 4,
+    },
+    "results": {"v": 2, "type": "results", "results": [RESULT], "failures": [{"id": 8, "reason": "boom"}]},
+    "params": {"v": 2, "type": "params", "params": "ab" * 16, "worker_id": "host-12-abc", "session": SESSION},
+    "params_reply": {
+        "v": 2,
+        "type": "params_reply",
+        "params": params_hash(THETA),
+        "values": THETA.astype("<f8").tobytes(),
+        "reason": "",
+    },
+}
+
+# What each valid map decodes to, written out by hand.
+STUMPS = EnvEncoding(stump_height=(0.2, 0.4))
+DECODED = {
+    "run_info": RunInfo(0, 2**18, CHECKSUM, "e1"),
+    "hello": Hello("host-12-abc", "0.1.0", CHECKSUM, "f" * 32, "host", "0123456789abcdef" * 2),
+    "hello_reply": HelloReply(True, "", "e1", False, SESSION, "cd" * 32),
+    "jobs": JobBatch(
+        "e1",
+        (
+            Job(7, "mirrored", "ab" * 16, EnvSpec(STUMPS, 3), 100, 0.1, np.array([5, 9])),
+            Job(8, "eval", "cd" * 16, EnvSpec(EnvEncoding(), 4), 2000),
+        ),
+    ),
+    "work": WorkRequest("host-12-abc", "e1", 4, SESSION),
+    "results": ResultBatch(
+        (
+            JobResult(
+                7,
+                np.array([1.5, -2.0, 3.25, 0.0]),
+                np.array([10, 20, 30, 40]),
+                np.array([0, 1, 0, 0]) == 1,
+                0.5,
+            ),
+        ),
+        (JobFailure(8, "boom"),),
+    ),
+    "params": ParamsRequest("ab" * 16, "host-12-abc", SESSION),
+    "params_reply": ParamsReply(params_hash(THETA), THETA),
+}
+# Messages of every type and variant, for the round trip.
+MESSAGES = [
+    *DECODED.values(),
+    Hello("w", "0.1.0", CHECKSUM, session=SESSION, local_key="k" * 64),
+    HelloReply(False, "noise table checksum: worker 00 differs", "e1", final=True),
+    JobBatch("e1", refused="stale epoch e0: say hello again"),
+    JobBatch("e1"),
+    ResultBatch(),
+    ParamsReply("ab" * 16, None, "unknown parameters abab"),
+    WorkRequest("w", "e1", 0),
+]
+
+
+def plain(value: object) -> object:
+    """A message as nested tuples, arrays as (dtype, values): comparable with ==."""
+    if dataclasses.is_dataclass(value):
+        return (type(value).__name__, *(plain(getattr(value, f.name)) for f in dataclasses.fields(value)))
+    if isinstance(value, np.ndarray):
+        return ("array", value.dtype.kind, value.tolist())
+    if isinstance(value, tuple | list):
+        return tuple(plain(item) for item in value)
+    return value
+
+
+def packed(wire: dict[str, Any]) -> bytes:
+    return msgpack.packb(wire, use_bin_type=True)
+
+
+# ------------------------------------------------------------------ round trips
+
+
+@pytest.mark.parametrize("message", MESSAGES, ids=lambda m: type(m).__name__)
+def test_every_message_round_trips(message: object) -> None:
+    decoded = decode(encode(message), type(message))
+    assert plain(decoded) == plain(message)
+    assert type(decoded) is type(message)
+
+
+@pytest.mark.parametrize("kind", list(WIRE))
+def test_the_wire_form_decodes_to_the_message_and_back(kind: str) -> None:
+    decoded = decode(packed(WIRE[kind]))
+    assert plain(decoded) == plain(DECODED[kind])
+    assert msgpack.unpackb(encode(decoded), raw=False) == WIRE[kind]
+
+
+def test_decoded_arrays_have_the_wire_types() -> None:
+    batch = decode(packed(WIRE["results"]), ResultBatch)
+    (result,) = batch.results
+    assert (result.rewards.dtype, result.steps.dtype, result.reached_end.dtype) == ("<f8", "<i4", bool)
+    jobs = decode(packed(WIRE["jobs"]), JobBatch).jobs
+    assert jobs[0].offsets.dtype == "<i8" and jobs[0].rollouts == 4 and jobs[1].rollouts == 1
+
+
+def test_a_refusal_of_another_protocol_version_is_still_read() -> None:
+    """Version-tolerant handshake: a v3 reply reads as a final refusal that says what differs."""
+    future = {"v": 3, "type": "hello_reply", "accepted": True, "reason": "protocol 3", "epoch": "e9"}
+    assert decode(packed(future), HelloReply) == HelloReply(False, "protocol 3", "e9", True, "", "")
+    assert decode(packed({**WIRE["run_info"], "v": 3}), RunInfo) == DECODED["run_info"]
+
+
+def test_params_hash_is_the_sha256_of_the_little_endian_values() -> None:
+    import hashlib
+
+    assert params_hash(THETA) == hashlib.sha256(THETA.astype("<f8").tobytes()).hexdigest()[:32]
+    assert params_hash(THETA.astype(">f8")) == params_hash(THETA)
+
+
+# ------------------------------------------------------------------ every check of every field
+
+MISSING = object()
+Path = tuple[str | int, ...]
+
+
+def changed(kind: str, path: Path, value: object) -> dict[str, Any]:
+    """The valid map of ``kind`` with the field at ``path`` set to ``value`` (or removed)."""
+    wire = copy.deepcopy(WIRE[kind])
+    *parents, last = path
+    target: Any = wire
+    for step in parents:
+        target = target[step]
+    if value is MISSING:
+        del target[last]
+    else:
+        target[last] = value
+    return wire
+
+
+def case(kind: str, path: Path, value: object, message: str, name: str) -> Any:
+    return pytest.param(kind, path, value, message, id=f"{kind}.{'.'.join(map(str, path))}-{name}")
+
+
+NAN_REWARD = f64(1.0, math.nan, 0.0, 0.0)
+BAD_FIELDS = [
+    # run_info
+    case("run_info", ("noise_seed",), MISSING, "run_info.noise_seed: missing", "missing"),
+    case("run_info", ("noise_seed",), True, "run_info.noise_seed: expected int, got a boolean", "bool"),
+    case("run_info", ("noise_seed",), "0", "run_info.noise_seed: expected int, got str", "text"),
+    case(
+        "run_info", ("noise_seed",), -1, "run_info.noise_seed: -1 is outside [0, 18446744073709551615]", "neg"
+    ),
+    case(
+        "run_info", ("noise_size",), 2803, "run_info.noise_size: 2803 is outside [2804, 2147483648]", "small"
+    ),
+    case(
+        "run_info",
+        ("noise_size",),
+        2**31 + 1,
+        "run_info.noise_size: 2147483649 is outside [2804, 2147483648]",
+        "big",
+    ),
+    case("run_info", ("noise_checksum",), 5, "run_info.noise_checksum: expected str, got int", "int"),
+    case(
+        "run_info",
+        ("noise_checksum",),
+        "a" * 201,
+        "run_info.noise_checksum: longer than 200 characters",
+        "long",
+    ),
+    case("run_info", ("epoch",), None, "run_info.epoch: expected str, got NoneType", "none"),
+    case("run_info", ("protocol",), -1, f"run_info.protocol: -1 is outside [0, {MAX_INT}]", "neg"),
+    # hello
+    case("hello", ("worker_id",), "", f"hello.worker_id: '' {KEY_CHARACTERS}", "empty"),
+    *[
+        case(
+            "hello",
+            ("worker_id",),
+            f"w{c}1",
+            f"hello.worker_id: {f'w{c}1'!r} {KEY_CHARACTERS}",
+            f"char{ord(c)}",
+        )
+        for c in "/*$#? \t\n"
+    ],
+    case("hello", ("worker_id",), "w" * 101, "hello.worker_id: longer than 100 characters", "long"),
+    case("hello", ("package",), 1.0, "hello.package: expected str, got float", "float"),
+    case("hello", ("noise_checksum",), MISSING, "hello.noise_checksum: missing", "missing"),
+    case("hello", ("fingerprint",), "f" * 65, "hello.fingerprint: longer than 64 characters", "long"),
+    case("hello", ("host",), "my host", f"hello.host: 'my host' {KEY_CHARACTERS}", "space"),
+    case("hello", ("host",), "", f"hello.host: '' {KEY_CHARACTERS}", "empty"),
+    case("hello", ("nonce",), "0" * 31, "hello.nonce: expected 32 lowercase hex digits", "short"),
+    case("hello", ("nonce",), "A" * 32, "hello.nonce: expected 32 lowercase hex digits", "upper"),
+    case("hello", ("nonce",), "0" * 33, "hello.nonce: longer than 32 characters", "long"),
+    case("hello", ("nonce",), "", "hello.nonce: expected 32 lowercase hex digits", "empty"),
+    case("hello", ("local_key",), "k" * 65, "hello.local_key: longer than 64 characters", "long"),
+    case("hello", ("session",), "g" * 32, "hello.session: expected 32 lowercase hex digits", "not-hex"),
+    case("hello", ("protocol",), "2", "hello.protocol: expected int, got str", "text"),
+    # hello_reply
+    case("hello_reply", ("accepted",), 1, "hello_reply.accepted: expected bool, got int", "int"),
+    case("hello_reply", ("final",), "yes", "hello_reply.final: expected bool, got str", "text"),
+    case("hello_reply", ("final",), MISSING, "hello_reply.final: missing", "missing"),
+    case("hello_reply", ("reason",), "r" * 2001, "hello_reply.reason: longer than 2000 characters", "long"),
+    case("hello_reply", ("epoch",), MISSING, "hello_reply.epoch: missing", "missing"),
+    case(
+        "hello_reply",
+        ("session",),
+        "",
+        "hello_reply.session: an accepted hello needs a session key",
+        "accepted-none",
+    ),
+    case(
+        "hello_reply",
+        ("session",),
+        "5E" * 16,
+        "hello_reply.session: expected 32 lowercase hex digits",
+        "upper",
+    ),
+    case("hello_reply", ("proof",), "0" * 63, "hello_reply.proof: expected 64 lowercase hex digits", "short"),
+    # jobs
+    case("jobs", ("jobs",), "no", "jobs.jobs: expected list, got str", "text"),
+    case("jobs", ("jobs", 0), [1], "jobs.jobs[0]: expected a map, got list", "list"),
+    case("jobs", ("epoch",), MISSING, "jobs.epoch: missing", "missing"),
+    case("jobs", ("refused",), "r" * 2001, "jobs.refused: longer than 2000 characters", "long"),
+    case(
+        "jobs",
+        ("jobs", 0, "kind"),
+        "rollout",
+        "jobs.jobs[0].kind: 'rollout' is not one of mirrored, eval",
+        "bad",
+    ),
+    case("jobs", ("jobs", 0, "kind"), MISSING, "jobs.jobs[0].kind: missing", "missing"),
+    case("jobs", ("jobs", 0, "env"), "x", "jobs.jobs[0].env: expected a map, got str", "text"),
+    case("jobs", ("jobs", 0, "env", "encoding"), MISSING, "jobs.jobs[0].env.encoding: missing", "missing"),
+    case(
+        "jobs",
+        ("jobs", 0, "env", "encoding"),
+        [1],
+        "jobs.jobs[0].env.encoding: expected dict, got list",
+        "list",
+    ),
+    case(
+        "jobs",
+        ("jobs", 0, "env", "encoding"),
+        {"roughness": -1.0},
+        "jobs.jobs[0].env.encoding: roughness: must not be negative, got -1.0",
+        "invalid",
+    ),
+    case(
+        "jobs", ("jobs", 1, "env", "seed"), -1, f"jobs.jobs[1].env.seed: -1 is outside [0, {MAX_INT}]", "neg"
+    ),
+    case("jobs", ("jobs", 0, "id"), -5, f"jobs.jobs[0].id: -5 is outside [0, {MAX_INT}]", "neg"),
+    case("jobs", ("jobs", 0, "params"), "p" * 65, "jobs.jobs[0].params: longer than 64 characters", "long"),
+    case("jobs", ("jobs", 0, "max_steps"), 0, "jobs.jobs[0].max_steps: 0 is outside [1, 100000]", "zero"),
+    case(
+        "jobs",
+        ("jobs", 1, "max_steps"),
+        100_001,
+        "jobs.jobs[1].max_steps: 100001 is outside [1, 100000]",
+        "big",
+    ),
+    case("jobs", ("jobs", 0, "sigma"), math.inf, "jobs.jobs[0].sigma: must be finite, got inf", "inf"),
+    case("jobs", ("jobs", 0, "sigma"), math.nan, "jobs.jobs[0].sigma: must be finite, got nan", "nan"),
+    case("jobs", ("jobs", 0, "sigma"), "0.1", "jobs.jobs[0].sigma: expected int or float, got str", "text"),
+    case(
+        "jobs",
+        ("jobs", 0, "offsets"),
+        bytes(12),
+        "jobs.jobs[0].offsets: 12 bytes is not a whole number of <i8 values",
+        "ragged",
+    ),
+    case("jobs", ("jobs", 0, "offsets"), [1, 2], "jobs.jobs[0].offsets: expected bytes, got list", "list"),
+    case(
+        "jobs",
+        ("jobs", 0, "sigma"),
+        0.0,
+        "jobs.jobs[0]: a mirrored job needs sigma > 0 and at least one offset",
+        "s0",
+    ),
+    case(
+        "jobs",
+        ("jobs", 0, "offsets"),
+        b"",
+        "jobs.jobs[0]: a mirrored job needs sigma > 0 and at least one offset",
+        "o0",
+    ),
+    case(
+        "jobs", ("jobs", 1, "offsets"), bytes(8), "jobs.jobs[1].offsets: an eval job has no offsets", "eval"
+    ),
+    # work
+    case("work", ("want",), -1, "work.want: -1 is outside [0, 10000]", "neg"),
+    case("work", ("want",), 10_001, "work.want: 10001 is outside [0, 10000]", "big"),
+    case("work", ("session",), "", "work.session: expected 32 lowercase hex digits", "empty"),
+    case("work", ("worker_id",), "a*", f"work.worker_id: 'a*' {KEY_CHARACTERS}", "star"),
+    case("work", ("epoch",), 3, "work.epoch: expected str, got int", "int"),
+    # results
+    case("results", ("results",), {}, "results.results: expected list, got dict", "map"),
+    case("results", ("failures",), MISSING, "results.failures: missing", "missing"),
+    case("results", ("results", 0), "x", "results.results[0]: expected a map, got str", "text"),
+    case(
+        "results",
+        ("results", 0, "rewards"),
+        bytes(7),
+        "results.results[0].rewards: 7 bytes is not a whole number of <f8 values",
+        "ragged",
+    ),
+    case(
+        "results",
+        ("results", 0, "rewards"),
+        NAN_REWARD,
+        "results.results[0].rewards: non-finite reward",
+        "nan",
+    ),
+    case(
+        "results",
+        ("results", 0, "rewards"),
+        f64(1.0, -math.inf, 0.0, 0.0),
+        "results.results[0].rewards: non-finite reward",
+        "inf",
+    ),
+    case(
+        "results",
+        ("results", 0, "steps"),
+        i32(1, 2, 3),
+        "results.results[0].steps: expected 4 values, got 3",
+        "count",
+    ),
+    case(
+        "results",
+        ("results", 0, "steps"),
+        i32(1, -1, 3, 4),
+        "results.results[0].steps: negative step count",
+        "neg",
+    ),
+    case(
+        "results",
+        ("results", 0, "reached_end"),
+        bytes([0, 2, 0, 0]),
+        "results.results[0].reached_end: flags must be 0 or 1",
+        "two",
+    ),
+    case(
+        "results",
+        ("results", 0, "reached_end"),
+        bytes(3),
+        "results.results[0].reached_end: expected 4 values, got 3",
+        "count",
+    ),
+    case(
+        "results",
+        ("results", 0, "elapsed"),
+        math.inf,
+        "results.results[0].elapsed: must be finite, got inf",
+        "inf",
+    ),
+    case("results", ("results", 0, "id"), True, "results.results[0].id: expected int, got a boolean", "bool"),
+    case(
+        "results",
+        ("failures", 0, "reason"),
+        "r" * 201,
+        "results.failures[0].reason: longer than 200 characters",
+        "long",
+    ),
+    case(
+        "results", ("failures", 0, "id"), -1, f"results.failures[0].id: -1 is outside [0, {MAX_INT}]", "neg"
+    ),
+    case("results", ("failures", 0), 8, "results.failures[0]: expected a map, got int", "int"),
+    # params
+    case("params", ("params",), "p" * 65, "params.params: longer than 64 characters", "long"),
+    case("params", ("worker_id",), "", f"params.worker_id: '' {KEY_CHARACTERS}", "empty"),
+    case("params", ("session",), "x", "params.session: expected 32 lowercase hex digits", "short"),
+    # params_reply
+    case(
+        "params_reply",
+        ("values",),
+        bytes(8),
+        f"params_reply.values: expected {8 * PARAMETER_COUNT} bytes, got 8",
+        "short",
+    ),
+    case(
+        "params_reply",
+        ("values",),
+        np.where(np.arange(PARAMETER_COUNT) == 3, np.nan, THETA).astype("<f8").tobytes(),
+        "params_reply.values: controller parameters: non-finite value at index 3",
+        "nan",
+    ),
+    case(
+        "params_reply",
+        ("params",),
+        "0" * 32,
+        f"params_reply.values: content does not match hash {'0' * 32}",
+        "hash",
+    ),
+    case("params_reply", ("values",), "x", "params_reply.values: expected bytes, got str", "text"),
+    case("params_reply", ("params",), "p" * 65, "params_reply.params: longer than 64 characters", "long"),
+]
+
+
+@pytest.mark.parametrize(("kind", "path", "value", "message"), BAD_FIELDS)
+def test_every_check_of_every_field_names_the_field(
+    kind: str, path: Path, value: object, message: str
+) -> None:
+    with pytest.raises(ProtocolError) as error:
+        decode(packed(changed(kind, path, value)))
+    assert str(error.value) == message
+
+
+@pytest.mark.parametrize(
+    ("kind", "path", "value"),
+    [
+        pytest.param("run_info", ("noise_size",), 2804, id="noise_size-smallest"),
+        pytest.param("run_info", ("noise_size",), 2**31, id="noise_size-largest"),
+        pytest.param("run_info", ("noise_seed",), 2**64 - 1, id="noise_seed-largest"),
+        pytest.param("run_info", ("noise_checksum",), "a" * 200, id="checksum-200-characters"),
+        pytest.param("hello", ("worker_id",), "w" * 100, id="worker_id-100-characters"),
+        pytest.param("hello", ("worker_id",), "w.-_:9", id="worker_id-punctuation"),
+        pytest.param("hello", ("fingerprint",), "f" * 64, id="fingerprint-64"),
+        pytest.param("hello", ("session",), SESSION, id="hello-session-renewed"),
+        pytest.param("hello_reply", ("reason",), "r" * 2000, id="reason-2000"),
+        pytest.param("hello_reply", ("proof",), "", id="proof-none"),
+        pytest.param("jobs", ("jobs", 0, "max_steps"), 1, id="max_steps-1"),
+        pytest.param("jobs", ("jobs", 0, "max_steps"), 100_000, id="max_steps-100000"),
+        pytest.param("jobs", ("jobs", 0, "sigma"), 5e-324, id="sigma-tiny"),
+        pytest.param("jobs", ("jobs", 1, "sigma"), 0, id="eval-sigma-int"),
+        pytest.param("jobs", ("jobs",), [], id="no-jobs"),
+        pytest.param("work", ("want",), 0, id="want-0"),
+        pytest.param("work", ("want",), 10_000, id="want-10000"),
+        pytest.param("results", ("results", 0, "steps"), i32(0, 0, 0, 0), id="steps-0"),
+        pytest.param("results", ("results", 0, "reached_end"), bytes([1, 1, 1, 1]), id="all-reached"),
+        pytest.param("results", ("failures", 0, "reason"), "r" * 200, id="failure-reason-200"),
+    ],
+)
+def test_values_at_the_edge_of_each_range_are_accepted(kind: str, path: Path, value: object) -> None:
+    decoded = decode(packed(changed(kind, path, value)))
+    assert msgpack.unpackb(encode(decoded), raw=False) == changed(kind, path, value)
+
+
+def test_a_negative_elapsed_time_reads_as_zero() -> None:
+    """A worker's clock may step back; the time is only shown, so it is clamped, not refused."""
+    (result,) = decode(packed(changed("results", ("results", 0, "elapsed"), -3.0)), ResultBatch).results
+    assert result.elapsed == 0.0
+
+
+def test_the_reason_of_an_unknown_parameters_reply_is_checked() -> None:
+    wire = {**WIRE["params_reply"], "values": b"", "reason": "r" * 2001}
+    with pytest.raises(ProtocolError) as error:
+        decode(packed(wire), ParamsReply)
+    assert str(error.value) == "params_reply.reason: longer than 2000 characters"
+
+
+def test_lists_are_capped_before_their_entries_are_read() -> None:
+    wire = {**WIRE["results"], "failures": [0] * 100_001}
+    with pytest.raises(ProtocolError) as error:
+        decode(packed(wire), ResultBatch)
+    assert str(error.value) == "results.failures: more than 100000 entries"
+
+
+def envelope(**changes: object) -> bytes:
+    return packed({**WIRE["work"], **changes})
+
+
+@pytest.mark.parametrize(
+    ("data", "expected", "message"),
+    [
+        pytest.param(packed([1, 2]), None, "message: expected a map, got list", id="not-a-map"),
+        pytest.param(envelope(type="nope"), None, "message.type: unknown type 'nope'", id="unknown-type"),
+        pytest.param(envelope(type=5), None, "message.type: unknown type 5", id="type-not-text"),
+        pytest.param(
+            packed({k: v for k, v in WIRE["work"].items() if k != "type"}),
+            None,
+            "message.type: unknown type None",
+            id="no-type",
+        ),
+        pytest.param(
+            envelope(v="2"), None, "message.v: expected an integer protocol version, got '2'", id="v-text"
+        ),
+        pytest.param(
+            envelope(v=True), None, "message.v: expected an integer protocol version, got True", id="v-bool"
+        ),
+        pytest.param(
+            envelope(v=3),
+            None,
+            f"message.v: protocol version 3, this side speaks {PROTOCOL_VERSION}",
+            id="v-other",
+        ),
+        pytest.param(
+            envelope(), RunInfo, "message.type: expected 'run_info', got 'work'", id="unexpected-type"
+        ),
+    ],
+)
+def test_the_envelope_is_checked(data: bytes, expected: type | None, message: str) -> None:
+    with pytest.raises(ProtocolError) as error:
+        decode(data, expected)
+    assert str(error.value) == message
+
+
+@pytest.mark.parametrize("data", [b"", b"\xc1", b"\x92\x01", packed(WIRE["work"])[:-3]], ids=repr)
+def test_bytes_that_are_not_msgpack_are_refused(data: bytes) -> None:
+    with pytest.raises(ProtocolError, match=r"^message: not valid msgpack \(\w+\)$"):
+        decode(data)
+
+
+def test_the_table_covers_every_message_type() -> None:
+    tested = {param.values[0] for param in BAD_FIELDS}
+    assert tested == set(WIRE) == {cls.TYPE for cls in {type(m) for m in MESSAGES}}
