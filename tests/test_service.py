@@ -8,7 +8,8 @@ import math
 import random
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -23,8 +24,11 @@ from protocol import keys
 from protocol.credentials import new_secret
 from protocol.encoding import EnvEncoding
 from protocol.messages import (
+    PROTOCOL_VERSION,
     Hello,
     HelloReply,
+    Job,
+    JobBatch,
     JobResult,
     ParamsReply,
     ParamsRequest,
@@ -192,9 +196,115 @@ def _mutations(valid: bytes, rng: random.Random) -> Iterator[bytes]:
     yield msgpack.packb({"v": 2, "type": "results", "results": "no", "failures": [1]})
 
 
+def _answers(jobs: Sequence[Job]) -> dict[str, Any]:
+    """The wire map of a results batch answering ``jobs`` as the stand-ins would."""
+    results = tuple(_answer(job) for job in jobs)
+    return {"v": PROTOCOL_VERSION, "type": "results", **ResultBatch(results).fields()}
+
+
+def _answer(job: Job) -> JobResult:
+    """A stand-in's correct result for ``job``."""
+    count = job.rollouts
+    return JobResult(job.job_id, fake_rewards(job), np.ones(count, np.int32), np.zeros(count, bool), 0.5)
+
+
+def _first_result(**changes: object) -> Callable[[dict[str, Any]], None]:
+    return lambda wire: wire["results"][0].update(changes)
+
+
+# One bad field in the results of the two jobs the sender holds (6 rollouts each), and the
+# refusal naming it ({size}: the message's length).  The allowance is 4096 + 320 per job + 32
+# per rollout held: 5120 bytes.
+LIVE_JOB_SPOILERS = [
+    pytest.param(
+        _first_result(rewards=np.full(6, np.nan).tobytes()),
+        "results.results[0].rewards: non-finite reward",
+        id="nan-rewards",
+    ),
+    pytest.param(
+        _first_result(rewards=bytes(47)),
+        "results.results[0].rewards: 47 bytes is not a whole number of <f8 values",
+        id="ragged-rewards",
+    ),
+    pytest.param(
+        _first_result(steps=np.ones(5, "<i4").tobytes()),
+        "results.results[0].steps: expected 6 values, got 5",
+        id="steps-count",
+    ),
+    pytest.param(
+        _first_result(steps=np.array([1, 1, -1, 1, 1, 1], "<i4").tobytes()),
+        "results.results[0].steps: negative step count",
+        id="negative-steps",
+    ),
+    pytest.param(
+        _first_result(reached_end=bytes([0, 0, 0, 2, 0, 0])),
+        "results.results[0].reached_end: flags must be 0 or 1",
+        id="reached-end-flag",
+    ),
+    pytest.param(
+        _first_result(elapsed=math.nan),
+        "results.results[0].elapsed: must be finite, got nan",
+        id="elapsed-nan",
+    ),
+    pytest.param(_first_result(id="7"), "results.results[0].id: expected int, got str", id="id-text"),
+    pytest.param(
+        lambda wire: wire["failures"].append({"id": 1, "reason": "r" * 201}),
+        "results.failures[0].reason: longer than 200 characters",
+        id="failure-reason",
+    ),
+    pytest.param(
+        lambda wire: wire["failures"].append({"id": 1, "reason": "one answer too many"}),
+        "results: 3 answers for the 2 jobs this worker holds",
+        id="more-answers-than-jobs",
+    ),
+    pytest.param(
+        _first_result(rewards=np.zeros(700).tobytes()),
+        "message: {size} bytes, more than the 5120 allowed",
+        id="over-the-allowance",
+    ),
+]
+
+
+def test_bad_results_for_live_jobs_are_refused_naming_the_field_and_keep_the_leases(
+    service: RolloutService, standins: StandinPool
+) -> None:
+    """Results for jobs the sender really holds reach every check (results for jobs it does not
+    hold are refused before): each bad field is refused by name, the jobs stay leased to it, and
+    nothing of it is taken; its correct answers then are."""
+    plan, mirrored, _ = _plan(service)
+    runner = threading.Thread(target=plan.run)
+    runner.start()
+    with _peer(service) as peer:
+        hello = peer.hello("live", service.package)
+        jobs = peer.work("live", hello, 2).jobs
+        assert [job.rollouts for job in jobs] == [6, 6]
+        header = encode(WorkRequest("live", hello.epoch, 0, hello.session))
+        for spoiler in LIVE_JOB_SPOILERS:
+            change, message = spoiler.values
+            wire = _answers(jobs)
+            change(wire)
+            data = msgpack.packb(wire, use_bin_type=True)
+            reply = peer.ask(keys.work_key(NS), data, header)
+            refusal = reply.err.payload.to_bytes().decode() if reply.err is not None else None
+            assert refusal == message.format(size=len(data)), spoiler.id
+            assert service.scheduler.held_by("live") == (2, 12), spoiler.id
+        counters = service.counters
+        assert counters["rejected_work"] == len(LIVE_JOB_SPOILERS) and counters["results_accepted"] == 0
+        reply = peer.ask(keys.work_key(NS), msgpack.packb(_answers(jobs), use_bin_type=True), header)
+        assert decode(reply.ok.payload.to_bytes(), JobBatch).jobs == ()
+        assert service.counters["results_accepted"] == 2 and service.scheduler.held_by("live") == (0, 0)
+    standins.add(2)
+    runner.join(timeout=30)
+    np.testing.assert_array_equal(plan.returns(mirrored), _expected_returns())
+    assert service.counters["results_accepted"] == 18  # every job once: the 2 answered above, 16 more
+
+
 def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
     service: RolloutService, standins: StandinPool, caplog: pytest.LogCaptureFixture
 ) -> None:
+    """Random damage to every message, sent while the fuzzing worker holds live jobs (so results
+    are read against its leases, not refused for holding nothing), and a results batch that
+    answers only a job it does not hold (damage can then never pass for a real result)."""
     caplog.set_level(logging.CRITICAL, logger="poet.service")
     rng = random.Random(1234)
     result = JobResult(0, np.zeros(2), np.zeros(2, np.int32), np.zeros(2, bool), 0.0)
@@ -214,11 +324,16 @@ def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
             ],
         }
     )
+    plan, mirrored, evaluation = _plan(service)
+    runner = threading.Thread(target=plan.run)
+    runner.start()
     with _peer(service) as peer:
         hello = peer.hello("fuzz", service.package)
+        assert len(peer.work("fuzz", hello, 3).jobs) == 3
         header = encode(WorkRequest("fuzz", hello.epoch, 0, hello.session))
         results = encode(ResultBatch((result,)))
         peer.ask(keys.work_key(NS), nan_result, header, timeout=2)
+        assert service.scheduler.held_by("fuzz")[0] == 3  # refused whole: its leases stand
         cases = [
             (keys.info_key(NS), b"", None),
             (keys.hello_key(NS), encode(Hello("fuzz2", service.package, service.table.checksum)), None),
@@ -236,9 +351,10 @@ def test_fuzzed_messages_leave_the_service_running_and_results_unchanged(
     assert service.counters["rejected_work"] > 20 and service.counters["dispatcher_errors"] == 0
     assert service.counters["rejected_hello"] > 10 and service.counters["rejected_params"] > 10
     standins.add(2)
-    plan, mirrored, evaluation = _plan(service)
-    plan.run()
+    runner.join(timeout=30)
     np.testing.assert_array_equal(plan.returns(mirrored), _expected_returns())
+    assert plan.evaluation(evaluation).reward == 11 % 97 + 32
+    assert service.counters["results_accepted"] == 18  # none from the fuzzer
 
 
 def test_no_workers_means_waiting_and_saying_so(
