@@ -1,7 +1,8 @@
 """A small ES run on the real walker through the coordinator and real worker processes.
 
 The outcome must be the same bit for bit with 1 worker, with 2 workers, and with 2
-workers one of which is SIGKILLed in the middle and replaced later by a new one.
+workers one of which is SIGKILLed in the middle, while it holds jobs, and replaced later by
+a new one; the jobs it held must have been re-queued when it went, not after their leases.
 """
 
 from __future__ import annotations
@@ -15,7 +16,9 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import psutil
 import pytest
+import zenoh
 
 from benchmarks.loopback import free_endpoint
 from coordinator.es import ESConfig, es_update, fresh_state
@@ -24,7 +27,7 @@ from coordinator.service import RolloutService
 from protocol.controller import initial_parameters
 from protocol.credentials import SECRET_ENV_VAR, new_secret
 from protocol.encoding import EnvEncoding
-from protocol.messages import EnvSpec, params_hash
+from protocol.messages import EnvSpec, ParamsRequest, decode, params_hash
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
 from protocol.transport import SessionOptions
@@ -84,13 +87,59 @@ def _es_run(service: RolloutService, table: NoiseTable, between_steps: Callable[
     return hashes
 
 
-def _with_workers(cache: Path, count: int, between_steps: Callable[[int, RolloutService, list], None]):
+class CatchesAWorker(RolloutService):
+    """The service, except that once ``armed`` it leaves the next params request unanswered.
+
+    The worker that sent it is then known to hold a leased job (it wants that job's parameters)
+    and to have nothing in flight (it waits for the reply): killed now, it surely takes jobs
+    with it, which the service must re-queue as soon as its liveliness token goes.
+    """
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self.armed, self.caught = threading.Event(), threading.Event()
+        self.victim = ""
+        self._unanswered: zenoh.Query | None = None
+
+    def _serve_params(self, query: zenoh.Query) -> None:
+        if self.armed.is_set() and not self.caught.is_set():
+            self.victim = decode(query.payload.to_bytes(), ParamsRequest).worker_id
+            self._unanswered = query
+            self.caught.set()
+            return
+        super()._serve_params(query)
+
+    def let_go(self) -> None:
+        """Drop the unanswered query (its sender is dead by then)."""
+        if self._unanswered is not None:
+            self._unanswered.drop()
+            self._unanswered = None
+
+    def close(self) -> None:
+        self.let_go()
+        super().close()
+
+
+def _worker_process(worker_id: str, programs: list[subprocess.Popen]) -> psutil.Process:
+    """The worker process behind an id (``host-pid-random``, worker.client.new_worker_id), which
+    must be the child of one of the worker programs this test started."""
+    process = psutil.Process(int(worker_id.rsplit("-", 2)[1]))
+    assert process.ppid() in {program.pid for program in programs}, (worker_id, process)
+    return process
+
+
+def _with_workers(
+    cache: Path,
+    count: int,
+    between_steps: Callable[[int, RolloutService, list], None],
+    service_class: type[RolloutService] = RolloutService,
+):
     table = NoiseTable.open(seed=2, size=2**18, cache_dir=cache)
     namespace = f"poet/es-{os.getpid()}-{count}"
     # Half of the jobs checked on the other worker: the checks must run (their parameters kept
     # after the plan that needed them ended) and change nothing.
     options = SessionOptions(SECRET)
-    with RolloutService(free_endpoint(), table, options, namespace, verify_fraction=0.5) as service:
+    with service_class(free_endpoint(), table, options, namespace, verify_fraction=0.5) as service:
         workers = [_worker(service, cache) for _ in range(count)]
         try:
             return _es_run(service, table, lambda step: between_steps(step, service, workers)), service
@@ -120,26 +169,36 @@ def test_two_workers_give_the_same_run(one_worker: list[str], cache: Path) -> No
 
 
 def test_a_killed_and_replaced_worker_changes_nothing(one_worker: list[str], cache: Path) -> None:
-    killed, step_two_over = threading.Event(), threading.Event()
+    killed = threading.Event()
+    seen: dict[str, object] = {}
 
-    def kill_then_replace(step: int, service: RolloutService, workers: list) -> None:
-        if step == 1:  # SIGKILL one worker while the next step's jobs are running
+    def kill_then_replace(step: int, service: CatchesAWorker, workers: list) -> None:
+        if step == 1:  # the next step's first params request: its sender is SIGKILLed, holding jobs
 
-            def kill_soon() -> None:
-                while service.scheduler.leased == 0 and not step_two_over.is_set():
-                    killed.wait(0.01)
-                workers[0].kill()
+            def kill_when_caught() -> None:
+                if not service.caught.wait(timeout=60):
+                    return
+                process = _worker_process(service.victim, workers)
+                seen["held"] = service.scheduler.held_by(service.victim)
+                process.kill()
+                process.wait(timeout=10)
+                service.let_go()
                 killed.set()
 
-            threading.Thread(target=kill_soon, daemon=True).start()
-        if step == 2:
-            step_two_over.set()
+            service.armed.set()
+            threading.Thread(target=kill_when_caught, daemon=True).start()
         if step == 3:  # the replacement joins before the next step's jobs go out
             _wait_for(killed.is_set, timeout=60)
+            seen["counters"] = service.counters  # before anyone else leaves
             workers.append(_worker(service, cache))
             _wait_for(lambda: service.counters["workers_joined"] >= 3, timeout=60)
 
-    hashes, service = _with_workers(cache, 2, kill_then_replace)
+    hashes, service = _with_workers(cache, 2, kill_then_replace, CatchesAWorker)
     assert killed.is_set()
     assert hashes == one_worker
+    held_jobs, _ = seen["held"]
+    counters = seen["counters"]
+    assert held_jobs >= 1  # the job whose parameters it asked for, at least
+    assert counters["jobs_requeued_worker_lost"] == held_jobs and counters["workers_left"] == 1
+    assert counters["leases_expired"] == 0  # re-queued when it went, not when its leases ran out
     assert service.counters["workers_joined"] >= 3
