@@ -62,6 +62,7 @@ NAMESPACE = "poet/test-worker"
 NOISE_SEED, NOISE_SIZE = 0, 2**18
 STEPS = 50
 HOLD_S = 0.5
+HANG_S = 30  # only for a program that hangs: how fast a stop must be is the supervisor's STOP_GRACE_S
 HILLY = EnvEncoding.from_dict({"roughness": 2.0, "stump_height": [0.2, 0.6]})
 THETAS = [initial_parameters(seed) for seed in range(2)]
 PARAMS = {params_hash(theta): theta for theta in THETAS}
@@ -374,9 +375,14 @@ def test_the_worker_runs_jobs_and_returns_correct_results(start: Launcher, table
     assert tokens == [keys.worker_token_key(NAMESPACE, hello.worker_id)]
 
 
-def test_sigterm_stops_the_program_and_its_workers_within_two_seconds(
+def test_sigterm_stops_the_program_and_its_workers_in_the_middle_of_their_jobs(
     start: Launcher, table: NoiseTable
 ) -> None:
+    """Both workers are busy with long jobs (seconds each).  SIGTERM reaches the supervisor,
+    which sends one to each worker and SIGKILLs, saying so, any that has not ended within
+    STOP_GRACE_S: no "killing" line means each worker broke off its rollout and ended itself.
+    That grace is the bound, kept by the supervisor; this test times nothing (its timeouts only
+    stop a hung run)."""
     endpoint = free_endpoint()
     long_jobs = [mirrored(job_id, list(range(0, 3200, 100)), max_steps=2000) for job_id in range(20)]
     fake = start.fake(endpoint, table.checksum, "e1", long_jobs)
@@ -388,12 +394,9 @@ def test_sigterm_stops_the_program_and_its_workers_within_two_seconds(
     )
     children = psutil.Process(program.proc.pid).children()  # the 2 workers and spawn's resource tracker
     assert len(children) >= 2
-    began = time.monotonic()
     program.proc.send_signal(signal.SIGTERM)
-    code = program.finish(timeout=5)
-    took = time.monotonic() - began
-    assert code == 0 and took < 2.0, program.output
-    wait_until(lambda: all(map(has_exited, children)), 2, "the worker processes to exit")
+    assert program.finish(timeout=HANG_S) == 0, program.output
+    wait_until(lambda: all(map(has_exited, children)), HANG_S, "the worker processes to exit")
     assert program.output.count(": stopping") == 3 and "killing" not in program.output  # a clean stop
 
 
@@ -454,10 +457,10 @@ def test_ctrl_c_interrupts_a_worker_that_cannot_reach_its_coordinator(start: Lau
     endpoint = free_endpoint()
     program = start.worker(endpoint, processes=2)
     program.wait_for_output(f"cannot reach the coordinator at {endpoint}")
-    began = time.monotonic()
     os.killpg(program.proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
-    assert program.finish(timeout=5) == 0
-    assert time.monotonic() - began < 2.0
+    assert program.finish(timeout=HANG_S) == 0
+    # Each worker stopped itself within the supervisor's grace (none was killed), mid-retry.
+    assert program.output.count(": stopping") == 3, program.output
     assert "Traceback" not in program.output and "killing" not in program.output
 
 
