@@ -301,7 +301,8 @@ def test_a_transfer_replaces_only_a_strictly_worse_agent_and_resets_its_optimize
 
 def test_a_transfer_competes_with_the_targets_agent_after_its_es_step(table: NoiseTable) -> None:
     """A's ES step (its rollouts slope) moves a, which then scores 40 on A, not the 100 recorded
-    for a at t: b's 70 beats it.  B's candidates are a's moved parameters, not b's that A now holds."""
+    for a at t (and snapshotted): b's 70 beats it.  B's candidates are a's moved parameters, not
+    b's that A now holds."""
     stage = Stage(
         {FLAT: "A", STUMP: "B"},
         {
@@ -315,9 +316,14 @@ def test_a_transfer_competes_with_the_targets_agent_after_its_es_step(table: Noi
         sloped=frozenset({("a", "A")}),
     )
     pairs = [pair(0, FLAT, "a"), pair(1, STUMP, "b")]
-    outcome = iterate(table, stage, pairs, 2, transfer_interval=2)
+    outcome = iterate(table, stage, pairs, 2, transfer_interval=2, snapshot_interval=2)
 
     assert outcome.scores() == {0: 100.0, 1: 80.0}
+    # The snapshot of t is the agent whose score is recorded at t: a before its ES step.
+    assert [(p.env_id, identify(p.theta)) for p in outcome.record.snapshots] == [
+        (0, ("a", OWN)),
+        (1, ("b", OWN)),
+    ]
     assert outcome.transfers() == [
         (1, 0, None, "direct", 70.0, 40.0, 1),
         (1, 0, None, "proposal", 60.0, 40.0, 0),  # flat returns, but A's Adam state has momentum
