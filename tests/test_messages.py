@@ -259,16 +259,40 @@ def changed(kind: str, path: Path, value: object) -> dict[str, Any]:
     return wire
 
 
+def where(kind: str, path: Path) -> str:
+    """A field's name as errors give it: ``jobs.jobs[0].env.seed``."""
+    text = kind
+    for step in path:
+        text += f"[{step}]" if isinstance(step, int) else f".{step}"
+    return text
+
+
 def case(kind: str, path: Path, value: object, message: str, name: str) -> Any:
-    return pytest.param(kind, path, value, message, id=f"{kind}.{'.'.join(map(str, path))}-{name}")
+    return pytest.param(kind, path, value, message, id=f"{where(kind, path)}-{name}")
+
+
+def field_paths(wire: dict[str, Any]) -> list[tuple[Path, object]]:
+    """Every field of a wire map, nested ones (the first job, result, failure, env) included."""
+    paths: list[tuple[Path, object]] = []
+
+    def walk(prefix: Path, value: object) -> None:
+        paths.append((prefix, value))
+        if isinstance(value, dict) and prefix[-1] != "encoding":  # an encoding has its own tests
+            for name, inner in value.items():
+                walk((*prefix, name), inner)
+        elif isinstance(value, list) and value and isinstance(value[0], dict):
+            walk((*prefix, 0), value[0])
+
+    for name, value in wire.items():
+        if name not in ("v", "type"):
+            walk((name,), value)
+    return [(path, value) for path, value in paths if not isinstance(path[-1], int)]
 
 
 NAN_REWARD = f64(1.0, math.nan, 0.0, 0.0)
 BAD_FIELDS = [
     # run_info
-    case("run_info", ("noise_seed",), MISSING, "run_info.noise_seed: missing", "missing"),
     case("run_info", ("noise_seed",), True, "run_info.noise_seed: expected int, got a boolean", "bool"),
-    case("run_info", ("noise_seed",), "0", "run_info.noise_seed: expected int, got str", "text"),
     case(
         "run_info", ("noise_seed",), -1, "run_info.noise_seed: -1 is outside [0, 18446744073709551615]", "neg"
     ),
@@ -281,14 +305,6 @@ BAD_FIELDS = [
         2**31 + 1,
         "run_info.noise_size: 2147483649 is outside [2804, 2147483648]",
         "big",
-    ),
-    case("run_info", ("noise_checksum",), 5, "run_info.noise_checksum: expected str, got int", "int"),
-    case(
-        "run_info",
-        ("noise_checksum",),
-        "a" * 201,
-        "run_info.noise_checksum: longer than 200 characters",
-        "long",
     ),
     case("run_info", ("epoch",), None, "run_info.epoch: expected str, got NoneType", "none"),
     case("run_info", ("protocol",), -1, f"run_info.protocol: -1 is outside [0, {MAX_INT}]", "neg"),
@@ -304,25 +320,15 @@ BAD_FIELDS = [
         )
         for c in "/*$#? \t\n"
     ],
-    case("hello", ("worker_id",), "w" * 101, "hello.worker_id: longer than 100 characters", "long"),
     case("hello", ("package",), 1.0, "hello.package: expected str, got float", "float"),
-    case("hello", ("noise_checksum",), MISSING, "hello.noise_checksum: missing", "missing"),
-    case("hello", ("fingerprint",), "f" * 65, "hello.fingerprint: longer than 64 characters", "long"),
     case("hello", ("host",), "my host", f"hello.host: 'my host' {KEY_CHARACTERS}", "space"),
     case("hello", ("host",), "", f"hello.host: '' {KEY_CHARACTERS}", "empty"),
     case("hello", ("nonce",), "0" * 31, "hello.nonce: expected 32 lowercase hex digits", "short"),
     case("hello", ("nonce",), "A" * 32, "hello.nonce: expected 32 lowercase hex digits", "upper"),
-    case("hello", ("nonce",), "0" * 33, "hello.nonce: longer than 32 characters", "long"),
     case("hello", ("nonce",), "", "hello.nonce: expected 32 lowercase hex digits", "empty"),
-    case("hello", ("local_key",), "k" * 65, "hello.local_key: longer than 64 characters", "long"),
     case("hello", ("session",), "g" * 32, "hello.session: expected 32 lowercase hex digits", "not-hex"),
-    case("hello", ("protocol",), "2", "hello.protocol: expected int, got str", "text"),
     # hello_reply
-    case("hello_reply", ("accepted",), 1, "hello_reply.accepted: expected bool, got int", "int"),
     case("hello_reply", ("final",), "yes", "hello_reply.final: expected bool, got str", "text"),
-    case("hello_reply", ("final",), MISSING, "hello_reply.final: missing", "missing"),
-    case("hello_reply", ("reason",), "r" * 2001, "hello_reply.reason: longer than 2000 characters", "long"),
-    case("hello_reply", ("epoch",), MISSING, "hello_reply.epoch: missing", "missing"),
     case(
         "hello_reply",
         ("session",),
@@ -339,10 +345,7 @@ BAD_FIELDS = [
     ),
     case("hello_reply", ("proof",), "0" * 63, "hello_reply.proof: expected 64 lowercase hex digits", "short"),
     # jobs
-    case("jobs", ("jobs",), "no", "jobs.jobs: expected list, got str", "text"),
     case("jobs", ("jobs", 0), [1], "jobs.jobs[0]: expected a map, got list", "list"),
-    case("jobs", ("epoch",), MISSING, "jobs.epoch: missing", "missing"),
-    case("jobs", ("refused",), "r" * 2001, "jobs.refused: longer than 2000 characters", "long"),
     case(
         "jobs",
         ("jobs", 0, "kind"),
@@ -350,9 +353,6 @@ BAD_FIELDS = [
         "jobs.jobs[0].kind: 'rollout' is not one of mirrored, eval",
         "bad",
     ),
-    case("jobs", ("jobs", 0, "kind"), MISSING, "jobs.jobs[0].kind: missing", "missing"),
-    case("jobs", ("jobs", 0, "env"), "x", "jobs.jobs[0].env: expected a map, got str", "text"),
-    case("jobs", ("jobs", 0, "env", "encoding"), MISSING, "jobs.jobs[0].env.encoding: missing", "missing"),
     case(
         "jobs",
         ("jobs", 0, "env", "encoding"),
@@ -371,7 +371,6 @@ BAD_FIELDS = [
         "jobs", ("jobs", 1, "env", "seed"), -1, f"jobs.jobs[1].env.seed: -1 is outside [0, {MAX_INT}]", "neg"
     ),
     case("jobs", ("jobs", 0, "id"), -5, f"jobs.jobs[0].id: -5 is outside [0, {MAX_INT}]", "neg"),
-    case("jobs", ("jobs", 0, "params"), "p" * 65, "jobs.jobs[0].params: longer than 64 characters", "long"),
     case("jobs", ("jobs", 0, "max_steps"), 0, "jobs.jobs[0].max_steps: 0 is outside [1, 100000]", "zero"),
     case(
         "jobs",
@@ -382,7 +381,6 @@ BAD_FIELDS = [
     ),
     case("jobs", ("jobs", 0, "sigma"), math.inf, "jobs.jobs[0].sigma: must be finite, got inf", "inf"),
     case("jobs", ("jobs", 0, "sigma"), math.nan, "jobs.jobs[0].sigma: must be finite, got nan", "nan"),
-    case("jobs", ("jobs", 0, "sigma"), "0.1", "jobs.jobs[0].sigma: expected int or float, got str", "text"),
     case(
         "jobs",
         ("jobs", 0, "offsets"),
@@ -413,10 +411,8 @@ BAD_FIELDS = [
     case("work", ("want",), 10_001, "work.want: 10001 is outside [0, 10000]", "big"),
     case("work", ("session",), "", "work.session: expected 32 lowercase hex digits", "empty"),
     case("work", ("worker_id",), "a*", f"work.worker_id: 'a*' {KEY_CHARACTERS}", "star"),
-    case("work", ("epoch",), 3, "work.epoch: expected str, got int", "int"),
     # results
     case("results", ("results",), {}, "results.results: expected list, got dict", "map"),
-    case("results", ("failures",), MISSING, "results.failures: missing", "missing"),
     case("results", ("results", 0), "x", "results.results[0]: expected a map, got str", "text"),
     case(
         "results",
@@ -476,18 +472,10 @@ BAD_FIELDS = [
     ),
     case("results", ("results", 0, "id"), True, "results.results[0].id: expected int, got a boolean", "bool"),
     case(
-        "results",
-        ("failures", 0, "reason"),
-        "r" * 201,
-        "results.failures[0].reason: longer than 200 characters",
-        "long",
-    ),
-    case(
         "results", ("failures", 0, "id"), -1, f"results.failures[0].id: -1 is outside [0, {MAX_INT}]", "neg"
     ),
     case("results", ("failures", 0), 8, "results.failures[0]: expected a map, got int", "int"),
     # params
-    case("params", ("params",), "p" * 65, "params.params: longer than 64 characters", "long"),
     case("params", ("worker_id",), "", f"params.worker_id: '' {KEY_CHARACTERS}", "empty"),
     case("params", ("session",), "x", "params.session: expected 32 lowercase hex digits", "short"),
     # params_reply
@@ -512,12 +500,102 @@ BAD_FIELDS = [
         f"params_reply.values: content does not match hash {'0' * 32}",
         "hash",
     ),
-    case("params_reply", ("values",), "x", "params_reply.values: expected bytes, got str", "text"),
-    case("params_reply", ("params",), "p" * 65, "params_reply.params: longer than 64 characters", "long"),
 ]
 
 
-@pytest.mark.parametrize(("kind", "path", "value", "message"), BAD_FIELDS)
+# The length limit of every text field (hex fields: their exact length).
+TEXT_LIMITS: dict[tuple[str, Path], int] = {
+    ("run_info", ("noise_checksum",)): 200,
+    ("run_info", ("epoch",)): 200,
+    ("hello", ("worker_id",)): 100,
+    ("hello", ("package",)): 200,
+    ("hello", ("noise_checksum",)): 200,
+    ("hello", ("fingerprint",)): 64,
+    ("hello", ("host",)): 100,
+    ("hello", ("nonce",)): 32,
+    ("hello", ("local_key",)): 64,
+    ("hello", ("session",)): 32,
+    ("hello_reply", ("reason",)): 2000,
+    ("hello_reply", ("epoch",)): 200,
+    ("hello_reply", ("session",)): 32,
+    ("hello_reply", ("proof",)): 64,
+    ("jobs", ("epoch",)): 200,
+    ("jobs", ("refused",)): 2000,
+    ("jobs", ("jobs", 0, "kind")): 200,
+    ("jobs", ("jobs", 0, "params")): 64,
+    ("work", ("worker_id",)): 100,
+    ("work", ("epoch",)): 200,
+    ("work", ("session",)): 32,
+    ("results", ("failures", 0, "reason")): 200,
+    ("params", ("params",)): 64,
+    ("params", ("worker_id",)): 100,
+    ("params", ("session",)): 32,
+    ("params_reply", ("params",)): 64,
+}
+# At its limit a field is still read; these would then fail another check, which other cases test.
+NOT_VALID_AT_THE_LIMIT = {("jobs", ("jobs", 0, "kind")), ("params_reply", ("params",))}
+
+
+@pytest.mark.parametrize(
+    ("kind", "path", "limit"),
+    [pytest.param(kind, path, limit, id=where(kind, path)) for (kind, path), limit in TEXT_LIMITS.items()],
+)
+def test_every_text_field_has_its_length_limit(kind: str, path: Path, limit: int) -> None:
+    with pytest.raises(ProtocolError) as error:
+        decode(packed(changed(kind, path, "a" * (limit + 1))))
+    assert str(error.value) == f"{where(kind, path)}: longer than {limit} characters"
+    if (kind, path) not in NOT_VALID_AT_THE_LIMIT:  # "a" is a word, a key and a hex digit alike
+        decode(packed(changed(kind, path, "a" * limit)))
+
+
+def test_the_limits_cover_every_text_field() -> None:
+    texts = {
+        (kind, path)
+        for kind, wire in WIRE.items()
+        for path, value in field_paths(wire)
+        if isinstance(value, str)
+    }
+    # The reason of a reply with values is not read (an unknown-parameters reply's is, below).
+    assert texts == set(TEXT_LIMITS) | {("params_reply", ("reason",))}
+
+
+# For a field whose valid value has this type: a value of another type, and the words naming
+# the expected one (a number may be an int or a float).
+WRONG_TYPE = {
+    str: (7, "expected str, got int"),
+    int: ("7", "expected int, got str"),
+    float: ("7", "expected int or float, got str"),
+    bool: (1, "expected bool, got int"),
+    bytes: ("7", "expected bytes, got str"),
+    list: ("7", "expected list, got str"),
+}
+
+
+def missing_or_mistyped(kind: str, path: Path, value: object) -> list[Any]:
+    """The field left out, and given a value of another type."""
+    name = where(kind, path)
+    if path[-1] == "encoding":  # read as a dict (its own checks are test_encoding.py's)
+        missing, (bad, text) = "missing", ("7", "expected dict, got str")
+    elif isinstance(value, dict):  # a map is read before its fields, absent or not
+        missing, (bad, text) = "expected a map, got NoneType", ("7", "expected a map, got str")
+    else:
+        missing, (bad, text) = "missing", WRONG_TYPE[type(value)]
+    return [
+        case(kind, path, MISSING, f"{name}: {missing}", "missing"),
+        case(kind, path, bad, f"{name}: {text}", "type"),
+    ]
+
+
+MISSING_OR_MISTYPED = [
+    param
+    for kind, wire in WIRE.items()
+    for path, value in field_paths(wire)
+    if (kind, path) != ("params_reply", ("reason",))  # read only when there are no values (below)
+    for param in missing_or_mistyped(kind, path, value)
+]
+
+
+@pytest.mark.parametrize(("kind", "path", "value", "message"), MISSING_OR_MISTYPED + BAD_FIELDS)
 def test_every_check_of_every_field_names_the_field(
     kind: str, path: Path, value: object, message: str
 ) -> None:
@@ -532,12 +610,8 @@ def test_every_check_of_every_field_names_the_field(
         pytest.param("run_info", ("noise_size",), 2804, id="noise_size-smallest"),
         pytest.param("run_info", ("noise_size",), 2**31, id="noise_size-largest"),
         pytest.param("run_info", ("noise_seed",), 2**64 - 1, id="noise_seed-largest"),
-        pytest.param("run_info", ("noise_checksum",), "a" * 200, id="checksum-200-characters"),
-        pytest.param("hello", ("worker_id",), "w" * 100, id="worker_id-100-characters"),
         pytest.param("hello", ("worker_id",), "w.-_:9", id="worker_id-punctuation"),
-        pytest.param("hello", ("fingerprint",), "f" * 64, id="fingerprint-64"),
         pytest.param("hello", ("session",), SESSION, id="hello-session-renewed"),
-        pytest.param("hello_reply", ("reason",), "r" * 2000, id="reason-2000"),
         pytest.param("hello_reply", ("proof",), "", id="proof-none"),
         pytest.param("jobs", ("jobs", 0, "max_steps"), 1, id="max_steps-1"),
         pytest.param("jobs", ("jobs", 0, "max_steps"), 100_000, id="max_steps-100000"),
@@ -548,7 +622,6 @@ def test_every_check_of_every_field_names_the_field(
         pytest.param("work", ("want",), 10_000, id="want-10000"),
         pytest.param("results", ("results", 0, "steps"), i32(0, 0, 0, 0), id="steps-0"),
         pytest.param("results", ("results", 0, "reached_end"), bytes([1, 1, 1, 1]), id="all-reached"),
-        pytest.param("results", ("failures", 0, "reason"), "r" * 200, id="failure-reason-200"),
     ],
 )
 def test_values_at_the_edge_of_each_range_are_accepted(kind: str, path: Path, value: object) -> None:
