@@ -10,6 +10,7 @@ loader snippet documented in ``analysis.export``.
 from __future__ import annotations
 
 import contextlib
+import html
 import io
 import json
 import math
@@ -24,6 +25,7 @@ import sys
 from dataclasses import dataclass
 from html.parser import HTMLParser
 from pathlib import Path
+from urllib.parse import unquote, urljoin, urlparse
 
 import numpy as np
 import pytest
@@ -113,19 +115,30 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
 
 
 class _Images(HTMLParser):
+    """The page's image sources and link targets, as written in its HTML."""
+
     def __init__(self) -> None:
         super().__init__()
         self.sources: list[str] = []
+        self.links: list[str] = []
 
     def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
         if tag == "img":
             self.sources.append(dict(attrs)["src"])
+        elif tag == "a" and dict(attrs).get("href"):
+            self.links.append(dict(attrs)["href"])
 
 
 def image_sources(page: str) -> list[str]:
     parser = _Images()
     parser.feed(page)
     return parser.sources
+
+
+def link_targets(page: str) -> list[str]:
+    parser = _Images()
+    parser.feed(page)
+    return parser.links
 
 
 def assert_real_png(path: Path) -> None:
@@ -544,7 +557,60 @@ def _run_chromium(args: list[str], timeout: float = 120) -> subprocess.Completed
     return subprocess.CompletedProcess(args, proc.returncode, out, err)
 
 
+# What only a browser knows, measured once the page and its images have loaded: whether each
+# image decoded and at what size, where it was laid out, whether the page fits its width, and
+# where each link points once resolved.  The report has no script of its own; this one, added
+# to a copy of the page beside it, writes its findings into the DOM that Chromium dumps.
+BROWSER_CHECK = """<script>
+window.addEventListener("load", () => {
+  const root = document.documentElement;
+  const images = Array.from(document.images, (img) => {
+    const box = img.getBoundingClientRect();
+    const style = getComputedStyle(img);
+    return {
+      src: img.getAttribute("src"), complete: img.complete,
+      natural: [img.naturalWidth, img.naturalHeight], shown: [box.width, box.height],
+      room: parseFloat(getComputedStyle(img.parentElement).width),
+      left: box.left, right: box.right, top: box.top + window.scrollY,
+      visible: style.display !== "none" && style.visibility === "visible" && style.opacity !== "0",
+    };
+  });
+  const found = {
+    images, links: Array.from(document.links, (a) => a.href),
+    scrollWidth: root.scrollWidth, clientWidth: root.clientWidth, title: document.title,
+  };
+  const out = document.createElement("pre");
+  out.id = "browser-check";
+  out.textContent = JSON.stringify(found);
+  document.body.appendChild(out);
+});
+</script>"""
+BROWSER_FINDINGS = re.compile(r'<pre id="browser-check">(.*?)</pre>', re.S)
+WINDOW = (1280, 2000)
+
+
+def _browser_findings(chromium: str, page: Path, profile: Path) -> tuple[dict, str]:
+    """What ``BROWSER_CHECK`` found on ``page`` in headless Chromium, and Chromium's log."""
+    result = _run_chromium(
+        [
+            chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+            "--disable-background-networking", "--disable-component-update", "--disable-sync",
+            "--disable-crash-reporter", f"--user-data-dir={profile}", "--enable-logging=stderr", "--v=0",
+            f"--window-size={WINDOW[0]},{WINDOW[1]}", "--virtual-time-budget=15000", "--dump-dom",
+            page.as_uri(),
+        ]
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr[-3000:]
+    match = BROWSER_FINDINGS.search(result.stdout)
+    assert match, f"the check script left no findings:\n{result.stdout[-2000:]}\n{result.stderr[-2000:]}"
+    return json.loads(html.unescape(match[1])), result.stderr
+
+
 def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
+    """Every image loads, decodes to its file's own size, is shown, and fits the page; the page
+    has no horizontal scroll; every link resolves to a file that exists; nothing is logged as an
+    error.  (Which images the page lists and that they are real plots is checked without a
+    browser above.)"""
     chromium = _chromium()
     if chromium is None:
         pytest.skip(
@@ -552,18 +618,30 @@ def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
         )
     report = tmp_path / "report"
     assert poet("report", "--db", run.db, "--out", report)[0] == 0
-    index = report / "index.html"
-    result = _run_chromium(
-        [
-            chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync",
-            "--disable-crash-reporter", f"--user-data-dir={tmp_path / 'profile'}", "--enable-logging=stderr",
-            "--v=0", "--dump-dom", index.as_uri(),
-        ]
-    )  # fmt: skip
-    assert result.returncode == 0, result.stderr[-3000:]
-    dom_images = image_sources(result.stdout)
-    assert dom_images and sorted(dom_images) == sorted(image_sources(index.read_text(encoding="utf-8")))
-    for name in dom_images:
-        assert (report / name).stat().st_size > 0
-    assert console_errors(result.stderr) == []
+    page = (report / "index.html").read_text(encoding="utf-8")
+    assert "<script" not in page  # the check below is the only script on the page
+    checked = report / "browser-check.html"
+    checked.write_text(page.replace("</body>", BROWSER_CHECK + "</body>"), encoding="utf-8")
+    found, log = _browser_findings(chromium, checked, tmp_path / "profile")
+
+    images = found["images"]
+    assert [image["src"] for image in images] == image_sources(page) and images
+    for image in images:
+        with Image.open(report / image["src"]) as file:
+            size = list(file.size)
+        assert image["complete"] and image["natural"] == size, image  # loaded and decoded whole
+        width, height = image["shown"]
+        assert image["visible"] and width > 0 and height > 0, image
+        assert width == pytest.approx(min(size[0], image["room"]), abs=0.5), image  # full size, or the page's
+        assert height == pytest.approx(width * size[1] / size[0], abs=1.0), image  # aspect kept
+        assert 0 <= image["left"] and image["right"] <= found["clientWidth"], image  # within the page
+    tops = [image["top"] for image in images]
+    assert tops == sorted(tops)  # laid out in the page's order, one below another
+    assert found["scrollWidth"] <= found["clientWidth"] <= WINDOW[0]  # no horizontal scrolling
+    assert found["title"] == f"POET run report: {run.db.name}"
+    assert found["links"] == [urljoin(checked.as_uri(), link) for link in link_targets(page)]
+    for link in found["links"]:  # the report is a folder to copy around: links stay inside it
+        target = urlparse(link)
+        assert target.scheme == "file" and Path(unquote(target.path)).is_relative_to(report), link
+        assert Path(unquote(target.path)).exists(), link
+    assert console_errors(log) == []
