@@ -149,14 +149,24 @@ def _fill(path: Path) -> None:
                 pass
 
 
+def _filled_after_iteration_2(disk: Path, cache: Path) -> tuple[subprocess.Popen, str]:
+    """A coordinator on ``disk``, the disk filled once iteration 2 is shown, and its "disk full" line."""
+    proc = coordinator(disk / "run.sqlite", cache)
+    try:
+        next_iteration(proc, 2)
+        _fill(disk / "filler")
+        return proc, next_line(proc, "disk full: cannot write")
+    except BaseException:
+        proc.kill()
+        proc.communicate()
+        raise
+
+
 def test_a_full_disk_pauses_the_run_until_space_returns(full_run: tuple[Path, str], tmp_path: Path) -> None:
     with _tmpfs(tmp_path / "small", "8m") as disk:
         db = disk / "run.sqlite"
-        proc = coordinator(db, tmp_path / "cache")
+        proc, waiting = _filled_after_iteration_2(disk, tmp_path / "cache")
         try:
-            next_iteration(proc, 2)
-            _fill(disk / "filler")
-            waiting = next_line(proc, "disk full: cannot write")
             assert "MiB free" in waiting and "retried every 5 s" in waiting
             (disk / "filler").unlink()
             next_line(proc, "disk space again")
@@ -171,14 +181,9 @@ def test_a_run_stopped_while_its_disk_is_full_names_what_it_keeps(
 ) -> None:
     with _tmpfs(tmp_path / "small", "8m") as disk:
         db = disk / "run.sqlite"
-        proc = coordinator(db, tmp_path / "cache")
-        try:
-            next_iteration(proc, 2)
-            _fill(disk / "filler")
-            next_line(proc, "disk full: cannot write")
-        finally:
-            proc.send_signal(signal.SIGTERM)
-            output, _ = proc.communicate(timeout=60)
+        proc, _ = _filled_after_iteration_2(disk, tmp_path / "cache")
+        proc.send_signal(signal.SIGTERM)  # stopped while it waits for space
+        output, _ = proc.communicate(timeout=60)
         assert proc.returncode == 130, output
         kept = _last_committed(db)
         assert f"interrupted; {db} keeps iterations up to {kept}" in output and "Traceback" not in output
