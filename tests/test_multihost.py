@@ -7,6 +7,12 @@ certificate from another CA.  Once iteration 2 is committed, the second worker h
 goes down; its jobs must go to the other worker after Zenoh's link lease.  The run's
 ``state_digest`` must equal that of the same run on loopback with two local workers.
 
+Every host runs the container image's entrypoint (``deploy/container/poet-entrypoint``)
+with the settings the Kubernetes manifests give it: the secret in a file named by
+``POET_SECRET_FILE`` (made beforehand, as an orchestrator's secret is), the TLS files in
+``POET_TLS_DIR`` under the names the manifests mount, the endpoints in ``POET_LISTEN`` and
+``POET_CONNECT``.  So this is the test the image's roles would pass on real hosts.
+
 Needs root and working ``ip netns``; skipped otherwise.
 """
 
@@ -15,6 +21,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import subprocess
 import sys
 import time
@@ -29,12 +36,14 @@ from benchmarks.loopback import free_endpoint
 from benchmarks.tls_files import make_certificates
 from coordinator.status import status
 from coordinator.storage import RunStore
+from protocol.credentials import new_secret
 
 _PROBLEM = netns_problem()
 if _PROBLEM is not None:
     pytest.skip(f"multi-host tests: {_PROBLEM}", allow_module_level=True)
 
 ROOT = Path(__file__).resolve().parents[1]
+ENTRYPOINT = ROOT / "deploy" / "container" / "poet-entrypoint"
 ITERATIONS = 8
 CUT_AT = 2  # the second worker host loses its link once this iteration is committed
 PORT = 7447
@@ -45,6 +54,22 @@ CANNOT_REACH = "cannot reach the coordinator"
 
 def _env(cache: Path) -> dict[str, str]:
     return {**os.environ, "POET_CACHE_DIR": str(cache)}
+
+
+def _role_env(cache: Path, **settings: str) -> dict[str, str]:
+    """The entrypoint's environment: the settings, this venv's programs first on PATH, no stray POET_*."""
+    env = {key: value for key, value in _env(cache).items() if not key.startswith("POET_")}
+    path = os.pathsep.join([str(Path(sys.executable).parent), os.environ["PATH"]])
+    return {**env, "PATH": path, "POET_CACHE_DIR": str(cache), **settings}
+
+
+def _tls_dir(directory: Path, ca: str, role: str, certificate: tuple[str, str]) -> str:
+    """A folder as the manifests mount one: ca.pem, ROLE.pem, ROLE.key."""
+    directory.mkdir(mode=0o700)
+    shutil.copy(ca, directory / "ca.pem")
+    shutil.copy(certificate[0], directory / f"{role}.pem")
+    shutil.copy(certificate[1], directory / f"{role}.key")
+    return str(directory)
 
 
 def _coordinator_command(db: Path, listen: str, namespace: str, *extra: str) -> list[str]:
@@ -130,44 +155,37 @@ def netns_run(tmp_path_factory: pytest.TempPathFactory, cache: Path) -> NetnsRun
         theirs = make_certificates(root / "other-ca", names=[coordinator_ip], workers=["w4"])
         endpoint = f"tls/{coordinator_ip}:{PORT}"
         namespace = f"poet/multihost-{pid}"
-        env = _env(cache)
-        cert, key = ours.coordinator
+        secret = root / "secrets" / "run.secret"  # the orchestrator's secret, made before the run
+        secret.parent.mkdir(mode=0o700)
+        secret.write_text(new_secret() + "\n")
+        secret.chmod(0o600)
         coordinator = hosts.start(
             hosts.hub,
-            _coordinator_command(
-                run.db,
-                endpoint,
-                namespace,
-                *("--local-workers", "0", "--tls-cert", cert, "--tls-key", key, "--tls-ca", ours.ca),
-            ),
+            ["sh", str(ENTRYPOINT), "coordinator", "--iterations", str(ITERATIONS), *SMALL_RUN],
             logs / "coordinator.log",
-            env,
+            _role_env(
+                cache,
+                POET_DB=str(run.db),
+                POET_LISTEN=endpoint,
+                POET_NAMESPACE=namespace,
+                POET_SECRET_FILE=str(secret),
+                POET_TLS_DIR=_tls_dir(root / "tls-hub", ours.ca, "coordinator", ours.coordinator),
+            ),
         )
-        secret = Path(str(run.db) + ".secret")
-        deadline = time.monotonic() + 60
-        while not secret.exists():
-            assert coordinator.poll() is None, f"coordinator ended:\n{run.log('coordinator')[-3000:]}"
-            assert time.monotonic() < deadline, "no secret file within 60 s"
-            try:
-                coordinator.wait(timeout=0.05)
-            except subprocess.TimeoutExpired:
-                pass
-        assert secret.stat().st_mode & 0o777 == 0o600
 
-        def worker(name: str, certificates, *security: str) -> subprocess.Popen:
-            cert, key = certificates.worker(name)
-            command = [
-                *(sys.executable, "-m", "worker", "--connect", endpoint, *security),
-                *("--tls-ca", ours.ca, "--tls-cert", cert, "--tls-key", key),
-                *("--processes", "1", "--namespace", namespace, "--cache-dir", str(cache)),
-            ]
-            return hosts.start(hosts.host(name), command, logs / f"{name}.log", env)
+        def worker(name: str, certificates, *extra: str, **settings: str) -> subprocess.Popen:
+            tls = _tls_dir(root / f"tls-{name}", ours.ca, "worker", certificates.worker(name))
+            env = _role_env(
+                cache, POET_CONNECT=endpoint, POET_PROCESSES="1", POET_NAMESPACE=namespace, POET_TLS_DIR=tls
+            )
+            command = ["sh", str(ENTRYPOINT), "worker", *extra]
+            return hosts.start(hosts.host(name), command, logs / f"{name}.log", {**env, **settings})
 
-        worker("w1", ours, "--secret-file", str(secret))
-        worker("w2", ours, "--secret-file", str(secret))
+        worker("w1", ours, POET_SECRET_FILE=str(secret))
+        worker("w2", ours, POET_SECRET_FILE=str(secret))
         intruders = {
             "w3": worker("w3", ours, "--insecure"),  # our CA's certificate, no secret
-            "w4": worker("w4", theirs, "--secret-file", str(secret)),  # the secret, a foreign certificate
+            "w4": worker("w4", theirs, POET_SECRET_FILE=str(secret)),  # the secret, a foreign certificate
         }
         deadline = time.monotonic() + RUN_TIMEOUT_S
         while coordinator.poll() is None:
