@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 from dataclasses import replace
 
 import numpy as np
@@ -45,6 +46,46 @@ def test_a_request_gets_at_most_an_even_share_of_the_outstanding_rollouts() -> N
     second = scheduler.take("b", 64, now=0, rollout_budget=scheduler.rollout_share(2))
     assert [sum(job.rollouts for job in jobs) for jobs in (first, second)] == [48, 49]
     assert scheduler.rollout_share(workers=0) == 97, "no worker known yet: all of them"
+
+
+def test_shares_follow_every_change_of_the_queue() -> None:
+    """The rollout counts behind the shares stay equal to the jobs in each state, whatever happens."""
+    scheduler, rng = Scheduler(lease_s=1), random.Random(7)
+    tickets = []
+
+    def counted() -> tuple[int, int]:
+        pending = [*scheduler._pending, *scheduler._pending_restricted]
+        return (
+            sum(scheduler.job(i).rollouts for i in pending),
+            sum(scheduler.job(i).rollouts for i in scheduler._leases),
+        )
+
+    for step in range(400):
+        worker = rng.choice("abc")
+        action = rng.randrange(8)
+        if action == 0:
+            tickets.append(scheduler.submit(_jobs(rng.randint(1, 6), pairs=rng.randint(1, 4))))
+        elif action == 1 and scheduler.pending:
+            scheduler.take(worker, rng.randint(1, 5), now=step, rollout_budget=scheduler.rollout_share(3))
+        elif action == 2 and scheduler._leases:
+            job_id = rng.choice(sorted(scheduler._leases))
+            holder = scheduler._leases[job_id].worker_id
+            scheduler.complete(_result(job_id, rollouts=scheduler.job(job_id).rollouts), holder)
+        elif action == 3 and scheduler._leases:
+            job_id = rng.choice(sorted(scheduler._leases))
+            scheduler.fail(job_id, scheduler._leases[job_id].worker_id, "crashed", lambda failers: True)
+        elif action == 4:
+            scheduler.worker_lost(worker)
+        elif action == 5:
+            scheduler.expire(now=step)
+        elif action == 6 and tickets:
+            scheduler.cancel(tickets.pop(rng.randrange(len(tickets))))
+        elif action == 7 and scheduler._leases:
+            job_id = rng.choice(sorted(scheduler._leases))
+            check = scheduler.submit_check(scheduler.job(job_id), frozenset({worker}))
+            if rng.random() < 0.5:
+                scheduler.cancel_check(check)
+        assert (scheduler._pending_rollouts, scheduler._leased_rollouts) == counted(), step
 
 
 def test_a_job_bigger_than_the_budget_is_still_handed_out_alone() -> None:

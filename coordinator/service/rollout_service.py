@@ -197,7 +197,9 @@ class RolloutService:
         self._clock = clock
         self._events: queue.Queue = queue.Queue()
         self._sessions: dict[str, str] = {}  # worker -> session key, replaced whole (read by callbacks)
-        self._held: list[_HeldPoll] = []
+        # One held poll per worker, oldest first (so in deadline order): a worker's own poll, and the
+        # ones that expire, are found without looking at the others.
+        self._held: dict[str, _HeldPoll] = {}
         self._hellos: list[_HeldHello] = []
         self._submissions: list[_Submission] = []
         self._waiters: list[_VouchWaiter] = []
@@ -398,11 +400,11 @@ class RolloutService:
             except Exception:  # the dispatcher must survive anything; log and go on
                 self.tally.count("dispatcher_errors", level=logging.ERROR)
                 log.exception("error while handling %s", kind)
-        for poll in self._held:
+        for poll in self._held.values():
             self._reply(poll.query, JobBatch(self.epoch))
         for hello in self._hellos:
             self._reply_error(hello.query, "the coordinator is shutting down")
-        self._held, self._hellos = [], []
+        self._held, self._hellos = {}, []
         for submission in self._submissions:
             submission.done.set()
         for waiter in self._waiters:
@@ -425,13 +427,12 @@ class RolloutService:
             if self._waiters:  # workers come and go: checks nobody can run must not block a commit
                 self._on_force(min(waiter.mark for waiter in self._waiters))
                 self._report_waiting_checks()
-        still_held = []
-        for poll in self._held:
-            if poll.deadline <= now:
-                self._reply(poll.query, JobBatch(self.epoch))
-            else:
-                still_held.append(poll)
-        self._held = still_held
+        while self._held:
+            poll = next(iter(self._held.values()))
+            if poll.deadline > now:
+                break
+            del self._held[poll.worker_id]
+            self._reply(poll.query, JobBatch(self.epoch))
         self._serve_held(now)
         self._finish_submissions()  # which refreshes the vouched mark the waiters need
         self._release_waiters()
@@ -450,16 +451,16 @@ class RolloutService:
 
     def _serve_held(self, now: float) -> None:
         """Give waiting workers what they may take (a check never goes to its author)."""
-        if not self._held or not self.scheduler.pending:
-            return
-        still_held = []
-        for poll in self._held:
-            jobs = self._take(poll.worker_id, poll.want, now) if self.scheduler.pending else []
+        served = []
+        for poll in self._held.values():
+            if not self.scheduler.pending:
+                break
+            jobs = self._take(poll.worker_id, poll.want, now)
             if jobs:
+                served.append(poll.worker_id)
                 self._reply(poll.query, JobBatch(self.epoch, tuple(jobs)))
-            else:
-                still_held.append(poll)
-        self._held = still_held
+        for worker_id in served:
+            del self._held[worker_id]
 
     def _finish_submissions(self) -> None:
         self._refresh_vouched()  # before a submission is done: its caller asks right after
@@ -691,16 +692,16 @@ class RolloutService:
             self._refuse(query, "work", error)
             return
         self._take_results(worker, batch)
-        for poll in [poll for poll in self._held if poll.worker_id == worker.worker_id]:
-            self._held.remove(poll)  # one held poll per worker: an older one is answered empty
-            self._reply(poll.query, JobBatch(self.epoch))
+        older = self._held.pop(worker.worker_id, None)
+        if older is not None:  # one held poll per worker: an older one is answered empty
+            self._reply(older.query, JobBatch(self.epoch))
             self.tally.count("polls_replaced", f"worker {worker.worker_id} asked again", level=logging.INFO)
         now = self._clock()
         taken = self._take(worker.worker_id, request.want, now) if request.want else []
         if taken or request.want == 0:
             self._reply(query, JobBatch(self.epoch, tuple(taken)))
         else:
-            self._held.append(_HeldPoll(query, worker.worker_id, request.want, now + POLL_HOLD_S))
+            self._held[worker.worker_id] = _HeldPoll(query, worker.worker_id, request.want, now + POLL_HOLD_S)
 
     def _sender(self, request: WorkRequest) -> WorkerRecord | Refusal:
         if request.epoch != self.epoch:
@@ -781,7 +782,7 @@ class RolloutService:
     def _worker_gone(self, worker_id: str) -> list[int]:
         """Re-queue what a worker held and forget its polls and wire ids."""
         lost = self.scheduler.worker_lost(worker_id)
-        self._held = [poll for poll in self._held if poll.worker_id != worker_id]
+        self._held.pop(worker_id, None)
         self._wire_ids.pop(worker_id, None)
         return lost
 

@@ -75,6 +75,8 @@ class Scheduler:
         self._excludes: dict[int, frozenset[str]] = {}  # jobs some workers may not run
         self._trusted_only: set[int] = set()  # checks only a trusted worker may run
         self._pending_restricted: list[int] = []  # pending jobs with rules on who runs them: first out
+        self._pending_rollouts = 0  # rollouts of all pending jobs, and of the leased ones: kept as they
+        self._leased_rollouts = 0  # change, so that a share costs nothing however many jobs there are
         self.counters: Counter[str] = Counter()
 
     def submit(self, jobs: Sequence[Job]) -> Ticket:
@@ -86,8 +88,10 @@ class Scheduler:
             self._jobs[job.job_id] = job
             self._ticket_of[job.job_id] = ticket
             heapq.heappush(self._pending, job.job_id)
+        rollouts = sum(job.rollouts for job in numbered)
+        self._pending_rollouts += rollouts
         self.counters["jobs_submitted"] += len(numbered)
-        self.counters["rollouts_submitted"] += sum(job.rollouts for job in numbered)
+        self.counters["rollouts_submitted"] += rollouts
         return ticket
 
     def submit_check(self, job: Job, exclude: frozenset[str], trusted_only: bool = False) -> int:
@@ -101,6 +105,7 @@ class Scheduler:
         if trusted_only:
             self._trusted_only.add(check.job_id)
         self._pending_restricted.append(check.job_id)
+        self._pending_rollouts += check.rollouts
         self.counters["checks_submitted"] += 1
         self.counters["check_rollouts_submitted"] += check.rollouts
         return check.job_id
@@ -114,6 +119,7 @@ class Scheduler:
         if job_id in self._checks:
             if self._drop_lease(job_id) is None:
                 self._pending_restricted.remove(job_id)
+                self._pending_rollouts -= self._jobs[job_id].rollouts
             self._forget(job_id)
 
     @property
@@ -134,11 +140,7 @@ class Scheduler:
         taking what the others would have run beside them; leased jobs count, so a
         later request does not get a smaller half of the rest.
         """
-        outstanding = sum(
-            self._jobs[job_id].rollouts
-            for job_id in (*self._pending, *self._pending_restricted, *self._leases)
-        )
-        return -(-outstanding // max(1, workers))
+        return -(-(self._pending_rollouts + self._leased_rollouts) // max(1, workers))
 
     def held_by(self, worker_id: str) -> tuple[int, int]:
         """How many jobs a worker holds, and their rollouts (what its next results may hold)."""
@@ -181,12 +183,14 @@ class Scheduler:
             self._lease(job.job_id, worker_id, now)
             taken.append(job)
             rollouts += job.rollouts
+        self._pending_rollouts -= rollouts
         self.counters["jobs_leased"] += len(taken)
         return taken
 
     def _lease(self, job_id: int, worker_id: str, now: float) -> None:
         self._leases[job_id] = _Lease(worker_id, now + self.lease_s)
         self._held_by.setdefault(worker_id, set()).add(job_id)
+        self._leased_rollouts += self._jobs[job_id].rollouts
 
     def job(self, job_id: int) -> Job | None:
         """A live job (pending or leased), or None."""
@@ -285,6 +289,7 @@ class Scheduler:
                         self._pending_restricted.remove(job_id)
                     else:
                         self._pending.remove(job_id)
+                    self._pending_rollouts -= self._jobs[job_id].rollouts
                 self._forget(job_id)
         heapq.heapify(self._pending)
 
@@ -323,10 +328,12 @@ class Scheduler:
                 self._pending_restricted.append(job_id)
             else:
                 heapq.heappush(self._pending, job_id)
+            self._pending_rollouts += self._jobs[job_id].rollouts
 
     def _drop_lease(self, job_id: int) -> _Lease | None:
         lease = self._leases.pop(job_id, None)
         if lease is not None:
+            self._leased_rollouts -= self._jobs[job_id].rollouts
             held = self._held_by[lease.worker_id]
             held.discard(job_id)
             if not held:
