@@ -11,11 +11,14 @@ elsewhere, e.g. a container orchestrator's.
 from __future__ import annotations
 
 import logging
+import os
 import socket
 from dataclasses import dataclass
 from pathlib import Path
 
 from protocol.credentials import (
+    SECRET_ENV_VAR,
+    SECRET_FILE_ENV_VAR,
     SecretError,
     new_secret,
     read_secret_file,
@@ -49,10 +52,9 @@ class SecretSource:
             return cls(None, None)
         given = secret_from_environment(str(secret_file) if secret_file else None)
         if given is not None:
-            path = secret_file
-            if path is not None and readable_by_others(path):
-                log.warning("the secret file %s is readable by other users: chmod 600 it", path)
-            return cls(given, path)
+            if secret_file is not None and readable_by_others(secret_file):
+                log.warning("the secret file %s is readable by other users: chmod 600 it", secret_file)
+            return cls(given, secret_file or _environment_file())
         path = secret_path(db)
         if path.exists():
             if readable_by_others(path):
@@ -71,6 +73,14 @@ class SecretSource:
                 raise SecretError(
                     f"cannot write the run's secret to {self.path}: {error.strerror or error}"
                 ) from None
+
+
+def _environment_file() -> Path | None:
+    """The file ``$POET_SECRET_FILE`` names when the secret came from it (an orchestrator's mounted
+    secret: workers beside this coordinator find it at the same path), else None."""
+    if os.environ.get(SECRET_ENV_VAR) or not os.environ.get(SECRET_FILE_ENV_VAR):
+        return None
+    return Path(os.environ[SECRET_FILE_ENV_VAR])
 
 
 def security_summary(options: SessionOptions, verify_fraction: float) -> str:

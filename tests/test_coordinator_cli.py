@@ -13,7 +13,9 @@ import pytest
 
 from benchmarks.loopback import free_endpoint
 from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
+from coordinator.security import SecretSource, worker_command
 from coordinator.storage import RunStore
+from protocol.transport import TlsFiles
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -164,6 +166,22 @@ def test_bad_security_arguments_exit_2_without_a_database(
     assert result.returncode == 2, result.stderr
     assert message in result.stderr and "Traceback" not in result.stderr
     assert not (tmp_path / "run.sqlite").exists() and not (tmp_path / "run.sqlite.secret").exists()
+
+
+def test_a_secret_mounted_by_an_orchestrator_is_named_in_the_workers_command(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """$POET_SECRET_FILE (a container's mounted secret): workers beside it find the file at that path."""
+    mounted = tmp_path / "poet-secret"
+    mounted.write_text("a" * 64 + "\n")
+    monkeypatch.delenv("POET_SECRET", raising=False)
+    monkeypatch.setenv("POET_SECRET_FILE", str(mounted))
+    source = SecretSource.choose(tmp_path / "run.sqlite", None, insecure=False)
+    assert (source.secret, source.path, source.created) == ("a" * 64, mounted, False)
+    command = worker_command("tcp/coordinator:7447", "poet/default", source, TlsFiles(None, None, None))
+    assert command == f"poet-worker --connect tcp/coordinator:7447 --secret-file {mounted}"
+    monkeypatch.setenv("POET_SECRET", "b" * 64)  # the secret itself: no file to name
+    assert SecretSource.choose(tmp_path / "run.sqlite", None, insecure=False).path is None
 
 
 def test_a_new_run_gets_a_private_secret_and_says_how_workers_join(tmp_path: Path) -> None:
