@@ -88,12 +88,12 @@ def test_the_lock_pins_every_dependency_the_package_needs() -> None:
 
 
 def _entrypoint(tmp_path: Path, *args: str, **env: str) -> subprocess.CompletedProcess:
-    """Run the entrypoint with stand-in programs that print the command line they were given."""
+    """Run the entrypoint with stand-in programs that print their command line, a word a line."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(exist_ok=True)
     for program in ("poet-coordinator", "poet-worker"):
         stand_in = bin_dir / program
-        stand_in.write_text(f'#!/bin/sh\necho {program} "$@"\n')
+        stand_in.write_text(f'#!/bin/sh\nprintf "%s\\n" {program} "$@"\n')
         stand_in.chmod(0o755)
     clean = {key: value for key, value in os.environ.items() if not key.startswith("POET_")}
     return subprocess.run(
@@ -111,7 +111,7 @@ def test_entrypoint_turns_the_environment_into_flags(tmp_path: Path) -> None:
     for file in ("ca.pem", "coordinator.pem", "coordinator.key", "worker.pem", "worker.key"):
         (tls / file).write_text("")
     coordinator = _entrypoint(tmp_path, "coordinator", "--preset", "paper")
-    assert coordinator.stdout.split() == [
+    assert coordinator.stdout.splitlines() == [
         *("poet-coordinator", "--db", "/var/lib/poet/run.sqlite", "--listen", f"tcp/0.0.0.0:{ZENOH_PORT}"),
         *("--local-workers", "0", "--preset", "paper"),
     ]
@@ -123,16 +123,22 @@ def test_entrypoint_turns_the_environment_into_flags(tmp_path: Path) -> None:
         POET_TLS_DIR=str(tls),
         POET_NAMESPACE="p/x",
     )
-    assert worker.stdout.split() == [
+    assert worker.stdout.splitlines() == [
         *("poet-worker", "--connect", "tls/c:1", "--processes", "4"),
         *("--tls-ca", f"{tls}/ca.pem", "--tls-cert", f"{tls}/worker.pem", "--tls-key", f"{tls}/worker.key"),
         *("--namespace", "p/x"),
     ]
     mutual = _entrypoint(tmp_path, "coordinator", POET_TLS_DIR=str(tls), POET_LISTEN="tls/0.0.0.0:9")
-    assert mutual.stdout.split()[5:] == [
+    assert mutual.stdout.splitlines()[5:] == [
         *("--local-workers", "0", "--tls-ca", f"{tls}/ca.pem"),
         *("--tls-cert", f"{tls}/coordinator.pem", "--tls-key", f"{tls}/coordinator.key"),
     ]
+    spaced = tmp_path / "a folder"  # a path with a space stays one argument
+    shutil.copytree(tls, spaced)
+    words = _entrypoint(
+        tmp_path, "worker", POET_CONNECT="tcp/c:1", POET_TLS_DIR=str(spaced)
+    ).stdout.splitlines()
+    assert words[words.index("--tls-key") + 1] == f"{spaced}/worker.key"
 
 
 @pytest.mark.parametrize(
