@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -29,11 +30,11 @@ from instant_service import InstantService
 from coordinator import environments
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState
-from coordinator.poet import Poet
+from coordinator.poet import IterationSummary, Poet, initial_state
 from coordinator.storage import IterationRecord, Pair, RunState
-from protocol.controller import PARAMETER_COUNT
-from protocol.encoding import FLAT, EnvEncoding
-from protocol.messages import Job
+from protocol.controller import PARAMETER_COUNT, initial_parameters
+from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
+from protocol.messages import Job, JobResult
 from protocol.noise_table import NoiseTable
 from protocol.stable_random import StableRandom
 
@@ -600,3 +601,71 @@ def test_staged_rewards_tell_agents_apart() -> None:
     assert identify(agent("b")) == ("b", OWN) and identify(moved) == ("b", MOVED)
     with pytest.raises(AssertionError, match="cannot tell agents apart"):
         identify(agent("b") + 4.0)
+
+
+# ------------------------------------------------------------------ the start and what an iteration reports
+
+
+def test_the_initial_state_is_one_flat_pair_drawn_from_the_seed() -> None:
+    # Seed 2: both draws differ from draws over [1, 2**31), so the range's low end is checked too.
+    config = PoetConfig(**{**BASE_SETTINGS, "seed": 2})
+    state = initial_state(config)
+    rng = StableRandom(config.seed)
+    theta_seed, env_seed = rng.integers(0, 2**31), rng.integers(0, 2**31)
+    assert (state.iteration, state.next_env_id, state.rng_state) == (0, 1, rng.get_state())
+    (first,) = state.pairs
+    assert (first.env_id, first.encoding, first.seed, first.parent_id, first.created_iteration) == (
+        0,
+        FLAT,
+        env_seed,
+        None,
+        0,
+    )
+    assert first.archived_iteration is None
+    np.testing.assert_array_equal(first.theta, initial_parameters(theta_seed))
+
+
+class ReachingService(InstantService):
+    """Evaluations of the agents in ``reaching`` reach the course's end; every other rollout does not."""
+
+    def __init__(self, stage: Stage, reaching: set[str]) -> None:
+        super().__init__(stage.rewards)
+        self.stage, self.reaching = stage, reaching
+
+    def run(self, jobs: Iterable[Job]) -> list[JobResult]:
+        results = super().run(list(jobs))
+        for job, result in zip(self.batches[-1], results):
+            if job.kind == "eval" and self.stage.key(job, self.params[job.params])[0] in self.reaching:
+                result.reached_end[:] = True
+        return results
+
+
+def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(table: NoiseTable) -> None:
+    # a scores SOLVED_SCORE exactly and reaches the end: solved. b scores more without reaching it: not.
+    # c is archived: counted, never evaluated.
+    stage = Stage(
+        {FLAT: "flat", STUMP: "stump", GAP: "gap"},
+        {("a", "flat", OWN): SOLVED_SCORE, ("b", "stump", OWN): SOLVED_SCORE + 50.0},
+    )
+    pairs = [pair(0, FLAT, "a"), pair(1, STUMP, "b"), pair(2, GAP, "c", archived=1)]
+    config = PoetConfig(**BASE_SETTINGS)
+    store = StagedStore(RunState(3, StableRandom(config.seed).get_state(), 3, pairs))
+    service = ReachingService(stage, reaching={"a"})
+    summaries: list[IterationSummary] = []
+    poet = Poet(config, store, service, table, on_iteration=summaries.append)  # type: ignore[arg-type]
+    before = time.monotonic()
+    poet.iterate()
+    after = time.monotonic()
+    (record,) = store.records
+    (summary,) = summaries
+    assert summary.iteration == 3 and summary.archived == 1 and summary.uncommitted == 0
+    assert summary.scores == {0: (SOLVED_SCORE, True), 1: (SOLVED_SCORE + 50.0, False)}
+    # Every rollout of the stand-in takes one step: episodes and steps are the rollouts asked for.
+    episodes = sum(2 * len(job.offsets) if job.kind == "mirrored" else 1 for job in service.jobs)
+    assert episodes == 2 * (BASE_SETTINGS["population"] + 1)
+    assert (summary.episodes, summary.env_steps) == (episodes, episodes)
+    assert (record.log["episodes"], record.log["env_steps"]) == (episodes, episodes)
+    assert 0.0 <= summary.seconds == record.log["seconds"] <= after - before
+    assert (record.state.iteration, record.state.next_env_id) == (4, 3)
+    assert record.state.rng_state == poet.state.rng_state == poet.rng.get_state()
+    assert poet.rewinds == 0

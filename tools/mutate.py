@@ -236,17 +236,26 @@ def main() -> int:
     parser.add_argument("--module", action="append", choices=sorted(TARGETS), help="only this module")
     parser.add_argument("--sample", type=int, default=0, help="at most this many mutants a module")
     parser.add_argument("--jobs", type=int, default=2, help="mutants run at once")
+    parser.add_argument(
+        "--survivors-of",
+        type=Path,
+        help="run only the survivors in this results file (after new tests); scores combine with it",
+    )
     parser.add_argument("--list", action="store_true", help="list the mutants and stop")
     parser.add_argument(
         "--out", type=Path, default=ROOT / "mutants" / "results.json", help="results (copies beside it)"
     )
     args = parser.parse_args()
-    modules = args.module or list(TARGETS)
+    previous = json.loads(args.survivors_of.read_text()) if args.survivors_of else {}
+    modules = args.module or ([m for m in previous if "run" in previous[m]] if previous else list(TARGETS))
 
     plan: dict[str, list[Mutant]] = {}
     for module in modules:
         found = mutants_of(module)
         plan[module] = sample(found, args.sample) if args.sample else found
+        if previous:
+            again = {m["index"] for m in previous[module]["survivors"]}
+            plan[module] = [m for m in found if m.index in again]
         print(f"{module}: {len(found)} mutants, running {len(plan[module])}", flush=True)
     if args.list:
         for module in modules:
@@ -293,11 +302,16 @@ def main() -> int:
                     survivors.append(asdict(m))
                     print(f"  survived {m.module}:{m.line} #{m.index} {m.kind}: {m.before} -> {m.after}")
         total = len(plan[module])
+        if previous:  # the earlier run's killed and timed-out mutants stand; its survivors ran again
+            before = previous[module]
+            counts["killed"] += before["killed"]
+            counts["timeout"] += before["timeout"]
+            total = before["run"]
         score = (counts["killed"] + counts["timeout"]) / total if total else 1.0
         results[module] = {
             "mutants": len(mutants_of(module)),
             "run": total,
-            "sampled": bool(args.sample),
+            "sampled": bool(args.sample) or bool(previous and previous[module]["sampled"]),
             **counts,
             "score": round(score, 4),
             "seconds": round(time.monotonic() - start, 1),
