@@ -188,6 +188,15 @@ def test_a_roughness_move_out_of_0_to_10_is_not_taken() -> None:
     assert [c.roughness for c in reachable(EnvEncoding(roughness=0.1), ROUGH, [PICK, 0.5])] == [0.4]
 
 
+def test_a_roughness_move_onto_0_or_10_is_taken() -> None:
+    # A draw of 0.5 is a step of exactly 0.3: the moves land on the range's ends, which are valid.
+    assert [c.roughness for c in reachable(EnvEncoding(roughness=0.3), ROUGH, [PICK, 0.5])] == [0.6, 0.0]
+    assert [c.roughness for c in reachable(EnvEncoding(roughness=9.7), ROUGH, [PICK, 0.5])] == [
+        10.0,
+        9.7 - 0.3,
+    ]
+
+
 def test_roughness_steps_stay_below_0_6_in_both_directions() -> None:
     parent = EnvEncoding(roughness=5.0)
     deltas = [mutate(parent, StableRandom(seed), ROUGH).roughness - 5.0 for seed in range(400)]
@@ -228,6 +237,9 @@ def test_stairs_move_one_of_their_genes_and_the_step_number_stays_in_1_to_9() ->
     assert reachable(stairs(3), STAIRS, [PICK]) == [*moved, stairs(4), stairs(2)]
     assert [child.step_number for child in reachable(stairs(9), STAIRS, [PICK])] == [9, 9, 9, 8]
     assert [child.step_number for child in reachable(stairs(1), STAIRS, [PICK])] == [1, 1, 1, 2]
+    # Onto the ends of 1 to 9: taken.
+    assert [child.step_number for child in reachable(stairs(2), STAIRS, [PICK])] == [2, 2, 2, 3, 1]
+    assert [child.step_number for child in reachable(stairs(8), STAIRS, [PICK])] == [8, 8, 8, 9, 7]
 
 
 def test_grid_values_do_not_drift_along_mutation_paths() -> None:
