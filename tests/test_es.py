@@ -423,12 +423,27 @@ def test_config_defaults_are_the_papers() -> None:
         ({"learning_rate": -0.01}, "learning_rate must be a finite number > 0"),
         ({"sigma_decay": 1.5}, r"sigma_decay must be a finite number in \(0, 1\]"),
         ({"beta2": 1.0}, r"beta2 must be a finite number in \[0, 1\)"),
+        ({"sigma": 0.0}, "sigma must be a finite number > 0"),
+        ({"learning_rate_decay": 0.0}, r"learning_rate_decay must be a finite number in \(0, 1\]"),
+        ({"beta1": -0.1}, r"beta1 must be a finite number in \[0, 1\)"),
+        ({"l2_coeff": -0.001}, "l2_coeff must be a finite number >= 0"),
         ({"l2_coeff": math.nan}, "l2_coeff"),
     ],
 )
 def test_bad_config_is_rejected(changes: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         ESConfig(**changes)
+
+
+def test_config_accepts_the_closed_ends_of_its_ranges() -> None:
+    config = ESConfig(learning_rate_decay=1.0, sigma_decay=1.0, beta1=0.0, beta2=0.0, l2_coeff=0.0)
+    assert (config.learning_rate_decay, config.sigma_decay, config.beta1, config.beta2, config.l2_coeff) == (
+        1.0,
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+    )
 
 
 def _update_with(table: NoiseTable, **overrides: object) -> None:
