@@ -347,6 +347,14 @@ def test_state_round_trips_through_bytes_exactly(table: NoiseTable) -> None:
         assert OptimizerState.from_bytes(bytearray(data)).to_bytes() == data
 
 
+def test_a_state_cannot_be_changed_in_place() -> None:
+    state = fresh_state(CONFIG)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.sigma = 0.2  # type: ignore[misc]
+    with pytest.raises(ValueError, match="read-only"):
+        state.m[0] = 1.0
+
+
 def _valid_bytes() -> bytes:
     return fresh_state(CONFIG).to_bytes()
 
@@ -372,6 +380,8 @@ def _negative_sigma() -> bytes:
     [
         (lambda: b"", "shorter than the 36-byte header"),
         (lambda: _valid_bytes()[:20], "shorter than the 36-byte header"),
+        (lambda: _valid_bytes()[:35], "35 bytes is shorter than the 36-byte header"),
+        (lambda: _valid_bytes()[:36], "expected 44904 bytes, got 36"),
         (lambda: b"XYZ" + _valid_bytes()[3:], "bad magic"),
         (lambda: _valid_bytes()[:3] + b"\x02" + _valid_bytes()[4:], "format version 2 is not supported"),
         (lambda: _valid_bytes()[:8] + struct.pack("<I", 10) + _valid_bytes()[12:], "has 10 parameters"),
