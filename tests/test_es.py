@@ -92,12 +92,18 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
         ([[2.0, 7.0], [2.0, 2.0], [-1.0, 7.0]], [[2, 4.5], [2, 2], [0, 4.5]]),
         ([[0.0, -0.0], [-5.0, 5.0]], [[1.5, 1.5], [0, 3]]),
         ([[10, 20], [20, 10]], [[0.5, 2.5], [2.5, 0.5]]),
+        ([[4.0, -4.0]], [[1, 0]]),  # one pair: the fewest values there are ranks of
     ],
 )
 def test_centered_ranks_are_exact_ties_included(returns: list, ranks: list) -> None:
     count = np.asarray(returns).size
     expected = np.asarray(ranks, dtype=np.float64) / (count - 1) - 0.5
     assert centered_ranks(np.asarray(returns)).tolist() == expected.tolist()
+
+
+def test_centered_ranks_refuse_fewer_than_two_values() -> None:
+    with pytest.raises(ReturnsError, match="need at least 2 values to rank, got 1"):
+        centered_ranks(np.array([3.0]))
 
 
 def test_centered_ranks_do_not_depend_on_positions_of_ties() -> None:
