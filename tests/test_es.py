@@ -412,6 +412,7 @@ def test_malformed_state_bytes_give_a_clear_error(make: Callable[[], bytes], mes
         ({"v": np.full(PARAMETER_COUNT, -1.0)}, "negative"),
         ({"step": -1}, "step must be an integer"),
         ({"step": 1.0}, "step must be an integer"),
+        ({"step": 2**64}, "step must be an integer"),  # beyond the uint64 that stores it
         ({"learning_rate": 0.0}, "learning_rate must be finite and > 0"),
         ({"sigma": math.inf}, "sigma must be finite and > 0"),
     ],
