@@ -178,3 +178,39 @@ def test_checks_go_only_to_the_workers_they_allow() -> None:
     assert scheduler.take("third", 5, now=0) == []  # untrusted: not the arbiter's
     assert [j.job_id for j in scheduler.take("local", 5, now=0, trusted=True)] == [arbiter]
     assert scheduler.complete(_result(arbiter), "local") == "check" and not scheduler.is_check(arbiter)
+
+
+def test_ids_pending_counts_and_counters_follow_every_event_exactly() -> None:
+    scheduler = Scheduler(lease_s=5)
+    scheduler.submit(_jobs(3, pairs=2))  # jobs 0-2, 4 rollouts each
+    check = scheduler.submit_check(scheduler.job(0), exclude=frozenset({"a"}))
+    assert check == 3 and scheduler.pending == 4 and scheduler.is_check(check)
+    # "a" may not run the check: it gets the oldest jobs, up to its budget of 8 rollouts.
+    assert [job.job_id for job in scheduler.take("a", 10, now=0, rollout_budget=8)] == [0, 1]
+    assert scheduler.worker_lost("a") == [0, 1]
+    assert [job.job_id for job in scheduler.take("b", 10, now=1)] == [3, 0, 1, 2]  # the check first
+    assert scheduler.expire(now=6) == [3, 0, 1, 2]
+    scheduler.cancel_check(check)  # pending again: it leaves the queue
+    assert not scheduler.is_check(check) and scheduler.job(check) is None and scheduler.pending == 3
+    assert scheduler.submit(_jobs(1)).job_ids == (4,)
+    assert scheduler.counters == {
+        "jobs_submitted": 4,
+        "rollouts_submitted": 14,
+        "checks_submitted": 1,
+        "check_rollouts_submitted": 4,
+        "jobs_leased": 6,
+        "jobs_requeued_worker_lost": 2,
+        "leases_expired": 4,
+    }
+
+
+def test_a_check_one_worker_keeps_failing_is_dropped_after_max_failures() -> None:
+    scheduler = Scheduler(lease_s=5)
+    scheduler.submit(_jobs(1))
+    check = scheduler.submit_check(scheduler.job(0), exclude=frozenset())
+    for attempt in range(MAX_FAILURES):
+        # No other worker is connected (the default): the failer may take it again.
+        assert [job.job_id for job in scheduler.take("w", 1, now=attempt)] == [check]
+        assert scheduler.fail(check, "w", "broken") is True
+        assert scheduler.is_check(check) is (attempt < MAX_FAILURES - 1)
+    assert scheduler.job(check) is None and scheduler.pending == 1 and scheduler.leased == 0
