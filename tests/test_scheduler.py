@@ -99,6 +99,7 @@ def test_unknown_and_invalid_results() -> None:
     ticket = scheduler.submit(_jobs(1, pairs=3))
     scheduler.take("a", 1, now=0)
     assert scheduler.complete(_result(99, rollouts=6), "a") == "unknown"
+    assert scheduler.complete(_result(1, rollouts=6), "a") == "unknown"  # the next id: not issued yet
     assert scheduler.complete(_result(0, rollouts=2), "intruder") == "not_lease_holder"
     assert scheduler.leased == 1  # a non-holder's result does not cancel a's lease
     assert scheduler.complete(_result(0, rollouts=2), "a") == "invalid"
@@ -106,7 +107,7 @@ def test_unknown_and_invalid_results() -> None:
     scheduler.take("b", 1, now=1)
     assert scheduler.complete(_result(0, rollouts=6), "b") == "accepted"
     assert ticket.done
-    assert scheduler.counters["results_unknown"] == 1 and scheduler.counters["results_invalid"] == 1
+    assert scheduler.counters["results_unknown"] == 2 and scheduler.counters["results_invalid"] == 1
 
 
 def test_bad_lease() -> None:
@@ -214,3 +215,12 @@ def test_a_check_one_worker_keeps_failing_is_dropped_after_max_failures() -> Non
         assert scheduler.fail(check, "w", "broken") is True
         assert scheduler.is_check(check) is (attempt < MAX_FAILURES - 1)
     assert scheduler.job(check) is None and scheduler.pending == 1 and scheduler.leased == 0
+
+
+def test_requeued_plain_jobs_go_back_in_id_order() -> None:
+    scheduler = Scheduler(lease_s=5)
+    scheduler.submit(_jobs(3))
+    scheduler.take("a", 1, now=0)
+    scheduler.take("b", 1, now=0)
+    assert scheduler.worker_lost("b") == [1] and scheduler.worker_lost("a") == [0]
+    assert [job.job_id for job in scheduler.take("c", 3, now=1)] == [0, 1, 2]
