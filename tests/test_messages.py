@@ -20,6 +20,8 @@ import pytest
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import EnvEncoding
 from protocol.messages import (
+    MAX_MESSAGE_BYTES,
+    MAX_RESULTS_BYTES,
     PROTOCOL_VERSION,
     EnvSpec,
     Hello,
@@ -37,6 +39,7 @@ from protocol.messages import (
     decode,
     encode,
     params_hash,
+    results_allowance,
 )
 
 MAX_INT = 2**63 - 1
@@ -647,6 +650,20 @@ def test_lists_are_capped_before_their_entries_are_read() -> None:
     with pytest.raises(ProtocolError) as error:
         decode(packed(wire), ResultBatch)
     assert str(error.value) == "results.failures: more than 100000 entries"
+    at_the_cap = {**WIRE["results"], "failures": [0] * 100_000}  # read: its first entry is refused
+    with pytest.raises(ProtocolError, match=r"^results\.failures\[0\]"):
+        decode(packed(at_the_cap), ResultBatch)
+
+
+def test_the_size_limits_are_the_protocols() -> None:
+    # Both sides and the router size their buffers and refusals from these: changing one is a protocol change.
+    assert (MAX_MESSAGE_BYTES, MAX_RESULTS_BYTES) == (16 * 2**10, 16 * 2**20)
+    assert results_allowance(0, 0) == 4096
+    assert results_allowance(3, 70) == 4096 + 3 * 320 + 70 * 32
+
+
+def test_a_hello_reply_is_final_unless_it_says_otherwise() -> None:
+    assert HelloReply(accepted=True, reason="", epoch="e").final is True
 
 
 def envelope(**changes: object) -> bytes:
