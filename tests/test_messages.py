@@ -22,6 +22,7 @@ from protocol.encoding import EnvEncoding
 from protocol.messages import (
     MAX_MESSAGE_BYTES,
     MAX_RESULTS_BYTES,
+    MESSAGE_TYPES,
     PROTOCOL_VERSION,
     EnvSpec,
     Hello,
@@ -714,3 +715,17 @@ def test_bytes_that_are_not_msgpack_are_refused(data: bytes) -> None:
 def test_the_table_covers_every_message_type() -> None:
     tested = {param.values[0] for param in BAD_FIELDS}
     assert tested == set(WIRE) == {cls.TYPE for cls in {type(m) for m in MESSAGES}}
+
+
+def test_every_decoded_message_and_its_parts_are_immutable() -> None:
+    decoded = [decode(packed(wire)) for wire in WIRE.values()]
+    batch = next(m for m in decoded if isinstance(m, JobBatch))
+    results = next(m for m in decoded if isinstance(m, ResultBatch))
+    parts = [batch.jobs[0], batch.jobs[0].env, results.results[0], results.failures[0]]
+    seen = set()
+    for message in decoded + parts:
+        name = dataclasses.fields(message)[0].name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(message, name, getattr(message, name))
+        seen.add(type(message))
+    assert seen == set(MESSAGE_TYPES.values()) | {Job, EnvSpec, JobResult, JobFailure}
