@@ -17,6 +17,7 @@ Algorithms 1-4 with the differences listed there), not from running the code.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import time
@@ -31,6 +32,7 @@ from coordinator import environments
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState
 from coordinator.poet import IterationSummary, Poet, initial_state
+from coordinator.service import ResultsRevoked
 from coordinator.storage import IterationRecord, Pair, RunState
 from protocol.controller import PARAMETER_COUNT, initial_parameters
 from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
@@ -669,3 +671,36 @@ def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(tabl
     assert (record.state.iteration, record.state.next_env_id) == (4, 3)
     assert record.state.rng_state == poet.state.rng_state == poet.rng.get_state()
     assert poet.rewinds == 0
+
+
+class RevokingService(InstantService):
+    """The first time the loop asks whether its results are vouched for, they are revoked."""
+
+    revoked = False
+
+    def vouched_through(self, mark: int) -> bool:
+        if not self.revoked:
+            self.revoked = True
+            raise ResultsRevoked("a banned worker's results were in use")
+        return True
+
+
+class CopyingStore(StagedStore):
+    """Hands out a copy of the staged state, as a database would: a rewind finds it unchanged."""
+
+    def load_state(self) -> RunState:
+        return copy.deepcopy(self.state)
+
+
+def test_revoked_results_rewind_to_the_last_commit_and_are_recomputed(table: NoiseTable) -> None:
+    stage = Stage({FLAT: "flat"}, {("a", "flat", OWN): 100.0})
+    config = PoetConfig(**BASE_SETTINGS)
+    store = CopyingStore(RunState(3, StableRandom(config.seed).get_state(), 1, [pair(0, FLAT, "a")]))
+    service = RevokingService(stage.rewards)
+    poet = Poet(config, store, service, table)  # type: ignore[arg-type]
+    poet.run(4)
+    assert poet.rewinds == 1
+    assert [record.iteration for record in store.records] == [3]  # committed once, when recomputed
+    # Iteration 3's one round trip ran twice, with the same draws: from the last commit's random state.
+    first, again = ([job.offsets.tolist() for job in batch] for batch in service.batches)
+    assert first == again and len(first[0]) == BASE_SETTINGS["population"] // 2
