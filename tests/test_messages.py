@@ -729,3 +729,9 @@ def test_every_decoded_message_and_its_parts_are_immutable() -> None:
             setattr(message, name, getattr(message, name))
         seen.add(type(message))
     assert seen == set(MESSAGE_TYPES.values()) | {Job, EnvSpec, JobResult, JobFailure}
+
+
+def test_a_map_with_a_key_that_is_not_text_is_not_valid_msgpack_here() -> None:
+    with pytest.raises(ProtocolError) as error:
+        decode(msgpack.packb({**WIRE["run_info"], 1: "one"}, use_bin_type=True), RunInfo)
+    assert str(error.value) == "message: not valid msgpack (ValueError)"
