@@ -150,8 +150,8 @@ def _variants(node: ast.AST) -> list[tuple[str, ast.AST]]:
             out.append(("constant", ast.Constant(not value)))
         elif isinstance(value, int):
             out.append(("constant", ast.Constant(value + 1)))
-        elif isinstance(value, float):
-            out.append(("constant", ast.Constant(value + 1.0 if value != 0 else 1.0)))
+        elif isinstance(value, float) and value + 1.0 != value:  # 2.0**53 + 1.0 is 2.0**53: no mutant
+            out.append(("constant", ast.Constant(value + 1.0)))
     return out
 
 
@@ -254,8 +254,9 @@ def main() -> int:
         found = mutants_of(module)
         plan[module] = sample(found, args.sample) if args.sample else found
         if previous:
-            again = {m["index"] for m in previous[module]["survivors"]}
-            plan[module] = [m for m in found if m.index in again]
+            # By what they change, not by number: a new skip in this script renumbers the rest.
+            again = {(m["line"], m["kind"], m["before"], m["after"]) for m in previous[module]["survivors"]}
+            plan[module] = [m for m in found if (m.line, m.kind, m.before, m.after) in again]
         print(f"{module}: {len(found)} mutants, running {len(plan[module])}", flush=True)
     if args.list:
         for module in modules:
