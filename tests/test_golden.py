@@ -137,6 +137,29 @@ def test_exact_log_is_within_4_ulp_of_math_log_everywhere() -> None:
     assert {x: float(exact_log(np.array([x]))[0]).hex() for x in EXACT_LOG_BITS} == EXACT_LOG_BITS
 
 
+def test_exact_log_at_the_mantissas_normalization_point() -> None:
+    # frexp's mantissa exactly sqrt(1/2) is not doubled; doubling it gives other bits.
+    points = np.array([0.7071067811865476, 8 * 0.7071067811865476, 0.7071067811865476 / 4])
+    bits = [13823286971540847086, 4610482962632853610, 13833854999487629418]
+    assert exact_log(points).view(np.uint64).tolist() == bits
+
+
+def test_seeds_are_non_negative_integers() -> None:
+    for seed in (-1, True, 1.0, "3"):
+        with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+            StableRandom(seed)  # type: ignore[arg-type]
+    assert StableRandom(0).get_state() == SEED_0_STATE
+
+
+def test_an_empty_integer_range_is_refused() -> None:
+    rng = StableRandom(0)
+    for low, high in ((3, 3), (3, 2)):
+        with pytest.raises(ValueError, match=rf"empty integer range \[{low}, {high}\)"):
+            rng.integers(low, high)
+    assert rng.get_state() == SEED_0_STATE  # nothing drawn
+    assert rng.integers(3, 4) == 3
+
+
 def test_exact_log_is_within_2_5_ulp_of_the_true_log() -> None:
     """Against 50-digit ``decimal`` logs, independent of any libm (measured: 2.09 ulp)."""
     points = LOG_POINTS[::20]
