@@ -137,6 +137,26 @@ def test_exact_log_is_within_4_ulp_of_math_log_everywhere() -> None:
     assert {x: float(exact_log(np.array([x]))[0]).hex() for x in EXACT_LOG_BITS} == EXACT_LOG_BITS
 
 
+def test_the_polar_method_rejects_points_at_the_centre_and_on_the_circle() -> None:
+    rng = StableRandom(0)
+
+    def scripted(count: int) -> np.ndarray:
+        # Pairs of uniforms u -> 2u - 1: (0, 0) the centre, (-1, 0) on the circle, then (0.5, 0).
+        return np.array([0.5, 0.5, 0.0, 0.5] + [0.75, 0.5] * (count // 2 - 2))
+
+    rng.uniforms = scripted  # type: ignore[method-assign]
+    scale = math.sqrt(-2.0 * float(exact_log(np.array([0.25]))[0]) / 0.25)
+    assert rng.standard_normal(2).tolist() == [0.5 * scale, 0.0]
+
+    rounds = iter([[0.75, 0.5], [0.5, 0.5], [0.75, 0.5]])  # one point kept a round: two rounds for 3
+
+    def sparse(count: int) -> np.ndarray:
+        return np.array(next(rounds) + [0.5, 0.5] * (count // 2 - 1))
+
+    rng.uniforms = sparse  # type: ignore[method-assign]
+    assert rng.standard_normal(3).tolist() == [0.5 * scale, 0.0, 0.5 * scale]
+
+
 def test_exact_log_at_the_mantissas_normalization_point() -> None:
     # frexp's mantissa exactly sqrt(1/2) is not doubled; doubling it gives other bits.
     points = np.array([0.7071067811865476, 8 * 0.7071067811865476, 0.7071067811865476 / 4])
