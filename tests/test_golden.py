@@ -157,6 +157,21 @@ def test_the_polar_method_rejects_points_at_the_centre_and_on_the_circle() -> No
     assert rng.standard_normal(3).tolist() == [0.5 * scale, 0.0, 0.5 * scale]
 
 
+def test_each_round_of_the_polar_method_draws_for_what_is_left() -> None:
+    # Rounds draw pairs for the values still missing, with a 2% margin plus 16 (64 at least);
+    # the count drawn decides where the stream stands after, so it is part of every run.
+    rng, asked = StableRandom(0), []
+
+    def one_then_all(count: int) -> np.ndarray:
+        asked.append(count)
+        first = [0.75, 0.5] + [0.5, 0.5] * (count // 2 - 1)  # one point kept
+        return np.array(first if len(asked) == 1 else [0.75, 0.5] * (count // 2))
+
+    rng.uniforms = one_then_all  # type: ignore[method-assign]
+    rng.standard_normal(200)
+    assert asked == [290, 288]  # 2 * (145, 144): 200 values, then the 198 left
+
+
 def test_exact_log_at_the_mantissas_normalization_point() -> None:
     # frexp's mantissa exactly sqrt(1/2) is not doubled; doubling it gives other bits.
     points = np.array([0.7071067811865476, 8 * 0.7071067811865476, 0.7071067811865476 / 4])
