@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -15,6 +16,7 @@ import pytest
 from protocol.controller import PARAMETER_COUNT
 from protocol.noise_table import (
     CHUNK,
+    DEFAULT_SIZE,
     NoiseTable,
     NoiseTableError,
     OffsetError,
@@ -248,3 +250,24 @@ def test_offsets_continue_the_generator_stream() -> None:
     rng = StableRandom(8)
     first, second = draw_offsets(rng, 10, SMALL), draw_offsets(rng, 10, SMALL)
     assert np.array_equal(np.concatenate([first, second]), draw_offsets(StableRandom(8), 20, SMALL))
+
+
+def test_the_cache_files_name_and_layout(tmp_path: Path) -> None:
+    """Format version 1: a 4096-byte header (magic, version, chunk, seed, size, sha256), then the values."""
+    table = NoiseTable.open(SEED, SMALL, tmp_path)
+    path = cache_path(SEED, SMALL, tmp_path)
+    assert path == tmp_path / f"noise-v1-seed{SEED}-size{SMALL}.bin"
+    raw = path.read_bytes()
+    assert len(raw) == 4096 + 4 * SMALL
+    magic, version, chunk, seed, size, digest = struct.unpack_from("<8sIIQQ32s", raw)
+    assert (magic, version, chunk, seed, size) == (b"POETNOIS", 1, CHUNK, SEED, SMALL)
+    assert raw[struct.calcsize("<8sIIQQ32s") : 4096] == bytes(4096 - struct.calcsize("<8sIIQQ32s"))
+    assert raw[4096:] == table.values.astype("<f4").tobytes()
+    assert digest == hashlib.sha256(raw[4096:]).digest()
+
+
+def test_the_definitions_limits(tmp_path: Path) -> None:
+    assert DEFAULT_SIZE == 2**25  # the paper's table of runs that do not choose one
+    assert NoiseTable.open(2**64 - 1, PARAMETER_COUNT, tmp_path).size == PARAMETER_COUNT  # the largest seed
+    with pytest.raises(NoiseTableError, match=r"size must be in \[\d+, 2\*\*31\], got 2147483649"):
+        NoiseTable.open(1, 2**31 + 1, tmp_path)
