@@ -271,3 +271,18 @@ def test_the_definitions_limits(tmp_path: Path) -> None:
     assert NoiseTable.open(2**64 - 1, PARAMETER_COUNT, tmp_path).size == PARAMETER_COUNT  # the largest seed
     with pytest.raises(NoiseTableError, match=r"size must be in \[\d+, 2\*\*31\], got 2147483649"):
         NoiseTable.open(1, 2**31 + 1, tmp_path)
+
+
+def test_bad_offset_counts_and_sizes_are_refused_before_drawing() -> None:
+    rng = StableRandom(8)
+    for count in (-1, True, 2.0):
+        with pytest.raises(ValueError, match="offset count must be a non-negative integer"):
+            draw_offsets(rng, count, SMALL)  # type: ignore[arg-type]
+    for size in (PARAMETER_COUNT - 1, True, float(SMALL)):
+        with pytest.raises(
+            NoiseTableError, match=f"noise table size must be an integer >= {PARAMETER_COUNT}"
+        ):
+            draw_offsets(rng, 4, size)  # type: ignore[arg-type]
+    assert rng.get_state() == StableRandom(8).get_state()
+    assert draw_offsets(rng, 0, PARAMETER_COUNT).tolist() == []
+    assert draw_offsets(rng, 3, PARAMETER_COUNT).tolist() == [0, 0, 0]  # one valid offset
