@@ -20,6 +20,7 @@ from protocol.noise_table import (
     NoiseTable,
     NoiseTableError,
     OffsetError,
+    _check_definition,
     cache_path,
     default_cache_dir,
     draw_offsets,
@@ -271,6 +272,7 @@ def test_the_definitions_limits(tmp_path: Path) -> None:
     assert NoiseTable.open(2**64 - 1, PARAMETER_COUNT, tmp_path).size == PARAMETER_COUNT  # the largest seed
     with pytest.raises(NoiseTableError, match=r"size must be in \[\d+, 2\*\*31\], got 2147483649"):
         NoiseTable.open(1, 2**31 + 1, tmp_path)
+    _check_definition(0, 2**31)  # the largest size is valid (8 GiB: not built here)
 
 
 def test_bad_offset_counts_and_sizes_are_refused_before_drawing() -> None:
