@@ -288,3 +288,13 @@ def test_bad_offset_counts_and_sizes_are_refused_before_drawing() -> None:
     assert rng.get_state() == StableRandom(8).get_state()
     assert draw_offsets(rng, 0, PARAMETER_COUNT).tolist() == []
     assert draw_offsets(rng, 3, PARAMETER_COUNT).tolist() == [0, 0, 0]  # one valid offset
+
+
+def test_a_cache_directory_is_made_with_its_parents_and_shared(tmp_path: Path) -> None:
+    directory = tmp_path / "not" / "there"
+    NoiseTable.open(1, PARAMETER_COUNT, directory)
+    NoiseTable.open(2, PARAMETER_COUNT, directory)  # a second table beside the first
+    assert sorted(path.name for path in directory.glob("*.bin")) == [
+        f"noise-v1-seed1-size{PARAMETER_COUNT}.bin",
+        f"noise-v1-seed2-size{PARAMETER_COUNT}.bin",
+    ]
