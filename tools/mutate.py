@@ -303,11 +303,18 @@ def main() -> int:
                     survivors.append(asdict(m))
                     print(f"  survived {m.module}:{m.line} #{m.index} {m.kind}: {m.before} -> {m.after}")
         total = len(plan[module])
-        if previous:  # the earlier run's killed and timed-out mutants stand; its survivors ran again
+        if previous:
+            # The earlier run's killed and timed-out mutants stand (tests were only added); every
+            # mutant with a survivor's line and change ran again (a line may hold a few alike), so
+            # what survives now is what survives, and the rest of the earlier run is detected.
             before = previous[module]
-            counts["killed"] += before["killed"]
-            counts["timeout"] += before["timeout"]
             total = before["run"]
+            counts = {
+                "killed": total - before["timeout"] - counts["survived"],
+                "survived": counts["survived"],
+                "timeout": before["timeout"],
+                "no tests": counts["no tests"],
+            }
         score = (counts["killed"] + counts["timeout"]) / total if total else 1.0
         results[module] = {
             "mutants": len(mutants_of(module)),
