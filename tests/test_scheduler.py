@@ -224,3 +224,21 @@ def test_requeued_plain_jobs_go_back_in_id_order() -> None:
     scheduler.take("b", 1, now=0)
     assert scheduler.worker_lost("b") == [1] and scheduler.worker_lost("a") == [0]
     assert [job.job_id for job in scheduler.take("c", 3, now=1)] == [0, 1, 2]
+
+
+def test_checks_count_against_a_requests_rollout_budget() -> None:
+    scheduler = Scheduler(lease_s=5)
+    scheduler.submit(_jobs(1, pairs=2))  # job 0, 4 rollouts
+    checks = [scheduler.submit_check(scheduler.job(0), exclude=frozenset()) for _ in range(2)]
+    assert [job.job_id for job in scheduler.take("w", 10, now=0, rollout_budget=8)] == checks
+
+
+def test_failing_a_ticket_for_good_is_reported_as_handled() -> None:
+    scheduler = Scheduler(lease_s=5)
+    ticket = scheduler.submit(_jobs(1))
+    results = []
+    for attempt in range(MAX_FAILURES):
+        scheduler.take("w", 1, now=attempt)
+        results.append(scheduler.fail(0, "w", "broken"))
+    assert results == [True] * MAX_FAILURES
+    assert ticket.error is not None and scheduler.job(0) is None
