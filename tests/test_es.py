@@ -92,12 +92,18 @@ def cosine(a: np.ndarray, b: np.ndarray) -> float:
         ([[2.0, 7.0], [2.0, 2.0], [-1.0, 7.0]], [[2, 4.5], [2, 2], [0, 4.5]]),
         ([[0.0, -0.0], [-5.0, 5.0]], [[1.5, 1.5], [0, 3]]),
         ([[10, 20], [20, 10]], [[0.5, 2.5], [2.5, 0.5]]),
+        ([[4.0, -4.0]], [[1, 0]]),  # one pair: the fewest values there are ranks of
     ],
 )
 def test_centered_ranks_are_exact_ties_included(returns: list, ranks: list) -> None:
     count = np.asarray(returns).size
     expected = np.asarray(ranks, dtype=np.float64) / (count - 1) - 0.5
     assert centered_ranks(np.asarray(returns)).tolist() == expected.tolist()
+
+
+def test_centered_ranks_refuse_fewer_than_two_values() -> None:
+    with pytest.raises(ReturnsError, match="need at least 2 values to rank, got 1"):
+        centered_ranks(np.array([3.0]))
 
 
 def test_centered_ranks_do_not_depend_on_positions_of_ties() -> None:
@@ -347,6 +353,14 @@ def test_state_round_trips_through_bytes_exactly(table: NoiseTable) -> None:
         assert OptimizerState.from_bytes(bytearray(data)).to_bytes() == data
 
 
+def test_a_state_cannot_be_changed_in_place() -> None:
+    state = fresh_state(CONFIG)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        state.sigma = 0.2  # type: ignore[misc]
+    with pytest.raises(ValueError, match="read-only"):
+        state.m[0] = 1.0
+
+
 def _valid_bytes() -> bytes:
     return fresh_state(CONFIG).to_bytes()
 
@@ -372,6 +386,8 @@ def _negative_sigma() -> bytes:
     [
         (lambda: b"", "shorter than the 36-byte header"),
         (lambda: _valid_bytes()[:20], "shorter than the 36-byte header"),
+        (lambda: _valid_bytes()[:35], "35 bytes is shorter than the 36-byte header"),
+        (lambda: _valid_bytes()[:36], "expected 44904 bytes, got 36"),
         (lambda: b"XYZ" + _valid_bytes()[3:], "bad magic"),
         (lambda: _valid_bytes()[:3] + b"\x02" + _valid_bytes()[4:], "format version 2 is not supported"),
         (lambda: _valid_bytes()[:8] + struct.pack("<I", 10) + _valid_bytes()[12:], "has 10 parameters"),
@@ -396,6 +412,7 @@ def test_malformed_state_bytes_give_a_clear_error(make: Callable[[], bytes], mes
         ({"v": np.full(PARAMETER_COUNT, -1.0)}, "negative"),
         ({"step": -1}, "step must be an integer"),
         ({"step": 1.0}, "step must be an integer"),
+        ({"step": 2**64}, "step must be an integer"),  # beyond the uint64 that stores it
         ({"learning_rate": 0.0}, "learning_rate must be finite and > 0"),
         ({"sigma": math.inf}, "sigma must be finite and > 0"),
     ],
@@ -423,12 +440,27 @@ def test_config_defaults_are_the_papers() -> None:
         ({"learning_rate": -0.01}, "learning_rate must be a finite number > 0"),
         ({"sigma_decay": 1.5}, r"sigma_decay must be a finite number in \(0, 1\]"),
         ({"beta2": 1.0}, r"beta2 must be a finite number in \[0, 1\)"),
+        ({"sigma": 0.0}, "sigma must be a finite number > 0"),
+        ({"learning_rate_decay": 0.0}, r"learning_rate_decay must be a finite number in \(0, 1\]"),
+        ({"beta1": -0.1}, r"beta1 must be a finite number in \[0, 1\)"),
+        ({"l2_coeff": -0.001}, "l2_coeff must be a finite number >= 0"),
         ({"l2_coeff": math.nan}, "l2_coeff"),
     ],
 )
 def test_bad_config_is_rejected(changes: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         ESConfig(**changes)
+
+
+def test_config_accepts_the_closed_ends_of_its_ranges() -> None:
+    config = ESConfig(learning_rate_decay=1.0, sigma_decay=1.0, beta1=0.0, beta2=0.0, l2_coeff=0.0)
+    assert (config.learning_rate_decay, config.sigma_decay, config.beta1, config.beta2, config.l2_coeff) == (
+        1.0,
+        1.0,
+        0.0,
+        0.0,
+        0.0,
+    )
 
 
 def _update_with(table: NoiseTable, **overrides: object) -> None:

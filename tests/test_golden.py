@@ -137,6 +137,64 @@ def test_exact_log_is_within_4_ulp_of_math_log_everywhere() -> None:
     assert {x: float(exact_log(np.array([x]))[0]).hex() for x in EXACT_LOG_BITS} == EXACT_LOG_BITS
 
 
+def test_the_polar_method_rejects_points_at_the_centre_and_on_the_circle() -> None:
+    rng = StableRandom(0)
+
+    def scripted(count: int) -> np.ndarray:
+        # Pairs of uniforms u -> 2u - 1: (0, 0) the centre, (-1, 0) on the circle, then (0.5, 0).
+        return np.array([0.5, 0.5, 0.0, 0.5] + [0.75, 0.5] * (count // 2 - 2))
+
+    rng.uniforms = scripted  # type: ignore[method-assign]
+    scale = math.sqrt(-2.0 * float(exact_log(np.array([0.25]))[0]) / 0.25)
+    assert rng.standard_normal(2).tolist() == [0.5 * scale, 0.0]
+
+    rounds = iter([[0.75, 0.5], [0.5, 0.5], [0.75, 0.5]])  # one point kept a round: two rounds for 3
+
+    def sparse(count: int) -> np.ndarray:
+        return np.array(next(rounds) + [0.5, 0.5] * (count // 2 - 1))
+
+    rng.uniforms = sparse  # type: ignore[method-assign]
+    assert rng.standard_normal(3).tolist() == [0.5 * scale, 0.0, 0.5 * scale]
+
+
+def test_each_round_of_the_polar_method_draws_for_what_is_left() -> None:
+    # Rounds draw pairs for the values still missing, with a 2% margin plus 16 (64 at least);
+    # the count drawn decides where the stream stands after, so it is part of every run.
+    rng, asked = StableRandom(0), []
+
+    def one_then_all(count: int) -> np.ndarray:
+        asked.append(count)
+        first = [0.75, 0.5] + [0.5, 0.5] * (count // 2 - 1)  # one point kept
+        return np.array(first if len(asked) == 1 else [0.75, 0.5] * (count // 2))
+
+    rng.uniforms = one_then_all  # type: ignore[method-assign]
+    rng.standard_normal(200)
+    assert asked == [290, 288]  # 2 * (145, 144): 200 values, then the 198 left
+
+
+def test_exact_log_at_the_mantissas_normalization_point() -> None:
+    # frexp's mantissa exactly sqrt(1/2) is not doubled; doubling it gives other bits.
+    points = np.array([0.7071067811865476, 8 * 0.7071067811865476, 0.7071067811865476 / 4])
+    bits = [13823286971540847086, 4610482962632853610, 13833854999487629418]
+    assert exact_log(points).view(np.uint64).tolist() == bits
+
+
+def test_seeds_are_non_negative_integers() -> None:
+    for seed in (-1, True, 1.0, "3"):
+        with pytest.raises(ValueError, match="seed must be a non-negative integer"):
+            StableRandom(seed)  # type: ignore[arg-type]
+    assert StableRandom(0).get_state() == SEED_0_STATE
+
+
+def test_an_empty_integer_range_is_refused() -> None:
+    rng = StableRandom(0)
+    for low, high in ((3, 3), (3, 2)):
+        with pytest.raises(ValueError, match=rf"empty integer range \[{low}, {high}\)"):
+            rng.integers(low, high)
+    assert rng.get_state() == SEED_0_STATE  # nothing drawn
+    assert rng.integers(3, 4) == 3
+
+
 def test_exact_log_is_within_2_5_ulp_of_the_true_log() -> None:
     """Against 50-digit ``decimal`` logs, independent of any libm (measured: 2.09 ulp)."""
     points = LOG_POINTS[::20]

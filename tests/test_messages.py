@@ -20,6 +20,9 @@ import pytest
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import EnvEncoding
 from protocol.messages import (
+    MAX_MESSAGE_BYTES,
+    MAX_RESULTS_BYTES,
+    MESSAGE_TYPES,
     PROTOCOL_VERSION,
     EnvSpec,
     Hello,
@@ -37,6 +40,7 @@ from protocol.messages import (
     decode,
     encode,
     params_hash,
+    results_allowance,
 )
 
 MAX_INT = 2**63 - 1
@@ -647,6 +651,20 @@ def test_lists_are_capped_before_their_entries_are_read() -> None:
     with pytest.raises(ProtocolError) as error:
         decode(packed(wire), ResultBatch)
     assert str(error.value) == "results.failures: more than 100000 entries"
+    at_the_cap = {**WIRE["results"], "failures": [0] * 100_000}  # read: its first entry is refused
+    with pytest.raises(ProtocolError, match=r"^results\.failures\[0\]"):
+        decode(packed(at_the_cap), ResultBatch)
+
+
+def test_the_size_limits_are_the_protocols() -> None:
+    # Both sides and the router size their buffers and refusals from these: changing one is a protocol change.
+    assert (MAX_MESSAGE_BYTES, MAX_RESULTS_BYTES) == (16 * 2**10, 16 * 2**20)
+    assert results_allowance(0, 0) == 4096
+    assert results_allowance(3, 70) == 4096 + 3 * 320 + 70 * 32
+
+
+def test_a_hello_reply_is_final_unless_it_says_otherwise() -> None:
+    assert HelloReply(accepted=True, reason="", epoch="e").final is True
 
 
 def envelope(**changes: object) -> bytes:
@@ -697,3 +715,23 @@ def test_bytes_that_are_not_msgpack_are_refused(data: bytes) -> None:
 def test_the_table_covers_every_message_type() -> None:
     tested = {param.values[0] for param in BAD_FIELDS}
     assert tested == set(WIRE) == {cls.TYPE for cls in {type(m) for m in MESSAGES}}
+
+
+def test_every_decoded_message_and_its_parts_are_immutable() -> None:
+    decoded = [decode(packed(wire)) for wire in WIRE.values()]
+    batch = next(m for m in decoded if isinstance(m, JobBatch))
+    results = next(m for m in decoded if isinstance(m, ResultBatch))
+    parts = [batch.jobs[0], batch.jobs[0].env, results.results[0], results.failures[0]]
+    seen = set()
+    for message in decoded + parts:
+        name = dataclasses.fields(message)[0].name
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            setattr(message, name, getattr(message, name))
+        seen.add(type(message))
+    assert seen == set(MESSAGE_TYPES.values()) | {Job, EnvSpec, JobResult, JobFailure}
+
+
+def test_a_map_with_a_key_that_is_not_text_is_not_valid_msgpack_here() -> None:
+    with pytest.raises(ProtocolError) as error:
+        decode(msgpack.packb({**WIRE["run_info"], 1: "one"}, use_bin_type=True), RunInfo)
+    assert str(error.value) == "message: not valid msgpack (ValueError)"
