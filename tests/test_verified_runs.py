@@ -105,5 +105,7 @@ def test_a_biased_worker_is_caught_banned_and_its_results_undone(
     with _run(tmp_path, table, "biased", 0.5, workers) as (digest, service, poet):
         assert list(service.registry.banned) == ["liar"]
         assert "differs from" in service.registry.banned["liar"].reason
-        assert poet.rewinds >= 1  # what it had computed since the last commit was recomputed
+        # Its results void the uncommitted past only if the loop had used them before it was caught
+        # (timing decides); each such voiding made the loop go back exactly once.
+        assert poet.rewinds == service.revocations
         assert digest == honest_digest

@@ -208,6 +208,7 @@ class RolloutService:
         self._seq = 0  # accepted results so far
         self._vouched = 0  # every result up to this sequence number is vouched for
         self._revoked = False
+        self.revocations = 0  # times a banned worker's handed-out results voided the uncommitted past
         self._vouch_lock = threading.Lock()
         self._runtime_dir: Path | None = None
         self._session: zenoh.Session | None = None
@@ -568,6 +569,7 @@ class RolloutService:
         """A banned worker's unvouched results were handed out: everything since the last commit is void."""
         with self._vouch_lock:
             self._revoked = True
+        self.revocations += 1
         log.warning("results of the banned worker were in use: the run goes back to its last commit")
         for submission in self._submissions:
             if submission.ticket is not None:
