@@ -421,6 +421,27 @@ def oldest_to_archive(active_ids_in_creation_order: Sequence[int], capacity: int
     return list(active_ids_in_creation_order[: max(excess, 0)])
 
 
+# --- distance between courses (the direct-path section) ---------------------------------------
+
+# The paper's E_Max for its normalized distance: roughness 8, gap 8, stump 3 (both interval
+# ends); beta = sqrt(5) makes the distance from flat ground to E_Max exactly 1.  Only these
+# five genes count: the paper defines the distance on its stumps-gaps-roughness runs.
+DISTANCE_MAXIMA = np.array([8.0, 8.0, 8.0, 3.0, 3.0])
+DISTANCE_BETA = math.sqrt(5.0)
+
+
+def distance_vector(encoding: EnvEncoding) -> np.ndarray:
+    """Roughness, gap (lo, hi), stump (lo, hi) over the paper's maxima; absent genes are 0."""
+    gap = encoding.gap_width or (0.0, 0.0)
+    stump = encoding.stump_height or (0.0, 0.0)
+    return np.array([encoding.roughness, *gap, *stump]) / DISTANCE_MAXIMA
+
+
+def normalized_distance(a: EnvEncoding, b: EnvEncoding) -> float:
+    """The paper's normalized distance ||(e(a) - e(b)) / e(E_Max)||_2 / beta."""
+    return float(np.linalg.norm(distance_vector(a) - distance_vector(b)) / DISTANCE_BETA)
+
+
 # --- difficulty (Table 2) ----------------------------------------------------------------------
 
 

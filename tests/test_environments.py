@@ -28,6 +28,7 @@ from coordinator.environments import (
     minimal_criterion,
     mutate,
     next_to_transfer,
+    normalized_distance,
     novelties,
     novelty,
     oldest_to_archive,
@@ -594,3 +595,17 @@ def test_mutated_grid_values_reach_the_difficulty_thresholds_exactly() -> None:
     for _ in range(13):
         gap = scripted_mutate(gap, GAP, [PICK, choice(2, 3)])  # hi up (lo up, hi down, hi up)
     assert gap.gap_width == (0.0, 6.0) and difficulty(gap) == 1
+
+
+def test_the_normalized_distance_is_the_papers_formula_on_hand_worked_courses() -> None:
+    """Flat to E_Max is 1; one gene's distance is its share of the maximum over sqrt(5)."""
+    e_max = EnvEncoding(roughness=8.0, stump_height=(3.0, 3.0), gap_width=(8.0, 8.0))
+    assert normalized_distance(FLAT, e_max) == pytest.approx(1.0)
+    assert normalized_distance(e_max, FLAT) == normalized_distance(FLAT, e_max)
+    # gap (0, 4): (0.5 of the maximum in one entry) / sqrt(5)
+    assert normalized_distance(FLAT, EnvEncoding(gap_width=(0.0, 4.0))) == pytest.approx(0.5 / math.sqrt(5))
+    # stump (1.5, 1.5) and roughness 4: sqrt(0.5**2 + 0.5**2 + 0.5**2) / sqrt(5)
+    course = EnvEncoding(roughness=4.0, stump_height=(1.5, 1.5))
+    assert normalized_distance(course, FLAT) == pytest.approx(math.sqrt(0.75 / 5))
+    # stairs are not in the paper's distance: an absent stump counts as (0, 0)
+    assert normalized_distance(EnvEncoding(step_height=(0.0, 0.4)), FLAT) == 0.0
