@@ -48,6 +48,27 @@ def test_a_request_gets_at_most_an_even_share_of_the_outstanding_rollouts() -> N
     assert scheduler.rollout_share(workers=0) == 97, "no worker known yet: all of them"
 
 
+def test_the_tail_of_a_large_iteration_goes_out_in_smaller_and_smaller_batches() -> None:
+    """Factoring: a quarter of what is left per request (2 workers), never under a lockstep batch."""
+    scheduler = Scheduler(lease_s=10)
+    ticket = scheduler.submit(_jobs(96, pairs=4))  # 768 rollouts
+    batches, held = [], {}
+    for worker in ["a", "b"] + ["a", "b"] * 48:  # each worker asks again once its batch is done
+        for job in held.pop(worker, []):
+            assert scheduler.complete(_result(job.job_id, rollouts=8), worker) == "accepted"
+        taken = scheduler.take(worker, 64, now=0, rollout_budget=scheduler.rollout_share(2))
+        if taken:
+            batches.append(sum(job.rollouts for job in taken))
+            held[worker] = taken
+    assert batches[:4] == [192, 144, 104, 80]  # ceil(left / 4) in whole jobs of 8
+    assert all(size >= 64 for size in batches[:-1]) and sum(batches) == 768
+    assert batches == sorted(batches, reverse=True)
+    for worker, jobs in held.items():
+        for job in jobs:
+            scheduler.complete(_result(job.job_id, rollouts=8), worker)
+    assert ticket.done
+
+
 def test_shares_follow_every_change_of_the_queue() -> None:
     """The rollout counts behind the shares stay equal to the jobs in each state, whatever happens."""
     scheduler, rng = Scheduler(lease_s=1), random.Random(7)

@@ -24,6 +24,8 @@ from dataclasses import dataclass, field, replace
 from protocol.messages import Job, JobResult
 
 MAX_FAILURES = 3
+TAIL_FACTOR = 2  # factoring: a request takes at most 1/(2 x workers) of the unassigned rollouts
+MIN_SHARE_ROLLOUTS = 64  # ... but never fewer than a full lockstep batch (worker.rollout.LOCKSTEP_WIDTH)
 
 
 @dataclass
@@ -132,15 +134,22 @@ class Scheduler:
         return len(self._leases)
 
     def rollout_share(self, workers: int) -> int:
-        """An even share among ``workers`` of the outstanding (pending or leased) jobs' rollouts.
+        """The most rollouts one request may take (``take``): guided self-scheduling by factoring.
 
-        A request takes at most this many rollouts (``take``): when an iteration's jobs
-        arrive while all workers wait, each gets an equally wide batch (rollouts stepped
-        in lockstep are much faster per step when many), instead of the first ones
-        taking what the others would have run beside them; leased jobs count, so a
-        later request does not get a smaller half of the rest.
+        A request gets 1/(``TAIL_FACTOR`` x ``workers``) of the rollouts nobody holds yet,
+        at least ``MIN_SHARE_ROLLOUTS`` (a full lockstep batch, whose walkers step ~30%
+        faster each than 8 do) and never more than an even share of all outstanding
+        rollouts (pending or leased).  So an iteration's first batches are wide, and the
+        rest goes out in smaller and smaller batches to whichever worker finishes first:
+        with even shares, one worker idled while the other finished a longer batch.  A
+        lone worker (or none known yet) may take everything: it has nobody to wait for.
         """
-        return -(-(self._pending_rollouts + self._leased_rollouts) // max(1, workers))
+        workers = max(1, workers)
+        even = -(-(self._pending_rollouts + self._leased_rollouts) // workers)
+        if workers == 1:
+            return even
+        guided = -(-self._pending_rollouts // (TAIL_FACTOR * workers))
+        return min(even, max(guided, MIN_SHARE_ROLLOUTS))
 
     def held_by(self, worker_id: str) -> tuple[int, int]:
         """How many jobs a worker holds, and their rollouts (what its next results may hold)."""
