@@ -20,14 +20,13 @@ import json
 import multiprocessing
 import os
 import tempfile
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import run_standin
+from benchmarks.standin_worker import run_sessions
 from benchmarks.tls_files import make_certificates
 from coordinator.job_plan import JobPlan
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
@@ -40,22 +39,6 @@ from protocol.transport import SessionOptions, TlsFiles
 PLAN_JOBS = 2000
 
 
-def _standin_process(
-    connect: str, namespace: str, options: SessionOptions, sessions: int, want: int, stop
-) -> None:
-    local_stop = threading.Event()
-    threads = [
-        threading.Thread(target=run_standin, args=(connect, namespace, local_stop, options, want))
-        for _ in range(sessions)
-    ]
-    for thread in threads:
-        thread.start()
-    stop.wait()
-    local_stop.set()
-    for thread in threads:
-        thread.join()
-
-
 def measure(
     table: NoiseTable, listen: str, coordinator: SessionOptions, worker: SessionOptions, verify: float, args
 ) -> tuple[float, int]:
@@ -66,7 +49,7 @@ def measure(
         stop = context.Event()
         procs = [
             context.Process(
-                target=_standin_process, args=(listen, namespace, worker, args.sessions, args.want, stop)
+                target=run_sessions, args=(listen, namespace, worker, args.sessions, args.want, stop)
             )
             for _ in range(args.processes)
         ]

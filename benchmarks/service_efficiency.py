@@ -12,17 +12,21 @@ program of 2 processes, connected in each of these ways, one after the other:
   fraction (the checks' rollouts are extra work, so this shows their cost).
 
 ``efficiency`` = service episodes/s divided by 2x the single-process episodes/s; the
-target is >= 0.9.  The single-process figure is measured right before and right after
-the service runs and averaged, because this machine's speed drifts; each service run
-is timed after its workers have connected and loaded the noise table.
+target is >= 0.95 with local workers.  The single-process figure is measured right
+before and right after the service runs and averaged, because this machine's speed
+drifts; each service run is timed after its workers have connected and loaded the
+noise table.  ``efficiency_vs_parallel`` divides by what 2 processes deliver side by
+side (each running half the jobs alone, their rates added) instead: the bound when the
+machine's two cores do not run two processes at full speed each.
 
-    python -m benchmarks.service_efficiency [--jobs 96] [--max-steps 400]
+    python -m benchmarks.service_efficiency [--jobs 96] [--max-steps 400] [--ways local auth tls auth_verify]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import subprocess
 import sys
@@ -49,6 +53,7 @@ from worker.jobs import ParamsCache, run_jobs
 
 PAIRS_PER_JOB = 4
 WORKERS = 2
+WAYS = ("local", "auth", "tls", "auth_verify")
 
 
 def _plan(service: RolloutService, theta: np.ndarray, offsets: np.ndarray, max_steps: int) -> JobPlan:
@@ -68,6 +73,22 @@ def single_process(theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, ma
     start = time.perf_counter()
     episodes = sum(len(r.rewards) for r in run_jobs(jobs, table, cache).results)  # all in lockstep
     return episodes / (time.perf_counter() - start)
+
+
+def _half(args: tuple) -> float:
+    theta, offsets, cache_dir, size, max_steps = args
+    return single_process(theta, offsets, NoiseTable.open(seed=0, size=size, cache_dir=cache_dir), max_steps)
+
+
+def parallel_capacity(
+    theta: np.ndarray, offsets: np.ndarray, table: NoiseTable, cache_dir: str, max_steps: int
+):
+    """Episodes/s that 2 processes deliver side by side, each running half the jobs alone (no
+    service): the sum of their rates, what this machine's cores give 2 busy processes now."""
+    halves = [offsets[: len(offsets) // 2], offsets[len(offsets) // 2 :]]
+    with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
+        rates = pool.map(_half, [(theta, half, cache_dir, table.size, max_steps) for half in halves])
+    return sum(rates)
 
 
 @contextmanager
@@ -136,14 +157,16 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=96, help="mirrored jobs of 4 pairs each")
     parser.add_argument("--max-steps", type=int, default=400, help="episode step limit")
+    parser.add_argument("--ways", nargs="+", default=list(WAYS), choices=WAYS, help="ways of connecting")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as cache_dir:
         table = NoiseTable.open(seed=0, size=2**22, cache_dir=cache_dir)
         theta = initial_parameters(0)
         offsets = draw_offsets(StableRandom(1), args.jobs * PAIRS_PER_JOB, table.size)
         before = single_process(theta, offsets, table, args.max_steps)
+        parallel = parallel_capacity(theta, offsets, table, cache_dir, args.max_steps)
         rates, checks = {}, {}
-        for way in _ways(Path(cache_dir)):
+        for way in [way for way in _ways(Path(cache_dir)) if way[0] in args.ways]:
             rates[way[0]], checks[way[0]] = through_service(
                 theta, offsets, table, args.max_steps, Path(cache_dir), way
             )
@@ -158,11 +181,16 @@ def main() -> None:
                 "max_steps": args.max_steps,
                 "single_process_episodes_per_s": round(alone, 1),
                 "single_process_before_after": [round(before, 1), round(after, 1)],
+                "parallel_episodes_per_s": round(parallel, 1),
                 **{f"service_episodes_per_s_{name}": round(rate, 1) for name, rate in rates.items()},
                 "workers": WORKERS,
-                "checks_auth_verify": checks["auth_verify"],
+                **({"checks_auth_verify": checks["auth_verify"]} if "auth_verify" in checks else {}),
                 **{f"efficiency_{name}": round(rate / (WORKERS * alone), 3) for name, rate in rates.items()},
-                "efficiency": round(rates["local"] / (WORKERS * alone), 3),
+                **({"efficiency": round(rates["local"] / (WORKERS * alone), 3)} if "local" in rates else {}),
+                **{
+                    f"efficiency_vs_parallel_{name}": round(rate / parallel, 3)
+                    for name, rate in rates.items()
+                },
             }
         )
     )

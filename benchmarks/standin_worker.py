@@ -10,6 +10,7 @@ worker to the coordinator, so verification checks its results.
 from __future__ import annotations
 
 import os
+import secrets
 import threading
 from collections.abc import Callable
 
@@ -43,6 +44,16 @@ def fake_rewards(job: Job) -> np.ndarray:
     return np.stack([plus, -plus], axis=1).reshape(-1)
 
 
+def _open(connect: str, options: SessionOptions, stop: threading.Event) -> zenoh.Session | None:
+    """A session with the coordinator, tried again until ``stop`` (hundreds may connect at once)."""
+    while not stop.is_set():
+        try:
+            return zenoh.open(client_config(connect, options))
+        except zenoh.ZError:
+            continue
+    return None
+
+
 def _ask(session: zenoh.Session, key: str, message=None, attachment=None):
     payload = encode(message) if message is not None else None
     extra = encode(attachment) if attachment is not None else None
@@ -62,9 +73,12 @@ def run_standin(
     worker_id: str | None = None,
 ) -> int:
     """Serve jobs until ``stop`` is set; returns how many jobs it answered."""
-    worker_id = worker_id or f"standin-{os.getpid()}-{threading.get_ident() % 100000}"
+    worker_id = worker_id or f"standin-{os.getpid()}-{secrets.token_hex(4)}"
     answered = 0
-    with zenoh.open(client_config(connect, options)) as session:
+    session = _open(connect, options, stop)
+    if session is None:
+        return 0
+    with session:
         info = None
         while info is None and not stop.is_set():
             info = _ask(session, keys.info_key(namespace))
@@ -75,8 +89,10 @@ def run_standin(
         hello = Hello(
             worker_id, package_version(), info.noise_checksum, host="standin", nonce=os.urandom(16).hex()
         )
-        reply = _ask(session, keys.hello_key(namespace), hello)
-        if reply is None and stop.is_set():  # the coordinator closed while it said hello
+        reply = None
+        while reply is None and not stop.is_set():  # no answer yet: hundreds may say hello at once
+            reply = _ask(session, keys.hello_key(namespace), hello)
+        if reply is None:  # the coordinator closed while it said hello
             return 0
         if not isinstance(reply, HelloReply) or not reply.accepted:
             raise RuntimeError(f"stand-in worker refused: {reply}")
@@ -91,6 +107,27 @@ def run_standin(
             answered += len(results)
         token.undeclare()
     return answered
+
+
+def run_sessions(
+    connect: str, namespace: str, options: SessionOptions, sessions: int, want: int, stop
+) -> None:
+    """``sessions`` stand-in workers in this process (one thread each) until ``stop`` is set.
+
+    The target of a stand-in process: a process holds many sessions, since one process
+    per stand-in would cost more memory and CPU than the coordinator being measured.
+    """
+    local_stop = threading.Event()
+    threads = [
+        threading.Thread(target=run_standin, args=(connect, namespace, local_stop, options, want))
+        for _ in range(sessions)
+    ]
+    for thread in threads:
+        thread.start()
+    stop.wait()
+    local_stop.set()
+    for thread in threads:
+        thread.join()
 
 
 def _answer(job: Job, rewards: Callable[[Job], np.ndarray]) -> JobResult:
