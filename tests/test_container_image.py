@@ -77,7 +77,7 @@ class Pod:
 
     def __exit__(self, *exc: object) -> None:
         for name in self.containers:
-            _podman("rm", "--force", "--time", "5", name)
+            _podman("rm", "--force", "--volumes", "--time", "5", name)
         _podman("network", "rm", "--force", self.name)
 
 
