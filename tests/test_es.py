@@ -511,3 +511,13 @@ def test_bad_inputs_name_the_problem(table: NoiseTable, overrides: dict, error: 
 def test_bad_sigma_is_rejected(table: NoiseTable) -> None:
     with pytest.raises(ValueError, match="sigma must be a finite number > 0"):
         es_gradient(np.array([0, 1]), np.zeros((2, 2)), 0.0, table)
+
+
+def test_optimizer_states_are_compared_by_identity_and_hashable() -> None:
+    """Field-wise equality would compare the Adam arrays with ``==``, which raises, and would
+    make states unhashable; a state is one object, shared read-only, so identity is its equality
+    (compare ``to_bytes()`` for equal contents)."""
+    state = fresh_state(CONFIG)
+    twin = OptimizerState.from_bytes(state.to_bytes())
+    assert state == state and state != twin and twin.to_bytes() == state.to_bytes()
+    assert len({state, twin}) == 2

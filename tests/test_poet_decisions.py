@@ -532,7 +532,10 @@ def test_mutate_envs_screens_ranks_tests_and_admits_children(
         (8, 0, "over_cap", 200.0, golden_ratio, None, None),
     ]
     assert [EnvEncoding.from_dict(json.loads(row["encoding"])) for row in rows] == children
-    assert len({row["seed"] for row in rows}) == 9  # a new seed for every child
+    # A new seed for every child: the stream's next draws in [0, 2**31) (the scripted parent
+    # draw and mutation take none), so most of them differ from draws over [1, 2**31).
+    stream = StableRandom(BASE_SETTINGS["seed"])
+    assert [row["seed"] for row in rows] == [stream.integers(0, 2**31) for _ in range(9)]
 
     candidates = [(source, kind) for source in (0, 2, 3) for kind in ("direct", "proposal")]
     expected = [
@@ -655,6 +658,9 @@ def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(tabl
     service = ReachingService(stage, reaching={"a"})
     summaries: list[IterationSummary] = []
     poet = Poet(config, store, service, table, on_iteration=summaries.append)  # type: ignore[arg-type]
+    queued_jobs: list[int] = []  # what the commit queue is told (it sizes the verification lag)
+    queue = poet.commits.add
+    poet.commits.add = lambda record, mark, jobs: (queued_jobs.append(jobs), queue(record, mark, jobs))[1]
     before = time.monotonic()
     poet.iterate()
     after = time.monotonic()
@@ -667,6 +673,7 @@ def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(tabl
     assert episodes == 2 * (BASE_SETTINGS["population"] + 1)
     assert (summary.episodes, summary.env_steps) == (episodes, episodes)
     assert (record.log["episodes"], record.log["env_steps"]) == (episodes, episodes)
+    assert queued_jobs == [len(service.jobs)]  # the iteration's jobs, counted from zero
     assert 0.0 <= summary.seconds == record.log["seconds"] <= after - before
     assert (record.state.iteration, record.state.next_env_id) == (4, 3)
     assert record.state.rng_state == poet.state.rng_state == poet.rng.get_state()
