@@ -22,71 +22,22 @@ slow part (a few seconds per agent).
 
 from __future__ import annotations
 
-import html
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from analysis import plots
 from analysis.evaluate import Evaluation, SuiteTestSummary, evaluate, write_csv
+from analysis.html_parts import Markup, document, escape, img, note, section, table
 from analysis.render import Walk, render
 from analysis.run import Agent, AnalysisError, agent_from_run, read_run
 from analysis.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
 from coordinator.environments import DIFFICULTY_CLASSES
 from protocol.encoding import SOLVED_SCORE
 
-STYLE = """
-body { font-family: sans-serif; margin: 1.5em auto; max-width: 1100px; color: #222; }
-h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 2em; border-bottom: 1px solid #ccc; }
-table { border-collapse: collapse; margin: 0.5em 0; } td, th { padding: 2px 8px; border: 1px solid #ddd; }
-th { background: #f3f3f3; text-align: left; } td.n { text-align: right; font-variant-numeric: tabular-nums; }
-img { max-width: 100%; } p.note { color: #555; } h3 { font-size: 1em; margin: 1.2em 0 0.3em; }
-div.walks { display: flex; flex-wrap: wrap; gap: 10px; }
-figure.walk { margin: 0; width: 360px; } figure.walk img { width: 360px; }
-figcaption { font-size: 0.85em; color: #444; }
-"""
 WALK_EVERY = 4  # a walk's frames: one every 4 steps (12.5 a second of the walker's 50)
 SOLVED_MEANING = f"reached the far end with a score of at least {SOLVED_SCORE:g} at some recorded iteration"
-
-
-def _e(value: object) -> str:
-    return html.escape(str(value))
-
-
-def _number(value: float | int | None, digits: int = 1) -> str:
-    if value is None:
-        return "-"
-    return f"{value:,}" if isinstance(value, int) else f"{value:,.{digits}f}"
-
-
-class Markup(str):
-    """HTML made here (an image tag), placed in a table cell unescaped."""
-
-
-def _table(headers: Sequence[str], rows: Iterable[Sequence[object]]) -> str:
-    head = "".join(f"<th>{_e(h)}</th>" for h in headers)
-    body = "".join("<tr>" + "".join(_cell(value) for value in row) + "</tr>" for row in rows)
-    return f"<table><tr>{head}</tr>{body}</table>"
-
-
-def _cell(value: object) -> str:
-    if isinstance(value, Markup):
-        return f"<td>{value}</td>"
-    numeric = isinstance(value, (int, float)) and not isinstance(value, bool)
-    return f'<td class="n">{_e(_number(value))}</td>' if numeric else f"<td>{_e(value)}</td>"
-
-
-def _img(name: str, alt: str) -> Markup:
-    return Markup(f'<img src="{_e(name)}" alt="{_e(alt)}">')
-
-
-def _note(text: str) -> str:
-    return f'<p class="note">{_e(text)}</p>'
-
-
-def _section(title: str, *parts: str) -> str:
-    return f"<h2>{_e(title)}</h2>\n" + "\n".join(parts)
 
 
 # ------------------------------------------------------------------ sections
@@ -102,7 +53,7 @@ def _header(run: RunSummary) -> str:
         else "coordinator not running"
     )
     made = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
-    return f"<h1>POET run report: {_e(run.db.name)}</h1>\n" + _note(
+    return f"<h1>POET run report: {escape(run.db.name)}</h1>\n" + note(
         f"{run.db}: {progress}; {state}; made {made}."
     )
 
@@ -119,7 +70,7 @@ def _summary(run: RunSummary) -> str:
         ("children considered", sum(run.fates.values())),
         ("children by fate", fates),
     ]
-    return _section("Summary", _table(("", "count"), rows), _note(f"Solved: {SOLVED_MEANING}."))
+    return section("Summary", table(("", "count"), rows), note(f"Solved: {SOLVED_MEANING}."))
 
 
 def thresholds(run: RunSummary) -> plots.Thresholds:
@@ -131,13 +82,13 @@ def thresholds(run: RunSummary) -> plots.Thresholds:
 def _scores(run: RunSummary, out: Path) -> str:
     scored = [env for env in run.environments if env.scores]
     if not scored:
-        return _section("Score curves", _note("No scores recorded yet."))
+        return section("Score curves", note("No scores recorded yet."))
     levels = thresholds(run)
     name = plots.score_curves(scored, levels, out / "scores.png")
-    return _section(
+    return section(
         "Score curves",
-        _img(name, "score of every pair against iteration"),
-        _note(
+        img(name, "score of every pair against iteration"),
+        note(
             "Each pair's score is that of its agent at the start of the iteration; archived pairs dashed. "
             f"Dashed red: the reproduction threshold ({levels.reproduction:g}), the score a pair needs to "
             f"reproduce; shaded green: the minimal criterion [{levels.mc_lower:g}, {levels.mc_upper:g}] "
@@ -148,14 +99,14 @@ def _scores(run: RunSummary, out: Path) -> str:
 
 def _tree(run: RunSummary, out: Path) -> str:
     if not run.environments:
-        return _section("Environment tree", _note("No environment recorded yet."))
+        return section("Environment tree", note("No environment recorded yet."))
     name = plots.environment_tree(
         run.environments, run.accepted_transfers, run.iteration or 0, out / "tree.png"
     )
-    return _section(
+    return section(
         "Environment tree",
-        _img(name, "environment tree with transfers"),
-        _note(
+        img(name, "environment tree with transfers"),
+        note(
             "Each row is one environment's lifetime; a solid arrow runs from a parent to the child "
             "created from it, a dashed arrow from the source to the target of an accepted transfer."
         ),
@@ -165,15 +116,15 @@ def _tree(run: RunSummary, out: Path) -> str:
 def _roses(run: RunSummary, out: Path) -> str:
     solved = sorted(run.solved, key=lambda env: (-env.difficulty, env.env_id))
     if not solved:
-        return _section(
-            "Solved environments (Figure 5)", _note(f"No environment solved yet ({SOLVED_MEANING}).")
+        return section(
+            "Solved environments (Figure 5)", note(f"No environment solved yet ({SOLVED_MEANING}).")
         )
     name = plots.rose_plots(solved, out / "roses.png")
     shown = min(len(solved), plots.MAX_ROSES)
-    return _section(
+    return section(
         "Solved environments (Figure 5)",
-        _img(name, "rose plots of the solved environments"),
-        _note(
+        img(name, "rose plots of the solved environments"),
+        note(
             f"{shown} of {len(solved)} solved environments, most difficult first. Vertices: roughness, gap "
             "width lower/upper, stump height lower/upper, each divided by its Table 1 maximum."
         ),
@@ -184,10 +135,10 @@ def _difficulty(run: RunSummary) -> str:
     solved, everything = difficulty_counts(run.solved), difficulty_counts(run.environments)
     names = {None: "below challenging", **{c: c for c in DIFFICULTY_CLASSES if c}}
     rows = [(names[c], solved[c], everything[c]) for c in reversed(DIFFICULTY_CLASSES)]
-    return _section(
+    return section(
         "Difficulty (Table 2)",
-        _table(("class", "solved", "all environments"), rows),
-        _note(
+        table(("class", "solved", "all environments"), rows),
+        note(
             "Conditions: top of the stump height range >= 2.4, top of the gap width range >= 6.0, "
             "roughness >= 4.5; challenging meets one, very challenging two, extremely challenging all three."
         ),
@@ -216,10 +167,10 @@ def _transfers(run: RunSummary) -> str:
             _percent(t.children_agent_from_other_env, t.children_given_an_agent),
         ),
     ]
-    return _section(
+    return section(
         "Transfers (§4.3)",
-        _table(("", "count"), rows),
-        _note(
+        table(("", "count"), rows),
+        note(
             "A replacement attempt tries every other active agent and its one-step ES proposal on a target; "
             "it succeeds when the best of them beats the target's own agent."
         ),
@@ -228,7 +179,7 @@ def _transfers(run: RunSummary) -> str:
 
 def _environments(run: RunSummary) -> str:
     if not run.environments:
-        return _section("Environments", _note("No environment recorded yet."))
+        return section("Environments", note("No environment recorded yet."))
     rows = [_environment_row(env) for env in run.environments]
     headers = (
         "env",
@@ -242,7 +193,7 @@ def _environments(run: RunSummary) -> str:
         "first solved",
         "course",
     )
-    return _section("Environments", _table(headers, rows))
+    return section("Environments", table(headers, rows))
 
 
 def _environment_row(env: EnvSummary) -> tuple[object, ...]:
@@ -264,7 +215,7 @@ def _courses(run: RunSummary, out: Path) -> str:
     if not run.environments:
         return ""
     parts = [
-        _note(
+        note(
             f"Each course whole, in {plots.COURSE_PANELS} rows from the start (top left) to the far end, "
             "in metres at one scale; the red line is the finish."
         )
@@ -272,25 +223,24 @@ def _courses(run: RunSummary, out: Path) -> str:
     for env in run.environments:
         picture = plots.course_picture(env, out / f"course-{env.env_id}.png")
         title = f"env {env.env_id}: {genes_text(env.encoding)} (seed {env.seed})"
-        parts.append(
-            f'<h3 id="course-{env.env_id}">{_e(title)}</h3>\n{_img(picture, f"course of env {env.env_id}")}'
-        )
-    return _section("Courses", *parts)
+        picture_tag = img(picture, f"course of env {env.env_id}")
+        parts.append(f'<h3 id="course-{env.env_id}">{escape(title)}</h3>\n{picture_tag}')
+    return section("Courses", *parts)
 
 
 def _walks(solved: Sequence[SolvedAgent], shown: str) -> str:
     if not solved:
         return ""
     cells = "".join(
-        f'<figure class="walk">{_img(agent.gif, f"env {agent.env.env_id} walking")}<figcaption>'
-        f"{_e(_walk_caption(agent))}</figcaption></figure>"
+        f'<figure class="walk">{img(agent.gif, f"env {agent.env.env_id} walking")}<figcaption>'
+        f"{escape(_walk_caption(agent))}</figcaption></figure>"
         for agent in solved
     )
-    note = _note(
+    explanation = note(
         f"{shown}: each latest agent's episode on its own course, a frame every {WALK_EVERY} steps, in real "
         "time."
     )
-    return _section("Solved environments walking", note, f'<div class="walks">{cells}</div>')
+    return section("Solved environments walking", explanation, f'<div class="walks">{cells}</div>')
 
 
 def _walk_caption(agent: SolvedAgent) -> str:
@@ -313,13 +263,13 @@ def _evaluation(solved: Sequence[SolvedAgent], shown: str, csv_name: str | None)
     ]
     seeds = "seed 0" if first.seeds == 1 else f"seeds 0-{first.seeds - 1}"
     limit = first.episodes[0].max_steps
-    note = _note(
+    explanation = note(
         f"{shown}: each latest agent's mean score on every test of the suite {first.suite!r} ({seeds}; "
         f"episodes of at most {limit} steps, the run's limit); * every episode solved the test (reached "
         f"the end with at least {SOLVED_SCORE:g}), (k/n): k of n episodes did."
     )
-    link = f'<p><a href="{_e(csv_name)}">every episode as CSV</a></p>' if csv_name else ""
-    return _section("Solved environments on the eval suite", note, _table(headers, rows), link)
+    link = f'<p><a href="{escape(csv_name)}">every episode as CSV</a></p>' if csv_name else ""
+    return section("Solved environments on the eval suite", explanation, table(headers, rows), link)
 
 
 def _eval_cell(summary: SuiteTestSummary) -> str:
@@ -330,9 +280,9 @@ def _eval_cell(summary: SuiteTestSummary) -> str:
 
 def _config(run: RunSummary, out: Path) -> str:
     # Settings shown exactly as stored (0.9999 is not 1.0), not as rounded table numbers.
-    config = _table(("setting", "value"), sorted((key, str(value)) for key, value in run.config.items()))
+    config = table(("setting", "value"), sorted((key, str(value)) for key, value in run.config.items()))
     if not run.log:
-        return _section("Config and throughput", config, _note("No iteration timed yet."))
+        return section("Config and throughput", config, note("No iteration timed yet."))
     seconds = sum(row["seconds"] for row in run.log)
     episodes = sum(row["episodes"] for row in run.log)
     steps = sum(row["env_steps"] for row in run.log)
@@ -346,8 +296,8 @@ def _config(run: RunSummary, out: Path) -> str:
         ("worker processes (last iteration)", run.log[-1]["processes"]),
     ]
     name = plots.throughput(run.log, out / "throughput.png")
-    return _section(
-        "Config and throughput", config, _table(("", "value"), rows), _img(name, "throughput per iteration")
+    return section(
+        "Config and throughput", config, table(("", "value"), rows), img(name, "throughput per iteration")
     )
 
 
@@ -371,15 +321,10 @@ def page(run: RunSummary, out: Path, solved: Sequence[SolvedAgent] = (), eval_cs
         _courses(run, out),
         _config(run, out),
     ]
-    body = "\n".join(sections)
-    return (
-        f'<!DOCTYPE html>\n<html lang="en">\n<head>\n<meta charset="utf-8">\n'
-        f"<title>POET run report: {_e(run.db.name)}</title>\n<style>{STYLE}</style>\n</head>\n"
-        f"<body>\n{body}\n</body>\n</html>\n"
-    )
+    return document(f"POET run report: {run.db.name}", "\n".join(sections))
 
 
-def _output_folder(out: Path) -> Path:
+def output_folder(out: Path) -> Path:
     if out.exists() and not out.is_dir():
         raise AnalysisError(f"{out}: exists and is not a folder")
     try:
@@ -430,15 +375,20 @@ def write_report(db: Path, out: Path, eval_suite: str | None, eval_seeds: int, m
         run = summarize(store)
         chosen = most_difficult_solved(run, max_solved)
         agents = [agent_from_run(store, env.env_id) for env in chosen]
-    _output_folder(out)
+    output_folder(out)
     solved = solved_agents(agents, chosen, out, eval_suite, eval_seeds)
     eval_csv = None
     if any(agent.evaluation is not None for agent in solved):
         eval_csv = "eval.csv"
         write_csv([agent.evaluation for agent in solved], out / eval_csv)
+    return write_page(out, page(run, out, solved, eval_csv))
+
+
+def write_page(out: Path, text: str) -> Path:
+    """``text`` as ``out/index.html``; the page's path."""
     index = out / "index.html"
     try:
-        index.write_text(page(run, out, solved, eval_csv), encoding="utf-8")
+        index.write_text(text, encoding="utf-8")
     except OSError as error:
         raise AnalysisError(f"{out}: cannot write the report ({error.strerror or error})") from None
     return index
