@@ -11,7 +11,15 @@
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import WriterLock, check_writable
 from coordinator.storage.schema import SCHEMA_VERSION
-from coordinator.storage.store import STATE_TABLES, IterationRecord, Pair, RunState, RunStore, encoding_json
+from coordinator.storage.store import (
+    STATE_TABLES,
+    IterationRecord,
+    Pair,
+    RunState,
+    RunStore,
+    encoding_json,
+    read_only_uri,
+)
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -25,4 +33,5 @@ __all__ = [
     "WriterLock",
     "check_writable",
     "encoding_json",
+    "read_only_uri",
 ]

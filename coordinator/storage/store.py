@@ -120,7 +120,7 @@ def _theta_blob(theta: np.ndarray) -> bytes:
     return np.asarray(theta, dtype="<f8").tobytes()
 
 
-def _read_only_uri(path: Path) -> str:
+def read_only_uri(path: Path) -> str:
     """A read-only SQLite URI; on a read-only mount ``immutable`` (SQLite cannot make its -shm there)."""
     uri = path.resolve().as_uri() + "?mode=ro"
     if not on_read_only_mount(path.parent):
@@ -211,7 +211,7 @@ class RunStore:
                     f"{path}: schema version {version} is from an older release; resume it once with "
                     f"poet-coordinator, which upgrades it to version {SCHEMA_VERSION} after a backup copy"
                 )
-            conn = sqlite3.connect(_read_only_uri(path), uri=True, check_same_thread=False)
+            conn = sqlite3.connect(read_only_uri(path), uri=True, check_same_thread=False)
             if before_resume and version == SCHEMA_VERSION:
                 try:
                     verify_checksums(conn, path)
@@ -243,7 +243,7 @@ class RunStore:
     def _check(path: Path) -> int:
         """The schema version, once SQLite's structural check passed (read-only; nothing written)."""
         try:
-            conn = sqlite3.connect(_read_only_uri(path), uri=True)
+            conn = sqlite3.connect(read_only_uri(path), uri=True)
             try:
                 version = read_version(conn, path)
                 quick_check(conn, path)
