@@ -237,29 +237,153 @@ def _gene_value(encoding: EnvEncoding, gene: str, end: int) -> float:
     return interval[end] if interval else 0.0
 
 
-def rose_values(env: EnvSummary) -> np.ndarray:
+def rose_values(encoding: EnvEncoding) -> np.ndarray:
     """The five Figure 5 vertices of an environment, each divided by its Table 1 maximum."""
-    return np.array([_gene_value(env.encoding, gene, end) / maximum for _, gene, end, maximum in ROSE_AXES])
+    return np.array([_gene_value(encoding, gene, end) / maximum for _, gene, end, maximum in ROSE_AXES])
+
+
+_ROSE_ANGLES = np.linspace(0.0, 2 * np.pi, len(ROSE_AXES), endpoint=False)
+
+
+def _rose(ax, encodings: Sequence[EnvEncoding], color: str, alpha: float) -> None:
+    """Pentagons of ``encodings`` on one polar axis, filled ``color``."""
+    closed = np.append(_ROSE_ANGLES, _ROSE_ANGLES[0])
+    for encoding in encodings:
+        values = rose_values(encoding)
+        ax.fill(closed, np.append(values, values[0]), color=color, alpha=alpha)
+        ax.plot(closed, np.append(values, values[0]), color=color, linewidth=1.5)
+
+
+def _rose_grid(count: int) -> tuple[Figure, int, int]:
+    columns = min(ROSE_COLUMNS, count)
+    lines = math.ceil(count / columns)
+    return Figure(figsize=(2.3 * columns, 2.5 * lines + 0.4), layout="constrained"), lines, columns
+
+
+def _rose_axis(figure: Figure, lines: int, columns: int, index: int, title: str):
+    ax = figure.add_subplot(lines, columns, index + 1, projection="polar")
+    ax.set_ylim(0, 1)
+    ax.set_yticks([0.25, 0.5, 0.75, 1.0], [])
+    ax.set_xticks(_ROSE_ANGLES, [name for name, *_ in ROSE_AXES], fontsize=6)
+    ax.set_title(title, fontsize=8, pad=10)
+    return ax
+
+
+def _rose_key() -> str:
+    maxima = ", ".join(f"{name} MAX {maximum:g}" for name, _, _, maximum in ROSE_AXES)
+    return f"outer circle: {maxima}"
 
 
 def rose_plots(envs: Sequence[EnvSummary], path: Path) -> str:
     """One pentagon per solved environment (the first ``MAX_ROSES`` given), as in Figure 5."""
     shown = envs[:MAX_ROSES]
-    columns = min(ROSE_COLUMNS, len(shown))
-    lines = math.ceil(len(shown) / columns)
-    figure = Figure(figsize=(2.3 * columns, 2.5 * lines + 0.4), layout="constrained")
-    angles = np.linspace(0.0, 2 * np.pi, len(ROSE_AXES), endpoint=False)
+    figure, lines, columns = _rose_grid(len(shown))
     for i, env in enumerate(shown):
-        ax = figure.add_subplot(lines, columns, i + 1, projection="polar")
-        values = rose_values(env)
-        ax.fill(np.append(angles, angles[0]), np.append(values, values[0]), color="tab:red", alpha=0.35)
-        ax.plot(np.append(angles, angles[0]), np.append(values, values[0]), color="tab:red", linewidth=1.5)
-        ax.set_ylim(0, 1)
-        ax.set_yticks([0.25, 0.5, 0.75, 1.0], [])
-        ax.set_xticks(angles, [name for name, *_ in ROSE_AXES], fontsize=6)
-        ax.set_title(f"env {env.env_id}\n{env.difficulty_class or 'below challenging'}", fontsize=8, pad=10)
-    maxima = ", ".join(f"{name} MAX {maximum:g}" for name, _, _, maximum in ROSE_AXES)
-    figure.suptitle(f"outer circle: {maxima}", fontsize=8)
+        ax = _rose_axis(
+            figure, lines, columns, i, f"env {env.env_id}\n{env.difficulty_class or 'below challenging'}"
+        )
+        _rose(ax, [env.encoding], "tab:red", 0.35)
+    figure.suptitle(_rose_key(), fontsize=8)
+    return _save(figure, path)
+
+
+@dataclass(frozen=True)
+class ControlRoses:
+    """One rose of Figure 6: a POET target, and the closest environment each control run solved."""
+
+    title: str
+    target: EnvEncoding
+    closest: Sequence[EnvEncoding]
+
+
+def control_roses(targets: Sequence[ControlRoses], path: Path) -> str:
+    """Figure 6: each target in red, each control run's closest solved environment in blue."""
+    shown = targets[:MAX_ROSES]
+    figure, lines, columns = _rose_grid(len(shown))
+    for i, target in enumerate(shown):
+        ax = _rose_axis(figure, lines, columns, i, target.title)
+        _rose(ax, [target.target], "tab:red", 0.3)
+        _rose(ax, target.closest, "tab:blue", 0.15)
+    figure.suptitle(f"red: POET's target; blue: each control run's closest solved\n{_rose_key()}", fontsize=8)
+    return _save(figure, path)
+
+
+# ------------------------------------------------------------------ the paper's comparisons
+
+
+def _boxes_with_points(ax, groups: Sequence[tuple[str, Sequence[float]]]) -> None:
+    """A box per group (median, quartiles, range) with every value drawn over it, jittered."""
+    data = [list(values) for _, values in groups]
+    positions = list(range(1, len(groups) + 1))
+    filled = [(x, values) for x, values in zip(positions, data) if values]
+    if filled:
+        ax.boxplot(
+            [values for _, values in filled],
+            positions=[x for x, _ in filled],
+            widths=0.5,
+            whis=(0, 100),
+            medianprops={"color": "tab:red"},
+        )
+    jitter = np.random.default_rng(0)  # the same picture every time; the offsets carry no data
+    for x, values in filled:
+        ax.plot(x + jitter.uniform(-0.12, 0.12, len(values)), values, "o", color="tab:blue", alpha=0.6)
+    ax.set_xticks(positions, [label for label, _ in groups], fontsize=8)
+    ax.set_xlim(0.4, len(groups) + 0.6)
+    ax.grid(axis="y", alpha=0.3)
+
+
+def es_alone_scores(targets: Sequence[tuple[str, Sequence[float], float | None]], path: Path) -> str:
+    """Figure 3/4: per target, the ES-alone runs' final scores (box and points) and POET's score."""
+    figure = Figure(figsize=(max(4.0, 1.6 * len(targets) + 2.0), 4.2), layout="constrained")
+    ax = figure.add_subplot()
+    _boxes_with_points(ax, [(label, scores) for label, scores, _ in targets])
+    for x, (_, _, poet) in enumerate(targets, start=1):
+        if poet is not None:
+            ax.plot([x], [poet], "D", color="tab:red", markersize=8)
+    ax.axhline(SOLVED_SCORE, color="gray", linewidth=0.8, linestyle=":")
+    ax.set_ylabel("score")
+    ax.legend(handles=_score_legend(), fontsize="small", loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    return _save(figure, path)
+
+
+def _score_legend() -> list[Line2D]:
+    return [
+        Line2D([], [], color="tab:blue", marker="o", linestyle="", label="ES alone (final score)"),
+        Line2D([], [], color="tab:red", marker="D", linestyle="", label="POET's agent"),
+        Line2D([], [], color="gray", linestyle=":", label=f"solved ({SOLVED_SCORE:g})"),
+    ]
+
+
+def distances_by_class(groups: Sequence[tuple[str, Sequence[float]]], path: Path) -> str:
+    """Figure 7: the direct-path control's distances to its targets, by the target's class."""
+    figure = Figure(figsize=(6.5, 4.0), layout="constrained")
+    ax = figure.add_subplot()
+    _boxes_with_points(ax, groups)
+    ax.set_ylabel("normalized distance: closest solved to target")
+    ax.set_ylim(bottom=0)
+    return _save(figure, path)
+
+
+def class_percentages(
+    groups: Sequence[tuple[str, Sequence[Sequence[float]]]], classes: Sequence[str], path: Path
+) -> str:
+    """Figure 10: per class, each group's mean share of its runs' solved environments (bars, runs' range)."""
+    figure = Figure(figsize=(7.5, 4.0), layout="constrained")
+    ax = figure.add_subplot()
+    width = 0.8 / max(len(groups), 1)
+    for i, (label, runs) in enumerate(groups):
+        if not runs:
+            continue
+        shares = np.array(runs, dtype=float)
+        mean = shares.mean(axis=0)
+        errors = [mean - shares.min(axis=0), shares.max(axis=0) - mean]
+        x = np.arange(len(classes)) + (i - (len(groups) - 1) / 2) * width
+        ax.bar(x, mean, width, yerr=errors, capsize=4, color=f"C{i}", label=f"{label} ({len(runs)} runs)")
+    ax.set_xticks(np.arange(len(classes)), classes, fontsize=8)
+    ax.set_ylabel("% of the run's solved environments")
+    ax.set_ylim(0, 100)
+    ax.grid(axis="y", alpha=0.3)
+    ax.legend(fontsize="small")
     return _save(figure, path)
 
 
