@@ -2,6 +2,7 @@
 
     poet status --db run.sqlite [--json]
     poet report --db run.sqlite --out report/ [--eval-suite S] [--eval-seeds N] [--max-solved N]
+    poet report --db a.sqlite --db b.sqlite ... [--experiment es.sqlite ...] --out report/
     poet render --db run.sqlite --env ID [--iteration N] --out walk.gif
     poet render --agent agent.npz --out walk.mp4
     poet render --db run.sqlite --active [--iteration N] --out pairs.mp4
@@ -79,32 +80,47 @@ def _report_parser(commands) -> None:
 
     p = commands.add_parser(
         "report",
-        help="an HTML page with plots (opens from disk, no server)",
-        description="Writes OUT/index.html and its images: score curves over the reproduction threshold "
-        "and the minimal criterion, the environment tree with transfers, rose plots of solved environments "
-        "(Figure 5), the solved environments' agents walking (animated GIFs) and on an eval suite (a table, "
-        "and eval.csv), Table 2 difficulty counts, transfer statistics (4.3), a picture of every whole "
-        "course, config and throughput.",
+        help="an HTML page with plots (opens from disk, no server): of one run, or of several runs "
+        "and the control experiments",
+        description="With one --db: writes OUT/index.html and its images: score curves over the "
+        "reproduction threshold and the minimal criterion, the environment tree with transfers, rose plots "
+        "of solved environments (Figure 5), the solved environments' agents walking (animated GIFs) and on "
+        "an eval suite (a table, and eval.csv), Table 2 difficulty counts, transfer statistics (4.3), a "
+        "picture of every whole course, config and throughput. With several --db, or any --experiment: "
+        "the paper's comparisons instead: every run and the spread of its group (POET, POET without "
+        "transfer), coverage and difficulty classes (Figure 10), ES alone against POET (Figures 3-4), the "
+        "direct-path control (Figures 6-7), with their significance tests.",
     )
-    _db(p)
+    p.add_argument(
+        "--db",
+        action="append",
+        default=[],
+        type=Path,
+        help="a POET run's SQLite file (repeat for several runs)",
+    )
+    p.add_argument(
+        "--experiment",
+        action="append",
+        default=[],
+        type=Path,
+        help="an experiment database of poet-coordinator --experiment (es-alone or direct-path; repeat)",
+    )
     p.add_argument("--out", required=True, type=Path, help="folder for index.html and its images")
     p.add_argument(
         "--eval-suite",
         choices=[*suites.SUITES, "none"],
-        default=suites.DEFAULT_SUITE,
-        help="the suite the solved agents are scored on (see poet eval; default full; none: no evaluation)",
+        help="one run's report: the suite the solved agents are scored on (see poet eval; default "
+        f"{suites.DEFAULT_SUITE}; none: no evaluation)",
     )
     p.add_argument(
         "--eval-seeds",
         type=_int_at_least(1),
-        default=1,
-        help="seeds 0..N-1 per test of the suite (default 1)",
+        help="one run's report: seeds 0..N-1 per test of the suite (default 1)",
     )
     p.add_argument(
         "--max-solved",
         type=_int_at_least(0),
-        default=DEFAULT_MAX_SOLVED,
-        help="solved environments shown walking and evaluated, most difficult first "
+        help="one run's report: solved environments shown walking and evaluated, most difficult first "
         f"(default {DEFAULT_MAX_SOLVED})",
     )
 
@@ -253,10 +269,26 @@ def _status(args: argparse.Namespace) -> str:
 
 
 def _report(args: argparse.Namespace) -> str:
+    from analysis import suites
+    from analysis.paper.experiment_db import is_experiment_db
+    from analysis.paper.report import write_experiments_report
     from analysis.report import write_report
 
-    suite = None if args.eval_suite == "none" else args.eval_suite
-    return f"wrote {write_report(args.db, args.out, suite, args.eval_seeds, args.max_solved)}"
+    for db in args.db:
+        if is_experiment_db(db):
+            raise AnalysisError(f"{db}: is an experiment database: give it with --experiment, not --db")
+    if len(args.db) == 1 and not args.experiment:
+        suite = args.eval_suite or suites.DEFAULT_SUITE
+        seeds, most = args.eval_seeds or 1, DEFAULT_MAX_SOLVED if args.max_solved is None else args.max_solved
+        return f"wrote {write_report(args.db[0], args.out, None if suite == 'none' else suite, seeds, most)}"
+    if not args.db and not args.experiment:
+        raise AnalysisError("give --db (a POET run) or --experiment (an experiment database)")
+    if (args.eval_suite, args.eval_seeds, args.max_solved) != (None, None, None):
+        raise AnalysisError(
+            "--eval-suite, --eval-seeds and --max-solved belong to the report of one run (one --db, "
+            "no --experiment)"
+        )
+    return f"wrote {write_experiments_report(args.db, args.experiment, args.out)}"
 
 
 def _check_agent_source(args: argparse.Namespace) -> None:
