@@ -7,8 +7,10 @@ its progress lines, so a test acts at a known point of the run without sleeping.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
+import sqlite3
 import subprocess
 import sys
 from pathlib import Path
@@ -110,6 +112,16 @@ def next_iteration(proc: subprocess.Popen, at_least: int) -> int:
         if match and int(match.group(1)) >= at_least:
             return int(match.group(1))
     pytest.fail(f"the coordinator ended (exit {proc.wait()}) before iteration {at_least}")
+
+
+def copy_run(db: Path, copy: Path, change: str | None = None) -> Path:
+    """A consistent copy of a run (SQLite's backup), with the SQL ``change`` (statements) applied."""
+    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as source:
+        with contextlib.closing(sqlite3.connect(copy)) as target:
+            source.backup(target)
+            if change:
+                target.executescript(change)
+    return copy
 
 
 def digest(db: Path) -> str:

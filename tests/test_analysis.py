@@ -9,7 +9,6 @@ loader snippet documented in ``analysis.export``.
 
 from __future__ import annotations
 
-import contextlib
 import html
 import importlib.util
 import json
@@ -19,7 +18,6 @@ import re
 import shlex
 import shutil
 import signal
-import sqlite3
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -33,6 +31,7 @@ import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from PIL import Image, ImageSequence
 from poet_command import csv_rows, poet
+from small_run import copy_run
 
 from analysis import plots, suites
 from analysis import render as render_module
@@ -220,23 +219,12 @@ def test_report_made_while_the_run_was_going(run: Run) -> None:
         assert_real_png(run.live_report / name)
 
 
-def _copy_run(db: Path, copy: Path, change: str | None = None) -> Path:
-    """A consistent copy of the run (SQLite's backup), with ``change`` applied to it."""
-    with contextlib.closing(sqlite3.connect(f"file:{db}?mode=ro", uri=True)) as source:
-        with contextlib.closing(sqlite3.connect(copy)) as target:
-            source.backup(target)
-            if change:
-                target.execute(change)
-                target.commit()
-    return copy
-
-
 SOLVED_ENV = 2
 
 
 def _solved_copy(run: Run, folder: Path) -> Path:
     """A copy of the run in which env 2 is solved at every recorded iteration."""
-    return _copy_run(
+    return copy_run(
         run.db,
         folder / "solved.sqlite",
         f"UPDATE scores SET score = 300.0, reached_end = 1 WHERE env_id = {SOLVED_ENV}",
@@ -322,8 +310,8 @@ def test_rose_plot_vertices_are_normalised_by_table_1_maxima(tmp_path: Path) -> 
         EnvEncoding(stump_height=(0.4, 2.6)),
     ]
     envs = [EnvSummary(i, e, 1, None, 0, None, None, [(0, 300.0)], 0) for i, e in enumerate(encodings)]
-    np.testing.assert_allclose(plots.rose_values(envs[0]), [0.5, 0.2, 0.7, 0.2, 0.6])
-    np.testing.assert_allclose(plots.rose_values(envs[1]), [0.0, 0.0, 0.0, 0.08, 0.52])
+    np.testing.assert_allclose(plots.rose_values(envs[0].encoding), [0.5, 0.2, 0.7, 0.2, 0.6])
+    np.testing.assert_allclose(plots.rose_values(envs[1].encoding), [0.0, 0.0, 0.0, 0.08, 0.52])
     assert_real_png(tmp_path / plots.rose_plots(envs, tmp_path / "roses.png"))
 
 
@@ -372,7 +360,7 @@ def test_a_course_picture_shows_the_whole_course_at_one_scale() -> None:
 
 
 def test_html_escapes_text_from_the_database(run: Run, tmp_path: Path) -> None:
-    hostile = _copy_run(run.db, tmp_path / "<b>&run.sqlite")
+    hostile = copy_run(run.db, tmp_path / "<b>&run.sqlite")
     assert poet("report", "--db", hostile, "--out", tmp_path / "report")[0] == 0
     page = (tmp_path / "report" / "index.html").read_text(encoding="utf-8")
     assert "<b>" not in page and "&lt;b&gt;&amp;run.sqlite" in page
