@@ -29,6 +29,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from paper_inputs import ControlRunRow, write_experiment
 from PIL import Image, ImageSequence
 from poet_command import csv_rows, poet
 from small_run import copy_run
@@ -874,24 +875,24 @@ def _browser_findings(chromium: str, page: Path, profile: Path) -> tuple[dict, s
     return json.loads(html.unescape(match[1])), result.stderr
 
 
-def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
-    """Every image loads, decodes to its file's own size, is shown, and fits the page; the page
-    has no horizontal scroll; every link resolves to a file that exists; nothing is logged as an
-    error.  (Which images the page lists and that they are real plots is checked without a
-    browser above.)"""
+def _chromium_or_skip() -> str:
     chromium = _chromium()
     if chromium is None:
         pytest.skip(
             "Chromium is not installed (Debian package 'chromium'): the page was not opened in a browser"
         )
-    report = tmp_path / "report"
-    solved = _solved_copy(run, tmp_path)
-    assert poet("report", "--db", solved, "--out", report)[0] == 0
+    return chromium
+
+
+def _check_in_browser(chromium: str, report: Path, profile: Path) -> tuple[str, dict]:
+    """Open ``report``'s page in headless Chromium: every image loads, decodes to its file's own size,
+    is shown, and fits the page; the page has no horizontal scroll; every link resolves to a file
+    that exists; nothing is logged as an error.  Returns the page and what the browser found."""
     page = (report / "index.html").read_text(encoding="utf-8")
     assert "<script" not in page  # the check below is the only script on the page
     checked = report / "browser-check.html"
     checked.write_text(page.replace("</body>", BROWSER_CHECK + "</body>"), encoding="utf-8")
-    found, log = _browser_findings(chromium, checked, tmp_path / "profile")
+    found, log = _browser_findings(chromium, checked, profile)
 
     images = found["images"]
     assert [image["src"] for image in images] == image_sources(page) and images
@@ -907,13 +908,25 @@ def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
     tops = [image["top"] for image in images]
     assert tops == sorted(tops)  # laid out in the page's order, one below another
     assert found["scrollWidth"] <= found["clientWidth"] <= WINDOW[0]  # no horizontal scrolling
-    assert found["title"] == f"POET run report: {Path(solved).name}"
     assert found["links"] == [urljoin(checked.as_uri(), link) for link in link_targets(page)]
     for link in found["links"]:  # the report is a folder to copy around: links stay inside it
         target = urlparse(link)
         assert target.scheme == "file" and Path(unquote(target.path)).is_relative_to(report), link
         assert Path(unquote(target.path)).exists(), link
     assert console_errors(log) == []
+    return page, found
+
+
+def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
+    """The run's page in a browser (``_check_in_browser``).  (Which images the page lists and that
+    they are real plots is checked without a browser above.)"""
+    chromium = _chromium_or_skip()
+    report = tmp_path / "report"
+    solved = _solved_copy(run, tmp_path)
+    assert poet("report", "--db", solved, "--out", report)[0] == 0
+    page, found = _check_in_browser(chromium, report, tmp_path / "profile")
+    images = found["images"]
+    assert found["title"] == f"POET run report: {Path(solved).name}"
     # The report's parts: walks, the eval table, thresholds, every course whole.
     shown = {image["src"] for image in images}
     assert f"walk-{SOLVED_ENV}.gif" in shown and "scores.png" in shown
@@ -923,3 +936,30 @@ def test_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
     assert "reproduction threshold" in page and "minimal criterion [" in page
     (env_count,) = _query(run.db, "SELECT COUNT(*) FROM environments")[0]
     assert all(f'id="course-{i}"' in page and f"course-{i}.png" in shown for i in range(env_count))
+
+
+def test_experiments_report_page_in_headless_chromium(run: Run, tmp_path: Path) -> None:
+    """The page over several runs and experiments in a browser, with the paper's sections and figures."""
+    chromium = _chromium_or_skip()
+    target = EnvEncoding(roughness=5.0, gap_width=(0.0, 8.0))  # very challenging
+    es = write_experiment(
+        tmp_path / "es.sqlite", "es-alone", target, [ControlRunRow(s) for s in (1.0, 2.0, 4.0)]
+    )
+    closest = [ControlRunRow(50.0, EnvEncoding(roughness=1.0), d, False, 2) for d in (0.3, 0.4)]
+    dp = write_experiment(tmp_path / "dp.sqlite", "direct-path", target, closest)
+    report = tmp_path / "report"
+    runs = ("--db", run.db, "--db", _solved_copy(run, tmp_path))
+    assert poet("report", *runs, "--experiment", es, "--experiment", dp, "--out", report)[0] == 0
+    page, found = _check_in_browser(chromium, report, tmp_path / "profile")
+    assert found["title"] == "POET experiments report"
+    assert {image["src"] for image in found["images"]} == {
+        "classes.png", "es-alone.png", "control-roses.png", "distances.png"
+    }  # fmt: skip
+    for heading in (
+        "POET runs",
+        "Coverage and difficulty: POET against POET without transfer (Figure 10)",
+        "ES alone against POET (Figures 3 and 4)",
+        "Direct-path control against POET (Figure 6)",
+    ):
+        assert f"<h2>{heading}</h2>" in page, heading
+    assert "<h3>Distances by the target's difficulty class (Figure 7)</h3>" in page
