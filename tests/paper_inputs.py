@@ -39,6 +39,7 @@ class ControlRunRow:
     closest_distance: float | None = None
     reached_target: bool = False
     path_solved: int = 0  # direct-path: curriculum environments solved (one more is started, unsolved)
+    finished: bool = True
 
 
 def _encoding_json(encoding: EnvEncoding | None) -> str | None:
@@ -77,8 +78,8 @@ def _write_run(
     if "control_runs" not in omit:
         conn.execute(
             "INSERT INTO control_runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (index, 100 + index, 1000, 1, run.final_score + 1.0, run.final_score, _encoding_json(run.closest),
-             run.closest_distance, int(run.reached_target)),
+            (index, 100 + index, 1000, int(run.finished), run.final_score + 1.0, run.final_score,
+             _encoding_json(run.closest), run.closest_distance, int(run.reached_target)),
         )  # fmt: skip
     if "control_scores" not in omit:
         conn.execute("INSERT INTO control_scores VALUES (?, ?, ?, ?)", (index, 999, 0, run.final_score))

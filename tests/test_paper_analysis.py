@@ -187,12 +187,14 @@ TARGET = C
 
 
 def _es_alone(folder: Path, **options) -> Path:
-    runs = [ControlRunRow(1.0), ControlRunRow(2.0), ControlRunRow(3.0)]
+    # The fourth run is still within its budget: listed, but in no statistic.
+    runs = [ControlRunRow(1.0), ControlRunRow(2.0), ControlRunRow(3.0), ControlRunRow(500.0, finished=False)]
     return write_experiment(folder / "es.sqlite", "es-alone", TARGET, runs, poet_score=4.0, **options)
 
 
 def _direct_path(folder: Path, name: str, target: EnvEncoding, distances: list[float], **options) -> Path:
-    runs = [ControlRunRow(50.0, A, d, False, 2) for d in distances]
+    unfinished = ControlRunRow(50.0, FLAT, 0.9, False, 1, finished=False)  # listed, in no statistic
+    runs = [*(ControlRunRow(50.0, A, d, False, 2) for d in distances), unfinished]
     return write_experiment(folder / name, "direct-path", target, runs, **options)
 
 
@@ -201,11 +203,13 @@ def test_an_experiment_database_reads_as_written(tmp_path: Path) -> None:
     assert (es.kind, es.target, es.poet_score, es.budget_es_steps, es.label) == (
         "es-alone", C, 4.0, 1000, "poet-run.sqlite env 7",
     )  # fmt: skip
-    assert [run.final_score for run in es.runs] == [1.0, 2.0, 3.0] and es.runs[0].best_score == 2.0
+    assert [run.final_score for run in es.runs] == [1.0, 2.0, 3.0, 500.0] and es.runs[0].best_score == 2.0
+    assert [run.final_score for run in es.finished] == [1.0, 2.0, 3.0]
     dp = read_experiment(_direct_path(tmp_path, "dp.sqlite", B, [0.1, 0.2]))
-    assert [(run.closest, run.closest_distance, run.path_solved) for run in dp.runs] == [
-        (A, 0.1, 2),
-        (A, 0.2, 2),
+    assert [(run.closest, run.closest_distance, run.path_solved, run.finished) for run in dp.runs] == [
+        (A, 0.1, 2, True),
+        (A, 0.2, 2, True),
+        (FLAT, 0.9, 1, False),
     ]
     assert is_experiment_db(tmp_path / "es.sqlite") and not is_experiment_db(tmp_path / "missing.sqlite")
 
@@ -306,14 +310,12 @@ def test_the_report_shows_each_run_the_groups_spread_and_the_tests(tmp_path: Pat
     assert "n too small: a group is empty (n = 6000 and 0)" in text  # 2 POET runs x 3,000 samples
     # ES alone: final scores [1, 2, 3] against POET's 4 (the closed form above) and against 230.
     es = _cells(text, "poet-run.sqlite env 7")
-    assert es[2:5] == ["4.0", "3", "0"] and es[5:7] == ["2.0 (sd 1.0, 1.0-3.0, n = 3)", "4.0"]
-    assert es[7] == "t = -3.46, p = 0.03709 (less, n = 3)"
+    assert es[2:6] == ["4.0", "4 (3 finished)", "1,000", "0"]  # the unfinished run's 500 counts nowhere
+    assert es[6:8] == ["2.0 (sd 1.0, 1.0-3.0, n = 3)", "4.0"]
+    assert es[8] == "t = -3.46, p = 0.03709 (less, n = 3)"
     t = (2.0 - 230.0) * math.sqrt(3)  # -394.9; the CDF with 2 degrees of freedom as above: 3.21e-6
-    assert (
-        es[8]
-        == f"t = -395, p = {0.5 + t / (2 * math.sqrt(2 + t * t)):.2e} (less, n = 3)"
-        == ("t = -395, p = 3.21e-06 (less, n = 3)")
-    )
+    p_230 = 0.5 + t / (2 * math.sqrt(2 + t * t))
+    assert es[9] == f"t = -395, p = {p_230:.2e} (less, n = 3)" == "t = -395, p = 3.21e-06 (less, n = 3)"
     # Direct path: distances by the target's class, tests against 0 and between classes (exact U).
     assert _cells(text, "challenging", table=1) == ["3", "0.200 (sd 0.100, 0.100-0.300, n = 3)",
                                                 _t_text([0.1, 0.2, 0.3])]  # fmt: skip

@@ -86,6 +86,11 @@ class Experiment:
     runs: tuple[ControlRun, ...]
 
     @property
+    def finished(self) -> tuple[ControlRun, ...]:
+        """The runs that are done (target solved or budget spent): the ones the statistics count."""
+        return tuple(run for run in self.runs if run.finished)
+
+    @property
     def label(self) -> str:
         """The target as the report names it, e.g. ``run.sqlite env 12``, or the file's name."""
         if self.target_env_id is None:

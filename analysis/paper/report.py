@@ -190,7 +190,7 @@ def _target_class(experiment: Experiment) -> str:
 
 
 def _final_scores(experiment: Experiment) -> list[float]:
-    return [run.final_score for run in experiment.runs if run.final_score is not None]
+    return [run.final_score for run in experiment.finished if run.final_score is not None]
 
 
 def _es_alone(experiments: Sequence[Experiment], out: Path) -> str:
@@ -200,7 +200,7 @@ def _es_alone(experiments: Sequence[Experiment], out: Path) -> str:
         return section(title, note("No es-alone experiment given (--experiment)."))
     rows = [_es_alone_row(e) for e in chosen]
     headers = (
-        "target", "genes", "class", "POET score", "ES runs", "reached target",
+        "target", "genes", "class", "POET score", "ES runs", "ES steps per run", "reached target",
         "final score: mean (sd, min-max, n)", "best score", "t-test: ES below POET",
         f"t-test: ES below {SOLVED_SCORE:g}",
     )  # fmt: skip
@@ -213,7 +213,8 @@ def _es_alone(experiments: Sequence[Experiment], out: Path) -> str:
         img(name, "ES-alone final scores against POET's score per target"),
         note(
             "Each ES run optimizes a fresh agent on the target alone; its final score is that of its "
-            "agent at the end of its budget. The paper's single-sample t-test assumes POET's distribution "
+            "agent at the end of its budget. Only finished runs count (a run still within its budget "
+            "is listed, not counted). The paper's single-sample t-test assumes POET's distribution "
             "is centred on its one score and asks whether the ES runs' mean is significantly lower "
             "(one-sided, alternative 'less'); the second test asks the same against the success "
             f"threshold {SOLVED_SCORE:g}."
@@ -223,14 +224,15 @@ def _es_alone(experiments: Sequence[Experiment], out: Path) -> str:
 
 def _es_alone_row(experiment: Experiment) -> tuple[object, ...]:
     scores = _final_scores(experiment)
-    best = [run.best_score for run in experiment.runs if run.best_score is not None]
+    best = [run.best_score for run in experiment.finished if run.best_score is not None]
     return (
         experiment.label,
-        genes_text(experiment.target),
+        f"{genes_text(experiment.target)} (seed {experiment.target_seed})",
         _target_class(experiment),
         "-" if experiment.poet_score is None else f"{experiment.poet_score:.1f}",
-        len(experiment.runs),
-        sum(run.reached_target for run in experiment.runs),
+        _run_count(experiment),
+        experiment.budget_es_steps,
+        sum(run.reached_target for run in experiment.finished),
         spread(scores).text(),
         f"{max(best):.1f}" if best else "-",
         one_sample_t(scores, experiment.poet_score, "less").text(),
@@ -239,7 +241,11 @@ def _es_alone_row(experiment: Experiment) -> tuple[object, ...]:
 
 
 def _distances(experiment: Experiment) -> list[float]:
-    return [run.closest_distance for run in experiment.runs if run.closest_distance is not None]
+    return [run.closest_distance for run in experiment.finished if run.closest_distance is not None]
+
+
+def _run_count(experiment: Experiment) -> str:
+    return f"{len(experiment.runs)} ({len(experiment.finished)} finished)"
 
 
 def _direct_path(experiments: Sequence[Experiment], out: Path) -> str:
@@ -252,7 +258,7 @@ def _direct_path(experiments: Sequence[Experiment], out: Path) -> str:
         return section(title, note("No direct-path experiment given (--experiment)."))
     roses = [
         plots.ControlRoses(
-            f"{e.label}\n{_target_class(e)}", e.target, [run.closest for run in e.runs if run.closest]
+            f"{e.label}\n{_target_class(e)}", e.target, [run.closest for run in e.finished if run.closest]
         )
         for e in chosen
     ]
@@ -260,17 +266,18 @@ def _direct_path(experiments: Sequence[Experiment], out: Path) -> str:
     rows = [
         (
             e.label,
-            genes_text(e.target),
+            f"{genes_text(e.target)} (seed {e.target_seed})",
             _target_class(e),
-            len(e.runs),
-            sum(run.reached_target for run in e.runs),
-            spread([run.path_solved for run in e.runs]).text(),
+            _run_count(e),
+            e.budget_es_steps,
+            sum(run.reached_target for run in e.finished),
+            spread([run.path_solved for run in e.finished]).text(),
             spread(_distances(e)).text(3),
         )
         for e in chosen
     ]
     headers = (
-        "target", "genes", "class", "control runs", "reached target",
+        "target", "genes", "class", "control runs", "ES steps per run", "reached target",
         "curriculum envs solved: mean (sd, min-max, n)", "distance closest-target: mean (sd, min-max, n)",
     )  # fmt: skip
     return section(
@@ -312,7 +319,7 @@ def _distance_classes(chosen: Sequence[Experiment], out: Path) -> str:
                 "sqrt(5)) from the closest-to-target environment a control run solved to the target. "
                 "One-sample t-tests against 0 (one-sided, alternative 'greater'); Mann-Whitney U of the "
                 "harder class's distances against the easier's (one-sided, alternative 'greater'). Targets "
-                "below challenging are in the table above but in no class here."
+                "below challenging are in the table above but in no class here; only finished runs count."
             ),
         ]
     )
