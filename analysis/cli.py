@@ -269,18 +269,30 @@ def _status(args: argparse.Namespace) -> str:
 
 
 def _report(args: argparse.Namespace) -> str:
-    from analysis import suites
+    """One run's report for one --db alone; else the report over runs and experiments."""
     from analysis.paper.experiment_db import is_experiment_db
-    from analysis.paper.report import write_experiments_report
-    from analysis.report import write_report
 
     for db in args.db:
         if is_experiment_db(db):
             raise AnalysisError(f"{db}: is an experiment database: give it with --experiment, not --db")
     if len(args.db) == 1 and not args.experiment:
-        suite = args.eval_suite or suites.DEFAULT_SUITE
-        seeds, most = args.eval_seeds or 1, DEFAULT_MAX_SOLVED if args.max_solved is None else args.max_solved
-        return f"wrote {write_report(args.db[0], args.out, None if suite == 'none' else suite, seeds, most)}"
+        return _run_report(args)
+    return _experiments_report(args)
+
+
+def _run_report(args: argparse.Namespace) -> str:
+    from analysis import suites
+    from analysis.report import write_report
+
+    suite = args.eval_suite or suites.DEFAULT_SUITE
+    seeds = args.eval_seeds or 1
+    most = DEFAULT_MAX_SOLVED if args.max_solved is None else args.max_solved
+    return f"wrote {write_report(args.db[0], args.out, None if suite == 'none' else suite, seeds, most)}"
+
+
+def _experiments_report(args: argparse.Namespace) -> str:
+    from analysis.paper.report import write_experiments_report
+
     if not args.db and not args.experiment:
         raise AnalysisError("give --db (a POET run) or --experiment (an experiment database)")
     if (args.eval_suite, args.eval_seeds, args.max_solved) != (None, None, None):

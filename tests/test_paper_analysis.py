@@ -80,7 +80,6 @@ def test_coverage_sums_each_samples_distance_to_the_nearest_solved_challenging_e
     # C -> A: gap top and stump top, each 1: sqrt(2)/sqrt(5) = 0.63246.  Sum 1.07967.
     np.testing.assert_allclose(cov.per_sample, [0.0, 1 / SQRT5, math.sqrt(2) / SQRT5])
     assert cov.total == pytest.approx(1.07967, abs=1e-5)
-    assert cov.class_total("very challenging") == pytest.approx(1 / SQRT5)
     # Once B is solved too: A 0, B 0, C -> B: the stump's top, 1/sqrt(5).  Better covered: lower.
     solved_b = coverage([*envs[:2], env(2, B, True)], HAND_SAMPLES)
     assert solved_b.total == pytest.approx(1 / SQRT5) and solved_b.total < cov.total

@@ -112,9 +112,6 @@ class Coverage:
             else float(sum(float(np.sum(self.nearest[c])) for c in COVERED_CLASSES))
         )
 
-    def class_total(self, name: str) -> float | None:
-        return None if self.nearest is None else float(np.sum(self.nearest[name]))
-
 
 def coverage(envs: Sequence[EnvSummary], samples: dict[str, Sequence[EnvEncoding]] | None = None) -> Coverage:
     """The coverage of a run's environments over ``samples`` (default: ``class_samples()``)."""

@@ -83,10 +83,6 @@ def _groups(runs: Sequence[ReportedRun]) -> dict[str, list[ReportedRun]]:
     return groups
 
 
-def _distance(value: float | None) -> str:
-    return "-" if value is None else f"{value:.3f}"
-
-
 def _coverage_text(cov: Coverage) -> str:
     return "undefined: no challenging env solved" if cov.total is None else f"{cov.total:.1f}"
 
