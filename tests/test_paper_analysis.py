@@ -245,6 +245,10 @@ BAD_EXPERIMENTS = {
         lambda d: _damage(_es_alone(d), "UPDATE experiment SET target_encoding = '{\"roughness\": -1}'"),
         "experiment.target_encoding is not an environment encoding (roughness: must not be negative",
     ),
+    "no target": (
+        lambda d: _damage(_es_alone(d), "UPDATE experiment SET target_encoding = NULL"),
+        "experiment.target_encoding is empty: the experiment has no target",
+    ),
     "not sqlite": (lambda d: _text_file(d), "not an SQLite database"),
     "no experiment table": (
         lambda d: _es_alone(d, omit=("experiment",)),

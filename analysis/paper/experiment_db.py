@@ -171,12 +171,15 @@ def read_experiment(path: Path) -> Experiment:
         if head["kind"] == "direct-path":
             _check_tables(conn, path, ("path_envs",))
         runs = _control_runs(conn, path, head["kind"])
+    target = _encoding(path, "experiment.target_encoding", head["target_encoding"])
+    if target is None:
+        raise AnalysisError(f"{path}: experiment.target_encoding is empty: the experiment has no target")
     return Experiment(
         path=path,
         kind=head["kind"],
         target_db=head["target_db"],
         target_env_id=head["target_env_id"],
-        target=_encoding(path, "experiment.target_encoding", head["target_encoding"]),
+        target=target,
         target_seed=head["target_seed"],
         poet_score=head["poet_score"],
         budget_es_steps=head["budget_es_steps"],
