@@ -17,9 +17,13 @@ before and right after the service runs and averaged, because this machine's spe
 drifts; each service run is timed after its workers have connected and loaded the
 noise table.  ``efficiency_vs_parallel`` divides by what 2 processes deliver side by
 side (each running half the jobs alone, their rates added) instead: the bound when the
-machine's two cores do not run two processes at full speed each.
+machine's two cores do not run two processes at full speed each.  ``--rounds N`` repeats
+the whole measurement (bound, side by side, service, bound) N times and reports the
+medians of each round's ratios, and the local ratios of every round: on a shared machine
+one round can fall into a slow spell of its host.
 
-    python -m benchmarks.service_efficiency [--jobs 96] [--max-steps 400] [--ways local auth tls auth_verify]
+    python -m benchmarks.service_efficiency [--jobs 96] [--max-steps 400] [--rounds 1]
+        [--ways local auth tls auth_verify]
 """
 
 from __future__ import annotations
@@ -153,47 +157,68 @@ def _ways(directory: Path) -> list[tuple]:
     ]
 
 
+def one_round(args: argparse.Namespace, table: NoiseTable, cache_dir: str) -> dict[str, float]:
+    """One round: the single-process bound, 2 side by side, each way through the service, the bound again."""
+    theta = initial_parameters(0)
+    offsets = draw_offsets(StableRandom(1), args.jobs * PAIRS_PER_JOB, table.size)
+    before = single_process(theta, offsets, table, args.max_steps)
+    figures = {"parallel": parallel_capacity(theta, offsets, table, cache_dir, args.max_steps)}
+    for way in [way for way in _ways(Path(cache_dir)) if way[0] in args.ways]:
+        figures[way[0]], figures[f"checks_{way[0]}"] = through_service(
+            theta, offsets, table, args.max_steps, Path(cache_dir), way
+        )
+    after = single_process(theta, offsets, table, args.max_steps)
+    figures.update(before=before, after=after, alone=(before + after) / 2)
+    return figures
+
+
+def _median(rounds: list[dict[str, float]], key: str) -> float:
+    return float(np.median([figures[key] for figures in rounds]))
+
+
+def summary(args: argparse.Namespace, rounds: list[dict[str, float]]) -> dict:
+    """Medians over the rounds, and each round's local ratios: the machine's speed drifts between
+    rounds, so each round's service rate is divided by the bounds measured in that round."""
+    ways = [way for way in WAYS if way in args.ways]
+    out = {
+        "benchmark": "service_efficiency",
+        "jobs": args.jobs,
+        "episodes": args.jobs * PAIRS_PER_JOB * 2,
+        "max_steps": args.max_steps,
+        "rounds": len(rounds),
+        "single_process_episodes_per_s": round(_median(rounds, "alone"), 1),
+        "single_process_before_after": [[round(r["before"], 1), round(r["after"], 1)] for r in rounds],
+        "parallel_episodes_per_s": round(_median(rounds, "parallel"), 1),
+        "workers": WORKERS,
+    }
+    for way in ways:
+        efficiency = [r[way] / (WORKERS * r["alone"]) for r in rounds]
+        vs_parallel = [r[way] / r["parallel"] for r in rounds]
+        out[f"service_episodes_per_s_{way}"] = round(_median(rounds, way), 1)
+        out[f"efficiency_{way}"] = round(float(np.median(efficiency)), 3)
+        out[f"efficiency_vs_parallel_{way}"] = round(float(np.median(vs_parallel)), 3)
+        if way == "local":
+            out["efficiency"] = out["efficiency_local"]
+            out["efficiency_local_rounds"] = [round(e, 3) for e in efficiency]
+            out["efficiency_vs_parallel_local_rounds"] = [round(e, 3) for e in vs_parallel]
+    if "auth_verify" in ways:
+        out["checks_auth_verify"] = int(_median(rounds, "checks_auth_verify"))
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=96, help="mirrored jobs of 4 pairs each")
     parser.add_argument("--max-steps", type=int, default=400, help="episode step limit")
     parser.add_argument("--ways", nargs="+", default=list(WAYS), choices=WAYS, help="ways of connecting")
+    parser.add_argument("--rounds", type=int, default=1, help="rounds of bound, service, bound (medians)")
     args = parser.parse_args()
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     with tempfile.TemporaryDirectory() as cache_dir:
         table = NoiseTable.open(seed=0, size=2**22, cache_dir=cache_dir)
-        theta = initial_parameters(0)
-        offsets = draw_offsets(StableRandom(1), args.jobs * PAIRS_PER_JOB, table.size)
-        before = single_process(theta, offsets, table, args.max_steps)
-        parallel = parallel_capacity(theta, offsets, table, cache_dir, args.max_steps)
-        rates, checks = {}, {}
-        for way in [way for way in _ways(Path(cache_dir)) if way[0] in args.ways]:
-            rates[way[0]], checks[way[0]] = through_service(
-                theta, offsets, table, args.max_steps, Path(cache_dir), way
-            )
-        after = single_process(theta, offsets, table, args.max_steps)
-    alone = (before + after) / 2
-    print(
-        json.dumps(
-            {
-                "benchmark": "service_efficiency",
-                "jobs": args.jobs,
-                "episodes": args.jobs * PAIRS_PER_JOB * 2,
-                "max_steps": args.max_steps,
-                "single_process_episodes_per_s": round(alone, 1),
-                "single_process_before_after": [round(before, 1), round(after, 1)],
-                "parallel_episodes_per_s": round(parallel, 1),
-                **{f"service_episodes_per_s_{name}": round(rate, 1) for name, rate in rates.items()},
-                "workers": WORKERS,
-                **({"checks_auth_verify": checks["auth_verify"]} if "auth_verify" in checks else {}),
-                **{f"efficiency_{name}": round(rate / (WORKERS * alone), 3) for name, rate in rates.items()},
-                **({"efficiency": round(rates["local"] / (WORKERS * alone), 3)} if "local" in rates else {}),
-                **{
-                    f"efficiency_vs_parallel_{name}": round(rate / parallel, 3)
-                    for name, rate in rates.items()
-                },
-            }
-        )
-    )
+        rounds = [one_round(args, table, cache_dir) for _ in range(args.rounds)]
+    print(json.dumps(summary(args, rounds)))
 
 
 if __name__ == "__main__":

@@ -96,10 +96,19 @@ Settings = list[tuple[str, object]]
 
 
 def _base_settings(mode: str) -> Settings:
+    """Settings of every session, either side.
+
+    Shared memory off: with it on, the router takes a counter of a fixed shared segment
+    for every session it accepts, and refused every session after about 350 of them
+    ("No available SHM counters"; measured with ``benchmarks.worker_scaling``, 500
+    stand-ins on loopback: 352 admitted, 500 in 5 s without); our messages are small, so
+    copying them costs nothing worth a host-local channel that bypasses the router.
+    """
     return [
         ("mode", mode),
         ("scouting/multicast/enabled", False),
         ("transport/link/tx/lease", LINK_LEASE_MS),
+        ("transport/shared_memory/enabled", False),
     ]
 
 

@@ -418,3 +418,17 @@ def test_a_worker_computing_episodes_differently_is_refused(service: RolloutServ
         refused = peer.hello("w-other-cpu", service.package, fingerprint="b" * 32)
         assert not refused.accepted and "rollout fingerprint: worker bbbb" in refused.reason
         assert peer.hello("w-same", service.package, fingerprint="a" * 32).accepted
+
+
+def test_hundreds_of_sessions_are_admitted(service: RolloutService) -> None:
+    """400 workers, each its own Zenoh session: with Zenoh's shared memory on, the router took a
+    counter of one fixed segment per session and refused every session after about 350."""
+    peers: list[Peer] = []
+    try:
+        for _ in range(400):
+            peers.append(Peer(service.listen, OPTIONS, NS))  # raises once the router refuses sessions
+        replies = [peer.hello(f"w{i}", service.package) for i, peer in enumerate(peers)]
+        assert all(reply.accepted for reply in replies) and service.worker_count == 400
+    finally:
+        for peer in peers:
+            peer.close()
