@@ -71,6 +71,8 @@ _HELP = {
     "obstacles": "obstacle types that may appear: any of roughness,stump,gap,stairs",
     "mutated_types": "obstacle types a child mutates: 'some' (each with probability 1/2, the paper) "
     "or 'all' (the authors' code)",
+    "transfer": "'on' (POET) or 'off' (the paper's POET without transfer: no transfer round, and a "
+    "child keeps its parent's agent)",
     "learning_rate": "ES (Adam) initial learning rate",
     "learning_rate_decay": "learning-rate decay per step",
     "learning_rate_floor": "lowest learning rate",

@@ -23,6 +23,8 @@ from coordinator.environments import MUTATED_TYPES, parse_obstacles
 from coordinator.es import ESConfig
 from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 
+TRANSFER_MODES = ("on", "off")
+
 
 class ConfigError(ValueError):
     """A configuration value or file that is not valid; the message names it."""
@@ -47,6 +49,9 @@ class PoetConfig:
     # The paper's multi-obstacle experiments (§4.3, Table 2, Figure 5): no stairs.
     obstacles: str = "roughness,stump,gap"
     mutated_types: str = "some"
+    # "off": the paper's "POET without transfer" control (no transfer round; a child keeps its
+    # parent's agent).  Runs stored before this setting read as "on", which is how they ran.
+    transfer: str = "on"
     # The ES settings' defaults are ESConfig's (the paper's), stated once there.
     learning_rate: float = ESConfig.learning_rate
     learning_rate_decay: float = ESConfig.learning_rate_decay
@@ -105,6 +110,10 @@ class PoetConfig:
             raise ConfigError(
                 f"--mutated-types: must be one of {', '.join(MUTATED_TYPES)}, got {self.mutated_types!r}"
             )
+        if self.transfer not in TRANSFER_MODES:
+            raise ConfigError(
+                f"--transfer: must be one of {', '.join(TRANSFER_MODES)}, got {self.transfer!r}"
+            )
         try:
             # Canonical order, so that "gap,stump" and "stump,gap" are the same run.
             object.__setattr__(self, "obstacles", str(parse_obstacles(self.obstacles)))
@@ -147,7 +156,8 @@ class PoetConfig:
 
 # Settings added since runs were first stored, each with what a run stored before it did.
 # Such a run would not go on as it began, so resuming it needs --override-config (cli.py);
-# readers (status, report) show it with the setting's default.
+# readers (status, report) show it with the setting's default.  A setting whose default is how
+# older runs behaved (``transfer``) is not listed: such a run resumes unchanged.
 ADDED_SETTINGS: dict[str, str] = {
     "mutated_types": "its children mutated genes, not obstacle types, each interval end by -step, 0 "
     "or +step; novelty counted raw gene values; a child's transfer test proposed an Adam step",

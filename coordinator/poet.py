@@ -17,6 +17,8 @@ Each iteration ``t``:
    (EVALUATE_CANDIDATES): every other agent is tried on each target directly and as
    a proposal (one Adam step with the target's optimizer state); the best replaces
    the target's agent only if it scores higher, and the target's optimizer is reset.
+   With ``transfer`` "off" (the paper's POET without transfer) this phase never runs and
+   a child's test in step 1 is its parent's agent alone, the clone it starts with.
    All targets are tried against the same agents (every theta_{t+1} before any
    replacement), so the round runs in parallel; the pseudocode's in-place loop would
    let a later target see an earlier target's newly transferred agent.
@@ -176,7 +178,7 @@ class Poet:
             self._mutate_envs(t, record)
         active = self.state.active
         scores = self._es_steps(t, active, record)
-        if len(active) > 1 and t % self.config.transfer_interval == 0:
+        if self.config.transfer == "on" and len(active) > 1 and t % self.config.transfer_interval == 0:
             self._transfers(t, active, record)
         # Copies: the pairs go on changing while the record waits for its commit.
         changed = self._changed(record.changed_pairs, active)
@@ -409,13 +411,20 @@ class Poet:
     def _admission_tests(
         self, t: int, record: IterationRecord, active: list[Pair], children: list[_Child], ranked: list[int]
     ) -> list[tuple[int, str]]:
-        """In novelty order, the transfer test (EVALUATE_CANDIDATES) until enough are admitted."""
+        """In novelty order, the transfer test (EVALUATE_CANDIDATES) until enough are admitted.
+
+        With ``transfer`` "off" there is no test: a child's score is its parent agent's, which
+        the screen found within the MC, so the most novel ``max_admitted`` are admitted."""
         lower, upper = self.config.mc_lower, self.config.mc_upper
         scores: list[float] = []
         while (
             i := environments.next_to_transfer(ranked, scores, self.config.max_admitted, lower, upper)
         ) is not None:
             child = children[i]
+            if self.config.transfer == "off":
+                child.best = self._parent_candidate(child, active)
+                scores.append(child.best.score)
+                continue
             (candidates,) = self._evaluate_candidates(
                 [(child.env, child.optimizer, None)], active, propose_plain
             )
@@ -428,6 +437,13 @@ class Poet:
                     record, t, candidate, child.parent_score, passes and candidate is best, child=i
                 )
         return environments.select_admitted(ranked, scores, self.config.max_admitted, lower, upper)
+
+    @staticmethod
+    def _parent_candidate(child: _Child, active: list[Pair]) -> Candidate:
+        """Without transfer the child keeps its parent's agent (the paper's clone, Algorithm 2) and
+        its test is the screen's evaluation of that agent on it: no other agent, no proposal."""
+        parent = next(pair for pair in active if pair.env_id == child.parent_id)
+        return Candidate(parent.env_id, "direct", parent.theta, child.parent_score)
 
     def _admit(self, t: int, record: IterationRecord, child: _Child) -> None:
         pair = Pair(

@@ -233,3 +233,32 @@ def test_a_run_stored_before_mutated_types_is_resumed_only_with_override_config(
     resumed = _run(*common, "--override-config", cwd=tmp_path)
     assert resumed.returncode == 0, resumed.stderr
     assert _run(*common, cwd=tmp_path).returncode == 0  # the new key is stored now
+
+
+def test_a_run_stored_before_transfer_existed_resumes_as_on_unchanged(tmp_path: Path) -> None:
+    """Runs made before --transfer all transferred: their config reads as "on" and they resume
+    without --override-config, the stored config left as it was."""
+    common = ["--db", "run.sqlite", "--listen", free_endpoint(), "--local-workers", "0", "--iterations", "0"]
+    common += ["--noise-size", "65536"]
+    assert _run(*common, cwd=tmp_path).returncode == 0
+    store = RunStore.open(tmp_path / "run.sqlite")
+    stored = json.loads(store.config_json)
+    assert stored["transfer"] == "on"
+    del stored["transfer"]
+    old_json = json.dumps(stored)
+    store.db["meta"].upsert({"key": "config", "value": old_json}, pk="key")
+    store.close()
+    assert PoetConfig.from_json(old_json).transfer == "on"
+    resumed = _run(*common, cwd=tmp_path)
+    assert resumed.returncode == 0 and "Traceback" not in resumed.stderr, resumed.stderr
+    store = RunStore.open(tmp_path / "run.sqlite", readonly=True)
+    assert store.config_json == old_json
+    store.close()
+    refused = _run(*common, "--transfer", "off", cwd=tmp_path)  # a different run: refused as any change
+    assert refused.returncode == 2 and "--transfer: 'on' -> 'off'" in refused.stderr, refused.stderr
+
+
+def test_transfer_takes_on_or_off() -> None:
+    assert build_config(None, {}, {"transfer": "off"}).transfer == "off"
+    with pytest.raises(ConfigError, match="--transfer: must be one of on, off, got 'sometimes'"):
+        build_config(None, {}, {"transfer": "sometimes"})

@@ -567,6 +567,53 @@ def test_mutate_envs_screens_ranks_tests_and_admits_children(
     assert {p.env_id for p in outcome.record.changed_pairs} == {0, 2, 3, 4, 5}
 
 
+def test_without_transfer_a_child_keeps_its_parents_agent_and_no_round_runs(
+    table: NoiseTable, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``transfer off`` at an iteration that both mutates and transfers (t 4, both intervals 2).
+
+    Active: 0 flat (a, 250) and 1 stump 0-0.4 (b, 210), both eligible.  Children: c0 gap 0-0.8
+    of 0 (a scores 120 on it), c1 stump 0.2-0.4 of 1 (b: 60), c2 stump 0-0.8 of 1 (b: 40, fails
+    the MC).  Novelty (k 5, mutation steps, against flat and stump 0-0.4): c0 2 and sqrt 8,
+    mean (2 + 2 sqrt 2) / 2 = 2.41; c1 sqrt 5 and 1, mean 1.62: c0 ranks first.  With
+    max_admitted 2 both are admitted with their parents' own agents and scores: nobody else's
+    agent is tried on a child (the stage lists no such evaluation, so one would fail), no
+    proposal is made, and no transfer round runs between 0 and 1.
+    """
+    c0, c1, c2 = GAP, EnvEncoding(stump_height=(0.2, 0.4)), EnvEncoding(stump_height=(0.0, 0.8))
+    stage = Stage(
+        {FLAT: "flat", STUMP: "stump", c0: "c0", c1: "c1", c2: "c2"},
+        {
+            ("a", "flat", OWN): 250.0,
+            ("b", "stump", OWN): 210.0,
+            ("a", "c0", OWN): 120.0,
+            ("b", "c1", OWN): 60.0,
+            ("b", "c2", OWN): 40.0,
+        },
+    )
+    stand_in_reproduction(monkeypatch, [0, 1, 1], [c0, c1, c2])
+    pairs = [pair(0, FLAT, "a"), pair(1, STUMP, "b")]
+    settings = {"mutate_interval": 2, "transfer_interval": 2, "max_children": 3, "max_admitted": 2}
+    outcome = iterate(table, stage, pairs, 4, transfer="off", **settings)
+
+    rows = outcome.record.children
+    fields = ("child", "parent_id", "fate", "parent_score", "transfer_score", "env_id")
+    assert [tuple(row[name] for name in fields) for row in rows] == [
+        (0, 0, "admitted", 120.0, 120.0, 2),
+        (1, 1, "admitted", 60.0, 60.0, 3),
+        (2, 1, "failed_mc", 40.0, None, None),
+    ]
+    assert rows[0]["novelty"] == pytest.approx(1 + math.sqrt(2))
+    assert rows[1]["novelty"] == pytest.approx((1 + math.sqrt(5)) / 2)
+    assert outcome.record.transfers == []
+    np.testing.assert_array_equal(outcome.pairs[2].theta, agent("a"))
+    np.testing.assert_array_equal(outcome.pairs[3].theta, agent("b"))
+    # Round trips: eligibility, the screen, the ES steps; nothing after (no transfer round).
+    assert outcome.evaluations(1) == [("a", "c0", OWN), ("b", "c1", OWN), ("b", "c2", OWN)]
+    assert len(outcome.service.batches) == 3
+    assert outcome.scores() == {0: 250.0, 1: 210.0, 2: 120.0, 3: 60.0}
+
+
 def test_without_an_eligible_parent_no_child_is_made(table: NoiseTable) -> None:
     stage = Stage({FLAT: "flat", STUMP: "stump"}, {("a", "flat", OWN): 199.99, ("b", "stump", OWN): 0.0})
     outcome = iterate(table, stage, [pair(0, FLAT, "a"), pair(1, STUMP, "b")], 3, mutate_interval=3)
