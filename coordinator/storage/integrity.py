@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import sqlite3
 import zlib
+from collections.abc import Mapping
 from pathlib import Path
 
 from coordinator.storage.errors import DamagedDatabase
 
 # table -> (the columns naming a row, [(value column, its checksum column)])
-CHECKSUMMED = {
+Checksummed = tuple[str, list[tuple[str, str]]]
+CHECKSUMMED: dict[str, Checksummed] = {
     "state": ("id", [("rng_state", "rng_crc")]),
     "pairs": ("env_id", [("theta", "theta_crc"), ("optimizer", "optimizer_crc")]),
     "snapshots": ("env_id, iteration", [("theta", "theta_crc")]),
@@ -28,12 +30,16 @@ def checksum(value: bytes | str) -> int:
     return zlib.crc32(value.encode() if isinstance(value, str) else bytes(value))
 
 
-def checked(path: Path, table: str, row: dict, column: str) -> bytes | str:
-    """``row[column]`` after checking it against its stored checksum (else DamagedDatabase)."""
-    checksum_column = dict(CHECKSUMMED[table][1])[column]
+def checked(
+    path: Path, table: str, row: dict, column: str, checksummed: Mapping[str, Checksummed] = CHECKSUMMED
+) -> bytes | str:
+    """``row[column]`` after checking it against its stored checksum (else DamagedDatabase).
+
+    ``checksummed`` describes the database's tables (a POET run's by default)."""
+    checksum_column = dict(checksummed[table][1])[column]
     value = row[column]
     if value is None or checksum(value) != row[checksum_column]:
-        keys = ", ".join(f"{key.strip()} {row[key.strip()]}" for key in CHECKSUMMED[table][0].split(","))
+        keys = ", ".join(f"{key.strip()} {row[key.strip()]}" for key in checksummed[table][0].split(","))
         raise DamagedDatabase(path, f"{table}.{column} of the row with {keys} fails its checksum")
     return value
 

@@ -23,7 +23,6 @@ import json
 import logging
 import sqlite3
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -33,28 +32,14 @@ import sqlite_utils
 
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, OptimizerStateError
+from coordinator.storage.database import Database, read_only_uri, unreadable
 from coordinator.storage.errors import DamagedDatabase, StoreError
-from coordinator.storage.files import DiskFullWait, WriterLock, companions, on_read_only_mount
+from coordinator.storage.files import WriterLock, companions
 from coordinator.storage.integrity import checked, checksum, quick_check, verify_checksums
 from coordinator.storage.schema import MAGIC, SCHEMA_VERSION, create_tables, read_version, upgrade
 from protocol.encoding import EnvEncoding
 
 log = logging.getLogger("poet.storage")
-
-SQLITE_HEADER = b"SQLite format 3\x00"
-
-
-def _unreadable(path: Path, error: sqlite3.DatabaseError) -> StoreError:
-    """Why SQLite could not read ``path``: damage, no SQLite file at all, or no access."""
-    code = getattr(error, "sqlite_errorcode", None)
-    if code == sqlite3.SQLITE_CANTOPEN:
-        return StoreError(f"{path}: cannot open it ({error}; SQLite needs to read its -wal and -shm too)")
-    with open(path, "rb") as file:
-        is_sqlite = file.read(len(SQLITE_HEADER)) == SQLITE_HEADER
-    if is_sqlite and code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
-        return DamagedDatabase(path, f"SQLite cannot read it ({error})")
-    return StoreError(f"{path}: not a POET run database ({error})")
-
 
 # Tables hashed by state_digest, each with the columns that order its rows.
 STATE_TABLES = {
@@ -120,40 +105,13 @@ def _theta_blob(theta: np.ndarray) -> bytes:
     return np.asarray(theta, dtype="<f8").tobytes()
 
 
-def _read_only_uri(path: Path) -> str:
-    """A read-only SQLite URI; on a read-only mount ``immutable`` (SQLite cannot make its -shm there)."""
-    uri = path.resolve().as_uri() + "?mode=ro"
-    if not on_read_only_mount(path.parent):
-        return uri
-    wal = companions(path)[0]
-    if wal.exists() and wal.stat().st_size > 0:
-        log.warning(
-            "%s is on a read-only mount: its %s is not read (iterations after its last checkpoint)",
-            path,
-            wal.name,
-        )
-    return uri + "&immutable=1"
+class RunStore(Database):
+    """Read and write one run's database (writes go through ``Database._write``).
 
-
-class RunStore:
-    """Read and write one run's database.
-
-    Every write goes through ``_write``: a full disk makes it wait and retry (the data
-    stays in memory, nothing is lost) and any other SQLite failure becomes one
-    StoreError line. After each committed iteration the WAL is folded into the main
+    After each committed iteration the WAL is folded into the main
     file, so the main file alone holds every committed iteration (a lost or
     un-copied ``-wal`` costs nothing).
     """
-
-    def __init__(
-        self, path: Path, db: sqlite_utils.Database, readonly: bool, lock: WriterLock | None = None
-    ) -> None:
-        self.path = path
-        self.db = db
-        self.readonly = readonly
-        self.wait_for_space = True  # False while shutting down: a full disk then fails at once
-        self.full_disk_sleep: Callable[[float], None] = time.sleep  # between attempts on a full disk
-        self._lock = lock
 
     # ------------------------------------------------------------ opening
 
@@ -211,7 +169,7 @@ class RunStore:
                     f"{path}: schema version {version} is from an older release; resume it once with "
                     f"poet-coordinator, which upgrades it to version {SCHEMA_VERSION} after a backup copy"
                 )
-            conn = sqlite3.connect(_read_only_uri(path), uri=True, check_same_thread=False)
+            conn = sqlite3.connect(read_only_uri(path), uri=True, check_same_thread=False)
             if before_resume and version == SCHEMA_VERSION:
                 try:
                     verify_checksums(conn, path)
@@ -243,7 +201,7 @@ class RunStore:
     def _check(path: Path) -> int:
         """The schema version, once SQLite's structural check passed (read-only; nothing written)."""
         try:
-            conn = sqlite3.connect(_read_only_uri(path), uri=True)
+            conn = sqlite3.connect(read_only_uri(path), uri=True)
             try:
                 version = read_version(conn, path)
                 quick_check(conn, path)
@@ -251,7 +209,7 @@ class RunStore:
             finally:
                 conn.close()
         except sqlite3.DatabaseError as error:
-            raise _unreadable(path, error) from None
+            raise unreadable(path, error) from None
 
     # ------------------------------------------------------------ reading
 
@@ -305,22 +263,6 @@ class RunStore:
         )
 
     # ------------------------------------------------------------ writing
-
-    def _write(self, action: Callable[[], Any], what: str) -> Any:
-        """Run ``action`` (one transaction); wait out a full disk; any other failure is a StoreError."""
-        wait = DiskFullWait(self.path, what, sleep=self.full_disk_sleep)
-        while True:
-            try:
-                result = action()
-            except sqlite3.Error as error:
-                if self.db.conn.in_transaction:
-                    self.db.conn.rollback()
-                if getattr(error, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL and self.wait_for_space:
-                    wait()
-                    continue
-                raise StoreError(f"{self.path}: cannot write {what} ({error})") from None
-            wait.done()
-            return result
 
     def commit_iteration(self, record: IterationRecord) -> None:
         """Write one iteration's changes atomically, then fold the WAL into the main file."""
@@ -386,17 +328,6 @@ class RunStore:
             if record.log:
                 db["iteration_log"].upsert({"iteration": record.iteration, **record.log}, pk="iteration")
 
-    def _checkpoint(self, mode: str) -> None:
-        """Copy the WAL into the main file (PASSIVE: never waits for readers; TRUNCATE: empties it).
-
-        A checkpoint that fails (a full disk: the main file cannot grow) loses nothing,
-        the iterations stay in the WAL; the next one catches up.
-        """
-        try:
-            self.db.execute(f"PRAGMA wal_checkpoint({mode})")
-        except sqlite3.Error as error:
-            log.warning("%s: the WAL is not yet folded into the main file (%s); it is kept", self.path, error)
-
     def set_live(self, workers: int, listen: str, security: str, counters: dict[str, int]) -> None:
         """Record the coordinator's live status (not POET state; not in the digest).
 
@@ -412,10 +343,6 @@ class RunStore:
             "counters": json.dumps(dict(sorted(counters.items()))),
         }
         self._write(lambda: self._upsert("live", [row], "id"), "the live status")
-
-    def _upsert(self, table: str, rows: list[dict[str, Any]], pk: str) -> None:
-        with self.db.atomic():
-            self.db[table].upsert_all(rows, pk=pk)
 
     def record_bans(self, bans: list[dict[str, Any]]) -> None:
         """Keep banned workers (id, host, reason, unix time ``at``): a restarted coordinator refuses them."""
@@ -442,15 +369,6 @@ class RunStore:
         self._write(
             lambda: self._upsert("meta", [{"key": "config", "value": config.to_json()}], "key"), "the config"
         )
-
-    def close(self) -> None:
-        """Close; a writer first empties the WAL into the main file (a clean stop leaves one file)."""
-        if not self.readonly:
-            self._checkpoint("TRUNCATE")
-        self.db.close()
-        if self._lock is not None:
-            self._lock.release()
-            self._lock = None
 
     # ------------------------------------------------------------ digest
 

@@ -1,0 +1,112 @@
+"""What every database a coordinator writes shares: one SQLite file (WAL), written one transaction at
+a time, a full disk waited out, its reading opened read-only.
+
+``RunStore`` (a POET run) and the paper's control experiments' store
+(``coordinator.experiments.store``) are both built on ``Database``, so that both keep
+what a run's file promises: a write that fails leaves the last commit whole, a full
+disk never loses computed work, and after each commit the main file alone holds it.
+"""
+
+from __future__ import annotations
+
+import logging
+import sqlite3
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import sqlite_utils
+
+from coordinator.storage.errors import DamagedDatabase, StoreError
+from coordinator.storage.files import DiskFullWait, WriterLock, companions, on_read_only_mount
+
+log = logging.getLogger("poet.storage")
+
+SQLITE_HEADER = b"SQLite format 3\x00"
+
+
+def unreadable(path: Path, error: sqlite3.DatabaseError, kind: str = "POET run database") -> StoreError:
+    """Why SQLite could not read ``path``: damage, no SQLite file at all, or no access."""
+    code = getattr(error, "sqlite_errorcode", None)
+    if code == sqlite3.SQLITE_CANTOPEN:
+        return StoreError(f"{path}: cannot open it ({error}; SQLite needs to read its -wal and -shm too)")
+    with open(path, "rb") as file:
+        is_sqlite = file.read(len(SQLITE_HEADER)) == SQLITE_HEADER
+    if is_sqlite and code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
+        return DamagedDatabase(path, f"SQLite cannot read it ({error})")
+    return StoreError(f"{path}: not a {kind} ({error})")
+
+
+def read_only_uri(path: Path) -> str:
+    """A read-only SQLite URI; on a read-only mount ``immutable`` (SQLite cannot make its -shm there)."""
+    uri = path.resolve().as_uri() + "?mode=ro"
+    if not on_read_only_mount(path.parent):
+        return uri
+    wal = companions(path)[0]
+    if wal.exists() and wal.stat().st_size > 0:
+        log.warning(
+            "%s is on a read-only mount: its %s is not read (iterations after its last checkpoint)",
+            path,
+            wal.name,
+        )
+    return uri + "&immutable=1"
+
+
+class Database:
+    """One open database file, and the writing discipline its stores share.
+
+    Every write goes through ``_write``: a full disk makes it wait and retry (the data
+    stays in memory, nothing is lost) and any other SQLite failure becomes one
+    StoreError line.
+    """
+
+    def __init__(
+        self, path: Path, db: sqlite_utils.Database, readonly: bool, lock: WriterLock | None = None
+    ) -> None:
+        self.path = path
+        self.db = db
+        self.readonly = readonly
+        self.wait_for_space = True  # False while shutting down: a full disk then fails at once
+        self.full_disk_sleep: Callable[[float], None] = time.sleep  # between attempts on a full disk
+        self._lock = lock
+
+    def _write(self, action: Callable[[], Any], what: str) -> Any:
+        """Run ``action`` (one transaction); wait out a full disk; any other failure is a StoreError."""
+        wait = DiskFullWait(self.path, what, sleep=self.full_disk_sleep)
+        while True:
+            try:
+                result = action()
+            except sqlite3.Error as error:
+                if self.db.conn.in_transaction:
+                    self.db.conn.rollback()
+                if getattr(error, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL and self.wait_for_space:
+                    wait()
+                    continue
+                raise StoreError(f"{self.path}: cannot write {what} ({error})") from None
+            wait.done()
+            return result
+
+    def _checkpoint(self, mode: str) -> None:
+        """Copy the WAL into the main file (PASSIVE: never waits for readers; TRUNCATE: empties it).
+
+        A checkpoint that fails (a full disk: the main file cannot grow) loses nothing,
+        the commits stay in the WAL; the next one catches up.
+        """
+        try:
+            self.db.execute(f"PRAGMA wal_checkpoint({mode})")
+        except sqlite3.Error as error:
+            log.warning("%s: the WAL is not yet folded into the main file (%s); it is kept", self.path, error)
+
+    def _upsert(self, table: str, rows: list[dict[str, Any]], pk: str) -> None:
+        with self.db.atomic():
+            self.db[table].upsert_all(rows, pk=pk)
+
+    def close(self) -> None:
+        """Close; a writer first empties the WAL into the main file (a clean stop leaves one file)."""
+        if not self.readonly:
+            self._checkpoint("TRUNCATE")
+        self.db.close()
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
