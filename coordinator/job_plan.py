@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coordinator.service import RolloutService
+from protocol.encoding import SOLVED_SCORE
 from protocol.messages import EnvSpec, Job, JobResult
 
 DEFAULT_PAIRS_PER_JOB = 4
@@ -25,6 +26,11 @@ class Evaluation:
     reward: float
     steps: int
     reached_end: bool
+
+    @property
+    def solved(self) -> bool:
+        """The paper's success: the far end reached with a score of at least ``SOLVED_SCORE``."""
+        return self.reached_end and self.reward >= SOLVED_SCORE
 
 
 @dataclass(frozen=True)

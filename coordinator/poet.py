@@ -43,12 +43,13 @@ import numpy as np
 from coordinator import environments
 from coordinator.commits import PendingCommits
 from coordinator.config import PoetConfig
-from coordinator.es import OptimizerState, Proposer, es_update, fresh_state, propose, propose_plain
+from coordinator.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
+from coordinator.es_step import request_step, step_outcome
 from coordinator.job_plan import JobPlan
 from coordinator.service import ResultsRevoked, RolloutService
 from coordinator.storage import IterationRecord, Pair, RunState, RunStore, encoding_json
 from protocol.controller import initial_parameters
-from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
+from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import EnvSpec
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
@@ -219,22 +220,26 @@ class Poet:
 
     def _es_steps(self, t: int, active: list[Pair], record: IterationRecord) -> dict[int, tuple[float, bool]]:
         plan = JobPlan(self.service, self.config.pairs_per_job)
-        requests = []
-        for pair in active:
-            offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
-            mirrored = plan.mirrored(
-                pair.theta, pair.optimizer.sigma, offsets, env_spec(pair), self.config.max_steps
+        requests = [
+            request_step(
+                plan,
+                self.rng,
+                pair.theta,
+                pair.optimizer,
+                env_spec(pair),
+                self.es,
+                self.table.size,
+                self.config.max_steps,
             )
-            evaluation = plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps)
-            requests.append((pair, offsets, mirrored, evaluation))
+            for pair in active
+        ]
         self._run(plan)
         if t % self.config.snapshot_interval == 0:  # the agents whose scores are recorded at t
             record.snapshots = [replace(pair, theta=pair.theta.copy()) for pair in active]
         scores = {}
-        for pair, offsets, mirrored, evaluation in requests:
-            outcome = plan.evaluation(evaluation)
-            solved = outcome.reached_end and outcome.reward >= SOLVED_SCORE
-            scores[pair.env_id] = (outcome.reward, solved)
+        for pair, request in zip(active, requests):
+            outcome, (pair.theta, pair.optimizer) = step_outcome(plan, request, self.table, self.es)
+            scores[pair.env_id] = (outcome.reward, outcome.solved)
             record.scores.append(
                 {
                     "iteration": t,
@@ -243,9 +248,6 @@ class Poet:
                     "steps": outcome.steps,
                     "reached_end": int(outcome.reached_end),
                 }
-            )
-            pair.theta, pair.optimizer = es_update(
-                pair.theta, pair.optimizer, offsets, plan.returns(mirrored), self.table, self.es
             )
         return scores
 
