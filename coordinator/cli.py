@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import logging
 import os
-import signal
 import sys
 from dataclasses import asdict, fields
 from pathlib import Path
@@ -29,11 +28,13 @@ from coordinator.config import (
     predates_message,
     settings_added_since,
 )
+from coordinator.experiments.cli import ExperimentLaunch
+from coordinator.experiments.cli import add_arguments as add_experiment_arguments
+from coordinator.launch import announce, local_workers, start, stop_on_sigterm
 from coordinator.metrics import LiveMetrics, MetricsError
-from coordinator.metrics import check_options as check_metrics_options
 from coordinator.poet import Poet
 from coordinator.progress import Progress
-from coordinator.security import SecretSource, security_summary, worker_command
+from coordinator.security import SecretSource, security_summary
 from coordinator.service import (
     DEFAULT_LEASE_S,
     DEFAULT_MAX_WORKERS,
@@ -42,18 +43,13 @@ from coordinator.service import (
     RolloutService,
     ServiceError,
 )
-from coordinator.service.local_workers import LocalWorkers
-from coordinator.service.router import router_config
-from coordinator.storage import RunStore, StoreError, WriterLock, check_writable
-from protocol.credentials import SecretError
-from protocol.keys import DEFAULT_NAMESPACE, check_namespace
-from protocol.noise_table import NoiseTable, NoiseTableError
-from protocol.transport import EndpointError, SessionOptions, TlsFiles, TransportError, check_endpoint
+from coordinator.storage import RunStore, StoreError, WriterLock
+from protocol.keys import DEFAULT_NAMESPACE
 
 log = logging.getLogger("poet.coordinator")
 
-MAX_LOCAL_WORKERS = 4096  # poet-worker's own limit
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+EXPERIMENT_ONLY = ("target", "target_env", "target_encoding", "target_seed", "runs", "es_steps", "budget")
 
 _HELP = {
     "seed": "the run's random seed",
@@ -160,6 +156,7 @@ def parser() -> argparse.ArgumentParser:
         action="store_true",
         help="TensorBoard event files in --metrics-dir too (needs the tensorboard extra)",
     )
+    add_experiment_arguments(p)
     group = p.add_argument_group("POET and ES settings (defaults: the preset's)")
     for f in fields(PoetConfig):
         kind = {"int": int, "float": float}.get(str(f.type), str)
@@ -202,97 +199,42 @@ def _config(args: argparse.Namespace, stored: PoetConfig | None, predates: list[
     return config
 
 
-def _check_args(args: argparse.Namespace) -> None:
-    check_endpoint(args.listen)
-    check_namespace(args.namespace)
-    if not 0 <= args.local_workers <= MAX_LOCAL_WORKERS:
-        raise ConfigError(f"--local-workers: must be in [0, {MAX_LOCAL_WORKERS}], got {args.local_workers}")
-    if args.iterations is not None and args.iterations < 0:
-        raise ConfigError(f"--iterations: must be >= 0, got {args.iterations}")
-    if not args.lease_s > 0:
-        raise ConfigError(f"--lease-s: must be > 0, got {args.lease_s}")
-    if not 0 <= args.verify_fraction <= 1:
-        raise ConfigError(f"--verify-fraction: must be in [0, 1], got {args.verify_fraction}")
-    if not 1 <= args.max_workers <= 100_000:
-        raise ConfigError(f"--max-workers: must be in [1, 100000], got {args.max_workers}")
-    if args.local_workers > args.max_workers:
-        raise ConfigError(
-            f"--local-workers {args.local_workers} is more than --max-workers {args.max_workers}"
-        )
-    if args.insecure and args.secret_file:
-        raise ConfigError("--insecure and --secret-file: choose one")
-    check_metrics_options(args.metrics_dir, args.tensorboard)
-
-
-def _stop_on_sigterm() -> None:
-    """SIGTERM ends the run like Ctrl-C: local workers stopped, database closed."""
-
-    def interrupt(signum: int, frame: object) -> None:
-        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the shutdown finish
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, interrupt)
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
-    _stop_on_sigterm()
+    stop_on_sigterm()
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     try:
-        return _start(args)
+        return start(args, PoetLaunch() if args.experiment is None else ExperimentLaunch())
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM before the run loop (or while shutting down)
         return 130
 
 
-def _session_options(args: argparse.Namespace, secret: SecretSource) -> SessionOptions:
-    """The router's session options, its whole configuration built once as a check (exit 2 if wrong)."""
-    tls = TlsFiles(args.tls_cert, args.tls_key, args.tls_ca).check()
-    options = SessionOptions(secret.secret, tls, args.zenoh_config)
-    router_config([args.listen], options, args.namespace, Path("users.txt"), args.max_workers)
-    return options
+class PoetLaunch:
+    """A POET run: its database, the config it was started with (or a new one), its main loop."""
 
+    def __init__(self) -> None:
+        self.stored: PoetConfig | None = None
+        self.predates: list[str] = []
+        self.bans: tuple[Ban, ...] = ()
 
-def _start(args: argparse.Namespace) -> int:
-    """Check everything, open the table and the endpoint, then run; see the module docstring."""
-    lock: WriterLock | None = None
-    try:
-        try:
-            _check_args(args)
-            stored, predates, bans = _stored_run(args.db)
-            check_writable(args.db)
-            lock = WriterLock.acquire(args.db)
-            config = _config(args, stored, predates)
-            secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
-            options = _session_options(args, secret)
-        except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
-            print(f"poet-coordinator: {error}", file=sys.stderr)
-            return 2
-        try:
-            table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
-            service = RolloutService(
-                args.listen,
-                table,
-                options,
-                args.namespace,
-                lease_s=args.lease_s,
-                verify_fraction=args.verify_fraction,
-                max_workers=args.max_workers,
-                bans=bans,
-            ).start()
-        except (ServiceError, NoiseTableError, OSError) as error:
-            print(f"poet-coordinator: {error}", file=sys.stderr)
-            return 1
-        try:
-            secret.keep()
-            return _run(args, config, stored, bool(predates), service, secret, lock)
-        except (SecretError, StoreError, OSError, MetricsError) as error:
-            print(f"poet-coordinator: {error}", file=sys.stderr)
-            return 1
-        finally:
-            service.close()
-    finally:
-        if lock is not None:
-            lock.release()
+    def read(self, args: argparse.Namespace) -> None:
+        for name in EXPERIMENT_ONLY:
+            if getattr(args, name) is not None:
+                raise ConfigError(f"--{name.replace('_', '-')} is for --experiment runs")
+        self.stored, self.predates, self.bans = _stored_run(args.db)
+
+    def configure(self, args: argparse.Namespace) -> PoetConfig:
+        return _config(args, self.stored, self.predates)
+
+    def run(
+        self,
+        args: argparse.Namespace,
+        config: PoetConfig,
+        service: RolloutService,
+        secret: SecretSource,
+        lock: WriterLock,
+    ) -> int:
+        return _run(args, config, self.stored, bool(self.predates), service, secret, lock)
 
 
 def _open_store(
@@ -322,15 +264,8 @@ def _run(
     except MetricsError:
         store.close()
         raise
-    _announce(args, service, secret)
-    workers = LocalWorkers(
-        service.local_endpoint,
-        args.namespace,
-        args.local_workers,
-        secret.secret,
-        service.local_key,
-        _worker_args(args),
-    ).start()
+    announce(args, service, secret)
+    workers = local_workers(args, service, secret)
     progress = Progress(service, args.iterations)
     security = security_summary(service.options, args.verify_fraction)
 
@@ -396,23 +331,6 @@ def _keep_bans(store: RunStore, service: RolloutService) -> None:
     while not service.new_bans.empty():
         bans.append(asdict(service.new_bans.get()))
     store.record_bans(bans)
-
-
-def _announce(args: argparse.Namespace, service: RolloutService, secret: SecretSource) -> None:
-    """Say how the run is protected and what other machines run to join it."""
-    if secret.secret is None:
-        log.warning(
-            "--insecure: no authentication; anyone who can reach %s can join this run and send results",
-            args.listen,
-        )
-    elif secret.created:
-        log.info("a new secret for this run is in %s (readable by its owner only)", secret.path)
-    command = worker_command(args.listen, args.namespace, secret, service.options.tls)
-    print(f"poet-coordinator: workers on other machines join with: {command}", file=sys.stderr, flush=True)
-
-
-def _worker_args(args: argparse.Namespace) -> list[str]:
-    return ["--cache-dir", str(args.cache_dir)] if args.cache_dir else []
 
 
 if __name__ == "__main__":

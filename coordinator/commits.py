@@ -24,26 +24,33 @@ from __future__ import annotations
 
 import math
 from collections import deque
+from typing import Any, Protocol
 
 from coordinator.service import RolloutService
-from coordinator.storage import IterationRecord, RunStore
 
 MIN_LAG = 2
 MAX_LAG = 32
 
 
+class Store(Protocol):
+    """Where committed iterations go: a POET run's ``RunStore``, or a control experiment's store,
+    whose iterations are rounds of ES steps."""
+
+    def commit_iteration(self, record: Any) -> None: ...
+
+
 class PendingCommits:
     """Computed iterations in order, each with its mark, committed once vouched for."""
 
-    def __init__(self, store: RunStore, service: RolloutService) -> None:
+    def __init__(self, store: Store, service: RolloutService) -> None:
         self.store = store
         self.service = service
-        self._records: deque[tuple[IterationRecord, int]] = deque()
+        self._records: deque[tuple[Any, int]] = deque()
 
     def __len__(self) -> int:
         return len(self._records)
 
-    def add(self, record: IterationRecord, mark: int, jobs: int) -> None:
+    def add(self, record: Any, mark: int, jobs: int) -> None:
         """Queue a computed iteration (that ran ``jobs`` jobs) and commit what can be; may block."""
         self._records.append((record, mark))
         self.commit_ready()

@@ -205,15 +205,16 @@ def _moves(gene: str, value: GeneValue, rng: StableRandom) -> list[tuple[str, Ge
         return [(gene, moved) for moved in (value + 1, value - 1) if 1 <= moved <= top]
     step, (lo, hi) = MUTATION_STEPS[gene], value
     candidates = (
-        (_on_grid(lo - step), hi),
-        (_on_grid(lo + step), hi),
-        (lo, _on_grid(hi - step)),
-        (lo, _on_grid(hi + step)),
+        (on_grid(lo - step), hi),
+        (on_grid(lo + step), hi),
+        (lo, on_grid(hi - step)),
+        (lo, on_grid(hi + step)),
     )
     return [(gene, (a, b)) for a, b in candidates if 0.0 <= a <= b <= top]
 
 
-def _on_grid(value: float) -> float:
+def on_grid(value: float) -> float:
+    """An interval end moved by steps, rounded so that every path to it gives the same float."""
     return round(value, _GRID_DECIMALS)
 
 

@@ -31,7 +31,7 @@ _UP = "\x1b[{}F"  # to the start of the line that many rows up
 _ERASE_BELOW = "\x1b[J"  # clear from the cursor to the end of the screen
 
 
-def _duration(seconds: float) -> str:
+def duration(seconds: float) -> str:
     seconds = int(seconds)
     hours, rest = divmod(seconds, 3600)
     minutes, seconds = divmod(rest, 60)
@@ -83,7 +83,7 @@ class Progress:
         eta = ""
         if self.iterations is not None:
             left = self.iterations - summary.iteration - 1
-            eta = f" | ETA {_duration(left * sum(self._recent) / len(self._recent))}"
+            eta = f" | ETA {duration(left * sum(self._recent) / len(self._recent))}"
         solved = sum(1 for _, is_solved in summary.scores.values() if is_solved)
         head = (
             f"iteration {summary.iteration} | {len(summary.scores)} active ({solved} solved), "
@@ -99,10 +99,13 @@ class Progress:
         return [head, f"  scores  {scores}"]
 
     def __call__(self, summary: IterationSummary) -> None:
-        lines = self.lines(summary)
+        self.show(self.lines(summary))
+
+    def show(self, lines: list[str]) -> None:
+        """Display one step's text: ``lines[0]`` heads it, the rest detail it (one line off a terminal)."""
         with self._lock:
             if not self.live:
-                self.stream.write(" | ".join([lines[0], lines[1].strip()]) + "\n")
+                self.stream.write(" | ".join([lines[0], *(line.strip() for line in lines[1:])]) + "\n")
             else:
                 self._erase()
                 self._block = lines

@@ -1,0 +1,255 @@
+"""``poet-coordinator --experiment KIND``: one of the paper's control experiments, as one command.
+
+    poet-coordinator --db es.sqlite --experiment es-alone --target run.sqlite --target-env 3
+    poet-coordinator --db dp.sqlite --experiment direct-path --target run.sqlite --target-env 3
+    (or --target-encoding '{"gap_width": [2.4, 3.2]}' --target-seed 17 instead of --target ...)
+
+It starts like a POET run (``coordinator.launch``: local workers, ``--listen``, the
+secret, verification) and stores everything in ``--db``.  Started again with the same
+``--db`` (the same command, or just ``--db`` and ``--experiment``) it goes on from the
+last committed round; a command asking for another experiment on that file is refused
+with one line naming what differs.  The config is the target run's (its ES settings),
+changed only by flags or a TOML file given here; with ``--target-encoding`` it is the
+preset's, as for a new POET run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from dataclasses import fields, replace
+
+from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
+from coordinator.experiments import direct_path, es_alone
+from coordinator.experiments.lineage import LineageBudget
+from coordinator.experiments.progress import RoundLines
+from coordinator.experiments.runner import ControlExperiment, Rule, new_runs
+from coordinator.experiments.store import ControlRun, Definition, ExperimentStore
+from coordinator.experiments.target import parse_target, read_run_target
+from coordinator.launch import announce, local_workers
+from coordinator.progress import Progress
+from coordinator.security import SecretSource
+from coordinator.service import Ban, RolloutService, ServiceError
+from coordinator.storage import StoreError, WriterLock
+
+log = logging.getLogger("poet.experiment")
+
+KINDS = (es_alone.KIND, direct_path.KIND)
+DEFAULT_RUNS = 5  # the paper's five runs per target
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The experiment flags of ``poet-coordinator`` (README, "The paper's experiments")."""
+    group = p.add_argument_group("the paper's control experiments (see README, The paper's experiments)")
+    group.add_argument(
+        "--experiment", metavar="KIND", help="run a control experiment: es-alone or direct-path"
+    )
+    group.add_argument("--target", metavar="RUN_DB", help="the POET run database the target comes from")
+    group.add_argument("--target-env", type=int, metavar="ID", help="the target's env id in --target")
+    group.add_argument("--target-encoding", metavar="JSON", help="the target's encoding, instead of --target")
+    group.add_argument(
+        "--target-seed", type=int, metavar="S", help="the target's course seed (with the above)"
+    )
+    group.add_argument("--runs", type=int, help=f"runs with different seeds (default {DEFAULT_RUNS})")
+    group.add_argument(
+        "--es-steps", type=int, help=f"es-alone: ES steps per run (default {es_alone.DEFAULT_ES_STEPS:,})"
+    )
+    group.add_argument(
+        "--budget", type=int, help="direct-path: ES steps per run (default: the target's lineage in --target)"
+    )
+
+
+def _check_flags(args: argparse.Namespace) -> None:
+    """The experiment flags that are wrong whatever the databases say."""
+    if args.experiment not in KINDS:
+        raise ConfigError(f"--experiment: must be one of {', '.join(KINDS)}, got {args.experiment!r}")
+    for name in ("iterations", "metrics_dir", "override_config"):
+        if getattr(args, name):
+            raise ConfigError(f"--{name.replace('_', '-')} is for POET runs, not for --experiment")
+    if args.target is not None and args.target_encoding is not None:
+        raise ConfigError("--target and --target-encoding: choose one")
+    if (args.target is None) != (args.target_env is None):
+        raise ConfigError("--target and --target-env go together (the run database and the env id in it)")
+    if args.target_seed is not None and args.target_encoding is None:
+        raise ConfigError("--target-seed goes with --target-encoding (a run's env has its own seed)")
+    wrong_budget = "budget" if args.experiment == es_alone.KIND else "es_steps"
+    if getattr(args, wrong_budget) is not None:
+        right = "--es-steps" if wrong_budget == "budget" else "--budget"
+        raise ConfigError(f"--{wrong_budget.replace('_', '-')} is not for {args.experiment}: use {right}")
+    for name, value in (("--runs", args.runs), ("--es-steps", args.es_steps), ("--budget", args.budget)):
+        if value is not None and value <= 0:
+            raise ConfigError(f"{name}: must be > 0, got {value}")
+
+
+def rule_for(definition: Definition) -> Rule:
+    if definition.kind == es_alone.KIND:
+        return es_alone.EsAlone(definition.target)
+    config = definition.config
+    return direct_path.DirectPath(definition.target, config.repro_threshold, config.es_config())
+
+
+class ExperimentLaunch:
+    """A control experiment: its database, its definition (new or stored) and its rounds."""
+
+    def __init__(self) -> None:
+        self.stored: Definition | None = None
+        self.definition: Definition | None = None
+        self.bans: tuple[Ban, ...] = ()
+
+    def read(self, args: argparse.Namespace) -> None:
+        _check_flags(args)
+        if args.db.exists():
+            store = ExperimentStore.open(args.db, readonly=True)
+            try:
+                self.stored = store.definition()
+            finally:
+                store.close()
+        self.definition = self._requested(args)
+
+    def _requested(self, args: argparse.Namespace) -> Definition:
+        """The experiment the command asks for (what it does not say: as stored, else the defaults)."""
+        stored = self.stored
+        flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
+        toml = load_toml(args.config) if args.config else {}
+        given_budget = args.es_steps if args.experiment == es_alone.KIND else args.budget
+        if args.target is None and args.target_encoding is None:
+            if stored is None:
+                raise ConfigError(
+                    "--experiment needs a target: --target RUN_DB --target-env ID, "
+                    "or --target-encoding JSON --target-seed S"
+                )
+            config = build_config(args.preset, toml, flags, base=stored.config)
+            return replace(
+                stored,
+                kind=args.experiment,
+                runs=args.runs or stored.runs,
+                budget_es_steps=given_budget or stored.budget_es_steps,
+                config=config,
+            )
+        lineage_needed = args.experiment == direct_path.KIND and given_budget is None and stored is None
+        if args.target is not None:
+            found = read_run_target(args.target, args.target_env, with_budget=lineage_needed)
+            target, poet_score, base = found.env, found.poet_score, found.config
+            target_db, env_id = args.target, args.target_env
+            if found.budget is not None:
+                _log_budget(args, found.budget)
+                given_budget = found.budget.es_steps
+                if given_budget <= 0:
+                    raise ConfigError(f"--target-env {env_id}: its lineage took no ES step; give --budget")
+        else:
+            if lineage_needed:
+                raise ConfigError(
+                    "direct-path with --target-encoding needs --budget (no run to count it from)"
+                )
+            target, poet_score, base = parse_target(args.target_encoding, args.target_seed), None, None
+            target_db = env_id = None
+        default_budget = es_alone.DEFAULT_ES_STEPS if args.experiment == es_alone.KIND else None
+        return Definition(
+            kind=args.experiment,
+            target=target,
+            target_db=None if target_db is None else str(target_db),
+            target_env_id=env_id,
+            poet_score=stored.poet_score if stored else poet_score,
+            budget_es_steps=given_budget or (stored.budget_es_steps if stored else default_budget),
+            runs=args.runs or (stored.runs if stored else DEFAULT_RUNS),
+            config=build_config(args.preset, toml, flags, base=base),
+        )
+
+    def configure(self, args: argparse.Namespace) -> PoetConfig:
+        if self.stored is not None:
+            differences = self.stored.differences(self.definition)
+            if differences:
+                raise ConfigError(
+                    f"{args.db} holds another experiment: "
+                    + "; ".join(differences)
+                    + ". Resume it with the command that started it, or give a new --db"
+                )
+            self.definition = self.stored
+        return self.definition.config
+
+    def run(
+        self,
+        args: argparse.Namespace,
+        config: PoetConfig,
+        service: RolloutService,
+        secret: SecretSource,
+        lock: WriterLock,
+    ) -> int:
+        definition = self.definition
+        rule = rule_for(definition)
+        if self.stored is None:
+            store = ExperimentStore.create(args.db, definition, new_runs(definition, rule), lock)
+        else:
+            store = ExperimentStore.open(args.db, lock=lock)
+        announce(args, service, secret)
+        workers = local_workers(args, service, secret)
+        progress = Progress(service, None)
+        lines = RoundLines(definition)
+        try:
+            experiment = ControlExperiment(
+                definition,
+                rule,
+                store,
+                service,
+                service.table,
+                lambda summary: progress.show(lines(summary, service.worker_count)),
+            )
+            log.info(
+                "%s %s: %d runs of %d ES steps on %s (seed %d), listening on %s",
+                definition.kind,
+                args.db,
+                definition.runs,
+                definition.budget_es_steps,
+                definition.target.encoding.to_dict(),
+                definition.target.seed,
+                args.listen,
+            )
+            with progress.below_log(logging.getLogger()):
+                experiment.run()
+            for run in experiment.runs:
+                log.info("%s", _outcome(run))
+            log.info("every run is finished; the experiment is complete in %s", args.db)
+            return 0
+        except KeyboardInterrupt:
+            log.info("interrupted; %s keeps every committed round", args.db)
+            return 130
+        except (ServiceError, StoreError) as error:
+            print(f"poet-coordinator: {error}; {args.db} keeps every committed round", file=sys.stderr)
+            return 1
+        finally:
+            workers.stop()
+            store.wait_for_space = False
+            store.close()
+
+
+def _outcome(run: ControlRun) -> str:
+    closest = "none" if run.closest_encoding is None else run.closest_encoding.to_dict()
+    return (
+        f"run {run.index} (seed {run.seed}): {run.es_steps} ES steps, best {run.best_score:.1f}, "
+        f"final {run.final_score:.1f}, target {'solved' if run.reached_target else 'not solved'}, "
+        f"closest solved {closest} (distance {run.closest_distance})"
+    )
+
+
+def _log_budget(args: argparse.Namespace, budget: LineageBudget) -> None:
+    if not budget.solved:
+        log.warning(
+            "env %d was never solved in %s: the budget counts the ES steps up to its latest iteration %d",
+            budget.env_id,
+            args.target,
+            budget.iteration,
+        )
+    chain = "; ".join(
+        f"env {link.env_id} {link.own_steps} steps at iterations {link.first_iteration}-"
+        f"{link.until_iteration - 1} ({link.how}{' by proposal' if link.proposal else ''}"
+        f"{'' if link.source_id is None else f' from env {link.source_id}'})"
+        for link in budget.links
+    )
+    log.info(
+        "budget %d ES steps: env %d at iteration %d: %s",
+        budget.es_steps,
+        budget.env_id,
+        budget.iteration,
+        chain,
+    )

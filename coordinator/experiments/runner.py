@@ -1,0 +1,167 @@
+"""The rounds of a control experiment: every unfinished run takes one ES step, all in one round trip.
+
+Each run is a randomly initialized agent optimized by ES (``coordinator.es_step``, as a
+POET pair is) on the environment its rule says, with its own random stream: its
+initial parameters, its offsets and anything its rule draws come from that stream
+alone, so a run's outcome does not depend on how many runs share the round trips, on
+the workers, or on where the experiment was interrupted.  After the round each run's
+rule (``es_alone``, ``direct_path``) looks at the score and decides what follows; the
+round is then committed as one transaction once its results are vouched for
+(``coordinator.commits``), and a caught liar's results send the rounds back to the last
+commit, as in POET's loop.
+
+The score recorded at ES step ``s`` of a run is that of the agent the step starts from
+(theta_s), evaluated in the step's own round trip: as POET records iteration t.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+from coordinator.commits import PendingCommits
+from coordinator.es import fresh_state
+from coordinator.es_step import request_step, step_outcome
+from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv, RoundRecord
+from coordinator.job_plan import Evaluation, JobPlan
+from coordinator.poet import SEED_RANGE
+from coordinator.service import ResultsRevoked, RolloutService
+from protocol.controller import initial_parameters
+from protocol.noise_table import NoiseTable
+from protocol.stable_random import StableRandom
+
+log = logging.getLogger("poet.experiment")
+
+
+class Rule(Protocol):
+    """What one kind of experiment decides for its runs."""
+
+    def first_env(self, rng: StableRandom) -> PathEnv:
+        """The environment a new run starts on (drawn after its initial parameters)."""
+
+    def start(self, run: ControlRun) -> None:
+        """Set a new run's outcome columns to what they are before any step."""
+
+    def after_step(self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom) -> None:
+        """Decide after ES step ``step`` (scored ``evaluation``): solved, moved on, finished."""
+
+
+def new_runs(definition: Definition, rule: Rule) -> list[ControlRun]:
+    """The runs of a new experiment: seeds from the config's seed, then each run from its own seed."""
+    seeds = StableRandom(definition.config.seed)
+    runs = []
+    for index in range(definition.runs):
+        seed = seeds.integers(0, SEED_RANGE)
+        rng = StableRandom(seed)
+        theta = initial_parameters(rng.integers(0, SEED_RANGE))
+        first = rule.first_env(rng)
+        es = definition.config.es_config()
+        run = ControlRun(index, seed, theta, fresh_state(es), rng.get_state(), [first])
+        rule.start(run)
+        runs.append(run)
+    return runs
+
+
+@dataclass(frozen=True)
+class RoundSummary:
+    """What the progress display shows after a round."""
+
+    step: int
+    runs: list[ControlRun]  # every run, finished or not
+    seconds: float
+    episodes: int
+    uncommitted: int
+
+
+class ControlExperiment:
+    """One experiment's runs, their store, and the service that evaluates their rollouts."""
+
+    def __init__(
+        self,
+        definition: Definition,
+        rule: Rule,
+        store: ExperimentStore,
+        service: RolloutService,
+        table: NoiseTable,
+        on_round: Callable[[RoundSummary], None] | None = None,
+    ) -> None:
+        self.definition = definition
+        self.config = definition.config
+        self.es = self.config.es_config()
+        self.rule = rule
+        self.store = store
+        self.service = service
+        self.table = table
+        self.on_round = on_round
+        self.commits = PendingCommits(store, service)
+        self.rewinds = 0
+        self._load()
+
+    def _load(self) -> None:
+        self.runs = self.store.load_runs(self.definition)
+
+    @property
+    def unfinished(self) -> list[ControlRun]:
+        return [run for run in self.runs if not run.finished]
+
+    def run(self) -> None:
+        """Rounds until every run is finished, all committed."""
+        while True:
+            try:
+                while self.unfinished:
+                    self.round()
+                self.commits.flush()
+                return
+            except ResultsRevoked:
+                dropped = self.commits.drop()
+                self.rewinds += 1
+                self._load()
+                self.service.rewound()
+                log.warning("a banned worker's results were in use: %d computed rounds dropped", dropped)
+
+    def round(self) -> None:
+        """One ES step of every unfinished run (they have all taken the same number)."""
+        started = time.monotonic()
+        runs = self.unfinished
+        step = runs[0].es_steps
+        plan = JobPlan(self.service, self.config.pairs_per_job)
+        rngs = [StableRandom(0) for _ in runs]
+        requests = []
+        for run, rng in zip(runs, rngs):
+            rng.set_state(run.rng_state)
+            requests.append(
+                request_step(
+                    plan,
+                    rng,
+                    run.theta,
+                    run.optimizer,
+                    run.current.env,
+                    self.es,
+                    self.table.size,
+                    self.config.max_steps,
+                )
+            )
+        plan.run()
+        record = RoundRecord(step)
+        for run, rng, request in zip(runs, rngs, requests):
+            evaluation, (run.theta, run.optimizer) = step_outcome(plan, request, self.table, self.es)
+            score = {
+                "run_index": run.index,
+                "es_step": run.es_steps,
+                "env_index": len(run.path) - 1,
+                "score": evaluation.reward,
+            }
+            run.es_steps += 1
+            run.final_score = evaluation.reward
+            self.rule.after_step(run, step, evaluation, rng)
+            if run.es_steps >= self.definition.budget_es_steps:
+                run.finished = True
+            run.rng_state = rng.get_state()
+            record.add(run, score, self.definition.kind)
+        self.commits.add(record, self.service.result_mark, plan.job_count)
+        if self.on_round is not None:
+            seconds = time.monotonic() - started
+            self.on_round(RoundSummary(step, self.runs, seconds, plan.episodes, len(self.commits)))

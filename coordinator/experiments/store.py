@@ -1,0 +1,414 @@
+"""One control experiment's database: its definition, every run's progress and state, one commit per round.
+
+The tables are the contract the statistics and the report read (README, "The paper's
+experiments"):
+
+- ``experiment`` (one row): what was run: kind, target (its run database and env id
+  when taken from a POET run; its encoding and seed), the POET agent's latest score on
+  it, the budget in ES steps per run, the config (JSON), the time it was created;
+- ``control_runs``: per run its seed, ES steps taken, whether it is finished, its best
+  and last score, the closest-to-target environment it solved and its normalized
+  distance to the target, whether it reached and solved the target;
+- ``control_scores``: every evaluation, ``(run_index, es_step)``: the score of the agent
+  that ES step started from, on the environment (``env_index``) it was on;
+- ``path_envs`` (direct-path): each run's sequence of environments, with the ES step it
+  started on each and the one it first solved it at.  ``seed`` is a column beyond the
+  contract: the environment's course seed, needed to go on.
+
+Beyond them ``meta`` (marker, schema version) and ``run_state``: each run's parameters,
+optimizer state and random-stream position, each with a CRC32 as in a POET run.  A
+round (one ES step of every unfinished run) is one transaction, random states
+included, so a killed experiment resumes exactly where its last round left it.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sqlite_utils
+
+from coordinator.config import PoetConfig
+from coordinator.es import OptimizerState, OptimizerStateError
+from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
+from coordinator.storage.database import Database, read_only_uri, unreadable
+from coordinator.storage.files import companions
+from coordinator.storage.integrity import checked, checksum, quick_check
+from protocol.encoding import EnvEncoding
+from protocol.messages import EnvSpec
+
+MAGIC = "poet-zenoh experiment database"
+SCHEMA_VERSION = 1
+KIND = "control experiment database"
+CHECKSUMMED = {
+    "run_state": (
+        "run_index",
+        [("theta", "theta_crc"), ("optimizer", "optimizer_crc"), ("rng_state", "rng_crc")],
+    )
+}
+
+
+@dataclass(frozen=True)
+class Definition:
+    """What an experiment is: everything its runs' outcome depends on."""
+
+    kind: str
+    target: EnvSpec
+    target_db: str | None
+    target_env_id: int | None
+    poet_score: float | None
+    budget_es_steps: int
+    runs: int
+    config: PoetConfig
+
+    def differences(self, other: Definition) -> list[str]:
+        """What differs from ``other`` (the config field by field), for a refused resume."""
+        mine, theirs = self._comparable(), other._comparable()
+        found = [f"{name}: {mine[name]!r} -> {theirs[name]!r}" for name in mine if mine[name] != theirs[name]]
+        return found + self.config.differences(other.config)
+
+    def _comparable(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "target encoding": encoding_json(self.target.encoding),
+            "target seed": self.target.seed,
+            "runs": self.runs,
+            "budget": self.budget_es_steps,
+        }
+
+
+@dataclass
+class PathEnv:
+    """One environment a run trains on: its course and when the run came and first solved it."""
+
+    encoding: EnvEncoding
+    seed: int
+    started_es_step: int
+    solved_es_step: int | None = None
+
+    @property
+    def env(self) -> EnvSpec:
+        return EnvSpec(self.encoding, self.seed)
+
+
+@dataclass
+class ControlRun:
+    """One run of a control experiment: its agent, its random stream and what it has reached."""
+
+    index: int
+    seed: int
+    theta: np.ndarray
+    optimizer: OptimizerState
+    rng_state: dict
+    path: list[PathEnv]  # es-alone: the target alone
+    es_steps: int = 0
+    finished: bool = False
+    best_score: float | None = None
+    final_score: float | None = None
+    closest_encoding: EnvEncoding | None = None
+    closest_distance: float | None = None
+    reached_target: bool = False
+
+    @property
+    def current(self) -> PathEnv:
+        return self.path[-1]
+
+    def keep_best(self, score: float) -> None:
+        self.best_score = score if self.best_score is None else max(self.best_score, score)
+
+
+@dataclass
+class RoundRecord:
+    """One round's rows, made when it was computed (the runs go on changing while it awaits its commit)."""
+
+    step: int
+    runs: list[dict[str, Any]] = field(default_factory=list)
+    states: list[dict[str, Any]] = field(default_factory=list)
+    scores: list[dict[str, Any]] = field(default_factory=list)
+    path_envs: list[dict[str, Any]] = field(default_factory=list)
+
+    def add(self, run: ControlRun, score: dict[str, Any], kind: str) -> None:
+        """``run`` after its step, with the score row of the step."""
+        self.runs.append(_run_row(run))
+        self.states.append(_state_row(run))
+        self.scores.append(score)
+        if kind == "direct-path":  # the rows a step can change: the env it was on and one it moved to
+            first = max(0, len(run.path) - 2)
+            self.path_envs.extend(
+                _path_row(run.index, first + i, env) for i, env in enumerate(run.path[first:])
+            )
+
+
+def _run_row(run: ControlRun) -> dict[str, Any]:
+    return {
+        "run_index": run.index,
+        "seed": run.seed,
+        "es_steps": run.es_steps,
+        "finished": int(run.finished),
+        "best_score": run.best_score,
+        "final_score": run.final_score,
+        "closest_encoding": None if run.closest_encoding is None else encoding_json(run.closest_encoding),
+        "closest_distance": run.closest_distance,
+        "reached_target": int(run.reached_target),
+    }
+
+
+def _state_row(run: ControlRun) -> dict[str, Any]:
+    theta = np.asarray(run.theta, dtype="<f8").tobytes()
+    optimizer = run.optimizer.to_bytes()
+    rng_state = json.dumps(run.rng_state)
+    return {
+        "run_index": run.index,
+        "theta": theta,
+        "theta_crc": checksum(theta),
+        "optimizer": optimizer,
+        "optimizer_crc": checksum(optimizer),
+        "rng_state": rng_state,
+        "rng_crc": checksum(rng_state),
+    }
+
+
+def _path_row(run_index: int, env_index: int, env: PathEnv) -> dict[str, Any]:
+    return {
+        "run_index": run_index,
+        "env_index": env_index,
+        "encoding": encoding_json(env.encoding),
+        "seed": env.seed,
+        "started_es_step": env.started_es_step,
+        "solved_es_step": env.solved_es_step,
+    }
+
+
+def _encoding(text: str | None) -> EnvEncoding | None:
+    return None if text is None else EnvEncoding.from_dict(json.loads(text))
+
+
+def _create_tables(db: sqlite_utils.Database) -> None:
+    db["meta"].create({"key": str, "value": str}, pk="key")
+    db["experiment"].create(
+        {
+            "kind": str,
+            "target_db": str,
+            "target_env_id": int,
+            "target_encoding": str,
+            "target_seed": int,
+            "poet_score": float,
+            "budget_es_steps": int,
+            "config": str,
+            "created_at": float,
+        }
+    )
+    db["control_runs"].create(
+        {
+            "run_index": int,
+            "seed": int,
+            "es_steps": int,
+            "finished": int,
+            "best_score": float,
+            "final_score": float,
+            "closest_encoding": str,
+            "closest_distance": float,
+            "reached_target": int,
+        },
+        pk="run_index",
+    )
+    db["control_scores"].create(
+        {"run_index": int, "es_step": int, "env_index": int, "score": float}, pk=("run_index", "es_step")
+    )
+    db["path_envs"].create(
+        {
+            "run_index": int,
+            "env_index": int,
+            "encoding": str,
+            "seed": int,
+            "started_es_step": int,
+            "solved_es_step": int,
+        },
+        pk=("run_index", "env_index"),
+    )
+    db["run_state"].create(
+        {
+            "run_index": int,
+            "theta": bytes,
+            "theta_crc": int,
+            "optimizer": bytes,
+            "optimizer_crc": int,
+            "rng_state": str,
+            "rng_crc": int,
+        },
+        pk="run_index",
+    )
+
+
+class ExperimentStore(Database):
+    """Read and write one control experiment's database."""
+
+    @classmethod
+    def create(
+        cls, path: Path, definition: Definition, runs: list[ControlRun], lock: WriterLock
+    ) -> ExperimentStore:
+        """A new database holding ``definition`` and its runs' starting state; the file must not exist."""
+        path = Path(path)
+        if path.exists():
+            raise StoreError(f"{path}: already exists")
+        store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock)
+        start = RoundRecord(-1, [_run_row(run) for run in runs], [_state_row(run) for run in runs])
+        if definition.kind == "direct-path":
+            start.path_envs = [_path_row(run.index, 0, run.path[0]) for run in runs]
+
+        def write() -> None:
+            store.db.enable_wal()
+            with store.db.atomic():
+                _create_tables(store.db)
+                store.db["meta"].insert_all(
+                    [
+                        {"key": "magic", "value": MAGIC},
+                        {"key": "schema_version", "value": str(SCHEMA_VERSION)},
+                    ],
+                    pk="key",
+                )
+                store.db["experiment"].insert(_experiment_row(definition))
+                store._insert_round(start)
+
+        store.wait_for_space = False  # nothing is computed yet: a full disk fails at once
+        try:
+            store._write(write, "the new experiment")
+        except StoreError:
+            store.close()
+            for file in [path, *companions(path)]:  # a half-made file would block the next start
+                file.unlink(missing_ok=True)
+            raise
+        store.wait_for_space = True
+        return store
+
+    @classmethod
+    def open(cls, path: Path, readonly: bool = False, lock: WriterLock | None = None) -> ExperimentStore:
+        """An existing experiment database, structurally checked; refused (untouched) if it is not one."""
+        path = Path(path)
+        if not path.is_file():
+            raise StoreError(f"{path}: no such database")
+        try:
+            conn = sqlite3.connect(read_only_uri(path), uri=True)
+            try:
+                _check_marker(conn, path)
+                quick_check(conn, path)
+            finally:
+                conn.close()
+        except sqlite3.DatabaseError as error:
+            raise unreadable(path, error, KIND) from None
+        if readonly:
+            conn = sqlite3.connect(read_only_uri(path), uri=True, check_same_thread=False)
+            return cls(path, sqlite_utils.Database(conn), readonly=True)
+        store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock)
+        store._write(store.db.enable_wal, "the journal mode")
+        return store
+
+    # ------------------------------------------------------------ reading
+
+    def definition(self) -> Definition:
+        row = next(iter(self.db.query("SELECT * FROM experiment")))
+        runs = next(iter(self.db.query("SELECT COUNT(*) AS n FROM control_runs")))["n"]
+        return Definition(
+            kind=row["kind"],
+            target=EnvSpec(_encoding(row["target_encoding"]), row["target_seed"]),
+            target_db=row["target_db"],
+            target_env_id=row["target_env_id"],
+            poet_score=row["poet_score"],
+            budget_es_steps=row["budget_es_steps"],
+            runs=runs,
+            config=PoetConfig.from_json(row["config"]),
+        )
+
+    def load_runs(self, definition: Definition) -> list[ControlRun]:
+        """Every run as its last committed round left it (every blob checked)."""
+        states = {row["run_index"]: row for row in self.db.query("SELECT * FROM run_state")}
+        paths: dict[int, list[PathEnv]] = {}
+        for row in self.db.query("SELECT * FROM path_envs ORDER BY run_index, env_index"):
+            env = PathEnv(
+                _encoding(row["encoding"]), row["seed"], row["started_es_step"], row["solved_es_step"]
+            )
+            paths.setdefault(row["run_index"], []).append(env)
+        runs = []
+        for row in self.db.query("SELECT * FROM control_runs ORDER BY run_index"):
+            index = row["run_index"]
+            state = states[index]
+            path = paths.get(index) or [PathEnv(definition.target.encoding, definition.target.seed, 0)]
+            runs.append(
+                ControlRun(
+                    index=index,
+                    seed=row["seed"],
+                    theta=np.frombuffer(self._checked(state, "theta"), dtype="<f8").copy(),
+                    optimizer=self._optimizer(state),
+                    rng_state=json.loads(self._checked(state, "rng_state")),
+                    path=path,
+                    es_steps=row["es_steps"],
+                    finished=bool(row["finished"]),
+                    best_score=row["best_score"],
+                    final_score=row["final_score"],
+                    closest_encoding=_encoding(row["closest_encoding"]),
+                    closest_distance=row["closest_distance"],
+                    reached_target=bool(row["reached_target"]),
+                )
+            )
+        return runs
+
+    def _checked(self, row: dict, column: str) -> Any:
+        return checked(self.path, "run_state", row, column, CHECKSUMMED)
+
+    def _optimizer(self, row: dict) -> OptimizerState:
+        try:
+            return OptimizerState.from_bytes(self._checked(row, "optimizer"))
+        except OptimizerStateError as error:
+            raise DamagedDatabase(
+                self.path, f"the optimizer state of run {row['run_index']}: {error}"
+            ) from None
+
+    # ------------------------------------------------------------ writing
+
+    def commit_iteration(self, record: RoundRecord) -> None:
+        """Write one round atomically, then fold the WAL into the main file (``PendingCommits`` calls it)."""
+        self._write(lambda: self._commit(record), f"round {record.step}")
+        self._checkpoint("PASSIVE")
+
+    def _commit(self, record: RoundRecord) -> None:
+        with self.db.atomic():
+            self._insert_round(record)
+
+    def _insert_round(self, record: RoundRecord) -> None:
+        self.db["control_runs"].upsert_all(record.runs, pk="run_index")
+        self.db["run_state"].upsert_all(record.states, pk="run_index")
+        self.db["control_scores"].insert_all(record.scores, pk=("run_index", "es_step"))
+        self.db["path_envs"].upsert_all(record.path_envs, pk=("run_index", "env_index"))
+
+
+def _experiment_row(definition: Definition) -> dict[str, Any]:
+    return {
+        "kind": definition.kind,
+        "target_db": definition.target_db,
+        "target_env_id": definition.target_env_id,
+        "target_encoding": encoding_json(definition.target.encoding),
+        "target_seed": definition.target.seed,
+        "poet_score": definition.poet_score,
+        "budget_es_steps": definition.budget_es_steps,
+        "config": definition.config.to_json(),
+        "created_at": time.time(),
+    }
+
+
+def _check_marker(conn: sqlite3.Connection, path: Path) -> None:
+    """StoreError unless ``path`` is an experiment database of this schema (a POET run is named as one)."""
+    tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    rows = dict(conn.execute("SELECT key, value FROM meta")) if "meta" in tables else {}
+    if rows.get("magic") != MAGIC:
+        what = "a POET run database" if "pairs" in tables else "no marker"
+        raise StoreError(f"{path}: not a {KIND} ({what}); give a new --db for the experiment")
+    if rows.get("schema_version") != str(SCHEMA_VERSION):
+        raise StoreError(
+            f"{path}: {KIND} schema version {rows.get('schema_version')!r}; "
+            f"this release reads version {SCHEMA_VERSION}"
+        )

@@ -1,0 +1,69 @@
+"""The target of a control experiment: an environment of a POET run (by env id), or one given outright.
+
+From a run's database come the environment's encoding and course seed, the run's config
+(the ES settings the control uses, as the paper's controls use POET's), the POET agent's
+latest recorded score on it, and, for the direct-path control, the lineage budget.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from coordinator.config import ConfigError, PoetConfig
+from coordinator.experiments.lineage import LineageBudget, lineage_budget
+from coordinator.storage import RunStore
+from protocol.encoding import EncodingError, EnvEncoding
+from protocol.messages import EnvSpec
+
+
+@dataclass(frozen=True)
+class RunTarget:
+    """An environment of a POET run and what the run says about it."""
+
+    env: EnvSpec
+    poet_score: float | None
+    config: PoetConfig
+    budget: LineageBudget | None  # when asked for
+
+
+def read_run_target(db: Path, env_id: int, with_budget: bool) -> RunTarget:
+    """Env ``env_id`` of the run in ``db`` (read only); ConfigError if the run has no such env."""
+    store = RunStore.open(db, readonly=True)
+    try:
+        ids = [row["env_id"] for row in store.db.query("SELECT env_id FROM environments ORDER BY env_id")]
+        if env_id not in ids:
+            known = f"its envs are {ids[0]}-{ids[-1]}" if ids else "it has no environment yet"
+            raise ConfigError(f"--target-env {env_id}: {db} has no env {env_id} ({known})")
+        row = store.db["environments"].get(env_id)
+        env = EnvSpec(EnvEncoding.from_dict(json.loads(row["encoding"])), row["seed"])
+        scores = list(
+            store.db.query(
+                "SELECT score FROM scores WHERE env_id = ? ORDER BY iteration DESC LIMIT 1", [env_id]
+            )
+        )
+        poet_score = scores[0]["score"] if scores else None
+        budget = lineage_budget(store, env_id) if with_budget and scores else None
+        if with_budget and budget is None:
+            raise ConfigError(
+                f"--target-env {env_id}: env {env_id} of {db} has no score yet: no budget to read"
+            )
+        return RunTarget(env, poet_score, store.config, budget)
+    finally:
+        store.close()
+
+
+def parse_target(encoding_json: str, seed: int | None) -> EnvSpec:
+    """``--target-encoding JSON --target-seed S``; ConfigError naming what is wrong."""
+    try:
+        encoding = EnvEncoding.from_dict(json.loads(encoding_json))
+    except json.JSONDecodeError as error:
+        raise ConfigError(f"--target-encoding: not valid JSON ({error})") from None
+    except EncodingError as error:
+        raise ConfigError(f"--target-encoding: {error}") from None
+    if seed is None:
+        raise ConfigError("--target-encoding needs --target-seed (the course's seed)")
+    if not 0 <= seed < 2**63:
+        raise ConfigError(f"--target-seed: must be a non-negative integer, got {seed}")
+    return EnvSpec(encoding, seed)

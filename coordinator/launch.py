@@ -1,0 +1,162 @@
+"""What every ``poet-coordinator`` command does around its work: checks, lock, secret, service, workers.
+
+A POET run (``coordinator.cli``) and each of the paper's control experiments
+(``coordinator.experiments.cli``) is a ``Launch``: it reads its existing database (read
+only and checked), then, once the arguments, the database's folder and files and the
+run's lock are known to be fine, gives its config; ``start`` then opens the secret, the
+noise table and the listening endpoint and hands the started service to the launch's
+``run``.  Every wrong input before that is one line and exit code 2; a failure to
+start the service, 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import Protocol
+
+from coordinator.config import ConfigError, PoetConfig
+from coordinator.metrics import MetricsError
+from coordinator.metrics import check_options as check_metrics_options
+from coordinator.security import SecretSource, worker_command
+from coordinator.service import Ban, RolloutService, ServiceError
+from coordinator.service.local_workers import LocalWorkers
+from coordinator.service.router import router_config
+from coordinator.storage import StoreError, WriterLock, check_writable
+from protocol.credentials import SecretError
+from protocol.keys import check_namespace
+from protocol.noise_table import NoiseTable, NoiseTableError
+from protocol.transport import EndpointError, SessionOptions, TlsFiles, TransportError, check_endpoint
+
+log = logging.getLogger("poet.coordinator")
+
+MAX_LOCAL_WORKERS = 4096  # poet-worker's own limit
+
+
+class Launch(Protocol):
+    """One kind of coordinator command: its database, its config and its work."""
+
+    bans: tuple[Ban, ...]  # workers its database says are banned (read by ``read``)
+
+    def read(self, args: argparse.Namespace) -> None:
+        """Read the existing database, if any, without writing anything."""
+
+    def configure(self, args: argparse.Namespace) -> PoetConfig:
+        """The config to run under (the lock is held); ConfigError or StoreError if refused."""
+
+    def run(
+        self,
+        args: argparse.Namespace,
+        config: PoetConfig,
+        service: RolloutService,
+        secret: SecretSource,
+        lock: WriterLock,
+    ) -> int:
+        """Do the work with the started service; returns the exit code."""
+
+
+def check_args(args: argparse.Namespace) -> None:
+    check_endpoint(args.listen)
+    check_namespace(args.namespace)
+    if not 0 <= args.local_workers <= MAX_LOCAL_WORKERS:
+        raise ConfigError(f"--local-workers: must be in [0, {MAX_LOCAL_WORKERS}], got {args.local_workers}")
+    if args.iterations is not None and args.iterations < 0:
+        raise ConfigError(f"--iterations: must be >= 0, got {args.iterations}")
+    if not args.lease_s > 0:
+        raise ConfigError(f"--lease-s: must be > 0, got {args.lease_s}")
+    if not 0 <= args.verify_fraction <= 1:
+        raise ConfigError(f"--verify-fraction: must be in [0, 1], got {args.verify_fraction}")
+    if not 1 <= args.max_workers <= 100_000:
+        raise ConfigError(f"--max-workers: must be in [1, 100000], got {args.max_workers}")
+    if args.local_workers > args.max_workers:
+        raise ConfigError(
+            f"--local-workers {args.local_workers} is more than --max-workers {args.max_workers}"
+        )
+    if args.insecure and args.secret_file:
+        raise ConfigError("--insecure and --secret-file: choose one")
+    check_metrics_options(args.metrics_dir, args.tensorboard)
+
+
+def stop_on_sigterm() -> None:
+    """SIGTERM ends the run like Ctrl-C: local workers stopped, database closed."""
+
+    def interrupt(signum: int, frame: object) -> None:
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # one is enough: let the shutdown finish
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+
+
+def _session_options(args: argparse.Namespace, secret: SecretSource) -> SessionOptions:
+    """The router's session options, its whole configuration built once as a check (exit 2 if wrong)."""
+    tls = TlsFiles(args.tls_cert, args.tls_key, args.tls_ca).check()
+    options = SessionOptions(secret.secret, tls, args.zenoh_config)
+    router_config([args.listen], options, args.namespace, Path("users.txt"), args.max_workers)
+    return options
+
+
+def start(args: argparse.Namespace, launch: Launch) -> int:
+    """Check everything, open the table and the endpoint, then run; see the module docstring."""
+    lock: WriterLock | None = None
+    try:
+        try:
+            check_args(args)
+            launch.read(args)
+            check_writable(args.db)
+            lock = WriterLock.acquire(args.db)
+            config = launch.configure(args)
+            secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
+            options = _session_options(args, secret)
+        except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
+            print(f"poet-coordinator: {error}", file=sys.stderr)
+            return 2
+        try:
+            table = NoiseTable.open(config.noise_seed, config.noise_size, cache_dir=args.cache_dir)
+            service = RolloutService(
+                args.listen,
+                table,
+                options,
+                args.namespace,
+                lease_s=args.lease_s,
+                verify_fraction=args.verify_fraction,
+                max_workers=args.max_workers,
+                bans=launch.bans,
+            ).start()
+        except (ServiceError, NoiseTableError, OSError) as error:
+            print(f"poet-coordinator: {error}", file=sys.stderr)
+            return 1
+        try:
+            secret.keep()
+            return launch.run(args, config, service, secret, lock)
+        except (SecretError, StoreError, OSError, MetricsError) as error:
+            print(f"poet-coordinator: {error}", file=sys.stderr)
+            return 1
+        finally:
+            service.close()
+    finally:
+        if lock is not None:
+            lock.release()
+
+
+def announce(args: argparse.Namespace, service: RolloutService, secret: SecretSource) -> None:
+    """Say how the run is protected and what other machines run to join it."""
+    if secret.secret is None:
+        log.warning(
+            "--insecure: no authentication; anyone who can reach %s can join this run and send results",
+            args.listen,
+        )
+    elif secret.created:
+        log.info("a new secret for this run is in %s (readable by its owner only)", secret.path)
+    command = worker_command(args.listen, args.namespace, secret, service.options.tls)
+    print(f"poet-coordinator: workers on other machines join with: {command}", file=sys.stderr, flush=True)
+
+
+def local_workers(args: argparse.Namespace, service: RolloutService, secret: SecretSource) -> LocalWorkers:
+    """The ``--local-workers`` worker processes on this machine, started."""
+    extra = ["--cache-dir", str(args.cache_dir)] if args.cache_dir else []
+    return LocalWorkers(
+        service.local_endpoint, args.namespace, args.local_workers, secret.secret, service.local_key, extra
+    ).start()
