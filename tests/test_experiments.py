@@ -1,0 +1,280 @@
+"""The control experiments' rules on hand-worked cases: the direct path, its decisions, its budget.
+
+Each expected value is worked out in the comments from the rules in README's "The paper's
+experiments" (and the module docstrings of ``coordinator.experiments``), not by running the code.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from coordinator.config import PoetConfig
+from coordinator.environments import normalized_distance
+from coordinator.es import ESConfig, OptimizerState
+from coordinator.experiments.direct_path import DirectPath, next_path_env, raisable
+from coordinator.experiments.es_alone import EsAlone
+from coordinator.experiments.lineage import lineage_budget
+from coordinator.experiments.store import ControlRun, PathEnv
+from coordinator.job_plan import Evaluation
+from coordinator.storage import RunStore, encoding_json
+from protocol.controller import PARAMETER_COUNT
+from protocol.encoding import FLAT, EnvEncoding
+from protocol.messages import EnvSpec
+from protocol.stable_random import StableRandom
+
+# ------------------------------------------------------------------ the direct path's environments
+
+
+def test_the_path_to_a_hand_made_target_from_flat_ground() -> None:
+    """Target: roughness 0.5, stumps (0.4, 0.6).  StableRandom(7)'s first draws (checked below):
+    0.6251 0.8972 0.7757 0.2252 0.3002 0.8736 0.0053 0.8212 0.7971 0.4679 0.3030 0.2784 0.2549.
+
+    1. From flat: coins for roughness and for stumps appearing: 0.6251, 0.8972, both >= 1/2
+       (stay): drawn again: 0.7757 stays, 0.2252 < 1/2 raises the stumps: they appear at
+       Table 1's (0, 0.4), within the target's (0.4, 0.6) hi.  No roughness step is drawn.
+    2. Roughness, stump lo (0 < min(0.4, its hi 0.4)) and hi (0.4 < 0.6) draw: 0.3002 raises
+       roughness, 0.8736 keeps lo, 0.0053 raises hi to 0.6; roughness's step is 0.6 x 0.8212.
+    3. Roughness (still below 0.5) and lo draw (hi is at the target): 0.7971 keeps roughness,
+       0.4679 raises lo by 0.2 to 0.2.
+    4. 0.3030 raises roughness by 0.6 x 0.2549 = 0.153, past 0.5: it stops at 0.5; 0.2784
+       raises lo to 0.4.  That is the target.
+    """
+    draws = StableRandom(7)
+    premises = [0.6251, 0.8972, 0.7757, 0.2252, 0.3002, 0.8736, 0.0053, 0.8212, 0.7971, 0.4679, 0.3030]
+    values = [draws.random() for _ in range(13)]
+    assert [round(v, 4) for v in values[:11]] == premises and round(values[12], 4) == 0.2549
+
+    target = EnvEncoding(roughness=0.5, stump_height=(0.4, 0.6))
+    rng = StableRandom(7)
+    path = [FLAT]
+    while path[-1] != target:
+        path.append(next_path_env(path[-1], target, rng))
+    assert path[1:] == [
+        EnvEncoding(stump_height=(0.0, 0.4)),
+        EnvEncoding(roughness=0.6 * values[7], stump_height=(0.0, 0.6)),
+        EnvEncoding(roughness=0.6 * values[7], stump_height=(0.2, 0.6)),
+        target,
+    ]
+    assert rng.get_state() == draws.get_state()  # exactly those 13 draws
+
+
+def test_which_parameters_may_rise() -> None:
+    stairs = EnvEncoding(step_height=(0.0, 0.4), step_number=1)
+    # Only the target's types; a missing type is one parameter (it appears), its ends then rise.
+    assert raisable(FLAT, EnvEncoding(gap_width=(0.0, 0.8))) == [("gap_width", "appear")]
+    # A lo end at its hi waits for the hi, whatever the target's lo.
+    assert raisable(EnvEncoding(stump_height=(0.4, 0.4)), EnvEncoding(stump_height=(0.8, 1.0))) == [
+        ("stump_height", "hi")
+    ]
+    assert raisable(stairs, EnvEncoding(step_height=(0.0, 0.4), step_number=3)) == [("step_number", "value")]
+    assert raisable(stairs, stairs) == []
+    with pytest.raises(ValueError, match="no parameter"):
+        next_path_env(stairs, stairs, StableRandom(0))
+
+
+def test_an_obstacle_appears_capped_at_the_targets_interval() -> None:
+    # Table 1's gap (0, 0.8) is wider than the target's (0, 0.4): it appears at the target's.
+    target = EnvEncoding(gap_width=(0.0, 0.4))
+    assert next_path_env(FLAT, target, StableRandom(3)) == target
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_every_path_rises_one_step_at_a_time_to_the_target(seed: int) -> None:
+    target = EnvEncoding(roughness=2.3, stump_height=(1.0, 1.6), gap_width=(0.4, 2.0))
+    rng, current, steps = StableRandom(seed), FLAT, 0
+    while current != target:
+        following = next_path_env(current, target, rng)
+        before, after, goal = (e.gene_vector() for e in (current, following, target))
+        assert (after >= before).all() and (after <= goal).all() and (after != before).any()
+        rise = after - before  # at most one step each: roughness 0.6, a new gap's hi 0.8 at once
+        assert rise[0] <= 0.6 and (rise[1:] <= 0.8 + 1e-12).all()
+        current, steps = following, steps + 1
+    assert steps < 40
+
+
+# ------------------------------------------------------------------ the rules' decisions
+
+ES = ESConfig(population=8)
+TARGET = EnvSpec(EnvEncoding(stump_height=(0.0, 0.4)), 99)
+
+
+def control_run(path: list[PathEnv]) -> ControlRun:
+    worn = OptimizerState(np.ones(PARAMETER_COUNT), np.ones(PARAMETER_COUNT), 7, 0.005, 0.05)
+    return ControlRun(0, 1, np.zeros(PARAMETER_COUNT), worn, StableRandom(5).get_state(), path)
+
+
+def test_direct_path_moves_on_at_the_threshold_and_counts_only_solved_environments() -> None:
+    rule = DirectPath(TARGET, 200.0, ES)
+    run = control_run([PathEnv(FLAT, 5, 0)])
+    rule.start(run)
+    assert (run.closest_encoding, run.closest_distance) == (FLAT, normalized_distance(FLAT, TARGET.encoding))
+    rule.after_step(run, 0, Evaluation(199.9, 10, True), StableRandom(1))  # below the threshold: stays
+    assert len(run.path) == 1 and run.best_score == 199.9
+    # 210 without reaching the end: moves on (the threshold), flat not solved.  The target is one
+    # parameter away (stumps appear), so the next env is the target with its own seed 99.
+    rule.after_step(run, 1, Evaluation(210.0, 10, False), StableRandom(1))
+    assert [(e.encoding, e.seed, e.started_es_step, e.solved_es_step) for e in run.path] == [
+        (FLAT, 5, 0, None),
+        (TARGET.encoding, 99, 2, None),
+    ]
+    assert run.optimizer.step == 0 and run.optimizer.learning_rate == ES.learning_rate  # fresh
+    assert run.best_score is None and not run.finished
+    # On the target 260 without the far end: not solved, and no moving past the target.
+    rule.after_step(run, 2, Evaluation(260.0, 10, False), StableRandom(1))
+    assert len(run.path) == 2 and not run.finished and run.closest_encoding == FLAT
+    rule.after_step(run, 3, Evaluation(230.0, 10, True), StableRandom(1))  # 230 and the end: solved
+    assert run.reached_target and run.finished and run.path[1].solved_es_step == 3
+    assert (run.closest_encoding, run.closest_distance) == (TARGET.encoding, 0.0)
+
+
+def test_a_solved_environment_on_the_way_is_the_closest_one() -> None:
+    rule = DirectPath(EnvSpec(EnvEncoding(roughness=1.0), 4), 200.0, ES)
+    run = control_run([PathEnv(FLAT, 5, 0)])
+    rule.start(run)
+    rule.after_step(run, 0, Evaluation(240.0, 10, True), StableRandom(2))  # flat solved, moves on
+    middle = run.path[1].encoding
+    assert 0.0 < middle.roughness < 1.0
+    rule.after_step(run, 1, Evaluation(250.0, 10, True), StableRandom(2))
+    assert run.path[1].solved_es_step == 1 and run.closest_encoding == middle
+    assert run.closest_distance == pytest.approx((1.0 - middle.roughness) / 8 / 5**0.5)
+
+
+def test_es_alone_records_the_best_and_whether_the_target_was_solved() -> None:
+    rule = EsAlone(TARGET)
+    run = control_run([rule.first_env(StableRandom(0))])
+    rule.start(run)
+    assert run.current.env == TARGET and run.closest_encoding is None
+    for step, evaluation in enumerate([Evaluation(-5.0, 3, False), Evaluation(231.0, 9, True)]):
+        rule.after_step(run, step, evaluation, StableRandom(0))
+    assert run.best_score == 231.0 and run.reached_target and not run.finished  # goes on to its budget
+    assert (run.closest_encoding, run.closest_distance, run.current.solved_es_step) == (
+        TARGET.encoding,
+        0.0,
+        1,
+    )
+    rule.after_step(run, 2, Evaluation(100.0, 9, False), StableRandom(0))
+    assert run.best_score == 231.0 and run.current.solved_es_step == 1
+
+
+# ------------------------------------------------------------------ the lineage budget
+
+
+def _staged_run(path: Path) -> RunStore:
+    """A hand-built run (no rollout behind it), iterations 0-7.
+
+    env 0 flat from 0; env 1 admitted at 2 (child 0: its test's accepted candidate is env 0's
+    proposal); env 2 admitted at 4 (child 1: env 0's agent, direct); env 3 admitted at 6 with no
+    test recorded (as with --transfer off: its parent 2's agent).  Accepted transfers: onto env 0
+    at 3 from env 1; onto env 2 at 5 from env 1's proposal; onto env 1 at 5 from env 0 (the same
+    round: env 2 got env 1's agent from before it).  Rejected attempts are decoys.  Env 2 is
+    solved at 6 and 7 (230 and the end), scores 229 at 5 with the end (not solved).
+    """
+    store = RunStore.create(path, PoetConfig(population=8))
+    envs = [(0, None, 0), (1, 0, 2), (2, 1, 4), (3, 2, 6)]
+    store.db["environments"].insert_all(
+        {
+            "env_id": env_id,
+            "encoding": encoding_json(FLAT),
+            "seed": env_id,
+            "parent_id": parent,
+            "created_iteration": created,
+            "archived_iteration": None,
+            "novelty": None,
+        }
+        for env_id, parent, created in envs
+    )
+    scores = []
+    for env_id, _, created in envs:
+        for t in range(created, 8):
+            solved = env_id == 2 and t >= 6
+            score = 240.0 if solved else 229.0 if (env_id, t) == (2, 5) else 10.0
+            scores.append(
+                {
+                    "iteration": t,
+                    "env_id": env_id,
+                    "score": score,
+                    "steps": 5,
+                    "reached_end": int(solved or score == 229.0),
+                }
+            )
+    store.db["scores"].insert_all(scores)
+    children = [(2, 0, 1), (4, 1, 2), (6, 0, 3)]
+    store.db["children"].insert_all(
+        {"iteration": t, "child": child, "parent_id": None, "fate": "admitted", "env_id": env_id}
+        for t, child, env_id in children
+    )
+    transfers = [
+        # (iteration, source, target, child, kind, accepted)
+        (2, 0, None, 0, "direct", 0),
+        (2, 0, None, 0, "proposal", 1),
+        (3, 1, 0, None, "direct", 1),
+        (4, 0, None, 1, "direct", 1),
+        (4, 0, None, 1, "proposal", 0),
+        (5, 0, 2, None, "direct", 0),
+        (5, 1, 2, None, "proposal", 1),
+        (5, 0, 1, None, "direct", 1),
+        (6, 2, 1, None, "direct", 1),  # after env 2's solving agent of iteration 6: not in its line
+    ]
+    store.db["transfers"].insert_all(
+        {
+            "iteration": t,
+            "attempt": attempt,
+            "source_id": source,
+            "target_id": target,
+            "child": child,
+            "kind": kind,
+            "score": 0.0,
+            "target_score": 0.0,
+            "accepted": accepted,
+        }
+        for attempt, (t, source, target, child, kind, accepted) in enumerate(transfers)
+    )
+    return store
+
+
+def test_the_lineage_budget_of_a_staged_run(tmp_path: Path) -> None:
+    """Env 2 first solved at 6: its agent came by env 1's proposal at 5 (env 2's own steps
+    6..5: none; the proposal: 1).  Env 1's agent before that round's transfers came with its
+    admission at 2 (own steps at 2, 3, 4, 5: 4) as env 0's proposal (1).  Env 0's agent at 2:
+    no transfer before 2 (the one at 3 is later), random at 0 (steps at 0, 1: 2).  8 in all.
+
+    Env 3, never solved, counts to its latest iteration 7: its own step at 6 (1), then its
+    parent 2's agent at 6: 0 + 1 + 4 + 1 + 2 as above.  9 in all.
+    """
+    store = _staged_run(tmp_path / "run.sqlite")
+    try:
+        budget = lineage_budget(store, 2)
+        assert (budget.es_steps, budget.iteration, budget.solved) == (8, 6, True)
+        assert [(link.env_id, link.how, link.own_steps, link.proposal) for link in budget.links] == [
+            (2, "transfer", 0, True),
+            (1, "admission", 4, True),
+            (0, "initial", 2, False),
+        ]
+        unsolved = lineage_budget(store, 3)
+        assert (unsolved.es_steps, unsolved.iteration, unsolved.solved) == (9, 7, False)
+        assert [link.source_id for link in unsolved.links] == [2, 1, 0, None]
+    finally:
+        store.close()
+
+
+def test_a_transfer_source_counts_as_it_was_before_its_own_rounds_transfers(tmp_path: Path) -> None:
+    """Env 1, never solved, at its latest iteration 7: its agent came from env 2 at 6 (own steps
+    7..6: none, direct).  Env 2's agent after its step of 6 (1), which came by env 1's proposal
+    at 5 (1): env 1's agent of that round, before the transfer onto env 1 at 5 from env 0 replaced
+    it, so from env 1's admission (4, proposal 1) and env 0 (2).  9 in all; env 0's direct
+    transfer onto env 1 at 5 is not in the line."""
+    store = _staged_run(tmp_path / "run.sqlite")
+    try:
+        budget = lineage_budget(store, 1)
+        assert (budget.es_steps, budget.iteration, budget.solved) == (9, 7, False)
+        assert [(link.env_id, link.how, link.own_steps, link.proposal) for link in budget.links] == [
+            (1, "transfer", 0, False),
+            (2, "transfer", 1, True),
+            (1, "admission", 4, True),
+            (0, "initial", 2, False),
+        ]
+    finally:
+        store.close()
