@@ -1,0 +1,232 @@
+"""The paper's control experiments as commands, through the real service (2 local workers).
+
+The target is the last environment of the shared small POET run (``full_run``); the
+experiments are tiny (population 8, 60-step episodes as in that run).  Each killed
+experiment must resume to exactly the rows of an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from small_run import finish, finish_failing, next_line
+
+from benchmarks.loopback import free_endpoint
+from coordinator.experiments.lineage import lineage_budget
+from coordinator.storage import RunStore
+
+RESULT_TABLES = {
+    "control_runs": "run_index",
+    "control_scores": "run_index, es_step",
+    "path_envs": "run_index, env_index",
+    "run_state": "run_index",
+}
+
+
+def experiment(db: Path, cache: Path, *args: object) -> subprocess.Popen:
+    command = [sys.executable, "-m", "coordinator", "--db", str(db), "--listen", free_endpoint()]
+    command += ["--local-workers", "2", "--namespace", f"poet/test-{os.getpid()}-{db.stem}"]
+    command += [str(arg) for arg in args]
+    env = {**os.environ, "POET_CACHE_DIR": str(cache)}
+    return subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def rows(db: Path, table: str, order: str = "rowid") -> list[dict]:
+    conn = sqlite3.connect(db)
+    conn.row_factory = sqlite3.Row
+    try:
+        return [dict(row) for row in conn.execute(f"SELECT * FROM {table} ORDER BY {order}")]
+    finally:
+        conn.close()
+
+
+def last_env(run_db: Path) -> int:
+    return max(row["env_id"] for row in rows(run_db, "environments"))
+
+
+def es_alone_args(run_db: Path) -> list[object]:
+    return ["--experiment", "es-alone", "--target", run_db, "--target-env", last_env(run_db)]
+
+
+def direct_path_args(run_db: Path) -> list[object]:
+    return ["--experiment", "direct-path", "--target", run_db, "--target-env", last_env(run_db), "--runs", 2]
+
+
+@pytest.fixture(scope="module")
+def es_alone_run(full_run: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    root = tmp_path_factory.mktemp("es-alone")
+    db = root / "es.sqlite"
+    output = finish(experiment(db, root / "cache", *es_alone_args(full_run[0]), "--runs", 2, "--es-steps", 8))
+    return db, output
+
+
+@pytest.fixture(scope="module")
+def direct_path_run(full_run: tuple[Path, str], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
+    root = tmp_path_factory.mktemp("direct-path")
+    db = root / "dp.sqlite"
+    return db, finish(experiment(db, root / "cache", *direct_path_args(full_run[0])))
+
+
+def test_es_alone_stores_what_the_contract_says(
+    full_run: tuple[Path, str], es_alone_run: tuple[Path, str]
+) -> None:
+    run_db, (db, output) = full_run[0], es_alone_run
+    target = last_env(run_db)
+    (row,) = rows(db, "experiment")
+    env = next(e for e in rows(run_db, "environments") if e["env_id"] == target)
+    latest = max((s for s in rows(run_db, "scores") if s["env_id"] == target), key=lambda s: s["iteration"])
+    store = RunStore.open(run_db, readonly=True)
+    run_config = json.loads(store.config.to_json())
+    store.close()
+    assert (row["kind"], row["target_db"], row["target_env_id"]) == ("es-alone", str(run_db), target)
+    assert json.loads(row["target_encoding"]) == json.loads(env["encoding"])
+    assert (row["target_seed"], row["poet_score"], row["budget_es_steps"]) == (
+        env["seed"],
+        latest["score"],
+        8,
+    )
+    assert json.loads(row["config"]) == run_config  # the run's ES settings, unchanged
+    scores = rows(db, "control_scores", "run_index, es_step")
+    assert [(s["run_index"], s["es_step"], s["env_index"]) for s in scores] == [
+        (run, step, 0) for run in (0, 1) for step in range(8)
+    ]
+    runs = rows(db, "control_runs", "run_index")
+    assert len({run["seed"] for run in runs}) == 2
+    for run in runs:
+        mine = [s["score"] for s in scores if s["run_index"] == run["run_index"]]
+        assert (run["es_steps"], run["finished"], run["reached_target"]) == (8, 1, 0)
+        assert (run["best_score"], run["final_score"]) == (max(mine), mine[-1])
+        assert (run["closest_encoding"], run["closest_distance"]) == (
+            None,
+            None,
+        )  # 60 steps never reach the end
+    assert rows(db, "path_envs") == []
+    assert scores[0]["score"] != scores[8]["score"]  # different initial agents
+    assert "step 7 | 0 running, 2 finished" in output
+    assert "every run is finished; the experiment is complete in" in output
+
+
+def _kill_after_first_round(proc: subprocess.Popen) -> None:
+    try:
+        next_line(proc, "step 0 |")
+        assert proc.poll() is None, "the experiment ended before it could be killed"
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.communicate()
+
+
+def _same_results(db: Path, reference: Path) -> None:
+    for table, order in RESULT_TABLES.items():
+        assert rows(db, table, order) == rows(reference, table, order), table
+    first, second = (rows(path, "experiment")[0] for path in (db, reference))
+    first.pop("created_at"), second.pop("created_at")
+    assert first == second
+
+
+def test_a_killed_es_alone_experiment_resumes_to_the_same_rows(
+    full_run: tuple[Path, str], es_alone_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    db = tmp_path / "es.sqlite"
+    args = [*es_alone_args(full_run[0]), "--runs", 2, "--es-steps", 8]
+    _kill_after_first_round(experiment(db, tmp_path / "cache", *args))
+    assert len(rows(db, "control_scores")) < 16, "nothing was left to resume"
+    finish(experiment(db, tmp_path / "cache", *args))
+    _same_results(db, es_alone_run[0])
+
+
+def test_direct_path_walks_towards_the_target_within_the_lineage_budget(
+    full_run: tuple[Path, str], direct_path_run: tuple[Path, str]
+) -> None:
+    run_db, db = full_run[0], direct_path_run[0]
+    store = RunStore.open(run_db, readonly=True)
+    budget = lineage_budget(store, last_env(run_db)).es_steps
+    store.close()
+    (row,) = rows(db, "experiment")
+    assert row["kind"] == "direct-path" and row["budget_es_steps"] == budget
+    scores = rows(db, "control_scores", "run_index, es_step")
+    for run in rows(db, "control_runs", "run_index"):
+        path = [
+            p for p in rows(db, "path_envs", "run_index, env_index") if p["run_index"] == run["run_index"]
+        ]
+        mine = [s for s in scores if s["run_index"] == run["run_index"]]
+        assert json.loads(path[0]["encoding"]) == json.loads(rows(db, "path_envs")[0]["encoding"])
+        assert json.loads(path[0]["encoding"])["roughness"] == 0.0 and path[0]["started_es_step"] == 0
+        # Each score is on the environment the run was on at that step.
+        starts = [p["started_es_step"] for p in path]
+        assert [s["env_index"] for s in mine] == [
+            sum(1 for start in starts if start <= s["es_step"]) - 1 for s in mine
+        ]
+        # The small run's threshold (-200) moves a run on after every step until the target.
+        assert starts == list(range(len(path)))
+        assert (run["es_steps"], run["finished"]) == (budget, 1) or run["reached_target"] == 1
+        assert run["closest_distance"] is not None and run["closest_encoding"] is not None
+
+
+def test_a_killed_direct_path_experiment_resumes_to_the_same_outcome(
+    full_run: tuple[Path, str], direct_path_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    db = tmp_path / "dp.sqlite"
+    _kill_after_first_round(experiment(db, tmp_path / "cache", *direct_path_args(full_run[0])))
+    assert len(rows(db, "control_scores")) < len(rows(direct_path_run[0], "control_scores")), (
+        "nothing to resume"
+    )
+    finish(experiment(db, tmp_path / "cache", "--experiment", "direct-path"))  # --db alone goes on
+    _same_results(db, direct_path_run[0])
+
+
+def test_another_experiment_on_the_same_database_is_refused(
+    full_run: tuple[Path, str], es_alone_run: tuple[Path, str]
+) -> None:
+    db = es_alone_run[0]
+    before = db.read_bytes()
+    proc = experiment(db, db.parent / "cache", *es_alone_args(full_run[0]), "--runs", 3, "--es-steps", 8)
+    output = finish_failing(proc)
+    assert "holds another experiment: runs: 2 -> 3" in output
+    assert db.read_bytes() == before
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["--experiment", "es-only", "--target", "{run}", "--target-env", "0"],
+            "--experiment: must be one of",
+        ),
+        (["--experiment", "es-alone", "--target", "{run}", "--target-env", "999"], "has no env 999"),
+        (["--experiment", "es-alone", "--target", "missing.sqlite", "--target-env", "0"], "no such database"),
+        (
+            ["--experiment", "es-alone", "--target-encoding", "{roughness: 1", "--target-seed", "3"],
+            "not valid JSON",
+        ),
+        (
+            ["--experiment", "es-alone", "--target-encoding", '{"gap": 1}', "--target-seed", "3"],
+            "unknown key",
+        ),
+        (
+            ["--experiment", "es-alone", "--target", "{run}", "--target-env", "0", "--es-steps", "0"],
+            "--es-steps: must be > 0",
+        ),
+        (
+            ["--experiment", "direct-path", "--target", "{run}", "--target-env", "0", "--es-steps", "5"],
+            "use --budget",
+        ),
+        (["--experiment", "direct-path", "--target-encoding", "{}", "--target-seed", "3"], "needs --budget"),
+        (["--target", "{run}", "--target-env", "0"], "--target is for --experiment runs"),
+    ],
+)
+def test_bad_experiment_arguments_exit_2_in_one_line(
+    full_run: tuple[Path, str], tmp_path: Path, args: list[str], message: str
+) -> None:
+    db = tmp_path / "x.sqlite"
+    proc = experiment(db, tmp_path / "cache", *(arg.replace("{run}", str(full_run[0])) for arg in args))
+    output = finish_failing(proc)
+    (line,) = [line for line in output.splitlines() if line.startswith("poet-coordinator:")]
+    assert message in line, output
+    assert not db.exists()
