@@ -7,7 +7,9 @@ join at any time, with the run's secret (``<db>.secret``, made for a new run).
 Started again with the same ``--db`` it continues from the last committed iteration.
 Order of start-up: arguments, the existing database (read only and checked), whether
 its folder and files can be written (and the run's lock), the secret, the noise table,
-the listening endpoint, then the secret file and the database are written.
+the listening endpoint, then the secret file and the database are written
+(``coordinator.launch``, which the paper's control experiments share: with
+``--experiment`` the command runs one of them instead, ``coordinator.experiments.cli``).
 """
 
 from __future__ import annotations

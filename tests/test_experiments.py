@@ -6,23 +6,30 @@ experiments" (and the module docstrings of ``coordinator.experiments``), not by 
 
 from __future__ import annotations
 
+import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pytest
+from instant_service import InstantService
 
 from coordinator.config import PoetConfig
 from coordinator.environments import normalized_distance
 from coordinator.es import ESConfig, OptimizerState
+from coordinator.experiments.cli import rule_for
 from coordinator.experiments.direct_path import DirectPath, next_path_env, raisable
 from coordinator.experiments.es_alone import EsAlone
 from coordinator.experiments.lineage import lineage_budget
-from coordinator.experiments.store import ControlRun, PathEnv
+from coordinator.experiments.runner import ControlExperiment, new_runs
+from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv
 from coordinator.job_plan import Evaluation
-from coordinator.storage import RunStore, encoding_json
+from coordinator.service import ResultsRevoked
+from coordinator.storage import RunStore, WriterLock, encoding_json
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import FLAT, EnvEncoding
-from protocol.messages import EnvSpec
+from protocol.messages import EnvSpec, Job, JobResult
+from protocol.noise_table import NoiseTable
 from protocol.stable_random import StableRandom
 
 # ------------------------------------------------------------------ the direct path's environments
@@ -278,3 +285,103 @@ def test_a_transfer_source_counts_as_it_was_before_its_own_rounds_transfers(tmp_
         ]
     finally:
         store.close()
+
+
+# ------------------------------------------------------------------ the rounds, in process
+
+
+def agent_rewards(job: Job, theta: np.ndarray) -> np.ndarray:
+    """Rewards that depend on the agent and the job: a step moves the next evaluation."""
+    if job.kind == "eval":
+        return np.array([float(theta[:3].sum()) * 10.0])
+    plus = np.sin(job.offsets.astype(np.float64) + theta[0]) * 50.0
+    return np.stack([plus, -plus], axis=1).reshape(-1)
+
+
+class SolvingService(InstantService):
+    """Every evaluation scores 250 and reaches the far end: every environment is solved at once."""
+
+    def run(self, jobs: Sequence[Job]) -> list[JobResult]:
+        results = super().run(jobs)
+        for job, result in zip(jobs, results):
+            if job.kind == "eval":
+                result.rewards[:] = 250.0
+                result.reached_end[:] = True
+        return results
+
+
+class RevokingOnceService(InstantService):
+    """The first time the rounds ask whether their results are vouched for, they are revoked."""
+
+    revoked = False
+
+    def vouched_through(self, mark: int) -> bool:
+        if not self.revoked:
+            self.revoked = True
+            raise ResultsRevoked("a banned worker's results were in use")
+        return True
+
+
+@pytest.fixture(scope="module")
+def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
+    return NoiseTable.open(0, 2**18, tmp_path_factory.mktemp("noise"))
+
+
+def run_experiment(
+    path: Path, table: NoiseTable, service: InstantService, kind: str = "es-alone", runs: int = 2
+) -> tuple[ControlExperiment, dict[str, list[tuple]]]:
+    target = EnvSpec(EnvEncoding(roughness=0.9, gap_width=(0.0, 0.8)), 3)
+    config = PoetConfig(population=8, max_steps=50, noise_size=2**18)
+    definition = Definition(kind, target, None, None, None, 4 if kind == "es-alone" else 50, runs, config)
+    rule = rule_for(definition)
+    store = ExperimentStore.create(path, definition, new_runs(definition, rule), WriterLock.acquire(path))
+    try:
+        experiment = ControlExperiment(definition, rule, store, service, table)  # type: ignore[arg-type]
+        experiment.run()
+        tables = {name: list(store.db.execute(f"SELECT * FROM {name} ORDER BY 1, 2")) for name in TABLES}
+    finally:
+        store.close()
+    return experiment, tables
+
+
+TABLES = ("control_runs", "control_scores", "path_envs", "run_state")
+
+
+def test_a_run_does_not_depend_on_the_runs_it_shares_its_rounds_with(
+    tmp_path: Path, table: NoiseTable
+) -> None:
+    _, alone = run_experiment(tmp_path / "one.sqlite", table, InstantService(agent_rewards), runs=1)
+    _, shared = run_experiment(tmp_path / "two.sqlite", table, InstantService(agent_rewards), runs=2)
+    for name in ("control_runs", "control_scores", "run_state"):
+        assert alone[name] == [row for row in shared[name] if row[0] == 0], name
+    scores = shared["control_scores"]
+    assert [row[3] for row in scores if row[0] == 0] != [row[3] for row in scores if row[0] == 1]
+    assert len({row[3] for row in scores if row[0] == 0}) == 4  # each step moved the agent
+
+
+def test_revoked_results_send_the_rounds_back_and_end_as_an_honest_experiment(
+    tmp_path: Path, table: NoiseTable
+) -> None:
+    _, honest = run_experiment(tmp_path / "honest.sqlite", table, InstantService(agent_rewards))
+    revoking = RevokingOnceService(agent_rewards)
+    experiment, revoked = run_experiment(tmp_path / "revoked.sqlite", table, revoking)
+    assert experiment.rewinds == 1 and revoked == honest
+
+
+def test_a_direct_path_run_that_solves_everything_walks_straight_to_the_target(
+    tmp_path: Path, table: NoiseTable
+) -> None:
+    """Each step solves its environment (250, the far end), so every step moves on, and the step
+    on the target ends the run: as many ES steps as environments on the path, each solved the
+    step it started, the target's own seed at the end, distance 0."""
+    _, tables = run_experiment(tmp_path / "dp.sqlite", table, SolvingService(agent_rewards), "direct-path", 1)
+    paths = tables["path_envs"]
+    ((_, _, es_steps, finished, best, final, closest, distance, reached),) = tables["control_runs"]
+    assert (es_steps, finished, reached, distance) == (len(paths), 1, 1, 0.0)
+    assert (best, final) == (250.0, 250.0) and EnvEncoding.from_dict(json.loads(closest)).gap_width == (
+        0.0,
+        0.8,
+    )
+    assert [(row[1], row[4], row[5]) for row in paths] == [(i, i, i) for i in range(len(paths))]
+    assert json.loads(paths[0][2])["roughness"] == 0.0 and paths[-1][3] == 3
+    assert [row[2] for row in tables["control_scores"]] == list(range(len(paths)))
