@@ -32,6 +32,7 @@ from coordinator.progress import Progress
 from coordinator.security import SecretSource
 from coordinator.service import Ban, RolloutService, ServiceError
 from coordinator.storage import StoreError, WriterLock
+from protocol.messages import EnvSpec
 
 log = logging.getLogger("poet.experiment")
 
@@ -112,46 +113,30 @@ class ExperimentLaunch:
         stored = self.stored
         flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
         toml = load_toml(args.config) if args.config else {}
-        given_budget = args.es_steps if args.experiment == es_alone.KIND else args.budget
+        budget = args.es_steps if args.experiment == es_alone.KIND else args.budget
         if args.target is None and args.target_encoding is None:
             if stored is None:
                 raise ConfigError(
                     "--experiment needs a target: --target RUN_DB --target-env ID, "
                     "or --target-encoding JSON --target-seed S"
                 )
-            config = build_config(args.preset, toml, flags, base=stored.config)
             return replace(
                 stored,
                 kind=args.experiment,
                 runs=args.runs or stored.runs,
-                budget_es_steps=given_budget or stored.budget_es_steps,
-                config=config,
+                budget_es_steps=budget or stored.budget_es_steps,
+                config=build_config(args.preset, toml, flags, base=stored.config),
             )
-        lineage_needed = args.experiment == direct_path.KIND and given_budget is None and stored is None
-        if args.target is not None:
-            found = read_run_target(args.target, args.target_env, with_budget=lineage_needed)
-            target, poet_score, base = found.env, found.poet_score, found.config
-            target_db, env_id = args.target, args.target_env
-            if found.budget is not None:
-                _log_budget(args, found.budget)
-                given_budget = found.budget.es_steps
-                if given_budget <= 0:
-                    raise ConfigError(f"--target-env {env_id}: its lineage took no ES step; give --budget")
-        else:
-            if lineage_needed:
-                raise ConfigError(
-                    "direct-path with --target-encoding needs --budget (no run to count it from)"
-                )
-            target, poet_score, base = parse_target(args.target_encoding, args.target_seed), None, None
-            target_db = env_id = None
-        default_budget = es_alone.DEFAULT_ES_STEPS if args.experiment == es_alone.KIND else None
+        lineage_needed = args.experiment == direct_path.KIND and budget is None and stored is None
+        target, base, poet_score, lineage = _target(args, lineage_needed)
+        default_budget = es_alone.DEFAULT_ES_STEPS if args.experiment == es_alone.KIND else lineage
         return Definition(
             kind=args.experiment,
             target=target,
-            target_db=None if target_db is None else str(target_db),
-            target_env_id=env_id,
+            target_db=None if args.target is None else str(args.target),
+            target_env_id=args.target_env,
             poet_score=stored.poet_score if stored else poet_score,
-            budget_es_steps=given_budget or (stored.budget_es_steps if stored else default_budget),
+            budget_es_steps=budget or (stored.budget_es_steps if stored else default_budget),
             runs=args.runs or (stored.runs if stored else DEFAULT_RUNS),
             config=build_config(args.preset, toml, flags, base=base),
         )
@@ -221,6 +206,24 @@ class ExperimentLaunch:
             workers.stop()
             store.wait_for_space = False
             store.close()
+
+
+def _target(
+    args: argparse.Namespace, lineage_needed: bool
+) -> tuple[EnvSpec, PoetConfig | None, float | None, int | None]:
+    """The target, the config to start from, the POET agent's score on it, and (if needed) the
+    lineage budget."""
+    if args.target is None:
+        if lineage_needed:
+            raise ConfigError("direct-path with --target-encoding needs --budget (no run to count it from)")
+        return parse_target(args.target_encoding, args.target_seed), None, None, None
+    found = read_run_target(args.target, args.target_env, with_budget=lineage_needed)
+    if found.budget is None:
+        return found.env, found.config, found.poet_score, None
+    _log_budget(args, found.budget)
+    if found.budget.es_steps <= 0:
+        raise ConfigError(f"--target-env {args.target_env}: its lineage took no ES step; give --budget")
+    return found.env, found.config, found.poet_score, found.budget.es_steps
 
 
 def _outcome(run: ControlRun) -> str:
