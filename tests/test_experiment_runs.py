@@ -181,6 +181,21 @@ def test_a_killed_direct_path_experiment_resumes_to_the_same_outcome(
     _same_results(db, direct_path_run[0])
 
 
+def test_a_direct_path_run_that_ends_just_after_moving_on_has_no_best_score_yet(
+    full_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    """The small run's threshold moves a run on after each step, so after a budget of 2 steps it
+    is on its third environment, not yet scored there: best_score (on the current one) is NULL."""
+    db = tmp_path / "short.sqlite"
+    args = [*direct_path_args(full_run[0])[:-2], "--runs", 1, "--budget", 2]
+    output = finish(experiment(db, tmp_path / "cache", *args))
+    ((run),) = rows(db, "control_runs")
+    assert (run["es_steps"], run["finished"], run["best_score"]) == (2, 1, None)
+    assert run["final_score"] == rows(db, "control_scores", "es_step")[-1]["score"]
+    assert [p["started_es_step"] for p in rows(db, "path_envs", "env_index")] == [0, 1, 2]
+    assert "2 ES steps, best n/a, final" in output
+
+
 def test_another_experiment_on_the_same_database_is_refused(
     full_run: tuple[Path, str], es_alone_run: tuple[Path, str]
 ) -> None:

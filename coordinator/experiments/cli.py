@@ -227,12 +227,18 @@ def _target(
 
 
 def _outcome(run: ControlRun) -> str:
+    """A run's last log line (a direct-path run that just moved on has no best score yet: n/a)."""
     closest = "none" if run.closest_encoding is None else run.closest_encoding.to_dict()
+    distance = "n/a" if run.closest_distance is None else f"{run.closest_distance:.3f}"
     return (
-        f"run {run.index} (seed {run.seed}): {run.es_steps} ES steps, best {run.best_score:.1f}, "
-        f"final {run.final_score:.1f}, target {'solved' if run.reached_target else 'not solved'}, "
-        f"closest solved {closest} (distance {run.closest_distance})"
+        f"run {run.index} (seed {run.seed}): {run.es_steps} ES steps, best {_score(run.best_score)}, "
+        f"final {_score(run.final_score)}, target {'solved' if run.reached_target else 'not solved'}, "
+        f"closest solved {closest} (distance {distance})"
     )
+
+
+def _score(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.1f}"
 
 
 def _log_budget(args: argparse.Namespace, budget: LineageBudget) -> None:
