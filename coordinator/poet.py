@@ -17,6 +17,8 @@ Each iteration ``t``:
    (EVALUATE_CANDIDATES): every other agent is tried on each target directly and as
    a proposal (one Adam step with the target's optimizer state); the best replaces
    the target's agent only if it scores higher, and the target's optimizer is reset.
+   With ``transfer`` "off" (the paper's POET without transfer) this phase never runs and
+   a child's test in step 1 is its parent's agent alone, the clone it starts with.
    All targets are tried against the same agents (every theta_{t+1} before any
    replacement), so the round runs in parallel; the pseudocode's in-place loop would
    let a later target see an earlier target's newly transferred agent.
@@ -41,12 +43,13 @@ import numpy as np
 from coordinator import environments
 from coordinator.commits import PendingCommits
 from coordinator.config import PoetConfig
-from coordinator.es import OptimizerState, Proposer, es_update, fresh_state, propose, propose_plain
+from coordinator.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
+from coordinator.es_step import request_step, step_outcome
 from coordinator.job_plan import JobPlan
 from coordinator.service import ResultsRevoked, RolloutService
 from coordinator.storage import IterationRecord, Pair, RunState, RunStore, encoding_json
 from protocol.controller import initial_parameters
-from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
+from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import EnvSpec
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
@@ -176,7 +179,7 @@ class Poet:
             self._mutate_envs(t, record)
         active = self.state.active
         scores = self._es_steps(t, active, record)
-        if len(active) > 1 and t % self.config.transfer_interval == 0:
+        if self.config.transfer == "on" and len(active) > 1 and t % self.config.transfer_interval == 0:
             self._transfers(t, active, record)
         # Copies: the pairs go on changing while the record waits for its commit.
         changed = self._changed(record.changed_pairs, active)
@@ -217,22 +220,26 @@ class Poet:
 
     def _es_steps(self, t: int, active: list[Pair], record: IterationRecord) -> dict[int, tuple[float, bool]]:
         plan = JobPlan(self.service, self.config.pairs_per_job)
-        requests = []
-        for pair in active:
-            offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
-            mirrored = plan.mirrored(
-                pair.theta, pair.optimizer.sigma, offsets, env_spec(pair), self.config.max_steps
+        requests = [
+            request_step(
+                plan,
+                self.rng,
+                pair.theta,
+                pair.optimizer,
+                env_spec(pair),
+                self.es,
+                self.table.size,
+                self.config.max_steps,
             )
-            evaluation = plan.evaluate(pair.theta, env_spec(pair), self.config.max_steps)
-            requests.append((pair, offsets, mirrored, evaluation))
+            for pair in active
+        ]
         self._run(plan)
         if t % self.config.snapshot_interval == 0:  # the agents whose scores are recorded at t
             record.snapshots = [replace(pair, theta=pair.theta.copy()) for pair in active]
         scores = {}
-        for pair, offsets, mirrored, evaluation in requests:
-            outcome = plan.evaluation(evaluation)
-            solved = outcome.reached_end and outcome.reward >= SOLVED_SCORE
-            scores[pair.env_id] = (outcome.reward, solved)
+        for pair, request in zip(active, requests):
+            outcome, (pair.theta, pair.optimizer) = step_outcome(plan, request, self.table, self.es)
+            scores[pair.env_id] = (outcome.reward, outcome.solved)
             record.scores.append(
                 {
                     "iteration": t,
@@ -241,9 +248,6 @@ class Poet:
                     "steps": outcome.steps,
                     "reached_end": int(outcome.reached_end),
                 }
-            )
-            pair.theta, pair.optimizer = es_update(
-                pair.theta, pair.optimizer, offsets, plan.returns(mirrored), self.table, self.es
             )
         return scores
 
@@ -409,13 +413,20 @@ class Poet:
     def _admission_tests(
         self, t: int, record: IterationRecord, active: list[Pair], children: list[_Child], ranked: list[int]
     ) -> list[tuple[int, str]]:
-        """In novelty order, the transfer test (EVALUATE_CANDIDATES) until enough are admitted."""
+        """In novelty order, the transfer test (EVALUATE_CANDIDATES) until enough are admitted.
+
+        With ``transfer`` "off" there is no test: a child's score is its parent agent's, which
+        the screen found within the MC, so the most novel ``max_admitted`` are admitted."""
         lower, upper = self.config.mc_lower, self.config.mc_upper
         scores: list[float] = []
         while (
             i := environments.next_to_transfer(ranked, scores, self.config.max_admitted, lower, upper)
         ) is not None:
             child = children[i]
+            if self.config.transfer == "off":
+                child.best = self._parent_candidate(child, active)
+                scores.append(child.best.score)
+                continue
             (candidates,) = self._evaluate_candidates(
                 [(child.env, child.optimizer, None)], active, propose_plain
             )
@@ -428,6 +439,13 @@ class Poet:
                     record, t, candidate, child.parent_score, passes and candidate is best, child=i
                 )
         return environments.select_admitted(ranked, scores, self.config.max_admitted, lower, upper)
+
+    @staticmethod
+    def _parent_candidate(child: _Child, active: list[Pair]) -> Candidate:
+        """Without transfer the child keeps its parent's agent (the paper's clone, Algorithm 2) and
+        its test is the screen's evaluation of that agent on it: no other agent, no proposal."""
+        parent = next(pair for pair in active if pair.env_id == child.parent_id)
+        return Candidate(parent.env_id, "direct", parent.theta, child.parent_score)
 
     def _admit(self, t: int, record: IterationRecord, child: _Child) -> None:
         pair = Pair(

@@ -1,5 +1,7 @@
 """A run's database: what is stored, how it is checked, and its files on disk.
 
+- ``database``: ``Database``, how every database of ours is written (transactions, a full
+  disk, checkpoints) and opened read-only; runs and experiments build on it.
 - ``store``: ``RunStore``, reading and writing one run (one transaction per iteration).
 - ``schema``: the tables, the schema version, and upgrades of older databases.
 - ``integrity``: SQLite's structural check and the checksum beside every blob.
@@ -8,6 +10,7 @@
 - ``errors``: ``StoreError`` and ``DamagedDatabase``, each one line for the user.
 """
 
+from coordinator.storage.database import read_only_uri
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import WriterLock, check_writable
 from coordinator.storage.schema import SCHEMA_VERSION
@@ -18,7 +21,6 @@ from coordinator.storage.store import (
     RunState,
     RunStore,
     encoding_json,
-    read_only_uri,
 )
 
 __all__ = [
