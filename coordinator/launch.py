@@ -22,7 +22,7 @@ from coordinator.config import ConfigError, PoetConfig
 from coordinator.metrics import MetricsError
 from coordinator.metrics import check_options as check_metrics_options
 from coordinator.security import SecretSource, worker_command
-from coordinator.service import Ban, RolloutService, ServiceError
+from coordinator.service import MIN_LEASE_S, Ban, RolloutService, ServiceError
 from coordinator.service.local_workers import LocalWorkers
 from coordinator.service.router import router_config
 from coordinator.storage import StoreError, WriterLock, check_writable
@@ -65,8 +65,11 @@ def check_args(args: argparse.Namespace) -> None:
         raise ConfigError(f"--local-workers: must be in [0, {MAX_LOCAL_WORKERS}], got {args.local_workers}")
     if args.iterations is not None and args.iterations < 0:
         raise ConfigError(f"--iterations: must be >= 0, got {args.iterations}")
-    if not args.lease_s > 0:
-        raise ConfigError(f"--lease-s: must be > 0, got {args.lease_s}")
+    if not args.lease_s >= MIN_LEASE_S:
+        raise ConfigError(
+            f"--lease-s: must be at least {MIN_LEASE_S:g} (a worker takes about 5 s of jobs at a time, "
+            f"and a result counts only within its job's lease), got {args.lease_s:g}"
+        )
     if not 0 <= args.verify_fraction <= 1:
         raise ConfigError(f"--verify-fraction: must be in [0, 1], got {args.verify_fraction}")
     if not 1 <= args.max_workers <= 100_000:

@@ -152,6 +152,8 @@ def test_preset_in_toml_and_on_the_command_line(tmp_path: Path) -> None:
         (["--listen", "tls/127.0.0.1:7447"], "a tls/ endpoint needs --tls-cert and --tls-key"),
         (["--verify-fraction", "2"], "--verify-fraction: must be in [0, 1]"),
         (["--max-workers", "0"], "--max-workers: must be in [1, 100000]"),
+        # a lease shorter than a worker's batch (~5 s) would run out under every batch
+        (["--lease-s", "9.5"], "--lease-s: must be at least 10"),
         (["--insecure", "--secret-file", "s"], "--insecure and --secret-file: choose one"),
         (["--secret-file", "missing.secret"], "missing.secret: no such file"),
         (["--zenoh-config", "mode.json5"], 'mode.json5: it sets mode to "peer", which poet sets to "router"'),

@@ -195,8 +195,8 @@ class BatchSizer:
     nothing is known yet about this host's speed or the run's episodes.  Batches are
     long enough to hold many rollouts, which the worker steps in lockstep: 8 walkers
     (one job of 4 mirrored pairs) step ~30% slower each than 64 (measured); the
-    coordinator keeps batches to an even share of an iteration's rollouts, so they stay
-    shorter than this where an iteration is small.
+    coordinator keeps batches to at most an even share of an iteration's rollouts, and
+    smaller in its tail, so they stay shorter than this where an iteration is small.
     """
 
     def __init__(self, target_s: float = 5.0, cap: int = 64, smoothing: float = 0.3) -> None:

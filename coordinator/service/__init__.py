@@ -11,6 +11,7 @@
 
 from coordinator.service.rollout_service import (
     DEFAULT_LEASE_S,
+    MIN_LEASE_S,
     POLL_HOLD_S,
     ResultsRevoked,
     RolloutService,
@@ -21,6 +22,7 @@ from coordinator.service.workers import DEFAULT_MAX_WORKERS, Ban
 
 __all__ = [
     "DEFAULT_LEASE_S",
+    "MIN_LEASE_S",
     "DEFAULT_MAX_WORKERS",
     "DEFAULT_VERIFY_FRACTION",
     "POLL_HOLD_S",

@@ -86,6 +86,10 @@ _SHUFFLE = SystemRandom()  # batch orders no worker can predict
 
 POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers wait longer
 DEFAULT_LEASE_S = 60.0
+# A worker takes about 5 s of jobs at a time (worker.jobs.BatchSizer) and its results count
+# only while it holds their leases: a shorter lease would run out under every batch, and the
+# jobs would be handed out again and again with no result ever counting.
+MIN_LEASE_S = 10.0
 WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
 _REVOKED = "a banned worker's results were in use"
