@@ -13,6 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 
 from benchmarks.standin_worker import fake_rewards
+from coordinator.service import ResultsRevoked
 from protocol.messages import Job, JobResult, params_hash
 
 # A job's episode rewards from the job and the parameter vector it names.
@@ -69,3 +70,16 @@ class InstantService:
     @property
     def jobs(self) -> list[Job]:
         return [job for batch in self.batches for job in batch]
+
+
+class RevokingOnceService(InstantService):
+    """The first time the caller asks whether its results are vouched for, they are revoked (a
+    banned worker's results were in use): the loop must go back to its last commit."""
+
+    revoked = False
+
+    def vouched_through(self, mark: int) -> bool:
+        if not self.revoked:
+            self.revoked = True
+            raise ResultsRevoked("a banned worker's results were in use")
+        return True

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from instant_service import InstantService
+from instant_service import InstantService, RevokingOnceService
 
 from coordinator.config import PoetConfig
 from coordinator.environments import normalized_distance
@@ -24,7 +24,6 @@ from coordinator.experiments.lineage import lineage_budget
 from coordinator.experiments.runner import ControlExperiment, new_runs
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv
 from coordinator.job_plan import Evaluation
-from coordinator.service import ResultsRevoked
 from coordinator.storage import RunStore, WriterLock, encoding_json
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import FLAT, EnvEncoding
@@ -308,18 +307,6 @@ class SolvingService(InstantService):
                 result.rewards[:] = 250.0
                 result.reached_end[:] = True
         return results
-
-
-class RevokingOnceService(InstantService):
-    """The first time the rounds ask whether their results are vouched for, they are revoked."""
-
-    revoked = False
-
-    def vouched_through(self, mark: int) -> bool:
-        if not self.revoked:
-            self.revoked = True
-            raise ResultsRevoked("a banned worker's results were in use")
-        return True
 
 
 @pytest.fixture(scope="module")

@@ -26,13 +26,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-from instant_service import InstantService
+from instant_service import InstantService, RevokingOnceService
 
 from coordinator import environments
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState
 from coordinator.poet import IterationSummary, Poet, initial_state
-from coordinator.service import ResultsRevoked
 from coordinator.storage import IterationRecord, Pair, RunState
 from protocol.controller import PARAMETER_COUNT, initial_parameters
 from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
@@ -727,18 +726,6 @@ def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(tabl
     assert poet.rewinds == 0
 
 
-class RevokingService(InstantService):
-    """The first time the loop asks whether its results are vouched for, they are revoked."""
-
-    revoked = False
-
-    def vouched_through(self, mark: int) -> bool:
-        if not self.revoked:
-            self.revoked = True
-            raise ResultsRevoked("a banned worker's results were in use")
-        return True
-
-
 class CopyingStore(StagedStore):
     """Hands out a copy of the staged state, as a database would: a rewind finds it unchanged."""
 
@@ -750,7 +737,7 @@ def test_revoked_results_rewind_to_the_last_commit_and_are_recomputed(table: Noi
     stage = Stage({FLAT: "flat"}, {("a", "flat", OWN): 100.0})
     config = PoetConfig(**BASE_SETTINGS)
     store = CopyingStore(RunState(3, StableRandom(config.seed).get_state(), 1, [pair(0, FLAT, "a")]))
-    service = RevokingService(stage.rewards)
+    service = RevokingOnceService(stage.rewards)
     poet = Poet(config, store, service, table)  # type: ignore[arg-type]
     poet.run(4)
     assert poet.rewinds == 1

@@ -37,7 +37,6 @@ from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
 from coordinator.storage.database import Database, read_only_uri, unreadable
-from coordinator.storage.files import companions
 from coordinator.storage.integrity import checked, checksum, quick_check
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec
@@ -275,15 +274,7 @@ class ExperimentStore(Database):
                 store.db["experiment"].insert(_experiment_row(definition))
                 store._insert_round(start)
 
-        store.wait_for_space = False  # nothing is computed yet: a full disk fails at once
-        try:
-            store._write(write, "the new experiment")
-        except StoreError:
-            store.close()
-            for file in [path, *companions(path)]:  # a half-made file would block the next start
-                file.unlink(missing_ok=True)
-            raise
-        store.wait_for_space = True
+        store._write_first(write, "the new experiment")
         return store
 
     @classmethod

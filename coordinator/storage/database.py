@@ -87,6 +87,20 @@ class Database:
             wait.done()
             return result
 
+    def _write_first(self, action: Callable[[], Any], what: str) -> None:
+        """A new file's first transaction; if it fails, the half-made file is removed (it would
+        block the next start) and the error raised.  A full disk fails at once: nothing is
+        computed yet, so there is nothing to wait for."""
+        self.wait_for_space = False
+        try:
+            self._write(action, what)
+        except StoreError:
+            self.close()
+            for file in [self.path, *companions(self.path)]:
+                file.unlink(missing_ok=True)
+            raise
+        self.wait_for_space = True
+
     def _checkpoint(self, mode: str) -> None:
         """Copy the WAL into the main file (PASSIVE: never waits for readers; TRUNCATE: empties it).
 

@@ -34,7 +34,7 @@ from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage.database import Database, read_only_uri, unreadable
 from coordinator.storage.errors import DamagedDatabase, StoreError
-from coordinator.storage.files import WriterLock, companions
+from coordinator.storage.files import WriterLock
 from coordinator.storage.integrity import checked, checksum, quick_check, verify_checksums
 from coordinator.storage.schema import MAGIC, SCHEMA_VERSION, create_tables, read_version, upgrade
 from protocol.encoding import EnvEncoding
@@ -137,15 +137,7 @@ class RunStore(Database):
                     pk="key",
                 )
 
-        store.wait_for_space = False  # nothing is computed yet: a full disk fails at once
-        try:
-            store._write(write, "the new run")
-        except StoreError:
-            store.close()
-            for file in [path, *companions(path)]:  # a half-made file would block the next start
-                file.unlink(missing_ok=True)
-            raise
-        store.wait_for_space = True
+        store._write_first(write, "the new run")
         return store
 
     @classmethod
