@@ -99,7 +99,7 @@ def test_solved_percentages_are_shares_of_the_solved_envs() -> None:
         "very challenging": 0.0,
         "extremely challenging": 50.0,
     }
-    assert set(solved_percentages([env(0, A, False)]).values()) == {0.0}
+    assert solved_percentages([env(0, A, False)]) is None  # nothing solved: no shares, not 0% of each
 
 
 def test_class_samples_are_uniform_in_each_class_and_reproducible() -> None:

@@ -122,13 +122,15 @@ def coverage(envs: Sequence[EnvSummary], samples: dict[str, Sequence[EnvEncoding
     return Coverage(len(solved), {name: nearest_distances(samples[name], solved) for name in COVERED_CLASSES})
 
 
-def solved_percentages(envs: Sequence[EnvSummary]) -> dict[str | None, float]:
+def solved_percentages(envs: Sequence[EnvSummary]) -> dict[str | None, float] | None:
     """Per Table 2 class (None: below challenging), its share of the solved environments in %.
 
     The paper's bar plot of POET against POET without transfer gives "the percentage of
     environments of different difficulty levels created and solved"; the whole is every
-    environment the run solved.  A run that solved none has 0 everywhere.
+    environment the run solved.  A run that solved none has no shares (None), not 0% of
+    every class: its group's spread leaves it out, as it does a run without coverage.
     """
     solved = [env for env in envs if env.solved]
-    counts = difficulty_counts(solved)
-    return {name: 100.0 * n / len(solved) if solved else 0.0 for name, n in counts.items()}
+    if not solved:
+        return None
+    return {name: 100.0 * n / len(solved) for name, n in difficulty_counts(solved).items()}

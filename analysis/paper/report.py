@@ -149,7 +149,7 @@ def _coverage(runs: Sequence[ReportedRun], out: Path) -> str:
         return section(title, note("No POET run given (--db)."))
     groups = _groups(runs)
     shares = {
-        group: [list(solved_percentages(r.summary.environments).values()) for r in members]
+        group: [list(percentages.values()) for percentages in _shares(members)]
         for group, members in groups.items()
     }
     name = plots.class_percentages(list(shares.items()), CLASS_NAMES, out / "classes.png")
@@ -170,11 +170,18 @@ def _coverage(runs: Sequence[ReportedRun], out: Path) -> str:
         ),
         note(
             "Each bar is the mean over a group's runs of the share of each class among the run's solved "
-            "environments, the whiskers its runs' range. The test pools the 3,000 per-sample nearest "
+            "environments, the whiskers its runs' range; a run that solved none has no shares and is left "
+            "out (n). The test pools the 3,000 per-sample nearest "
             "distances of coverage of every run of a group that has a coverage (one-sided: alternative "
             "'less')."
         ),
     )
+
+
+def _shares(runs: Sequence[ReportedRun]) -> list[dict[str | None, float]]:
+    """The class shares of each run that solved anything (the others have none)."""
+    found = (solved_percentages(run.summary.environments) for run in runs)
+    return [percentages for percentages in found if percentages is not None]
 
 
 def _pooled(runs: Sequence[ReportedRun]) -> list[float]:
