@@ -16,3 +16,12 @@ def full_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, str]:
     root = tmp_path_factory.mktemp("poet")
     db = root / "full.sqlite"
     return db, finish(coordinator(db, root / "cache"))
+
+
+@pytest.fixture(scope="session")
+def transfer_off_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The small run with ``--transfer off`` (POET without transfer), to its end."""
+    root = tmp_path_factory.mktemp("poet-off")
+    db = root / "off.sqlite"
+    finish(coordinator(db, root / "cache", "--transfer", "off"))
+    return db

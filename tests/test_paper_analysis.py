@@ -399,6 +399,21 @@ def test_poet_report_over_two_runs_and_two_experiments(full_run: tuple[Path, str
         assert_real_png(out / image)
 
 
+def test_poet_report_puts_a_run_without_transfer_in_its_own_group(
+    full_run: tuple[Path, str], transfer_off_run: Path, tmp_path: Path
+) -> None:
+    """The group comes from the stored config: the small run is POET, its --transfer off twin
+    POET without transfer, each with its own spread column."""
+    db, _ = full_run
+    out = tmp_path / "report"
+    code, _, err = poet("report", "--db", db, "--db", transfer_off_run, "--out", out)
+    assert code == 0, err
+    text = (out / "index.html").read_text(encoding="utf-8")
+    assert _cells(text, db.name)[0] == "POET"
+    assert _cells(text, transfer_off_run.name)[0] == "POET without transfer"
+    assert "POET: mean (sd, min-max, n)" in text and "POET without transfer: mean (sd, min-max, n)" in text
+
+
 REPORT_USAGE = {
     "experiment as a run": (
         ("--db", "{es}"),

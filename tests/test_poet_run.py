@@ -165,12 +165,10 @@ def test_status_says_while_it_runs_that_a_run_is_insecure(tmp_path: Path) -> Non
     assert "--insecure" in output.split("join with:")[1].splitlines()[0]
 
 
-def test_a_run_without_transfer_never_records_one(tmp_path: Path) -> None:
+def test_a_run_without_transfer_never_records_one(transfer_off_run: Path) -> None:
     """--transfer off through the real service: children are still admitted (each with its
     parent's test score), but no transfer of any kind is ever attempted."""
-    db = tmp_path / "off.sqlite"
-    finish(coordinator(db, tmp_path / "cache", "--transfer", "off"))
-    store = RunStore.open(db, readonly=True)
+    store = RunStore.open(transfer_off_run, readonly=True)
     try:
         assert store.config.transfer == "off"
         assert list(store.db.query("SELECT * FROM transfers")) == []
