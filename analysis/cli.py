@@ -262,10 +262,16 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _status(args: argparse.Namespace) -> str:
+    """A run's status, or an experiment's (told apart by its tables)."""
+    from analysis.paper.experiment_db import is_experiment_db
+    from coordinator.experiments.status import experiment_status, format_experiment_status
     from coordinator.status import format_status, status
 
-    report = status(args.db)
-    return json.dumps(report, indent=2) if args.json else format_status(report)
+    if is_experiment_db(args.db):
+        report, text = experiment_status(args.db), format_experiment_status
+    else:
+        report, text = status(args.db), format_status
+    return json.dumps(report, indent=2) if args.json else text(report)
 
 
 def _report(args: argparse.Namespace) -> str:

@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from poet_command import poet
 from small_run import finish, finish_failing, next_line
 
 from benchmarks.loopback import free_endpoint
@@ -74,6 +75,31 @@ def direct_path_run(full_run: tuple[Path, str], tmp_path_factory: pytest.TempPat
     return db, finish(experiment(db, root / "cache", *direct_path_args(full_run[0])))
 
 
+def test_poet_status_shows_an_experiment_and_each_run(
+    full_run: tuple[Path, str], es_alone_run: tuple[Path, str]
+) -> None:
+    """Told apart from a run by its tables: the target, the budget, and each run's stored outcome."""
+    db, _ = es_alone_run
+    code, text, err = poet("status", "--db", db)
+    assert code == 0, err
+    head, target, *lines = text.splitlines()
+    assert head == f"{db}: es-alone, 2 of 2 runs finished, budget 8 ES steps a run"
+    assert target.startswith(f"target: env {last_env(full_run[0])} of {full_run[0]} (seed ")
+    stored = rows(db, "control_runs", "run_index")
+    assert [line.split(":")[0].strip() for line in lines] == [
+        f"run {row['run_index']} (seed {row['seed']})" for row in stored
+    ]
+    assert all(
+        f"{row['es_steps']} ES steps, best {row['best_score']:.1f}" in line
+        for row, line in zip(stored, lines)
+    )
+    code, text, _ = poet("status", "--db", db, "--json")
+    report = json.loads(text)
+    assert code == 0 and [run["final_score"] for run in report["runs"]] == [
+        row["final_score"] for row in stored
+    ]
+
+
 def test_es_alone_stores_what_the_contract_says(
     full_run: tuple[Path, str], es_alone_run: tuple[Path, str]
 ) -> None:
@@ -81,7 +107,9 @@ def test_es_alone_stores_what_the_contract_says(
     target = last_env(run_db)
     (row,) = rows(db, "experiment")
     env = next(e for e in rows(run_db, "environments") if e["env_id"] == target)
-    latest = max((s for s in rows(run_db, "scores") if s["env_id"] == target), key=lambda s: s["iteration"])
+    scores = [s for s in rows(run_db, "scores") if s["env_id"] == target]
+    assert not any(s["reached_end"] for s in scores)  # never solved: POET's score is its latest
+    latest = max(scores, key=lambda s: s["iteration"])
     store = RunStore.open(run_db, readonly=True)
     run_config = json.loads(store.config.to_json())
     store.close()

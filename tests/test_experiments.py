@@ -23,6 +23,7 @@ from coordinator.experiments.es_alone import EsAlone
 from coordinator.experiments.lineage import lineage_budget
 from coordinator.experiments.runner import ControlExperiment, new_runs
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv
+from coordinator.experiments.target import read_run_target
 from coordinator.job_plan import Evaluation
 from coordinator.storage import RunStore, WriterLock, encoding_json
 from protocol.controller import PARAMETER_COUNT
@@ -176,7 +177,7 @@ def _staged_run(path: Path) -> RunStore:
     test recorded (as with --transfer off: its parent 2's agent).  Accepted transfers: onto env 0
     at 3 from env 1; onto env 2 at 5 from env 1's proposal; onto env 1 at 5 from env 0 (the same
     round: env 2 got env 1's agent from before it).  Rejected attempts are decoys.  Env 2 is
-    solved at 6 and 7 (230 and the end), scores 229 at 5 with the end (not solved).
+    solved at 6 and 7 (240 and 250, with the end), scores 229 at 5 with the end (not solved).
     """
     store = RunStore.create(path, PoetConfig(population=8))
     envs = [(0, None, 0), (1, 0, 2), (2, 1, 4), (3, 2, 6)]
@@ -196,7 +197,7 @@ def _staged_run(path: Path) -> RunStore:
     for env_id, _, created in envs:
         for t in range(created, 8):
             solved = env_id == 2 and t >= 6
-            score = 240.0 if solved else 229.0 if (env_id, t) == (2, 5) else 10.0
+            score = 240.0 + 10 * (t - 6) if solved else 229.0 if (env_id, t) == (2, 5) else 10.0
             scores.append(
                 {
                     "iteration": t,
@@ -264,6 +265,17 @@ def test_the_lineage_budget_of_a_staged_run(tmp_path: Path) -> None:
         assert [link.source_id for link in unsolved.links] == [2, 1, 0, None]
     finally:
         store.close()
+
+
+def test_the_poet_score_a_control_faces_is_that_of_the_agent_that_first_solved_the_target(
+    tmp_path: Path,
+) -> None:
+    """Env 2: first solved at 6 with 240 (250 later); env 3, never solved: its latest, 10."""
+    db = tmp_path / "run.sqlite"
+    _staged_run(db).close()
+    solved, unsolved = read_run_target(db, 2, with_budget=True), read_run_target(db, 3, with_budget=False)
+    assert (solved.poet_score, solved.budget.iteration) == (240.0, 6)
+    assert (unsolved.poet_score, unsolved.budget) == (10.0, None)
 
 
 def test_a_transfer_source_counts_as_it_was_before_its_own_rounds_transfers(tmp_path: Path) -> None:

@@ -25,7 +25,8 @@ from coordinator.experiments import direct_path, es_alone
 from coordinator.experiments.lineage import LineageBudget
 from coordinator.experiments.progress import RoundLines
 from coordinator.experiments.runner import ControlExperiment, Rule, new_runs
-from coordinator.experiments.store import ControlRun, Definition, ExperimentStore
+from coordinator.experiments.status import outcome
+from coordinator.experiments.store import Definition, ExperimentStore
 from coordinator.experiments.target import parse_target, read_run_target
 from coordinator.launch import announce, local_workers
 from coordinator.progress import Progress
@@ -193,7 +194,7 @@ class ExperimentLaunch:
             with progress.below_log(logging.getLogger()):
                 experiment.run()
             for run in experiment.runs:
-                log.info("%s", _outcome(run))
+                log.info("%s", outcome(run))
             log.info("every run is finished; the experiment is complete in %s", args.db)
             return 0
         except KeyboardInterrupt:
@@ -224,21 +225,6 @@ def _target(
     if found.budget.es_steps <= 0:
         raise ConfigError(f"--target-env {args.target_env}: its lineage took no ES step; give --budget")
     return found.env, found.config, found.poet_score, found.budget.es_steps
-
-
-def _outcome(run: ControlRun) -> str:
-    """A run's last log line (a direct-path run that just moved on has no best score yet: n/a)."""
-    closest = "none" if run.closest_encoding is None else run.closest_encoding.to_dict()
-    distance = "n/a" if run.closest_distance is None else f"{run.closest_distance:.3f}"
-    return (
-        f"run {run.index} (seed {run.seed}): {run.es_steps} ES steps, best {_score(run.best_score)}, "
-        f"final {_score(run.final_score)}, target {'solved' if run.reached_target else 'not solved'}, "
-        f"closest solved {closest} (distance {distance})"
-    )
-
-
-def _score(value: float | None) -> str:
-    return "n/a" if value is None else f"{value:.1f}"
 
 
 def _log_budget(args: argparse.Namespace, budget: LineageBudget) -> None:

@@ -58,7 +58,7 @@ class LineageBudget:
 
 def lineage_budget(store: RunStore, env_id: int) -> LineageBudget:
     """The ES steps behind the agent that first solved env ``env_id`` in the run (module docstring)."""
-    iteration, solved = _scored_iteration(store, env_id)
+    iteration, _, solved = solving_score(store, env_id)
     links = []
     # The agent env ``env`` held before its ES step of iteration ``t``, counting only the
     # transfers onto it accepted at iterations before ``before``.
@@ -76,8 +76,9 @@ def lineage_budget(store: RunStore, env_id: int) -> LineageBudget:
             env, t, before = link.source_id, a, a
 
 
-def _scored_iteration(store: RunStore, env_id: int) -> tuple[int, bool]:
-    """The first iteration env ``env_id``'s agent solved it, else its latest scored iteration."""
+def solving_score(store: RunStore, env_id: int) -> tuple[int, float, bool]:
+    """The iteration and score of the agent that first solved env ``env_id`` (and True), else its
+    latest (and False): the agent whose lineage the budget counts, and the score controls face."""
     rows = list(
         store.db.query(
             "SELECT iteration, score, reached_end FROM scores WHERE env_id = ? ORDER BY iteration", [env_id]
@@ -85,8 +86,9 @@ def _scored_iteration(store: RunStore, env_id: int) -> tuple[int, bool]:
     )
     if not rows:
         raise ValueError(f"env {env_id} has no recorded score")
-    solved = [row["iteration"] for row in rows if row["reached_end"] and row["score"] >= SOLVED_SCORE]
-    return (solved[0], True) if solved else (rows[-1]["iteration"], False)
+    solved = [row for row in rows if row["reached_end"] and row["score"] >= SOLVED_SCORE]
+    row = solved[0] if solved else rows[-1]
+    return row["iteration"], row["score"], bool(solved)
 
 
 def _own_steps(store: RunStore, env_id: int, first: int, until: int) -> int:

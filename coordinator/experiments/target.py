@@ -2,7 +2,8 @@
 
 From a run's database come the environment's encoding and course seed, the run's config
 (the ES settings the control uses, as the paper's controls use POET's), the POET agent's
-latest recorded score on it, and, for the direct-path control, the lineage budget.
+score on it (that of the agent that first solved it, the one whose lineage the direct-path
+budget counts; the latest if none did), and, for the direct-path control, the lineage budget.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator.config import ConfigError, PoetConfig
-from coordinator.experiments.lineage import LineageBudget, lineage_budget
+from coordinator.experiments.lineage import LineageBudget, lineage_budget, solving_score
 from coordinator.storage import RunStore
 from protocol.encoding import EncodingError, EnvEncoding
 from protocol.messages import EnvSpec
@@ -23,7 +24,7 @@ class RunTarget:
     """An environment of a POET run and what the run says about it."""
 
     env: EnvSpec
-    poet_score: float | None
+    poet_score: float | None  # of the agent that first solved it, else the latest
     config: PoetConfig
     budget: LineageBudget | None  # when asked for
 
@@ -38,13 +39,9 @@ def read_run_target(db: Path, env_id: int, with_budget: bool) -> RunTarget:
             raise ConfigError(f"--target-env {env_id}: {db} has no env {env_id} ({known})")
         row = store.db["environments"].get(env_id)
         env = EnvSpec(EnvEncoding.from_dict(json.loads(row["encoding"])), row["seed"])
-        scores = list(
-            store.db.query(
-                "SELECT score FROM scores WHERE env_id = ? ORDER BY iteration DESC LIMIT 1", [env_id]
-            )
-        )
-        poet_score = scores[0]["score"] if scores else None
-        budget = lineage_budget(store, env_id) if with_budget and scores else None
+        scored = bool(store.db.execute("SELECT 1 FROM scores WHERE env_id = ? LIMIT 1", [env_id]).fetchone())
+        poet_score = solving_score(store, env_id)[1] if scored else None
+        budget = lineage_budget(store, env_id) if with_budget and scored else None
         if with_budget and budget is None:
             raise ConfigError(
                 f"--target-env {env_id}: env {env_id} of {db} has no score yet: no budget to read"
