@@ -5,7 +5,8 @@ environment (its tables are the contract read here):
 
 - ``experiment`` (one row): ``kind``, the target (``target_db``, ``target_env_id``,
   ``target_encoding`` as JSON, ``target_seed``), ``poet_score`` (the score of the POET
-  agent that first solved the target, else its latest; NULL if unknown), ``budget_es_steps`` per control run, ``config``;
+  agent that first solved the target, else its latest; NULL if unknown),
+  ``budget_es_steps`` per control run, ``config``;
 - ``control_runs``: per run its seed, ES steps taken, whether it finished, best and final
   score, ``closest_encoding`` and ``closest_distance`` (the direct-path control: the solved
   environment closest to the target, and its normalized distance; ES alone: the target
