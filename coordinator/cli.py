@@ -18,7 +18,7 @@ import argparse
 import logging
 import os
 import sys
-from dataclasses import asdict, fields
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
 from coordinator.config import (
@@ -46,6 +46,7 @@ from coordinator.service import (
     ServiceError,
 )
 from coordinator.storage import RunStore, StoreError, WriterLock
+from coordinator.storage.files import FileState, file_state
 from protocol.keys import DEFAULT_NAMESPACE
 
 log = logging.getLogger("poet.coordinator")
@@ -166,15 +167,25 @@ def parser() -> argparse.ArgumentParser:
     return p
 
 
-def _stored_run(path: Path) -> tuple[PoetConfig | None, list[str], tuple[Ban, ...]]:
-    """An existing run's config, the settings it predates and its banned workers (the file is
-    only read); None, [], () for a new run."""
+@dataclass(frozen=True)
+class StoredRun:
+    """What a coordinator reads of an existing run before it starts anything (the file only read)."""
+
+    config: PoetConfig
+    predates: list[str]  # settings the stored config lacks (ADDED_SETTINGS)
+    bans: tuple[Ban, ...]
+    checked_as: FileState  # the file's state when it was checked whole
+
+
+def _stored_run(path: Path) -> StoredRun | None:
+    """An existing run, checked whole; None for a new run."""
     if not path.exists():
-        return None, [], ()
+        return None
+    state = file_state(path)
     store = RunStore.open(path, readonly=True, before_resume=True)
     try:
         bans = tuple(Ban(**row) for row in store.bans())
-        return store.config, settings_added_since(store.config_json), bans
+        return StoredRun(store.config, settings_added_since(store.config_json), bans, state)
     finally:
         store.close()
 
@@ -215,18 +226,22 @@ class PoetLaunch:
     """A POET run: its database, the config it was started with (or a new one), its main loop."""
 
     def __init__(self) -> None:
-        self.stored: PoetConfig | None = None
-        self.predates: list[str] = []
-        self.bans: tuple[Ban, ...] = ()
+        self.stored: StoredRun | None = None
+
+    @property
+    def bans(self) -> tuple[Ban, ...]:
+        return self.stored.bans if self.stored else ()
 
     def read(self, args: argparse.Namespace) -> None:
         for name in EXPERIMENT_ONLY:
             if getattr(args, name) is not None:
                 raise ConfigError(f"--{name.replace('_', '-')} is for --experiment runs")
-        self.stored, self.predates, self.bans = _stored_run(args.db)
+        self.stored = _stored_run(args.db)
 
     def configure(self, args: argparse.Namespace) -> PoetConfig:
-        return _config(args, self.stored, self.predates)
+        if self.stored is None:
+            return _config(args, None, [])
+        return _config(args, self.stored.config, self.stored.predates)
 
     def run(
         self,
@@ -236,17 +251,17 @@ class PoetLaunch:
         secret: SecretSource,
         lock: WriterLock,
     ) -> int:
-        return _run(args, config, self.stored, bool(self.predates), service, secret, lock)
+        return _run(args, config, self.stored, service, secret, lock)
 
 
 def _open_store(
-    args: argparse.Namespace, config: PoetConfig, stored: PoetConfig | None, predates: bool, lock: WriterLock
+    args: argparse.Namespace, config: PoetConfig, stored: StoredRun | None, lock: WriterLock
 ) -> RunStore:
     """The run's database for writing: created, or opened with the config it now runs under."""
     if stored is None:
         return RunStore.create(args.db, config, lock)
-    store = RunStore.open(args.db, lock=lock)
-    if config != stored or predates:
+    store = RunStore.open(args.db, lock=lock, checked_as=stored.checked_as)
+    if config != stored.config or stored.predates:
         store.replace_config(config)
     return store
 
@@ -254,13 +269,12 @@ def _open_store(
 def _run(
     args,
     config: PoetConfig,
-    stored: PoetConfig | None,
-    predates: bool,
+    stored: StoredRun | None,
     service: RolloutService,
     secret: SecretSource,
     lock: WriterLock,
 ) -> int:
-    store = _open_store(args, config, stored, predates, lock)
+    store = _open_store(args, config, stored, lock)
     try:
         metrics = LiveMetrics(args.metrics_dir, args.tensorboard, store) if args.metrics_dir else None
     except MetricsError:

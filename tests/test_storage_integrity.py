@@ -16,9 +16,11 @@ import pytest
 
 from analysis.cli import main as poet_main
 from analysis.run import agent_from_run
+from coordinator import cli as coordinator_cli
 from coordinator.config import PoetConfig
 from coordinator.poet import initial_state
 from coordinator.storage import SCHEMA_VERSION, DamagedDatabase, IterationRecord, RunStore, StoreError, schema
+from coordinator.storage import store as store_module
 from coordinator.storage.files import FULL_RETRY_S
 from coordinator.storage.integrity import CHECKSUMMED
 
@@ -290,3 +292,39 @@ def test_a_full_disk_while_stopping_fails_at_once(tmp_path: Path) -> None:
         store.commit_iteration(_record(state, 1))
     assert store.last_iteration() == 0
     store.close()
+
+
+def _counting_checks(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Every structural check and checksum pass the store runs, in order."""
+    calls: list[str] = []
+    for name in ("quick_check", "verify_checksums"):
+        real = getattr(store_module, name)
+        monkeypatch.setattr(
+            store_module, name, lambda *a, name=name, real=real: (calls.append(name), real(*a))[1]
+        )
+    return calls
+
+
+def test_a_resume_checks_its_database_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The coordinator's first look checks the file whole; its writer's open, the file unchanged
+    since, does not check it again (1.3 s a GiB)."""
+    db = _closed_run(tmp_path / "run.sqlite")
+    calls = _counting_checks(monkeypatch)
+    stored = coordinator_cli._stored_run(db)
+    assert calls == ["quick_check", "verify_checksums"]
+    RunStore.open(db, checked_as=stored.checked_as).close()
+    assert calls == ["quick_check", "verify_checksums"]
+
+
+def test_a_database_written_after_the_first_look_is_checked_again(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = _closed_run(tmp_path / "run.sqlite")
+    stored = coordinator_cli._stored_run(db)
+    with sqlite3.connect(db) as conn:  # someone else's write between the look and the lock
+        conn.execute("UPDATE pairs SET theta_crc = theta_crc + 1")
+    conn.close()
+    calls = _counting_checks(monkeypatch)
+    with pytest.raises(DamagedDatabase, match="theta"):
+        RunStore.open(db, checked_as=stored.checked_as)
+    assert calls == ["quick_check", "verify_checksums"]

@@ -29,6 +29,28 @@ def companions(path: Path) -> list[Path]:
     return [path.with_name(path.name + "-wal"), path.with_name(path.name + "-shm")]
 
 
+FileState = tuple[tuple[int, int, int] | None, tuple[int, int, int] | None]
+
+
+def file_state(path: Path) -> FileState:
+    """The database's and its -wal's identity, size and modification time (None: absent or,
+    for the -wal, empty: a reader makes an empty one where there was none).
+
+    Equal states mean nothing wrote to either in between (readers touch only the -shm),
+    so what was checked then holds now.
+    """
+
+    def one(file: Path) -> tuple[int, int, int] | None:
+        try:
+            status = file.stat()
+        except FileNotFoundError:
+            return None
+        return (status.st_ino, status.st_size, status.st_mtime_ns)
+
+    wal = one(companions(path)[0])
+    return one(path), wal if wal and wal[1] else None
+
+
 def on_read_only_mount(folder: Path) -> bool:
     """Whether ``folder`` is on a file system mounted read-only."""
     try:

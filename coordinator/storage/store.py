@@ -34,7 +34,7 @@ from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage.database import Database, read_only_uri, unreadable
 from coordinator.storage.errors import DamagedDatabase, StoreError
-from coordinator.storage.files import WriterLock
+from coordinator.storage.files import FileState, WriterLock, file_state
 from coordinator.storage.integrity import checked, checksum, quick_check, verify_checksums
 from coordinator.storage.schema import MAGIC, SCHEMA_VERSION, create_tables, read_version, upgrade
 from protocol.encoding import EnvEncoding
@@ -142,19 +142,27 @@ class RunStore(Database):
 
     @classmethod
     def open(
-        cls, path: Path, readonly: bool = False, lock: WriterLock | None = None, before_resume: bool = False
+        cls,
+        path: Path,
+        readonly: bool = False,
+        lock: WriterLock | None = None,
+        before_resume: bool = False,
+        checked_as: FileState | None = None,
     ) -> RunStore:
         """An existing POET database, checked whole; refused (and left untouched) if it is not.
 
         Read-only, it must have this release's schema; ``before_resume`` (a coordinator's
         first look, before it starts anything) also takes an older one, to read its config
         and bans before the upgrade, and checks every blob of a current one. For writing,
-        it is upgraded from an older schema (after a backup copy) and every blob is checked.
+        it is upgraded from an older schema (after a backup copy) and every blob is checked,
+        unless ``checked_as`` (the ``file_state`` in which a ``before_resume`` look checked
+        it) says that nothing has written to it since: a resume checks its database once.
         """
         path = Path(path)
         if not path.is_file():
             raise StoreError(f"{path}: no such database")
-        version = cls._check(path)
+        unchanged = not readonly and checked_as is not None and checked_as == file_state(path)
+        version = cls._check(path, structure=not unchanged)
         if readonly:
             if version < SCHEMA_VERSION and not before_resume:
                 raise StoreError(
@@ -182,7 +190,8 @@ class RunStore(Database):
                     SCHEMA_VERSION,
                     backup,
                 )
-            verify_checksums(store.db.conn, path)
+            if not unchanged or version < SCHEMA_VERSION:  # an older schema had no checksums to check
+                verify_checksums(store.db.conn, path)
         except BaseException:
             store.close()
             raise
@@ -190,13 +199,14 @@ class RunStore(Database):
         return store
 
     @staticmethod
-    def _check(path: Path) -> int:
+    def _check(path: Path, structure: bool = True) -> int:
         """The schema version, once SQLite's structural check passed (read-only; nothing written)."""
         try:
             conn = sqlite3.connect(read_only_uri(path), uri=True)
             try:
                 version = read_version(conn, path)
-                quick_check(conn, path)
+                if structure:
+                    quick_check(conn, path)
                 return version
             finally:
                 conn.close()
