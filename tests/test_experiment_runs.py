@@ -123,7 +123,9 @@ def test_es_alone_stores_what_the_contract_says(
     assert json.loads(row["config"]) == run_config  # the run's ES settings, unchanged
     scores = rows(db, "control_scores", "run_index, es_step")
     assert [(s["run_index"], s["es_step"], s["env_index"]) for s in scores] == [
-        (run, step, 0) for run in (0, 1) for step in range(8)
+        (run, step, 0)
+        for run in (0, 1)
+        for step in range(9)  # 8 steps, then the agent they made
     ]
     runs = rows(db, "control_runs", "run_index")
     assert len({run["seed"] for run in runs}) == 2
@@ -136,8 +138,8 @@ def test_es_alone_stores_what_the_contract_says(
             None,
         )  # 60 steps never reach the end
     assert rows(db, "path_envs") == []
-    assert scores[0]["score"] != scores[8]["score"]  # different initial agents
-    assert "step 7 | 0 running, 2 finished" in output
+    assert scores[0]["score"] != scores[9]["score"]  # different initial agents
+    assert "step 8 | 0 running, 2 finished" in output
     assert "every run is finished; the experiment is complete in" in output
 
 
@@ -209,19 +211,22 @@ def test_a_killed_direct_path_experiment_resumes_to_the_same_outcome(
     _same_results(db, direct_path_run[0])
 
 
-def test_a_direct_path_run_that_ends_just_after_moving_on_has_no_best_score_yet(
+def test_a_direct_path_run_scores_the_agent_its_last_step_made_and_stops_there(
     full_run: tuple[Path, str], tmp_path: Path
 ) -> None:
-    """The small run's threshold moves a run on after each step, so after a budget of 2 steps it
-    is on its third environment, not yet scored there: best_score (on the current one) is NULL."""
+    """The small run's threshold moves a run on after each step, so a budget of 2 steps takes it
+    to its third environment; the agent made by the last step is scored there (that is the
+    agent with the budget's steps behind it), and nothing moves on after it."""
     db = tmp_path / "short.sqlite"
     args = [*direct_path_args(full_run[0])[:-2], "--runs", 1, "--budget", 2]
     output = finish(experiment(db, tmp_path / "cache", *args))
     ((run),) = rows(db, "control_runs")
-    assert (run["es_steps"], run["finished"], run["best_score"]) == (2, 1, None)
-    assert run["final_score"] == rows(db, "control_scores", "es_step")[-1]["score"]
+    scores = rows(db, "control_scores", "es_step")
+    assert [(s["es_step"], s["env_index"]) for s in scores] == [(0, 0), (1, 1), (2, 2)]
+    assert (run["es_steps"], run["finished"]) == (2, 1)
+    assert run["best_score"] == run["final_score"] == scores[-1]["score"]  # the only score on env 2
     assert [p["started_es_step"] for p in rows(db, "path_envs", "env_index")] == [0, 1, 2]
-    assert "2 ES steps, best n/a, final" in output
+    assert f"2 ES steps, best {scores[-1]['score']:.1f}, final" in output
 
 
 def test_another_experiment_on_the_same_database_is_refused(

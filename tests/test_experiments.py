@@ -137,6 +137,15 @@ def test_direct_path_moves_on_at_the_threshold_and_counts_only_solved_environmen
     assert (run.closest_encoding, run.closest_distance) == (TARGET.encoding, 0.0)
 
 
+def test_after_the_budgets_last_step_a_direct_path_run_does_not_move_on() -> None:
+    """The agent after the last step is scored (and may count as solved) but starts no new env."""
+    rule = DirectPath(TARGET, 200.0, ES)
+    run = control_run([PathEnv(FLAT, 5, 0)])
+    rule.start(run)
+    rule.after_step(run, 7, Evaluation(240.0, 10, True), StableRandom(1), last=True)
+    assert len(run.path) == 1 and run.path[0].solved_es_step == 7 and run.closest_encoding == FLAT
+
+
 def test_a_solved_environment_on_the_way_is_the_closest_one() -> None:
     rule = DirectPath(EnvSpec(EnvEncoding(roughness=1.0), 4), 200.0, ES)
     run = control_run([PathEnv(FLAT, 5, 0)])
@@ -355,7 +364,9 @@ def test_a_run_does_not_depend_on_the_runs_it_shares_its_rounds_with(
         assert alone[name] == [row for row in shared[name] if row[0] == 0], name
     scores = shared["control_scores"]
     assert [row[3] for row in scores if row[0] == 0] != [row[3] for row in scores if row[0] == 1]
-    assert len({row[3] for row in scores if row[0] == 0}) == 4  # each step moved the agent
+    # budget 4: the agents before each of the 4 steps and the one after the last, each moved
+    assert [row[1] for row in scores if row[0] == 0] == [0, 1, 2, 3, 4]
+    assert len({row[3] for row in scores if row[0] == 0}) == 5
 
 
 def test_revoked_results_send_the_rounds_back_and_end_as_an_honest_experiment(

@@ -122,7 +122,9 @@ class DirectPath:
         run.closest_encoding = FLAT
         run.closest_distance = normalized_distance(FLAT, self.target.encoding)
 
-    def after_step(self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom) -> None:
+    def after_step(
+        self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom, last: bool = False
+    ) -> None:
         env = run.current
         run.best_score = (
             evaluation.reward if run.best_score is None else max(run.best_score, evaluation.reward)
@@ -136,7 +138,7 @@ class DirectPath:
             if evaluation.solved:
                 run.reached_target = run.finished = True
             return
-        if evaluation.reward >= self.threshold:
+        if evaluation.reward >= self.threshold and not last:  # after the last step nothing follows
             encoding = next_path_env(env.encoding, self.target.encoding, rng)
             run.path.append(PathEnv(encoding, self._seed(encoding, rng), step + 1))
             run.optimizer = fresh_state(self.es)

@@ -32,7 +32,9 @@ class EsAlone:
     def start(self, run: ControlRun) -> None:
         """Nothing solved yet: no closest environment (NULL), not reached."""
 
-    def after_step(self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom) -> None:
+    def after_step(
+        self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom, last: bool = False
+    ) -> None:
         run.best_score = (
             evaluation.reward if run.best_score is None else max(run.best_score, evaluation.reward)
         )

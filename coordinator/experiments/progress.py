@@ -28,7 +28,7 @@ class RoundLines:
         self._recent.append(summary.seconds)
         rate = summary.episodes / summary.seconds if summary.seconds > 0 else 0.0
         running = sum(1 for run in summary.runs if not run.finished)
-        left = max(0, self.definition.budget_es_steps - summary.step - 1) if running else 0
+        left = max(0, self.definition.budget_es_steps - summary.step) if running else 0  # + the last agent's
         eta = duration(left * sum(self._recent) / len(self._recent))
         head = (
             f"step {summary.step} | {running} running, {len(summary.runs) - running} finished | "

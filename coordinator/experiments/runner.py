@@ -24,7 +24,7 @@ from typing import Protocol
 
 from coordinator.commits import PendingCommits
 from coordinator.es import fresh_state
-from coordinator.es_step import request_step, step_outcome
+from coordinator.es_step import StepRequest, request_step, step_outcome
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv, RoundRecord
 from coordinator.job_plan import Evaluation, JobPlan
 from coordinator.poet import SEED_RANGE
@@ -45,8 +45,11 @@ class Rule(Protocol):
     def start(self, run: ControlRun) -> None:
         """Set a new run's outcome columns to what they are before any step."""
 
-    def after_step(self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom) -> None:
-        """Decide after ES step ``step`` (scored ``evaluation``): solved, moved on, finished."""
+    def after_step(
+        self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom, last: bool = False
+    ) -> None:
+        """Decide once the agent before ES step ``step`` is scored (``evaluation``): solved, moved
+        on, finished.  ``last``: the agent after the budget's last step, nothing follows it."""
 
 
 def new_runs(definition: Definition, rule: Rule) -> list[ControlRun]:
@@ -103,6 +106,21 @@ class ControlExperiment:
     def _load(self) -> None:
         self.runs = self.store.load_runs(self.definition)
 
+    def _request(self, plan: JobPlan, rng: StableRandom, run: ControlRun, last: bool) -> StepRequest | int:
+        """A run's ES step on ``plan``, or in the last round its agent's evaluation alone."""
+        if last:
+            return plan.evaluate(run.theta, run.current.env, self.config.max_steps)
+        return request_step(
+            plan,
+            rng,
+            run.theta,
+            run.optimizer,
+            run.current.env,
+            self.es,
+            self.table.size,
+            self.config.max_steps,
+        )
+
     @property
     def unfinished(self) -> list[ControlRun]:
         return [run for run in self.runs if not run.finished]
@@ -123,42 +141,32 @@ class ControlExperiment:
                 log.warning("a banned worker's results were in use: %d computed rounds dropped", dropped)
 
     def round(self) -> None:
-        """One ES step of every unfinished run (they have all taken the same number)."""
+        """One ES step of every unfinished run (they have all taken the same number), each scoring
+        the agent it starts from; once the budget's steps are all taken, one last round scores
+        the agent they made.  So a run of budget B scores B + 1 agents, the last after B steps,
+        as POET's agent whose lineage counts B steps was scored after them."""
         started = time.monotonic()
         runs = self.unfinished
         step = runs[0].es_steps
+        last = step == self.definition.budget_es_steps
         plan = JobPlan(self.service, self.config.pairs_per_job)
         rngs = [StableRandom(0) for _ in runs]
         requests = []
         for run, rng in zip(runs, rngs):
             rng.set_state(run.rng_state)
-            requests.append(
-                request_step(
-                    plan,
-                    rng,
-                    run.theta,
-                    run.optimizer,
-                    run.current.env,
-                    self.es,
-                    self.table.size,
-                    self.config.max_steps,
-                )
-            )
+            requests.append(self._request(plan, rng, run, last))
         plan.run()
         record = RoundRecord(step)
         for run, rng, request in zip(runs, rngs, requests):
-            evaluation, (run.theta, run.optimizer) = step_outcome(plan, request, self.table, self.es)
-            score = {
-                "run_index": run.index,
-                "es_step": run.es_steps,
-                "env_index": len(run.path) - 1,
-                "score": evaluation.reward,
-            }
-            run.es_steps += 1
-            run.final_score = evaluation.reward
-            self.rule.after_step(run, step, evaluation, rng)
-            if run.es_steps >= self.definition.budget_es_steps:
-                run.finished = True
+            if last:
+                evaluation = plan.evaluation(request)
+            else:
+                evaluation, (run.theta, run.optimizer) = step_outcome(plan, request, self.table, self.es)
+            score = {"run_index": run.index, "es_step": step, "env_index": len(run.path) - 1}
+            score["score"] = run.final_score = evaluation.reward
+            self.rule.after_step(run, step, evaluation, rng, last)
+            run.es_steps += 0 if last else 1
+            run.finished = run.finished or last
             run.rng_state = rng.get_state()
             record.add(run, score, self.definition.kind)
         self.commits.add(record, self.service.result_mark, plan.job_count)
