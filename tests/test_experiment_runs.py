@@ -53,11 +53,21 @@ def last_env(run_db: Path) -> int:
 
 
 def es_alone_args(run_db: Path) -> list[object]:
-    return ["--experiment", "es-alone", "--target", run_db, "--target-env", last_env(run_db)]
+    """The small run solves nothing (60 steps never reach the end): its targets are unsolved."""
+    return [
+        "--experiment",
+        "es-alone",
+        "--target",
+        run_db,
+        "--target-env",
+        last_env(run_db),
+        "--unsolved-target",
+    ]
 
 
 def direct_path_args(run_db: Path) -> list[object]:
-    return ["--experiment", "direct-path", "--target", run_db, "--target-env", last_env(run_db), "--runs", 2]
+    target = ["--target", run_db, "--target-env", last_env(run_db), "--unsolved-target"]
+    return ["--experiment", "direct-path", *target, "--runs", 2]
 
 
 @pytest.fixture(scope="module")
@@ -248,6 +258,19 @@ def test_another_experiment_on_the_same_database_is_refused(
             "--experiment: must be one of",
         ),
         (["--experiment", "es-alone", "--target", "{run}", "--target-env", "999"], "has no env 999"),
+        (["--experiment", "es-alone", "--target", "{run}", "--target-env", "0"], "POET never solved env 0"),
+        (
+            [
+                "--experiment",
+                "es-alone",
+                "--target-encoding",
+                "{}",
+                "--target-seed",
+                "3",
+                "--unsolved-target",
+            ],
+            "--unsolved-target goes with --target",
+        ),
         (["--experiment", "es-alone", "--target", "missing.sqlite", "--target-env", "0"], "no such database"),
         (
             ["--experiment", "es-alone", "--target-encoding", "{roughness: 1", "--target-seed", "3"],

@@ -60,6 +60,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     group.add_argument(
         "--budget", type=int, help="direct-path: ES steps per run (default: the target's lineage in --target)"
     )
+    group.add_argument(
+        "--unsolved-target",
+        action="store_true",
+        help="allow a --target-env that POET never solved (the paper's targets all were)",
+    )
 
 
 def _check_flags(args: argparse.Namespace) -> None:
@@ -73,6 +78,8 @@ def _check_flags(args: argparse.Namespace) -> None:
         raise ConfigError("--target and --target-encoding: choose one")
     if (args.target is None) != (args.target_env is None):
         raise ConfigError("--target and --target-env go together (the run database and the env id in it)")
+    if args.unsolved_target and args.target is None:
+        raise ConfigError("--unsolved-target goes with --target (a given encoding is never checked)")
     if args.target_seed is not None and args.target_encoding is None:
         raise ConfigError("--target-seed goes with --target-encoding (a run's env has its own seed)")
     wrong_budget = "budget" if args.experiment == es_alone.KIND else "es_steps"
@@ -219,6 +226,12 @@ def _target(
             raise ConfigError("direct-path with --target-encoding needs --budget (no run to count it from)")
         return parse_target(args.target_encoding, args.target_seed), None, None, None
     found = read_run_target(args.target, args.target_env, with_budget=lineage_needed)
+    if not found.solved and not args.unsolved_target:
+        raise ConfigError(
+            f"--target-env {args.target_env}: POET never solved env {args.target_env} of {args.target} "
+            "(the paper's targets are environments POET created and solved; poet status lists the "
+            "solved ones): choose one of them, or add --unsolved-target"
+        )
     if found.budget is None:
         return found.env, found.config, found.poet_score, None
     _log_budget(args, found.budget)

@@ -25,6 +25,7 @@ class RunTarget:
 
     env: EnvSpec
     poet_score: float | None  # of the agent that first solved it, else the latest
+    solved: bool  # whether POET solved it (230 and the far end)
     config: PoetConfig
     budget: LineageBudget | None  # when asked for
 
@@ -40,13 +41,13 @@ def read_run_target(db: Path, env_id: int, with_budget: bool) -> RunTarget:
         row = store.db["environments"].get(env_id)
         env = EnvSpec(EnvEncoding.from_dict(json.loads(row["encoding"])), row["seed"])
         scored = bool(store.db.execute("SELECT 1 FROM scores WHERE env_id = ? LIMIT 1", [env_id]).fetchone())
-        poet_score = solving_score(store, env_id)[1] if scored else None
+        _, poet_score, solved = solving_score(store, env_id) if scored else (None, None, False)
         budget = lineage_budget(store, env_id) if with_budget and scored else None
         if with_budget and budget is None:
             raise ConfigError(
                 f"--target-env {env_id}: env {env_id} of {db} has no score yet: no budget to read"
             )
-        return RunTarget(env, poet_score, store.config, budget)
+        return RunTarget(env, poet_score, solved, store.config, budget)
     finally:
         store.close()
 
