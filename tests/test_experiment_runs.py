@@ -110,6 +110,26 @@ def test_poet_status_shows_an_experiment_and_each_run(
     ]
 
 
+def test_poet_report_reads_the_databases_the_experiments_wrote(
+    full_run: tuple[Path, str],
+    es_alone_run: tuple[Path, str],
+    direct_path_run: tuple[Path, str],
+    tmp_path: Path,
+) -> None:
+    """The report's reader against the writer's own files, not a copy of the schema."""
+    (es, _), (dp, _) = es_alone_run, direct_path_run
+    out = tmp_path / "report"
+    code, _, err = poet("report", "--db", full_run[0], "--experiment", es, "--experiment", dp, "--out", out)
+    assert code == 0, err
+    text = (out / "index.html").read_text(encoding="utf-8")
+    for db in (es, dp):
+        assert f"{len(rows(db, 'control_runs'))} ({len(rows(db, 'control_runs'))} finished)" in text
+    finals = [run["final_score"] for run in rows(es, "control_runs")]
+    mean = sum(finals) / len(finals)
+    assert f"{mean:.1f} (sd " in text  # the ES runs' final scores, as stored
+    assert "No es-alone experiment given" not in text and "No direct-path experiment given" not in text
+
+
 def test_es_alone_stores_what_the_contract_says(
     full_run: tuple[Path, str], es_alone_run: tuple[Path, str]
 ) -> None:

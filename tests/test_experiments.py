@@ -7,6 +7,7 @@ experiments" (and the module docstrings of ``coordinator.experiments``), not by 
 from __future__ import annotations
 
 import json
+import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -25,7 +26,7 @@ from coordinator.experiments.runner import ControlExperiment, new_runs
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv
 from coordinator.experiments.target import read_run_target
 from coordinator.job_plan import Evaluation
-from coordinator.storage import RunStore, WriterLock, encoding_json
+from coordinator.storage import DamagedDatabase, RunStore, WriterLock, encoding_json
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import EnvSpec, Job, JobResult
@@ -166,13 +167,9 @@ def test_es_alone_records_the_best_and_whether_the_target_was_solved() -> None:
     for step, evaluation in enumerate([Evaluation(-5.0, 3, False), Evaluation(231.0, 9, True)]):
         rule.after_step(run, step, evaluation, StableRandom(0))
     assert run.best_score == 231.0 and run.reached_target and not run.finished  # goes on to its budget
-    assert (run.closest_encoding, run.closest_distance, run.current.solved_es_step) == (
-        TARGET.encoding,
-        0.0,
-        1,
-    )
+    assert (run.closest_encoding, run.closest_distance) == (TARGET.encoding, 0.0)
     rule.after_step(run, 2, Evaluation(100.0, 9, False), StableRandom(0))
-    assert run.best_score == 231.0 and run.current.solved_es_step == 1
+    assert run.best_score == 231.0 and run.reached_target  # solved once stays solved
 
 
 # ------------------------------------------------------------------ the lineage budget
@@ -395,3 +392,18 @@ def test_a_direct_path_run_that_solves_everything_walks_straight_to_the_target(
     assert [(row[1], row[4], row[5]) for row in paths] == [(i, i, i) for i in range(len(paths))]
     assert json.loads(paths[0][2])["roughness"] == 0.0 and paths[-1][3] == 3
     assert [row[2] for row in tables["control_scores"]] == list(range(len(paths)))
+
+
+def test_a_direct_path_run_without_its_environments_is_damaged(tmp_path: Path, table: NoiseTable) -> None:
+    """Not a run to go on from the target: a direct-path run's path is part of its state."""
+    db = tmp_path / "dp.sqlite"
+    run_experiment(db, table, SolvingService(agent_rewards), "direct-path", 1)
+    with sqlite3.connect(db) as conn:
+        conn.execute("DELETE FROM path_envs")
+    conn.close()
+    store = ExperimentStore.open(db, readonly=True)
+    try:
+        with pytest.raises(DamagedDatabase, match="direct-path run 0 has no row in path_envs"):
+            store.load_runs(store.definition())
+    finally:
+        store.close()

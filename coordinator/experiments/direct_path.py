@@ -40,14 +40,14 @@ from __future__ import annotations
 
 from coordinator.environments import GeneValue, normalized_distance, on_grid
 from coordinator.es import ESConfig, fresh_state
-from coordinator.experiments.store import ControlRun, PathEnv
+from coordinator.experiments.store import PATH_KIND, ControlRun, PathEnv
 from coordinator.job_plan import Evaluation
 from coordinator.poet import SEED_RANGE
 from protocol.encoding import FLAT, GENE_KEYS, INITIAL_VALUES, MUTATION_STEPS, ROUGHNESS_STEP_MAX, EnvEncoding
 from protocol.messages import EnvSpec
 from protocol.stable_random import StableRandom
 
-KIND = "direct-path"
+KIND = PATH_KIND
 RAISE_PROBABILITY = 0.5
 INTERVALS = ("stump_height", "gap_width", "step_height")
 
@@ -126,9 +126,7 @@ class DirectPath:
         self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom, last: bool = False
     ) -> None:
         env = run.current
-        run.best_score = (
-            evaluation.reward if run.best_score is None else max(run.best_score, evaluation.reward)
-        )
+        run.keep_best(evaluation.reward)
         if evaluation.solved and env.solved_es_step is None:
             env.solved_es_step = step
             distance = normalized_distance(env.encoding, self.target.encoding)

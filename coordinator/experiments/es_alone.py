@@ -35,10 +35,7 @@ class EsAlone:
     def after_step(
         self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom, last: bool = False
     ) -> None:
-        run.best_score = (
-            evaluation.reward if run.best_score is None else max(run.best_score, evaluation.reward)
-        )
+        run.keep_best(evaluation.reward)
         if evaluation.solved and not run.reached_target:
             run.reached_target = True
-            run.current.solved_es_step = step
             run.closest_encoding, run.closest_distance = self.target.encoding, 0.0

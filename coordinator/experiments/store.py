@@ -44,6 +44,7 @@ from protocol.messages import EnvSpec
 MAGIC = "poet-zenoh experiment database"
 SCHEMA_VERSION = 1
 KIND = "control experiment database"
+PATH_KIND = "direct-path"  # the experiment whose runs store their environments (path_envs)
 CHECKSUMMED = {
     "run_state": (
         "run_index",
@@ -136,7 +137,7 @@ class RoundRecord:
         self.runs.append(_run_row(run))
         self.states.append(_state_row(run))
         self.scores.append(score)
-        if kind == "direct-path":  # the rows a step can change: the env it was on and one it moved to
+        if kind == PATH_KIND:  # the rows a step can change: the env it was on and one it moved to
             first = max(0, len(run.path) - 2)
             self.path_envs.extend(
                 _path_row(run.index, first + i, env) for i, env in enumerate(run.path[first:])
@@ -328,7 +329,7 @@ class ExperimentStore(Database):
         for row in self.db.query("SELECT * FROM control_runs ORDER BY run_index"):
             index = row["run_index"]
             state = states[index]
-            path = paths.get(index) or [PathEnv(definition.target.encoding, definition.target.seed, 0)]
+            path = self._path(definition, index, paths.get(index))
             runs.append(
                 ControlRun(
                     index=index,
@@ -347,6 +348,15 @@ class ExperimentStore(Database):
                 )
             )
         return runs
+
+    def _path(self, definition: Definition, index: int, stored: list[PathEnv] | None) -> list[PathEnv]:
+        """A run's environments: es-alone stores none (the target alone); a direct-path run
+        without its rows is damaged, not a run to go on from the target."""
+        if definition.kind != PATH_KIND:
+            return [PathEnv(definition.target.encoding, definition.target.seed, 0)]
+        if not stored:
+            raise DamagedDatabase(self.path, f"direct-path run {index} has no row in path_envs")
+        return stored
 
     def _checked(self, row: dict, column: str) -> Any:
         return checked(self.path, "run_state", row, column, CHECKSUMMED)
