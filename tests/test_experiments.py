@@ -97,8 +97,14 @@ def test_every_path_rises_one_step_at_a_time_to_the_target(seed: int) -> None:
         following = next_path_env(current, target, rng)
         before, after, goal = (e.gene_vector() for e in (current, following, target))
         assert (after >= before).all() and (after <= goal).all() and (after != before).any()
-        rise = after - before  # at most one step each: roughness 0.6, a new gap's hi 0.8 at once
-        assert rise[0] <= 0.6 and (rise[1:] <= 0.8 + 1e-12).all()
+        # At most one step each (Table 1: roughness 0.6, stump 0.2, gap 0.4 an end); a type that
+        # appears comes at its initial interval (stumps (0, 0.4), gaps (0, 0.8)).
+        limits = np.array([0.6, 0.2, 0.2, 0.4, 0.4, 0.2, 0.2, 1.0])
+        if current.stump_height is None and following.stump_height is not None:
+            limits[1:3] = (0.0, 0.4)
+        if current.gap_width is None and following.gap_width is not None:
+            limits[3:5] = (0.0, 0.8)
+        assert (after - before <= limits + 1e-12).all()
         current, steps = following, steps + 1
     assert steps < 40
 
