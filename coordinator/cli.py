@@ -18,7 +18,7 @@ import argparse
 import logging
 import os
 import sys
-from dataclasses import asdict, dataclass, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 from coordinator.config import (
@@ -32,7 +32,7 @@ from coordinator.config import (
 )
 from coordinator.experiments.cli import ExperimentLaunch
 from coordinator.experiments.cli import add_arguments as add_experiment_arguments
-from coordinator.launch import announce, local_workers, start, stop_on_sigterm
+from coordinator.launch import announce, keep_bans, local_workers, start, stop_on_sigterm
 from coordinator.metrics import LiveMetrics, MetricsError
 from coordinator.poet import Poet
 from coordinator.progress import Progress
@@ -286,7 +286,7 @@ def _run(
     security = security_summary(service.options, args.verify_fraction)
 
     def on_iteration(summary) -> None:
-        _keep_bans(store, service)
+        keep_bans(store, service)
         store.set_live(service.worker_count, args.listen, security, dict(service.counters))
         if metrics is not None:
             metrics.update()
@@ -333,20 +333,12 @@ def _kept(store: RunStore, db: Path) -> str:
 def _close_store(store: RunStore, service: RolloutService) -> None:
     """Last writes of a stopping run, each given up at once on a full disk (the run is kept)."""
     store.wait_for_space = False
-    for write in (lambda: _keep_bans(store, service), store.clear_live):
+    for write in (lambda: keep_bans(store, service), store.clear_live):
         try:
             write()
         except StoreError as error:
             log.warning("%s", error)
     store.close()
-
-
-def _keep_bans(store: RunStore, service: RolloutService) -> None:
-    """Write the bans the service made since the last call (its queue is filled by its own thread)."""
-    bans = []
-    while not service.new_bans.empty():
-        bans.append(asdict(service.new_bans.get()))
-    store.record_bans(bans)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import argparse
 import logging
 import signal
 import sys
+from dataclasses import asdict
 from pathlib import Path
 from typing import Protocol
 
@@ -26,6 +27,7 @@ from coordinator.service import MIN_LEASE_S, Ban, RolloutService, ServiceError
 from coordinator.service.local_workers import LocalWorkers
 from coordinator.service.router import router_config
 from coordinator.storage import StoreError, WriterLock, check_writable
+from coordinator.storage.database import Database
 from protocol.credentials import SecretError
 from protocol.keys import check_namespace
 from protocol.noise_table import NoiseTable, NoiseTableError
@@ -142,6 +144,15 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
     finally:
         if lock is not None:
             lock.release()
+
+
+def keep_bans(store: Database, service: RolloutService) -> None:
+    """Write the bans the service made since the last call (its queue is filled by its own thread):
+    a restarted coordinator, of a run or of an experiment, refuses those workers still."""
+    bans = []
+    while not service.new_bans.empty():
+        bans.append(asdict(service.new_bans.get()))
+    store.record_bans(bans)
 
 
 def announce(args: argparse.Namespace, service: RolloutService, secret: SecretSource) -> None:

@@ -15,10 +15,11 @@ import numpy as np
 import pytest
 from instant_service import InstantService, RevokingOnceService
 
+from coordinator.cli import parser
 from coordinator.config import PoetConfig
 from coordinator.environments import normalized_distance
 from coordinator.es import ESConfig, OptimizerState
-from coordinator.experiments.cli import rule_for
+from coordinator.experiments.cli import ExperimentLaunch, rule_for
 from coordinator.experiments.direct_path import DirectPath, next_path_env, raisable
 from coordinator.experiments.es_alone import EsAlone
 from coordinator.experiments.lineage import lineage_budget
@@ -26,6 +27,7 @@ from coordinator.experiments.runner import ControlExperiment, new_runs
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv
 from coordinator.experiments.target import read_run_target
 from coordinator.job_plan import Evaluation
+from coordinator.service import Ban
 from coordinator.storage import DamagedDatabase, RunStore, WriterLock, encoding_json
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import FLAT, EnvEncoding
@@ -413,3 +415,19 @@ def test_a_direct_path_run_without_its_environments_is_damaged(tmp_path: Path, t
             store.load_runs(store.definition())
     finally:
         store.close()
+
+
+def test_an_experiment_keeps_its_banned_workers_for_a_restart(tmp_path: Path, table: NoiseTable) -> None:
+    """Bans are written to the experiment's database and read back by the next command, which
+    hands them to its service (as a POET run's are)."""
+    db = tmp_path / "es.sqlite"
+    run_experiment(db, table, InstantService(agent_rewards))
+    ban = {"worker_id": "liar-1", "host": "h", "reason": "a checked result differed", "at": 1.0}
+    store = ExperimentStore.open(db, lock=WriterLock.acquire(db))
+    try:
+        store.record_bans([ban])
+    finally:
+        store.close()
+    launch = ExperimentLaunch()
+    launch.read(parser().parse_args(["--db", str(db), "--experiment", "es-alone"]))
+    assert launch.bans == (Ban(**ban),)

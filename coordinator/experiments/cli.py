@@ -24,11 +24,11 @@ from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
 from coordinator.experiments import direct_path, es_alone
 from coordinator.experiments.lineage import LineageBudget
 from coordinator.experiments.progress import RoundLines
-from coordinator.experiments.runner import ControlExperiment, Rule, new_runs
+from coordinator.experiments.runner import ControlExperiment, RoundSummary, Rule, new_runs
 from coordinator.experiments.status import outcome
 from coordinator.experiments.store import Definition, ExperimentStore
 from coordinator.experiments.target import parse_target, read_run_target
-from coordinator.launch import announce, local_workers
+from coordinator.launch import announce, keep_bans, local_workers
 from coordinator.progress import Progress
 from coordinator.security import SecretSource
 from coordinator.service import Ban, RolloutService, ServiceError
@@ -112,6 +112,7 @@ class ExperimentLaunch:
             store = ExperimentStore.open(args.db, readonly=True)
             try:
                 self.stored = store.definition()
+                self.bans = tuple(Ban(**row) for row in store.bans())
             finally:
                 store.close()
         self.definition = self._requested(args)
@@ -179,6 +180,11 @@ class ExperimentLaunch:
         workers = local_workers(args, service, secret)
         progress = Progress(service, None)
         lines = RoundLines(definition)
+
+        def on_round(summary: RoundSummary) -> None:
+            keep_bans(store, service)
+            progress.show(lines(summary, service.worker_count))
+
         try:
             experiment = ControlExperiment(
                 definition,
@@ -186,7 +192,7 @@ class ExperimentLaunch:
                 store,
                 service,
                 service.table,
-                lambda summary: progress.show(lines(summary, service.worker_count)),
+                on_round,
             )
             log.info(
                 "%s %s: %d runs of %d ES steps on %s (seed %d), listening on %s",
@@ -213,6 +219,10 @@ class ExperimentLaunch:
         finally:
             workers.stop()
             store.wait_for_space = False
+            try:
+                keep_bans(store, service)
+            except StoreError as error:  # a full disk at the end: the rounds are kept, the bans not
+                log.warning("%s", error)
             store.close()
 
 

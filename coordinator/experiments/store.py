@@ -38,6 +38,7 @@ from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
 from coordinator.storage.database import Database, read_only_uri, unreadable
 from coordinator.storage.integrity import checked, checksum, quick_check
+from coordinator.storage.schema import create_bans_table
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec
 
@@ -190,6 +191,7 @@ def _encoding(text: str | None) -> EnvEncoding | None:
 
 def _create_tables(db: sqlite_utils.Database) -> None:
     db["meta"].create({"key": str, "value": str}, pk="key")
+    create_bans_table(db)
     db["experiment"].create(
         {
             "kind": str,

@@ -116,6 +116,17 @@ class Database:
         with self.db.atomic():
             self.db[table].upsert_all(rows, pk=pk)
 
+    def record_bans(self, bans: list[dict[str, Any]]) -> None:
+        """Keep banned workers (id, host, reason, unix time ``at``): a restarted coordinator refuses them."""
+        if bans:
+            self._write(lambda: self._upsert("bans", bans, "worker_id"), "the bans")
+
+    def bans(self) -> list[dict[str, Any]]:
+        """The banned workers, oldest first (none for an old run made before bans existed)."""
+        if "bans" not in self.db.table_names():
+            return []
+        return list(self.db.query("SELECT * FROM bans ORDER BY at"))
+
     def close(self) -> None:
         """Close; a writer first empties the WAL into the main file (a clean stop leaves one file)."""
         if not self.readonly:

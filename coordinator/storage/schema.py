@@ -142,6 +142,12 @@ def _create_service_tables(db: sqlite_utils.Database) -> None:
     for column in ("security", "counters"):
         if column not in db["live"].columns_dict:
             db["live"].add_column(column, str)
+    create_bans_table(db)
+
+
+def create_bans_table(db: sqlite_utils.Database) -> None:
+    """Banned workers (id, host, reason, unix time ``at``), kept so that a restarted coordinator,
+    of a run or of an experiment, still refuses them."""
     db["bans"].create(
         {"worker_id": str, "host": str, "reason": str, "at": float}, pk="worker_id", if_not_exists=True
     )

@@ -346,17 +346,6 @@ class RunStore(Database):
         }
         self._write(lambda: self._upsert("live", [row], "id"), "the live status")
 
-    def record_bans(self, bans: list[dict[str, Any]]) -> None:
-        """Keep banned workers (id, host, reason, unix time ``at``): a restarted coordinator refuses them."""
-        if bans:
-            self._write(lambda: self._upsert("bans", bans, "worker_id"), "the bans")
-
-    def bans(self) -> list[dict[str, Any]]:
-        """The run's banned workers, oldest first (none for an old run made before bans existed)."""
-        if "bans" not in self.db.table_names():
-            return []
-        return list(self.db.query("SELECT * FROM bans ORDER BY at"))
-
     def clear_live(self) -> None:
         """Say that no coordinator is running this run any more (on a clean shutdown)."""
 
