@@ -432,3 +432,10 @@ def test_hundreds_of_sessions_are_admitted(service: RolloutService) -> None:
     finally:
         for peer in peers:
             peer.close()
+
+
+def test_waiting_for_workers_ends_when_they_are_admitted(service: RolloutService) -> None:
+    assert service.wait_for_workers(1, timeout=0.05) is False  # nobody came
+    with Peer(service.listen, OPTIONS, NS) as peer:
+        assert peer.hello("w0", service.package).accepted
+        assert service.wait_for_workers(1, timeout=30)

@@ -69,6 +69,8 @@ def _run(
         try:
             for worker_id, rewards in workers.items():
                 fleet.add(rewards=rewards, worker_id=worker_id)
+            # Every worker in from the first job: a late one (a loaded machine) might get none.
+            assert service.wait_for_workers(len(workers), timeout=60)
             poet = Poet(CONFIG, store, service, table)
             poet.run(ITERATIONS)
             yield store.state_digest(), service, poet

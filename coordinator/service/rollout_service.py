@@ -219,6 +219,7 @@ class RolloutService:
         self._entities: list = []
         self._thread: threading.Thread | None = None
         self._stopping = threading.Event()
+        self._joined = threading.Condition()  # notified whenever a worker is admitted
         self._last_notice = 0.0
         self._last_expiry = 0.0
         self._last_crowd = -LONE_GRACE_S  # when two or more workers were last connected
@@ -350,6 +351,12 @@ class RolloutService:
         except BaseException:  # Ctrl-C or SIGTERM while waiting: nobody wants these jobs now
             on_interrupt()
             raise
+
+    def wait_for_workers(self, count: int, timeout: float) -> bool:
+        """Wait until at least ``count`` workers are admitted (False if ``timeout`` s pass first):
+        for callers that need every worker of theirs taking part, as tests and benchmarks do."""
+        with self._joined:
+            return self._joined.wait_for(lambda: self.worker_count >= count, timeout)
 
     @property
     def worker_count(self) -> int:
@@ -649,6 +656,8 @@ class RolloutService:
         self._worker_gone(record.worker_id)  # a renewed hello: its old jobs go back
         self._refresh_sessions()
         self.tally.count("workers_joined", f"{record.worker_id} on {record.host}", level=logging.INFO)
+        with self._joined:
+            self._joined.notify_all()
         self._reply_hello(query, hello, HelloReply(True, "", self.epoch, final=False, session=record.session))
 
     def _refuse_hello(self, query: zenoh.Query, hello: Hello, refusal: Refusal) -> None:
