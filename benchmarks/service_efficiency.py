@@ -131,9 +131,7 @@ def through_service(
     namespace = f"poet/bench-{os.getpid()}"
     with RolloutService(listen, table, coordinator, namespace, verify_fraction=verify) as service:
         with _workers(name, service, cache_dir, worker):
-            deadline = time.monotonic() + 60
-            while service.worker_count < WORKERS and time.monotonic() < deadline:
-                time.sleep(0.05)  # a benchmark waiting for its workers to start, not a test
+            service.wait_for_workers(WORKERS, timeout=60)
             warmup = _plan(service, theta, offsets[: WORKERS * PAIRS_PER_JOB], 20)
             warmup.run()  # both workers connected, table loaded
             plan = _plan(service, theta, offsets, max_steps)

@@ -76,9 +76,8 @@ def measure(table: NoiseTable, workers: int, args) -> dict[str, float]:
         for proc in procs:
             proc.start()
         try:
-            deadline, started = time.monotonic() + ADMISSION_TIMEOUT_S, time.monotonic()
-            while service.worker_count < workers and time.monotonic() < deadline:
-                time.sleep(0.2)  # a benchmark waiting for its workers, not a test
+            started = time.monotonic()
+            service.wait_for_workers(workers, timeout=ADMISSION_TIMEOUT_S)
             admitted, admission_s = service.worker_count, time.monotonic() - started
             _plan(service, args.plan_jobs).run()  # every worker has asked once
             results, cpu, start = 0, time.process_time(), time.perf_counter()
