@@ -963,3 +963,16 @@ def test_experiments_report_page_in_headless_chromium(run: Run, tmp_path: Path) 
     ):
         assert f"<h2>{heading}</h2>" in page, heading
     assert "<h3>Distances by the target's difficulty class (Figure 7)</h3>" in page
+
+
+def test_a_reader_that_goes_away_ends_poet_quietly(full_run: tuple[Path, str]) -> None:
+    """``poet status | head``: the pipe closed before poet writes is exit 141 (SIGPIPE's), no traceback."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from analysis.cli import main; sys.exit(main())", "status"]
+        + ["--db", str(full_run[0])],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()  # long before the child has imported anything
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 141 and err == b"", err.decode()
