@@ -255,30 +255,17 @@ class ExperimentStore(Database):
         cls, path: Path, definition: Definition, runs: list[ControlRun], lock: WriterLock
     ) -> ExperimentStore:
         """A new database holding ``definition`` and its runs' starting state; the file must not exist."""
-        path = Path(path)
-        if path.exists():
-            raise StoreError(f"{path}: already exists")
-        store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock)
         start = RoundRecord(-1, [_run_row(run) for run in runs], [_state_row(run) for run in runs])
-        if definition.kind == "direct-path":
+        if definition.kind == PATH_KIND:
             start.path_envs = [_path_row(run.index, 0, run.path[0]) for run in runs]
 
-        def write() -> None:
-            store.db.enable_wal()
-            with store.db.atomic():
-                _create_tables(store.db)
-                store.db["meta"].insert_all(
-                    [
-                        {"key": "magic", "value": MAGIC},
-                        {"key": "schema_version", "value": str(SCHEMA_VERSION)},
-                    ],
-                    pk="key",
-                )
-                store.db["experiment"].insert(_experiment_row(definition))
-                store._insert_round(start)
+        def fill(store: ExperimentStore) -> None:
+            _create_tables(store.db)
+            store.db["experiment"].insert(_experiment_row(definition))
+            store._insert_round(start)
 
-        store._write_first(write, "the new experiment")
-        return store
+        meta = {"magic": MAGIC, "schema_version": str(SCHEMA_VERSION)}
+        return cls._create(path, lock, meta, fill, "the new experiment")
 
     @classmethod
     def open(cls, path: Path, readonly: bool = False, lock: WriterLock | None = None) -> ExperimentStore:

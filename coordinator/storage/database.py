@@ -87,6 +87,32 @@ class Database:
             wait.done()
             return result
 
+    @classmethod
+    def _create(
+        cls,
+        path: Path,
+        lock: WriterLock | None,
+        meta: dict[str, str],
+        fill: Callable[[Any], None],
+        what: str,
+    ) -> Any:
+        """A new database file (it must not exist; its lock taken unless given) in WAL mode, written
+        in one first transaction: ``fill(store)`` makes its tables and rows, then its ``meta`` rows
+        (marker, schema version)."""
+        path = Path(path)
+        if path.exists():
+            raise StoreError(f"{path}: already exists")
+        store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock or WriterLock.acquire(path))
+
+        def write() -> None:
+            store.db.enable_wal()
+            with store.db.atomic():
+                fill(store)
+                store.db["meta"].insert_all([{"key": k, "value": v} for k, v in meta.items()], pk="key")
+
+        store._write_first(write, what)
+        return store
+
     def _write_first(self, action: Callable[[], Any], what: str) -> None:
         """A new file's first transaction; if it fails, the half-made file is removed (it would
         block the next start) and the error raised.  A full disk fails at once: nothing is

@@ -118,27 +118,8 @@ class RunStore(Database):
     @classmethod
     def create(cls, path: Path, config: PoetConfig, lock: WriterLock | None = None) -> RunStore:
         """A new database for a run with ``config``; the file must not exist."""
-        path = Path(path)
-        if path.exists():
-            raise StoreError(f"{path}: already exists")
-        lock = lock or WriterLock.acquire(path)
-        store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock)
-
-        def write() -> None:
-            store.db.enable_wal()
-            with store.db.atomic():
-                create_tables(store.db)
-                store.db["meta"].insert_all(
-                    [
-                        {"key": "magic", "value": MAGIC},
-                        {"key": "schema_version", "value": str(SCHEMA_VERSION)},
-                        {"key": "config", "value": config.to_json()},
-                    ],
-                    pk="key",
-                )
-
-        store._write_first(write, "the new run")
-        return store
+        meta = {"magic": MAGIC, "schema_version": str(SCHEMA_VERSION), "config": config.to_json()}
+        return cls._create(path, lock, meta, lambda store: create_tables(store.db), "the new run")
 
     @classmethod
     def open(
