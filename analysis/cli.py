@@ -263,12 +263,12 @@ def parser() -> argparse.ArgumentParser:
 
 
 def _status(args: argparse.Namespace) -> str:
-    """A run's status, or an experiment's (told apart by its tables)."""
-    from analysis.paper.experiment_db import is_experiment_db
+    """A run's status, or an experiment's (told apart by the marker in their meta table)."""
     from coordinator.experiments.status import experiment_status, format_experiment_status
+    from coordinator.experiments.store import is_experiment_database
     from coordinator.status import format_status, status
 
-    if is_experiment_db(args.db):
+    if is_experiment_database(args.db):
         report, text = experiment_status(args.db), format_experiment_status
     else:
         report, text = status(args.db), format_status
@@ -277,11 +277,15 @@ def _status(args: argparse.Namespace) -> str:
 
 def _report(args: argparse.Namespace) -> str:
     """One run's report for one --db alone; else the report over runs and experiments."""
-    from analysis.paper.experiment_db import is_experiment_db
+    from coordinator.experiments.store import is_experiment_database
+    from coordinator.storage import is_run_database
 
     for db in args.db:
-        if is_experiment_db(db):
+        if is_experiment_database(db):
             raise AnalysisError(f"{db}: is an experiment database: give it with --experiment, not --db")
+    for db in args.experiment:
+        if is_run_database(db):
+            raise AnalysisError(f"{db}: is a POET run database: give it with --db, not --experiment")
     if len(args.db) == 1 and not args.experiment:
         return _run_report(args)
     return _experiments_report(args)

@@ -1,33 +1,27 @@
 """Hand-made inputs for the paper's analyses: experiment databases and run summaries.
 
-``write_experiment`` writes the tables of an experiment database as the experiment
-commands do (the contract in ``analysis.paper.experiment_db``), so the report and the
-statistics can be tested on values chosen by hand.  ``summary`` builds a ``RunSummary``
-from a few environments, solved or not, with a transfer setting.
+``write_experiment`` writes an experiment database with the experiment command's own
+store, its runs' outcomes chosen by hand, so that the report and the statistics are
+tested on known values.  ``summary`` builds a ``RunSummary`` from a few environments,
+solved or not, with a transfer setting.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
-import sqlite3
-import time
 from dataclasses import dataclass
 from pathlib import Path
 
 from analysis.summary import EnvSummary, RunSummary, TransferStats
+from coordinator.config import PoetConfig
+from coordinator.es import fresh_state
+from coordinator.experiments.store import PATH_KIND, ControlRun, Definition, ExperimentStore, PathEnv
+from coordinator.storage import WriterLock
+from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
+from protocol.messages import EnvSpec
+from protocol.stable_random import StableRandom
 
-SCHEMA = {
-    "experiment": "kind TEXT, target_db TEXT, target_env_id INTEGER, target_encoding TEXT, "
-    "target_seed INTEGER, poet_score REAL, budget_es_steps INTEGER, config TEXT, created_at REAL",
-    "control_runs": "run_index INTEGER PRIMARY KEY, seed INTEGER, es_steps INTEGER, finished INTEGER, "
-    "best_score REAL, final_score REAL, closest_encoding TEXT, closest_distance REAL, reached_target INTEGER",
-    "control_scores": "run_index INTEGER, es_step INTEGER, env_index INTEGER, score REAL, "
-    "PRIMARY KEY (run_index, es_step)",
-    "path_envs": "run_index INTEGER, env_index INTEGER, encoding TEXT, started_es_step INTEGER, "
-    "solved_es_step INTEGER, PRIMARY KEY (run_index, env_index)",
-}
+FLAT = EnvEncoding()
 
 
 @dataclass(frozen=True)
@@ -42,10 +36,6 @@ class ControlRunRow:
     finished: bool = True
 
 
-def _encoding_json(encoding: EnvEncoding | None) -> str | None:
-    return None if encoding is None else json.dumps(encoding.to_dict())
-
-
 def write_experiment(
     path: Path,
     kind: str,
@@ -53,40 +43,38 @@ def write_experiment(
     runs: list[ControlRunRow],
     poet_score: float | None = 300.0,
     target_env_id: int | None = 7,
-    omit: tuple[str, ...] = (),
 ) -> Path:
-    """An experiment database at ``path`` (tables in ``omit`` left out)."""
-    with contextlib.closing(sqlite3.connect(path)) as conn:
-        for table, columns in SCHEMA.items():
-            if table not in omit and (table != "path_envs" or kind == "direct-path"):
-                conn.execute(f"CREATE TABLE {table} ({columns})")
-        if "experiment" not in omit:
-            conn.execute(
-                "INSERT INTO experiment VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (kind, "poet-run.sqlite", target_env_id, _encoding_json(target), 5, poet_score, 1000, "{}",
-                 time.time()),
-            )  # fmt: skip
-        for index, run in enumerate(runs):
-            _write_run(conn, kind, index, run, omit)
-        conn.commit()
+    """An experiment database at ``path`` written by the experiment command's store, its runs'
+    outcomes set to ``runs`` (their agents are initial ones: the report never reads them)."""
+    definition = Definition(
+        kind, EnvSpec(target, 5), "poet-run.sqlite", target_env_id, poet_score, 1000, len(runs), PoetConfig()
+    )
+    made = [_control_run(kind, index, run) for index, run in enumerate(runs)]
+    ExperimentStore.create(path, definition, made, WriterLock.acquire(path)).close()
     return path
 
 
-def _write_run(
-    conn: sqlite3.Connection, kind: str, index: int, run: ControlRunRow, omit: tuple[str, ...]
-) -> None:
-    if "control_runs" not in omit:
-        conn.execute(
-            "INSERT INTO control_runs VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-            (index, 100 + index, 1000, int(run.finished), run.final_score + 1.0, run.final_score,
-             _encoding_json(run.closest), run.closest_distance, int(run.reached_target)),
-        )  # fmt: skip
-    if "control_scores" not in omit:
-        conn.execute("INSERT INTO control_scores VALUES (?, ?, ?, ?)", (index, 999, 0, run.final_score))
-    if kind == "direct-path" and "path_envs" not in omit:
-        for env in range(run.path_solved + 1):
-            solved = env * 10 + 5 if env < run.path_solved else None
-            conn.execute("INSERT INTO path_envs VALUES (?, ?, ?, ?, ?)", (index, env, "{}", env * 10, solved))
+def _control_run(kind: str, index: int, row: ControlRunRow) -> ControlRun:
+    if kind == PATH_KIND:  # path_solved solved environments, then the one it is on
+        path = [PathEnv(FLAT, env, env * 10, env * 10 + 5) for env in range(row.path_solved)]
+        path.append(PathEnv(FLAT, row.path_solved, row.path_solved * 10))
+    else:
+        path = [PathEnv(FLAT, 0, 0)]
+    return ControlRun(
+        index=index,
+        seed=100 + index,
+        theta=initial_parameters(index),
+        optimizer=fresh_state(PoetConfig().es_config()),
+        rng_state=StableRandom(index).get_state(),
+        path=path,
+        es_steps=1000,
+        finished=row.finished,
+        best_score=row.final_score + 1.0,
+        final_score=row.final_score,
+        closest_encoding=row.closest,
+        closest_distance=row.closest_distance,
+        reached_target=row.reached_target,
+    )
 
 
 def env(env_id: int, encoding: EnvEncoding, solved: bool) -> EnvSummary:

@@ -31,12 +31,14 @@ from analysis.paper.coverage import (
     nearest_distances,
     solved_percentages,
 )
-from analysis.paper.experiment_db import is_experiment_db, read_experiment
+from analysis.paper.experiment_db import read_experiment
 from analysis.paper.report import page, reported_run
 from analysis.paper.statistics import mann_whitney, one_sample_t, spread
-from analysis.run import AnalysisError, read_run
+from analysis.run import read_run
 from analysis.summary import summarize
 from coordinator.environments import difficulty_class, normalized_distance
+from coordinator.experiments.store import is_experiment_database
+from coordinator.storage import StoreError
 from protocol.encoding import EnvEncoding
 
 SQRT5 = math.sqrt(5.0)
@@ -205,12 +207,16 @@ def test_an_experiment_database_reads_as_written(tmp_path: Path) -> None:
     assert [run.final_score for run in es.runs] == [1.0, 2.0, 3.0, 500.0] and es.runs[0].best_score == 2.0
     assert [run.final_score for run in es.finished] == [1.0, 2.0, 3.0]
     dp = read_experiment(_direct_path(tmp_path, "dp.sqlite", B, [0.1, 0.2]))
-    assert [(run.closest, run.closest_distance, run.path_solved, run.finished) for run in dp.runs] == [
+    outcomes = [
+        (run.closest_encoding, run.closest_distance, run.path_solved, run.finished) for run in dp.runs
+    ]
+    assert outcomes == [
         (A, 0.1, 2, True),
         (A, 0.2, 2, True),
         (FLAT, 0.9, 1, False),
     ]
-    assert is_experiment_db(tmp_path / "es.sqlite") and not is_experiment_db(tmp_path / "missing.sqlite")
+    assert is_experiment_database(tmp_path / "es.sqlite")
+    assert not is_experiment_database(tmp_path / "none.sqlite")
 
 
 def _damage(path: Path, sql: str) -> Path:
@@ -222,16 +228,16 @@ def _damage(path: Path, sql: str) -> Path:
 
 BAD_EXPERIMENTS = {
     "missing table": (
-        lambda d: _es_alone(d, omit=("control_runs",)),
-        "experiment database without its table control_runs",
+        lambda d: _damage(_es_alone(d), "DROP TABLE control_runs"),
+        "damaged: it lacks its table control_runs",
     ),
     "no curriculum": (
         lambda d: _damage(_direct_path(d, "dp.sqlite", B, [0.1]), "DROP TABLE path_envs"),
-        "experiment database without its table path_envs",
+        "damaged: it lacks its table path_envs",
     ),
     "missing column": (
         lambda d: _damage(_es_alone(d), "ALTER TABLE control_runs DROP COLUMN final_score"),
-        "table control_runs lacks column(s) final_score",
+        "damaged: table control_runs lacks column(s) final_score",
     ),
     "unknown kind": (
         lambda d: _damage(_es_alone(d), "UPDATE experiment SET kind = 'es'"),
@@ -249,10 +255,20 @@ BAD_EXPERIMENTS = {
         lambda d: _damage(_es_alone(d), "UPDATE experiment SET target_encoding = NULL"),
         "experiment.target_encoding is empty: the experiment has no target",
     ),
-    "not sqlite": (lambda d: _text_file(d), "not an SQLite database"),
-    "no experiment table": (
-        lambda d: _es_alone(d, omit=("experiment",)),
-        "not an experiment database (no table experiment)",
+    "bad closest": (
+        lambda d: _damage(
+            _es_alone(d), "UPDATE control_runs SET closest_encoding = '[1' WHERE run_index = 2"
+        ),
+        "control run 2's closest_encoding is not an environment encoding",
+    ),
+    "bad config": (
+        lambda d: _damage(_es_alone(d), "UPDATE experiment SET config = '{\"sigmas\": 1}'"),
+        "experiment.config is not a POET config",
+    ),
+    "not sqlite": (lambda d: _text_file(d), "not a control experiment database (file is not a database)"),
+    "no marker": (
+        lambda d: _damage(_es_alone(d), "DELETE FROM meta WHERE key = 'magic'"),
+        "not a control experiment database (no marker)",
     ),
     "missing file": (lambda d: d / "none.sqlite", "no such database"),
 }
@@ -268,7 +284,7 @@ def _text_file(folder: Path) -> Path:
 def test_a_bad_experiment_database_is_refused_in_one_line(tmp_path: Path, case: str) -> None:
     make, message = BAD_EXPERIMENTS[case]
     path = make(tmp_path)
-    with pytest.raises(AnalysisError, match=re.escape(message)):
+    with pytest.raises(StoreError, match=re.escape(message)):
         read_experiment(path)
     code, out, err = poet("report", "--experiment", path, "--out", tmp_path / "report")
     assert code == 2 and out == "" and err.count("\n") == 1 and message in err, err
@@ -421,7 +437,7 @@ REPORT_USAGE = {
     ),
     "run as an experiment": (
         ("--experiment", "{db}"),
-        "{db}: not an experiment database (no table experiment)",
+        "{db}: is a POET run database: give it with --db, not --experiment",
     ),
     "nothing to report": ((), "give --db (a POET run) or --experiment (an experiment database)"),
     "one run's options": (

@@ -261,7 +261,9 @@ def _direct_path(experiments: Sequence[Experiment], out: Path) -> str:
         return section(title, note("No direct-path experiment given (--experiment)."))
     roses = [
         plots.ControlRoses(
-            f"{e.label}\n{_target_class(e)}", e.target, [run.closest for run in e.finished if run.closest]
+            f"{e.label}\n{_target_class(e)}",
+            e.target,
+            [run.closest_encoding for run in e.finished if run.closest_encoding],
         )
         for e in chosen
     ]

@@ -26,7 +26,7 @@ from coordinator.experiments.lineage import LineageBudget
 from coordinator.experiments.progress import RoundLines
 from coordinator.experiments.runner import ControlExperiment, RoundSummary, Rule, new_runs
 from coordinator.experiments.status import outcome
-from coordinator.experiments.store import Definition, ExperimentStore
+from coordinator.experiments.store import KINDS, Definition, ExperimentStore
 from coordinator.experiments.target import parse_target, read_run_target
 from coordinator.launch import announce, keep_bans, local_workers
 from coordinator.progress import Progress
@@ -37,7 +37,6 @@ from protocol.messages import EnvSpec
 
 log = logging.getLogger("poet.experiment")
 
-KINDS = (es_alone.KIND, direct_path.KIND)
 DEFAULT_RUNS = 5  # the paper's five runs per target
 
 

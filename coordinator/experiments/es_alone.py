@@ -11,12 +11,12 @@ that every run's best and last scores cover the same number of steps.
 
 from __future__ import annotations
 
-from coordinator.experiments.store import ControlRun, PathEnv
+from coordinator.experiments.store import ES_ALONE_KIND, ControlRun, PathEnv
 from coordinator.job_plan import Evaluation
 from protocol.messages import EnvSpec
 from protocol.stable_random import StableRandom
 
-KIND = "es-alone"
+KIND = ES_ALONE_KIND
 DEFAULT_ES_STEPS = 16_000  # the paper's
 
 

@@ -1,7 +1,10 @@
 """One control experiment's database: its definition, every run's progress and state, one commit per round.
 
-The tables are the contract the statistics and the report read (README, "The paper's
-experiments"):
+The tables (README, "The paper's experiments") are read through this store alone, by
+the experiment command, ``poet status`` and the report; opening a file checks its marker,
+SQLite's structure and that every table and column is there, and reading it checks
+each value a command relies on, so a damaged file is refused in one line naming what
+is wrong:
 
 - ``experiment`` (one row): what was run: kind, target (its run database and env id
   when taken from a POET run; its encoding and seed), the POET agent's latest score on
@@ -23,6 +26,7 @@ included, so a killed experiment resumes exactly where its last round left it.
 
 from __future__ import annotations
 
+import functools
 import json
 import sqlite3
 import time
@@ -36,16 +40,19 @@ import sqlite_utils
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
-from coordinator.storage.database import Database, read_only_uri, unreadable
+from coordinator.storage.database import Database, marker, read_only_uri, unreadable
 from coordinator.storage.integrity import checked, checksum, quick_check
+from coordinator.storage.schema import MAGIC as RUN_MAGIC
 from coordinator.storage.schema import create_bans_table
-from protocol.encoding import EnvEncoding
+from protocol.encoding import EncodingError, EnvEncoding
 from protocol.messages import EnvSpec
 
 MAGIC = "poet-zenoh experiment database"
 SCHEMA_VERSION = 1
 KIND = "control experiment database"
+ES_ALONE_KIND = "es-alone"
 PATH_KIND = "direct-path"  # the experiment whose runs store their environments (path_envs)
+KINDS = (ES_ALONE_KIND, PATH_KIND)
 CHECKSUMMED = {
     "run_state": (
         "run_index",
@@ -119,6 +126,11 @@ class ControlRun:
     def current(self) -> PathEnv:
         return self.path[-1]
 
+    @property
+    def path_solved(self) -> int:
+        """Environments of its curriculum the run solved (direct-path; 0 for ES alone)."""
+        return sum(env.solved_es_step is not None for env in self.path)
+
     def keep_best(self, score: float) -> None:
         self.best_score = score if self.best_score is None else max(self.best_score, score)
 
@@ -183,10 +195,6 @@ def _path_row(run_index: int, env_index: int, env: PathEnv) -> dict[str, Any]:
         "started_es_step": env.started_es_step,
         "solved_es_step": env.solved_es_step,
     }
-
-
-def _encoding(text: str | None) -> EnvEncoding | None:
-    return None if text is None else EnvEncoding.from_dict(json.loads(text))
 
 
 def _create_tables(db: sqlite_utils.Database) -> None:
@@ -257,7 +265,7 @@ class ExperimentStore(Database):
         """A new database holding ``definition`` and its runs' starting state; the file must not exist."""
         start = RoundRecord(-1, [_run_row(run) for run in runs], [_state_row(run) for run in runs])
         if definition.kind == PATH_KIND:
-            start.path_envs = [_path_row(run.index, 0, run.path[0]) for run in runs]
+            start.path_envs = [_path_row(run.index, i, env) for run in runs for i, env in enumerate(run.path)]
 
         def fill(store: ExperimentStore) -> None:
             _create_tables(store.db)
@@ -278,6 +286,7 @@ class ExperimentStore(Database):
             try:
                 _check_marker(conn, path)
                 quick_check(conn, path)
+                _check_tables(conn, path)
             finally:
                 conn.close()
         except sqlite3.DatabaseError as error:
@@ -292,27 +301,54 @@ class ExperimentStore(Database):
     # ------------------------------------------------------------ reading
 
     def definition(self) -> Definition:
-        row = next(iter(self.db.query("SELECT * FROM experiment")))
+        """What the experiment is, each value checked (a damaged file is refused naming it)."""
+        rows = list(self.db.query("SELECT * FROM experiment"))
+        if len(rows) != 1:
+            raise DamagedDatabase(self.path, f"table experiment has {len(rows)} rows, not 1")
+        row = rows[0]
+        if row["kind"] not in KINDS:
+            raise DamagedDatabase(
+                self.path, f"unknown experiment kind {row['kind']!r} (known: {', '.join(KINDS)})"
+            )
+        target = self._encoding("experiment.target_encoding", row["target_encoding"])
+        if target is None:
+            raise DamagedDatabase(
+                self.path, "experiment.target_encoding is empty: the experiment has no target"
+            )
         runs = next(iter(self.db.query("SELECT COUNT(*) AS n FROM control_runs")))["n"]
         return Definition(
             kind=row["kind"],
-            target=EnvSpec(_encoding(row["target_encoding"]), row["target_seed"]),
+            target=EnvSpec(target, row["target_seed"]),
             target_db=row["target_db"],
             target_env_id=row["target_env_id"],
             poet_score=row["poet_score"],
             budget_es_steps=row["budget_es_steps"],
             runs=runs,
-            config=PoetConfig.from_json(row["config"]),
+            config=self._config(row["config"]),
         )
+
+    def _config(self, text: str | None) -> PoetConfig:
+        try:
+            return PoetConfig.from_json(text or "")
+        except (ValueError, TypeError) as error:  # JSONDecodeError is a ValueError
+            raise DamagedDatabase(self.path, f"experiment.config is not a POET config ({error})") from None
+
+    def _encoding(self, where: str, text: str | None) -> EnvEncoding | None:
+        if text is None:
+            return None
+        try:
+            return EnvEncoding.from_dict(json.loads(text))
+        except (ValueError, TypeError, EncodingError) as error:
+            raise DamagedDatabase(self.path, f"{where} is not an environment encoding ({error})") from None
 
     def load_runs(self, definition: Definition) -> list[ControlRun]:
         """Every run as its last committed round left it (every blob checked)."""
         states = {row["run_index"]: row for row in self.db.query("SELECT * FROM run_state")}
         paths: dict[int, list[PathEnv]] = {}
         for row in self.db.query("SELECT * FROM path_envs ORDER BY run_index, env_index"):
-            env = PathEnv(
-                _encoding(row["encoding"]), row["seed"], row["started_es_step"], row["solved_es_step"]
-            )
+            where = f"path_envs row ({row['run_index']}, {row['env_index']})"
+            encoding = self._encoding(where, row["encoding"])
+            env = PathEnv(encoding, row["seed"], row["started_es_step"], row["solved_es_step"])
             paths.setdefault(row["run_index"], []).append(env)
         runs = []
         for row in self.db.query("SELECT * FROM control_runs ORDER BY run_index"):
@@ -331,7 +367,9 @@ class ExperimentStore(Database):
                     finished=bool(row["finished"]),
                     best_score=row["best_score"],
                     final_score=row["final_score"],
-                    closest_encoding=_encoding(row["closest_encoding"]),
+                    closest_encoding=self._encoding(
+                        f"control run {index}'s closest_encoding", row["closest_encoding"]
+                    ),
                     closest_distance=row["closest_distance"],
                     reached_target=bool(row["reached_target"]),
                 )
@@ -390,15 +428,40 @@ def _experiment_row(definition: Definition) -> dict[str, Any]:
     }
 
 
+def is_experiment_database(path: Path) -> bool:
+    """Whether ``path`` is marked as an experiment database (False for any other file, no error)."""
+    return marker(Path(path)) == MAGIC
+
+
 def _check_marker(conn: sqlite3.Connection, path: Path) -> None:
     """StoreError unless ``path`` is an experiment database of this schema (a POET run is named as one)."""
     tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     rows = dict(conn.execute("SELECT key, value FROM meta")) if "meta" in tables else {}
+    if rows.get("magic") == RUN_MAGIC:
+        raise StoreError(f"{path}: is a POET run database, not a {KIND}")
     if rows.get("magic") != MAGIC:
-        what = "a POET run database" if "pairs" in tables else "no marker"
-        raise StoreError(f"{path}: not a {KIND} ({what}); give a new --db for the experiment")
+        raise StoreError(f"{path}: not a {KIND} (no marker)")
     if rows.get("schema_version") != str(SCHEMA_VERSION):
         raise StoreError(
             f"{path}: {KIND} schema version {rows.get('schema_version')!r}; "
             f"this release reads version {SCHEMA_VERSION}"
         )
+
+
+def _check_tables(conn: sqlite3.Connection, path: Path) -> None:
+    """DamagedDatabase naming the first table or column of the schema that ``path`` lacks."""
+    for table, columns in _schema().items():
+        present = {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
+        if not present:
+            raise DamagedDatabase(path, f"it lacks its table {table}")
+        missing = [column for column in columns if column not in present]
+        if missing:
+            raise DamagedDatabase(path, f"table {table} lacks column(s) {', '.join(missing)}")
+
+
+@functools.cache
+def _schema() -> dict[str, tuple[str, ...]]:
+    """Every table's columns as ``_create_tables`` makes them (read from an in-memory copy)."""
+    db = sqlite_utils.Database(memory=True)
+    _create_tables(db)
+    return {table.name: tuple(column.name for column in table.columns) for table in db.tables}

@@ -13,7 +13,7 @@
 from coordinator.storage.database import read_only_uri
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import WriterLock, check_writable
-from coordinator.storage.schema import SCHEMA_VERSION
+from coordinator.storage.schema import SCHEMA_VERSION, is_run_database
 from coordinator.storage.store import (
     STATE_TABLES,
     IterationRecord,
@@ -35,5 +35,6 @@ __all__ = [
     "WriterLock",
     "check_writable",
     "encoding_json",
+    "is_run_database",
     "read_only_uri",
 ]

@@ -9,6 +9,7 @@ disk never loses computed work, and after each commit the main file alone holds 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sqlite3
 import time
@@ -51,6 +52,22 @@ def read_only_uri(path: Path) -> str:
             wal.name,
         )
     return uri + "&immutable=1"
+
+
+def marker(path: Path) -> str | None:
+    """The ``magic`` of ``meta`` in ``path``: which of our databases it is (None for any other file).
+
+    How a command tells a run from an experiment database before opening it as either, so
+    that one given in the other's place is refused naming the flag it belongs to.
+    """
+    if not path.is_file():
+        return None
+    try:
+        with contextlib.closing(sqlite3.connect(read_only_uri(path), uri=True)) as conn:
+            row = conn.execute("SELECT value FROM meta WHERE key = 'magic'").fetchone()
+    except sqlite3.Error:
+        return None
+    return None if row is None else row[0]
 
 
 class Database:

@@ -15,11 +15,17 @@ from pathlib import Path
 
 import sqlite_utils
 
+from coordinator.storage.database import marker
 from coordinator.storage.errors import StoreError
 from coordinator.storage.integrity import CHECKSUMMED, checksum
 
 SCHEMA_VERSION = 2  # 2: a CRC32 column beside every blob
 MAGIC = "poet-zenoh run database"
+
+
+def is_run_database(path: Path) -> bool:
+    """Whether ``path`` is marked as a POET run database (False for any other file, no error)."""
+    return marker(Path(path)) == MAGIC
 
 
 def read_version(conn: sqlite3.Connection, path: Path) -> int:
