@@ -88,7 +88,7 @@ def direct_path_run(full_run: tuple[Path, str], tmp_path_factory: pytest.TempPat
 def test_poet_status_shows_an_experiment_and_each_run(
     full_run: tuple[Path, str], es_alone_run: tuple[Path, str]
 ) -> None:
-    """Told apart from a run by its tables: the target, the budget, and each run's stored outcome."""
+    """Told apart from a run by its marker: the target, the budget, and each run's stored outcome."""
     db, _ = es_alone_run
     code, text, err = poet("status", "--db", db)
     assert code == 0, err

@@ -14,13 +14,18 @@ from coordinator.experiments.store import ControlRun, ExperimentStore
 
 def outcome(run: ControlRun) -> str:
     """A run in one line (a direct-path run that just moved on has no best score yet: n/a)."""
-    closest = "none" if run.closest_encoding is None else run.closest_encoding.to_dict()
+    closest = "none" if run.closest_encoding is None else genes(run.closest_encoding.to_dict())
     distance = "n/a" if run.closest_distance is None else f"{run.closest_distance:.3f}"
     return (
         f"run {run.index} (seed {run.seed}): {run.es_steps} ES steps, best {_score(run.best_score)}, "
         f"final {_score(run.final_score)}, target {'solved' if run.reached_target else 'not solved'}, "
         f"closest solved {closest} (distance {distance})"
     )
+
+
+def genes(encoding: dict[str, Any]) -> str:
+    """An encoding's obstacles in one short phrase (``flat`` for none)."""
+    return ", ".join(f"{k}={v}" for k, v in encoding.items() if v not in (None, 0.0)) or "flat"
 
 
 def _score(value: float | None) -> str:
@@ -70,13 +75,12 @@ def format_experiment_status(report: dict[str, Any]) -> str:
     """The human-readable form of ``experiment_status``."""
     target = report["target"]
     where = f"env {target['env_id']} of {target['db']}" if target["db"] else "given by --target-encoding"
-    genes = ", ".join(f"{k}={v}" for k, v in target["encoding"].items() if v not in (None, 0.0)) or "flat"
     poet = "-" if target["poet_score"] is None else f"{target['poet_score']:.1f}"
     finished = sum(run["finished"] for run in report["runs"])
     lines = [
         f"{report['db']}: {report['experiment']}, {finished} of {len(report['runs'])} runs finished, "
         f"budget {report['budget_es_steps']} ES steps a run",
-        f"target: {where} (seed {target['seed']}, POET's score {poet}): {genes}",
+        f"target: {where} (seed {target['seed']}, POET's score {poet}): {genes(target['encoding'])}",
     ]
     lines += [f"  {run['line']}" for run in report["runs"]]
     return "\n".join(lines)
