@@ -103,6 +103,11 @@ def status(path: Path) -> dict[str, Any]:
         store.close()
 
 
+def genes(encoding: dict[str, Any]) -> str:
+    """An encoding's obstacles in one short phrase, as ``poet status`` shows them (``flat`` for none)."""
+    return ", ".join(f"{k}={v}" for k, v in encoding.items() if v not in (None, 0.0)) or "flat"
+
+
 def format_status(report: dict[str, Any]) -> str:
     """The human-readable form of ``status``."""
     iteration = report["iteration"]
@@ -123,13 +128,12 @@ def format_status(report: dict[str, Any]) -> str:
     lines.append("environments:")
     for env in report["environments"]:
         score = "   -   " if env["score"] is None else f"{env['score']:7.1f}"
-        genes = ", ".join(f"{k}={v}" for k, v in env["encoding"].items() if v not in (None, 0.0))
         solved = "solved" if env["solved"] else "      "
         parent = "-" if env["parent_id"] is None else env["parent_id"]
         lines.append(
             f"  {env['env_id']:4d} {env['status']:8s} score {score} {solved} "
             f"seed {env['seed']} parent {parent} created {env['created_iteration']}  "
-            f"{genes or 'flat'}"
+            f"{genes(env['encoding'])}"
         )
     t = report["transfers"]
     lines.append(

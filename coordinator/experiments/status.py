@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 from coordinator.experiments.store import ControlRun, ExperimentStore
+from coordinator.status import genes
 
 
 def outcome(run: ControlRun) -> str:
@@ -21,11 +22,6 @@ def outcome(run: ControlRun) -> str:
         f"final {_score(run.final_score)}, target {'solved' if run.reached_target else 'not solved'}, "
         f"closest solved {closest} (distance {distance})"
     )
-
-
-def genes(encoding: dict[str, Any]) -> str:
-    """An encoding's obstacles in one short phrase (``flat`` for none)."""
-    return ", ".join(f"{k}={v}" for k, v in encoding.items() if v not in (None, 0.0)) or "flat"
 
 
 def _score(value: float | None) -> str:
