@@ -52,7 +52,16 @@ from protocol.keys import DEFAULT_NAMESPACE
 log = logging.getLogger("poet.coordinator")
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
-EXPERIMENT_ONLY = ("target", "target_env", "target_encoding", "target_seed", "runs", "es_steps", "budget")
+EXPERIMENT_ONLY = (
+    "target",
+    "target_env",
+    "target_encoding",
+    "target_seed",
+    "runs",
+    "es_steps",
+    "budget",
+    "unsolved_target",
+)
 
 _HELP = {
     "seed": "the run's random seed",
@@ -234,7 +243,7 @@ class PoetLaunch:
 
     def read(self, args: argparse.Namespace) -> None:
         for name in EXPERIMENT_ONLY:
-            if getattr(args, name) is not None:
+            if getattr(args, name) not in (None, False):  # given (--unsolved-target is a switch)
                 raise ConfigError(f"--{name.replace('_', '-')} is for --experiment runs")
         self.stored = _stored_run(args.db)
 

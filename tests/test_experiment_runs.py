@@ -310,6 +310,7 @@ def test_another_experiment_on_the_same_database_is_refused(
         ),
         (["--experiment", "direct-path", "--target-encoding", "{}", "--target-seed", "3"], "needs --budget"),
         (["--target", "{run}", "--target-env", "0"], "--target is for --experiment runs"),
+        (["--unsolved-target"], "--unsolved-target is for --experiment runs"),
     ],
 )
 def test_bad_experiment_arguments_exit_2_in_one_line(
