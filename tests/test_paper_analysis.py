@@ -9,6 +9,7 @@ wrong alternative, the wrong sample) shows.  Experiment databases are written by
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import math
 import re
@@ -308,6 +309,21 @@ def _experiments(folder: Path) -> list:
         read_experiment(_direct_path(folder, "dp-a.sqlite", A, [0.1, 0.2, 0.3], target_env_id=1)),
         read_experiment(_direct_path(folder, "dp-b.sqlite", B, [0.4, 0.5, 0.6], target_env_id=2)),
     ]
+
+
+def test_iterations_to_solve_a_child_is_the_mean_wait_of_the_solved_children(tmp_path: Path) -> None:
+    """A child made at 1 and solved at 9 waited 8, one made at 2 and solved at 4 waited 2: 5.0;
+    the first environment (no parent) and an unsolved child count nowhere."""
+    first = env(0, FLAT, True)
+    late = dataclasses.replace(env(1, A, True), parent_id=0, created=1, first_solved=9)
+    soon = dataclasses.replace(env(2, B, True), parent_id=0, created=2, first_solved=4)
+    unsolved = dataclasses.replace(env(3, C, False), parent_id=1, created=5)
+    run = reported_run(summary("poet.sqlite", [first, late, soon, unsolved]))
+    alone = reported_run(summary("alone.sqlite", [first, unsolved], "off"))
+    assert (run.iterations_to_solve, alone.iterations_to_solve) == (5.0, None)
+    text = page([run, alone], [], tmp_path)
+    assert (_cells(text, "poet.sqlite")[-2], _cells(text, "alone.sqlite")[-2]) == ("5.0", "-")
+    assert _cells(text, "iterations to solve a child") == ["5.0 (sd -, 5.0-5.0, n = 1)", "-"]
 
 
 def test_the_report_shows_each_run_the_groups_spread_and_the_tests(tmp_path: Path) -> None:

@@ -60,6 +60,13 @@ class ReportedRun:
     def solved_in(self, name: str | None) -> int:
         return difficulty_counts(self.summary.solved)[name]
 
+    @property
+    def iterations_to_solve(self) -> float | None:
+        """Mean iterations from a child's creation to its first solve, over the children solved
+        (None if none): how soon new environments are solved, which transfer is there to speed."""
+        waits = [e.first_solved - e.created for e in self.summary.solved if e.parent_id is not None]
+        return sum(waits) / len(waits) if waits else None
+
 
 def reported_run(summary: RunSummary) -> ReportedRun:
     """A run's figures; ``transfer`` is its config's setting, "on" for runs that predate it."""
@@ -102,8 +109,13 @@ RUN_FIGURES: tuple[tuple[str, Callable[[ReportedRun], float | None]], ...] = (
     ("environments", lambda run: len(run.summary.environments)),
     ("solved", lambda run: len(run.summary.solved)),
     *((f"solved {name}", lambda run, name=name: run.solved_in(name)) for name in COVERED_CLASSES),
+    ("iterations to solve a child", lambda run: run.iterations_to_solve),
     ("coverage", lambda run: run.coverage.total),
 )
+
+
+def _cell(value: float | None) -> str | float:
+    return "-" if value is None else round(value, 1)
 
 
 def _runs(runs: Sequence[ReportedRun]) -> str:
@@ -115,7 +127,7 @@ def _runs(runs: Sequence[ReportedRun]) -> str:
             run.summary.db.name,
             run.group,
             "-" if run.summary.iteration is None else run.summary.iteration,
-            *(figure(run) for _, figure in RUN_FIGURES[:-1]),
+            *(_cell(figure(run)) for _, figure in RUN_FIGURES[:-1]),
             _coverage_text(run.coverage),
         )
         for run in runs
@@ -134,7 +146,10 @@ def _runs(runs: Sequence[ReportedRun]) -> str:
             f"{SOLVED_SCORE:g}. Coverage: the sum, over 1,000 sampled environments of each of the three "
             "Table 2 classes, of the normalized distance to the nearest environment of those classes that "
             "the run created and solved (lower is better covered; see the README). A run that solved none "
-            "of them has no coverage and is left out of its spread (n counts the runs that have one)."
+            "of them has no coverage and is left out of its spread (n counts the runs that have one). "
+            "Iterations to solve a child: the mean, over the environments the run made and solved (all "
+            "but its first), of the iterations from an environment's creation to its first solve "
+            "(- if none)."
         ),
     )
 
