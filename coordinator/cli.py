@@ -243,7 +243,7 @@ class PoetLaunch:
 
     def read(self, args: argparse.Namespace) -> None:
         for name in EXPERIMENT_ONLY:
-            if getattr(args, name) not in (None, False):  # given (--unsolved-target is a switch)
+            if getattr(args, name) is not None and getattr(args, name) is not False:  # a switch's off
                 raise ConfigError(f"--{name.replace('_', '-')} is for --experiment runs")
         self.stored = _stored_run(args.db)
 

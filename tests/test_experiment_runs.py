@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 from poet_command import poet
-from small_run import finish, finish_failing, next_line
+from small_run import copy_run, finish, finish_failing, next_line
 
 from benchmarks.loopback import free_endpoint
 from coordinator.experiments.lineage import lineage_budget
@@ -270,6 +270,17 @@ def test_another_experiment_on_the_same_database_is_refused(
     assert db.read_bytes() == before
 
 
+def test_a_poet_run_given_as_the_experiments_database_is_refused_untouched(
+    full_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    run = copy_run(full_run[0], tmp_path / "run.sqlite")
+    before = run.read_bytes()
+    args = ("--experiment", "es-alone", "--target", full_run[0], "--target-env", "0", "--unsolved-target")
+    output = finish_failing(experiment(run, tmp_path / "cache", *args))
+    assert f"{run}: is a POET run database: give a new --db for the experiment" in output
+    assert run.read_bytes() == before
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [
@@ -311,6 +322,8 @@ def test_another_experiment_on_the_same_database_is_refused(
         (["--experiment", "direct-path", "--target-encoding", "{}", "--target-seed", "3"], "needs --budget"),
         (["--target", "{run}", "--target-env", "0"], "--target is for --experiment runs"),
         (["--unsolved-target"], "--unsolved-target is for --experiment runs"),
+        (["--target-env", "0"], "--target-env is for --experiment runs"),
+        (["--runs", "0"], "--runs is for --experiment runs"),
     ],
 )
 def test_bad_experiment_arguments_exit_2_in_one_line(

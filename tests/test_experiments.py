@@ -24,6 +24,7 @@ from coordinator.experiments.direct_path import DirectPath, next_path_env, raisa
 from coordinator.experiments.es_alone import EsAlone
 from coordinator.experiments.lineage import lineage_budget
 from coordinator.experiments.runner import ControlExperiment, new_runs
+from coordinator.experiments.status import outcome
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv
 from coordinator.experiments.target import read_run_target
 from coordinator.job_plan import Evaluation
@@ -165,6 +166,14 @@ def test_a_solved_environment_on_the_way_is_the_closest_one() -> None:
     rule.after_step(run, 1, Evaluation(250.0, 10, True), StableRandom(2))
     assert run.path[1].solved_es_step == 1 and run.closest_encoding == middle
     assert run.closest_distance == pytest.approx((1.0 - middle.roughness) / 8 / 5**0.5)
+
+
+def test_a_runs_status_line_names_its_closest_environment_by_its_obstacles() -> None:
+    run = control_run([PathEnv(FLAT, 5, 0)])
+    DirectPath(EnvSpec(EnvEncoding(roughness=1.0), 4), 200.0, ES).start(run)
+    assert outcome(run).endswith("target not solved, closest solved flat (distance 0.056)")
+    run.closest_encoding = EnvEncoding(roughness=0.5, gap_width=(0.4, 0.8))
+    assert "closest solved roughness=0.5, gap_width=[0.4, 0.8] (" in outcome(run)
 
 
 def test_es_alone_records_the_best_and_whether_the_target_was_solved() -> None:

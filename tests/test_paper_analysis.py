@@ -39,7 +39,7 @@ from analysis.run import read_run
 from analysis.summary import summarize
 from coordinator.environments import difficulty_class, normalized_distance
 from coordinator.experiments.store import is_experiment_database
-from coordinator.storage import StoreError
+from coordinator.storage import StoreError, is_run_database
 from protocol.encoding import EnvEncoding
 
 SQRT5 = math.sqrt(5.0)
@@ -220,6 +220,14 @@ def test_an_experiment_database_reads_as_written(tmp_path: Path) -> None:
     assert not is_experiment_database(tmp_path / "none.sqlite")
 
 
+def test_runs_and_experiments_are_told_apart_by_their_marker(
+    full_run: tuple[Path, str], tmp_path: Path
+) -> None:
+    es, run, text = _es_alone(tmp_path), full_run[0], _text_file(tmp_path)
+    assert [is_experiment_database(path) for path in (es, run, text)] == [True, False, False]
+    assert [is_run_database(path) for path in (es, run, text)] == [False, True, False]
+
+
 def _damage(path: Path, sql: str) -> Path:
     with contextlib.closing(sqlite3.connect(path)) as conn:
         conn.execute(sql)
@@ -262,9 +270,29 @@ BAD_EXPERIMENTS = {
         ),
         "control run 2's closest_encoding is not an environment encoding",
     ),
-    "bad config": (
+    "unknown config key": (
         lambda d: _damage(_es_alone(d), "UPDATE experiment SET config = '{\"sigmas\": 1}'"),
         "experiment.config is not a POET config",
+    ),
+    "config of another type": (
+        lambda d: _damage(_es_alone(d), "UPDATE experiment SET config = '[1, 2]'"),
+        "experiment.config is not a POET config",
+    ),
+    "a score as text": (
+        lambda d: _damage(_es_alone(d), "UPDATE control_runs SET final_score = 'high' WHERE run_index = 1"),
+        "control_runs.final_score of run 1 is 'high', not a number",
+    ),
+    "no target seed": (
+        lambda d: _damage(_es_alone(d), "UPDATE experiment SET target_seed = NULL"),
+        "experiment.target_seed of its row is None, not a whole number",
+    ),
+    "no run state": (
+        lambda d: _damage(_es_alone(d), "DELETE FROM run_state WHERE run_index = 1"),
+        "run 1 has no row in run_state",
+    ),
+    "a curriculum step without its environment": (
+        lambda d: _damage(_direct_path(d, "dp.sqlite", B, [0.1]), "UPDATE path_envs SET encoding = NULL"),
+        "path_envs.encoding of row (0, 0) is None, not text",
     ),
     "not sqlite": (lambda d: _text_file(d), "not a control experiment database (file is not a database)"),
     "no marker": (
@@ -290,6 +318,9 @@ def test_a_bad_experiment_database_is_refused_in_one_line(tmp_path: Path, case: 
     code, out, err = poet("report", "--experiment", path, "--out", tmp_path / "report")
     assert code == 2 and out == "" and err.count("\n") == 1 and message in err, err
     assert err.startswith(f"poet report: {path}: ")
+    if case not in ("no marker", "not sqlite"):  # status takes a file without the marker for a run
+        code, out, err = poet("status", "--db", path)
+        assert code == 2 and out == "" and err.count("\n") == 1 and message in err, err
 
 
 # ------------------------------------------------------------------ the report over runs and experiments

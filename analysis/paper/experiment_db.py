@@ -10,11 +10,9 @@ blocked.
 
 from __future__ import annotations
 
-import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis.run import AnalysisError
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore
 from protocol.encoding import EnvEncoding
 
@@ -66,11 +64,7 @@ def read_experiment(path: Path) -> Experiment:
     path = Path(path)
     store = ExperimentStore.open(path, readonly=True)
     try:
-        store.db.conn.execute("BEGIN")  # one snapshot: the definition and the runs of one commit
-        definition = store.definition()
-        runs = tuple(store.load_runs(definition))
-    except sqlite3.Error as error:
-        raise AnalysisError(f"{path}: cannot read it as an experiment database ({error})") from None
+        definition, runs = store.read()
     finally:
         store.close()
-    return Experiment(path, definition, runs)
+    return Experiment(path, definition, tuple(runs))

@@ -32,7 +32,7 @@ from coordinator.launch import announce, keep_bans, local_workers
 from coordinator.progress import Progress
 from coordinator.security import SecretSource
 from coordinator.service import Ban, RolloutService, ServiceError
-from coordinator.storage import StoreError, WriterLock
+from coordinator.storage import StoreError, WriterLock, is_run_database
 from protocol.messages import EnvSpec
 
 log = logging.getLogger("poet.experiment")
@@ -107,6 +107,8 @@ class ExperimentLaunch:
 
     def read(self, args: argparse.Namespace) -> None:
         _check_flags(args)
+        if is_run_database(args.db):
+            raise ConfigError(f"{args.db}: is a POET run database: give a new --db for the experiment")
         if args.db.exists():
             store = ExperimentStore.open(args.db, readonly=True)
             try:

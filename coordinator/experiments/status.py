@@ -48,8 +48,7 @@ def experiment_status(path: Path) -> dict[str, Any]:
     """Everything ``poet status`` shows of an experiment, as a JSON-ready dict."""
     store = ExperimentStore.open(path, readonly=True)
     try:
-        definition = store.definition()
-        runs = store.load_runs(definition)
+        definition, runs = store.read()
     finally:
         store.close()
     return {

@@ -53,6 +53,41 @@ KIND = "control experiment database"
 ES_ALONE_KIND = "es-alone"
 PATH_KIND = "direct-path"  # the experiment whose runs store their environments (path_envs)
 KINDS = (ES_ALONE_KIND, PATH_KIND)
+# The type of every column a command reads, "?" where NULL is allowed: a value of another
+# type is damage, refused naming it (SQLite would store anything).
+COLUMN_TYPES = {
+    "experiment": {
+        "kind": "text",
+        "target_db": "text?",
+        "target_env_id": "whole?",
+        "target_encoding": "text?",
+        "target_seed": "whole",
+        "poet_score": "number?",
+        "budget_es_steps": "whole",
+        "config": "text?",
+    },
+    "control_runs": {
+        "run_index": "whole",
+        "seed": "whole",
+        "es_steps": "whole",
+        "finished": "whole",
+        "best_score": "number?",
+        "final_score": "number?",
+        "closest_encoding": "text?",
+        "closest_distance": "number?",
+        "reached_target": "whole",
+    },
+    "path_envs": {
+        "run_index": "whole",
+        "env_index": "whole",
+        "encoding": "text",
+        "seed": "whole",
+        "started_es_step": "whole",
+        "solved_es_step": "whole?",
+    },
+}
+TYPES = {"whole": (int,), "number": (int, float), "text": (str,)}
+TYPE_NAMES = {"whole": "a whole number", "number": "a number", "text": "text"}
 CHECKSUMMED = {
     "run_state": (
         "run_index",
@@ -300,12 +335,25 @@ class ExperimentStore(Database):
 
     # ------------------------------------------------------------ reading
 
+    def read(self) -> tuple[Definition, list[ControlRun]]:
+        """The definition and every run, from one snapshot (one commit of a running experiment);
+        what SQLite itself cannot read is refused in one line."""
+        try:
+            self.db.conn.execute("BEGIN")
+            try:
+                definition = self.definition()
+                return definition, self.load_runs(definition)
+            finally:
+                self.db.conn.execute("ROLLBACK")
+        except sqlite3.Error as error:
+            raise StoreError(f"{self.path}: cannot read it as a {KIND} ({error})") from None
+
     def definition(self) -> Definition:
         """What the experiment is, each value checked (a damaged file is refused naming it)."""
         rows = list(self.db.query("SELECT * FROM experiment"))
         if len(rows) != 1:
             raise DamagedDatabase(self.path, f"table experiment has {len(rows)} rows, not 1")
-        row = rows[0]
+        row = self._typed("experiment", "its row", rows[0])
         if row["kind"] not in KINDS:
             raise DamagedDatabase(
                 self.path, f"unknown experiment kind {row['kind']!r} (known: {', '.join(KINDS)})"
@@ -330,7 +378,7 @@ class ExperimentStore(Database):
     def _config(self, text: str | None) -> PoetConfig:
         try:
             return PoetConfig.from_json(text or "")
-        except (ValueError, TypeError) as error:  # JSONDecodeError is a ValueError
+        except (ValueError, TypeError, RecursionError) as error:  # JSONDecodeError is a ValueError
             raise DamagedDatabase(self.path, f"experiment.config is not a POET config ({error})") from None
 
     def _encoding(self, where: str, text: str | None) -> EnvEncoding | None:
@@ -338,8 +386,21 @@ class ExperimentStore(Database):
             return None
         try:
             return EnvEncoding.from_dict(json.loads(text))
-        except (ValueError, TypeError, EncodingError) as error:
+        except (ValueError, TypeError, RecursionError, EncodingError) as error:
             raise DamagedDatabase(self.path, f"{where} is not an environment encoding ({error})") from None
+
+    def _typed(self, table: str, which: str, row: dict[str, Any]) -> dict[str, Any]:
+        """``row`` once each column has its type (``COLUMN_TYPES``), else DamagedDatabase naming it."""
+        for column, kind in COLUMN_TYPES[table].items():
+            value, nullable = row[column], kind.endswith("?")
+            kind = kind.rstrip("?")
+            if value is None and nullable:
+                continue
+            if not isinstance(value, TYPES[kind]):
+                raise DamagedDatabase(
+                    self.path, f"{table}.{column} of {which} is {value!r}, not {TYPE_NAMES[kind]}"
+                )
+        return row
 
     def load_runs(self, definition: Definition) -> list[ControlRun]:
         """Every run as its last committed round left it (every blob checked)."""
@@ -347,12 +408,16 @@ class ExperimentStore(Database):
         paths: dict[int, list[PathEnv]] = {}
         for row in self.db.query("SELECT * FROM path_envs ORDER BY run_index, env_index"):
             where = f"path_envs row ({row['run_index']}, {row['env_index']})"
+            row = self._typed("path_envs", f"row ({row['run_index']}, {row['env_index']})", row)
             encoding = self._encoding(where, row["encoding"])
             env = PathEnv(encoding, row["seed"], row["started_es_step"], row["solved_es_step"])
             paths.setdefault(row["run_index"], []).append(env)
         runs = []
         for row in self.db.query("SELECT * FROM control_runs ORDER BY run_index"):
+            row = self._typed("control_runs", f"run {row['run_index']!r}", row)
             index = row["run_index"]
+            if index not in states:
+                raise DamagedDatabase(self.path, f"run {index} has no row in run_state")
             state = states[index]
             path = self._path(definition, index, paths.get(index))
             runs.append(
@@ -461,7 +526,9 @@ def _check_tables(conn: sqlite3.Connection, path: Path) -> None:
 
 @functools.cache
 def _schema() -> dict[str, tuple[str, ...]]:
-    """Every table's columns as ``_create_tables`` makes them (read from an in-memory copy)."""
+    """Every table's columns as ``_create_tables`` makes them (read from an in-memory copy), but
+    ``bans``: the first experiment databases had none, which reads as no bans (and is made when
+    one is recorded)."""
     db = sqlite_utils.Database(memory=True)
     _create_tables(db)
-    return {table.name: tuple(column.name for column in table.columns) for table in db.tables}
+    return {t.name: tuple(column.name for column in t.columns) for t in db.tables if t.name != "bans"}
