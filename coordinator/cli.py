@@ -243,7 +243,8 @@ class PoetLaunch:
 
     def read(self, args: argparse.Namespace) -> None:
         for name in EXPERIMENT_ONLY:
-            if getattr(args, name) is not None and getattr(args, name) is not False:  # a switch's off
+            value = getattr(args, name)
+            if value is not None and value is not False:  # not given (False: a switch left off; 0 is given)
                 raise ConfigError(f"--{name.replace('_', '-')} is for --experiment runs")
         self.stored = _stored_run(args.db)
 
