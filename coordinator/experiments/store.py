@@ -407,9 +407,9 @@ class ExperimentStore(Database):
         states = {row["run_index"]: row for row in self.db.query("SELECT * FROM run_state")}
         paths: dict[int, list[PathEnv]] = {}
         for row in self.db.query("SELECT * FROM path_envs ORDER BY run_index, env_index"):
-            where = f"path_envs row ({row['run_index']}, {row['env_index']})"
-            row = self._typed("path_envs", f"row ({row['run_index']}, {row['env_index']})", row)
-            encoding = self._encoding(where, row["encoding"])
+            which = f"row ({row['run_index']}, {row['env_index']})"
+            row = self._typed("path_envs", which, row)
+            encoding = self._encoding(f"path_envs {which}", row["encoding"])
             env = PathEnv(encoding, row["seed"], row["started_es_step"], row["solved_es_step"])
             paths.setdefault(row["run_index"], []).append(env)
         runs = []
