@@ -7,6 +7,7 @@ experiments" (and the module docstrings of ``coordinator.experiments``), not by 
 from __future__ import annotations
 
 import json
+import re
 import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
@@ -120,7 +121,14 @@ TARGET = EnvSpec(EnvEncoding(stump_height=(0.0, 0.4)), 99)
 
 def control_run(path: list[PathEnv]) -> ControlRun:
     worn = OptimizerState(np.ones(PARAMETER_COUNT), np.ones(PARAMETER_COUNT), 7, 0.005, 0.05)
-    return ControlRun(0, 1, np.zeros(PARAMETER_COUNT), worn, StableRandom(5).get_state(), path)
+    return ControlRun(
+        index=0,
+        seed=1,
+        path=path,
+        theta=np.zeros(PARAMETER_COUNT),
+        optimizer=worn,
+        rng_state=StableRandom(5).get_state(),
+    )
 
 
 def test_direct_path_moves_on_at_the_threshold_and_counts_only_solved_environments() -> None:
@@ -421,6 +429,32 @@ def test_a_direct_path_run_without_its_environments_is_damaged(tmp_path: Path, t
     store = ExperimentStore.open(db, readonly=True)
     try:
         with pytest.raises(DamagedDatabase, match="direct-path run 0 has no row in path_envs"):
+            store.load_runs(store.definition())
+    finally:
+        store.close()
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (
+            "UPDATE run_state SET theta = x'00' WHERE run_index = 1",
+            "run_state.theta of the row with run_index 1 fails its checksum",
+        ),
+        ("DELETE FROM run_state WHERE run_index = 1", "run 1 has no row in run_state"),
+    ],
+)
+def test_an_experiment_does_not_go_on_from_a_damaged_agent(
+    tmp_path: Path, table: NoiseTable, damage: str, message: str
+) -> None:
+    db = tmp_path / "es.sqlite"
+    run_experiment(db, table, InstantService(agent_rewards))
+    with sqlite3.connect(db) as conn:
+        conn.execute(damage)
+    conn.close()
+    store = ExperimentStore.open(db, readonly=True)
+    try:
+        with pytest.raises(DamagedDatabase, match=re.escape(message)):
             store.load_runs(store.definition())
     finally:
         store.close()

@@ -286,10 +286,6 @@ BAD_EXPERIMENTS = {
         lambda d: _damage(_es_alone(d), "UPDATE experiment SET target_seed = NULL"),
         "experiment.target_seed of its row is None, not a whole number",
     ),
-    "no run state": (
-        lambda d: _damage(_es_alone(d), "DELETE FROM run_state WHERE run_index = 1"),
-        "run 1 has no row in run_state",
-    ),
     "a curriculum step without its environment": (
         lambda d: _damage(_direct_path(d, "dp.sqlite", B, [0.1]), "UPDATE path_envs SET encoding = NULL"),
         "path_envs.encoding of row (0, 0) is None, not text",
@@ -321,6 +317,22 @@ def test_a_bad_experiment_database_is_refused_in_one_line(tmp_path: Path, case: 
     if case not in ("no marker", "not sqlite"):  # status takes a file without the marker for a run
         code, out, err = poet("status", "--db", path)
         assert code == 2 and out == "" and err.count("\n") == 1 and message in err, err
+
+
+@pytest.mark.parametrize(
+    "damage",
+    ["UPDATE run_state SET theta = x'00' WHERE run_index = 1", "DELETE FROM run_state WHERE run_index = 1"],
+    ids=["agent fails its checksum", "no agent"],
+)
+def test_a_damaged_agent_does_not_hide_the_runs_results(tmp_path: Path, damage: str) -> None:
+    """The report and ``poet status`` read what each run reached, never its agent (only the
+    experiment command, going on from it, refuses the file)."""
+    path = _damage(_es_alone(tmp_path), damage)
+    assert [run.final_score for run in read_experiment(path).runs] == [1.0, 2.0, 3.0, 500.0]
+    code, _, err = poet("report", "--experiment", path, "--out", tmp_path / "report")
+    assert code == 0, err
+    code, out, err = poet("status", "--db", path)
+    assert code == 0 and "run 1 (seed 101)" in out, err
 
 
 # ------------------------------------------------------------------ the report over runs and experiments

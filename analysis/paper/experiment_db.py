@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from coordinator.experiments.store import ControlRun, Definition, ExperimentStore
+from coordinator.experiments.store import Definition, ExperimentStore, RunOutcome
 from protocol.encoding import EnvEncoding
 
 
@@ -23,7 +23,7 @@ class Experiment:
 
     path: Path
     definition: Definition
-    runs: tuple[ControlRun, ...]
+    runs: tuple[RunOutcome, ...]
 
     @property
     def kind(self) -> str:
@@ -46,7 +46,7 @@ class Experiment:
         return self.definition.budget_es_steps
 
     @property
-    def finished(self) -> tuple[ControlRun, ...]:
+    def finished(self) -> tuple[RunOutcome, ...]:
         """The runs that are done (target solved or budget spent): the ones the statistics count."""
         return tuple(run for run in self.runs if run.finished)
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 from collections import deque
 
 from coordinator.experiments.runner import RoundSummary
-from coordinator.experiments.store import ControlRun, Definition
+from coordinator.experiments.store import Definition, RunOutcome
 from coordinator.progress import duration
 
 
@@ -38,7 +38,7 @@ class RoundLines:
             head += f" | {summary.uncommitted} awaiting verification"
         return [head, "  runs  " + "  ".join(self._entry(run) for run in summary.runs)]
 
-    def _entry(self, run: ControlRun) -> str:
+    def _entry(self, run: RunOutcome) -> str:
         score = "   n/a" if run.final_score is None else f"{run.final_score:7.1f}"
         text = f"run {run.index}: {score}{'*' if run.reached_target else ' '}"
         if self.definition.kind == "direct-path":

@@ -62,7 +62,14 @@ def new_runs(definition: Definition, rule: Rule) -> list[ControlRun]:
         theta = initial_parameters(rng.integers(0, SEED_RANGE))
         first = rule.first_env(rng)
         es = definition.config.es_config()
-        run = ControlRun(index, seed, theta, fresh_state(es), rng.get_state(), [first])
+        run = ControlRun(
+            index=index,
+            seed=seed,
+            path=[first],
+            theta=theta,
+            optimizer=fresh_state(es),
+            rng_state=rng.get_state(),
+        )
         rule.start(run)
         runs.append(run)
     return runs

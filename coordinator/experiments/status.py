@@ -9,11 +9,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from coordinator.experiments.store import ControlRun, ExperimentStore
+from coordinator.experiments.store import ExperimentStore, RunOutcome
 from coordinator.status import genes
 
 
-def outcome(run: ControlRun) -> str:
+def outcome(run: RunOutcome) -> str:
     """A run in one line (a direct-path run that just moved on has no best score yet: n/a)."""
     closest = "none" if run.closest_encoding is None else genes(run.closest_encoding.to_dict())
     distance = "n/a" if run.closest_distance is None else f"{run.closest_distance:.3f}"
@@ -28,7 +28,7 @@ def _score(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.1f}"
 
 
-def _run(run: ControlRun) -> dict[str, Any]:
+def _run(run: RunOutcome) -> dict[str, Any]:
     return {
         "run": run.index,
         "seed": run.seed,

@@ -139,15 +139,13 @@ class PathEnv:
         return EnvSpec(self.encoding, self.seed)
 
 
-@dataclass
-class ControlRun:
-    """One run of a control experiment: its agent, its random stream and what it has reached."""
+@dataclass(kw_only=True)
+class RunOutcome:
+    """What a control run has reached: all that ``poet status`` and the report read of it
+    (neither needs its agent, so a damaged agent does not hide a run's results)."""
 
     index: int
     seed: int
-    theta: np.ndarray
-    optimizer: OptimizerState
-    rng_state: dict
     path: list[PathEnv]  # es-alone: the target alone
     es_steps: int = 0
     finished: bool = False
@@ -165,6 +163,15 @@ class ControlRun:
     def path_solved(self) -> int:
         """Environments of its curriculum the run solved (direct-path; 0 for ES alone)."""
         return sum(env.solved_es_step is not None for env in self.path)
+
+
+@dataclass(kw_only=True)
+class ControlRun(RunOutcome):
+    """A run the experiment command goes on with: its outcome so far, its agent and its random stream."""
+
+    theta: np.ndarray
+    optimizer: OptimizerState
+    rng_state: dict
 
     def keep_best(self, score: float) -> None:
         self.best_score = score if self.best_score is None else max(self.best_score, score)
@@ -335,14 +342,14 @@ class ExperimentStore(Database):
 
     # ------------------------------------------------------------ reading
 
-    def read(self) -> tuple[Definition, list[ControlRun]]:
-        """The definition and every run, from one snapshot (one commit of a running experiment);
-        what SQLite itself cannot read is refused in one line."""
+    def read(self) -> tuple[Definition, list[RunOutcome]]:
+        """The definition and what every run has reached, from one snapshot (one commit of a
+        running experiment); what SQLite itself cannot read is refused in one line."""
         try:
             self.db.conn.execute("BEGIN")
             try:
                 definition = self.definition()
-                return definition, self.load_runs(definition)
+                return definition, [RunOutcome(**run) for run in self._outcomes(definition)]
             finally:
                 self.db.conn.execute("ROLLBACK")
         except sqlite3.Error as error:
@@ -403,8 +410,25 @@ class ExperimentStore(Database):
         return row
 
     def load_runs(self, definition: Definition) -> list[ControlRun]:
-        """Every run as its last committed round left it (every blob checked)."""
+        """Every run as its last committed round left it, with its agent to go on from (blobs checked)."""
         states = {row["run_index"]: row for row in self.db.query("SELECT * FROM run_state")}
+        runs = []
+        for run in self._outcomes(definition):
+            if run["index"] not in states:
+                raise DamagedDatabase(self.path, f"run {run['index']} has no row in run_state")
+            state = states[run["index"]]
+            runs.append(
+                ControlRun(
+                    **run,
+                    theta=np.frombuffer(self._checked(state, "theta"), dtype="<f8").copy(),
+                    optimizer=self._optimizer(state),
+                    rng_state=json.loads(self._checked(state, "rng_state")),
+                )
+            )
+        return runs
+
+    def _outcomes(self, definition: Definition) -> list[dict[str, Any]]:
+        """Each run's ``RunOutcome`` fields, every value checked."""
         paths: dict[int, list[PathEnv]] = {}
         for row in self.db.query("SELECT * FROM path_envs ORDER BY run_index, env_index"):
             which = f"row ({row['run_index']}, {row['env_index']})"
@@ -416,28 +440,21 @@ class ExperimentStore(Database):
         for row in self.db.query("SELECT * FROM control_runs ORDER BY run_index"):
             row = self._typed("control_runs", f"run {row['run_index']!r}", row)
             index = row["run_index"]
-            if index not in states:
-                raise DamagedDatabase(self.path, f"run {index} has no row in run_state")
-            state = states[index]
-            path = self._path(definition, index, paths.get(index))
             runs.append(
-                ControlRun(
-                    index=index,
-                    seed=row["seed"],
-                    theta=np.frombuffer(self._checked(state, "theta"), dtype="<f8").copy(),
-                    optimizer=self._optimizer(state),
-                    rng_state=json.loads(self._checked(state, "rng_state")),
-                    path=path,
-                    es_steps=row["es_steps"],
-                    finished=bool(row["finished"]),
-                    best_score=row["best_score"],
-                    final_score=row["final_score"],
-                    closest_encoding=self._encoding(
+                {
+                    "index": index,
+                    "seed": row["seed"],
+                    "path": self._path(definition, index, paths.get(index)),
+                    "es_steps": row["es_steps"],
+                    "finished": bool(row["finished"]),
+                    "best_score": row["best_score"],
+                    "final_score": row["final_score"],
+                    "closest_encoding": self._encoding(
                         f"control run {index}'s closest_encoding", row["closest_encoding"]
                     ),
-                    closest_distance=row["closest_distance"],
-                    reached_target=bool(row["reached_target"]),
-                )
+                    "closest_distance": row["closest_distance"],
+                    "reached_target": bool(row["reached_target"]),
+                }
             )
         return runs
 
