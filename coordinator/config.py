@@ -24,6 +24,20 @@ from coordinator.es import ESConfig
 from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 
 TRANSFER_MODES = ("on", "off")
+# Bounds that keep every setting within what the arrays and SQLite's integers hold.
+MAX_POPULATION = 2**20  # perturbations per ES step (the paper's: 512)
+MAX_COUNT = 2**31 - 1
+COUNTS = (
+    "max_steps",
+    "capacity",
+    "max_children",
+    "max_admitted",
+    "mutate_interval",
+    "transfer_interval",
+    "novelty_k",
+    "pairs_per_job",
+    "snapshot_interval",
+)
 
 
 class ConfigError(ValueError):
@@ -97,8 +111,18 @@ class PoetConfig:
                 raise ConfigError(f"{_flag(name)}: must be > 0, got {getattr(self, name)!r}")
         if self.population % 2:
             raise ConfigError(f"--population: must be even (mirrored pairs), got {self.population}")
-        if self.max_children < 0 or self.seed < 0 or self.noise_seed < 0:
-            raise ConfigError("--max-children, --seed and --noise-seed must not be negative")
+        if self.max_children < 0:
+            raise ConfigError(f"--max-children: must not be negative, got {self.max_children}")
+        for name in ("seed", "noise_seed"):
+            if not 0 <= getattr(self, name) < 2**64:
+                raise ConfigError(f"{_flag(name)}: must be in [0, 2**64), got {getattr(self, name)}")
+        if self.population > MAX_POPULATION:
+            raise ConfigError(f"--population: at most {MAX_POPULATION:,}, got {self.population:,}")
+        for name in COUNTS:
+            if getattr(self, name) > MAX_COUNT:
+                raise ConfigError(
+                    f"{_flag(name)}: at most {MAX_COUNT:,} (2**31 - 1), got {getattr(self, name):,}"
+                )
         if self.mc_lower > self.mc_upper:
             raise ConfigError(f"--mc-lower {self.mc_lower} is above --mc-upper {self.mc_upper}")
         for name in ("learning_rate_decay", "sigma_decay"):

@@ -10,13 +10,16 @@ from __future__ import annotations
 
 import errno
 import os
+import shutil
 import signal
 import subprocess
+import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
+from poet_command import poet
 from small_run import coordinator, digest, finish, finish_failing, next_iteration, next_line
 from test_storage_integrity import as_version_1
 
@@ -113,6 +116,43 @@ def test_an_unwritable_database_is_refused_before_any_work(
     db.chmod(0o444)
     output = finish_failing(coordinator(db, tmp_path / "cache"))
     assert f"{db}: not writable by this user" in output and "iteration" not in output
+
+
+def test_a_folder_given_as_the_database_is_named_so(tmp_path: Path) -> None:
+    code, out, err = poet("status", "--db", tmp_path)
+    assert (code, out, err) == (2, "", f"poet status: {tmp_path}: is a folder, not a database\n")
+
+
+@contextmanager
+def _in_a_folder_this_user_cannot_write(source: Path) -> Iterator[Path]:
+    """A copy of ``source`` (its main file alone, as a checkpointed run leaves it) in a folder
+    the test then cannot write: made read-only for a user, seen as another user for root."""
+    folder = Path(tempfile.mkdtemp())  # pytest's folders are the owner's only: another user could not read
+    db = folder / "run.sqlite"
+    db.write_bytes(source.read_bytes())
+    try:
+        if os.geteuid() != 0:
+            folder.chmod(0o555)
+            yield db
+        else:
+            folder.chmod(0o755)
+            os.seteuid(65534)
+            try:
+                yield db
+            finally:
+                os.seteuid(0)
+    finally:
+        folder.chmod(0o755)
+        shutil.rmtree(folder)
+
+
+def test_a_database_in_a_folder_this_user_cannot_write_is_named_so(full_run: tuple[Path, str]) -> None:
+    """SQLite reads a WAL database only by writing its -shm beside it: say that, not "not a database"."""
+    assert poet("status", "--db", full_run[0])[0] == 0  # the same file, where it is (imports done as root)
+    with _in_a_folder_this_user_cannot_write(full_run[0]) as db:
+        code, out, err = poet("status", "--db", db)
+    assert code == 2 and out == "" and err.count("\n") == 1, err
+    assert f"{db}: cannot read it here: SQLite must write its run.sqlite-shm beside it" in err
 
 
 @contextmanager

@@ -313,7 +313,45 @@ def test_a_poet_run_given_as_the_experiments_database_is_refused_untouched(
         ),
         (
             ["--experiment", "es-alone", "--target", "{run}", "--target-env", "0", "--es-steps", "0"],
-            "--es-steps: must be > 0",
+            "--es-steps: must be in [1, 2,147,483,647], got 0",
+        ),
+        (
+            [
+                "--experiment",
+                "direct-path",
+                "--target-encoding",
+                "{}",
+                "--target-seed",
+                "3",
+                "--budget",
+                "9" * 23,
+            ],
+            "--budget: must be in [1, 2,147,483,647], got 99,999",
+        ),
+        (
+            ["--experiment", "es-alone", "--target-encoding", "{}", "--target-seed", "3", "--runs", "1001"],
+            "--runs: must be in [1, 1,000], got 1,001",
+        ),
+        (
+            [
+                "--experiment",
+                "es-alone",
+                "--target-encoding",
+                "{}",
+                "--target-seed",
+                "3",
+                "--population",
+                "1" + "0" * 23,
+            ],
+            "--population: at most 1,048,576",
+        ),
+        (
+            ["--experiment", "es-alone", "--target-encoding", "[" * 100_000, "--target-seed", "3"],
+            "--target-encoding: nested too deeply",
+        ),
+        (
+            ["--experiment", "es-alone", "--target-encoding", "{}", "--target-seed", str(2**63)],
+            "--target-seed: must be in [0, 2**63), got 9223372036854775808",
         ),
         (
             ["--experiment", "direct-path", "--target", "{run}", "--target-env", "0", "--es-steps", "5"],

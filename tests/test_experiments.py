@@ -6,6 +6,7 @@ experiments" (and the module docstrings of ``coordinator.experiments``), not by 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import sqlite3
@@ -26,7 +27,13 @@ from coordinator.experiments.es_alone import EsAlone
 from coordinator.experiments.lineage import lineage_budget
 from coordinator.experiments.runner import ControlExperiment, new_runs
 from coordinator.experiments.status import outcome
-from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv
+from coordinator.experiments.store import (
+    ControlRun,
+    Definition,
+    ExperimentStore,
+    PathEnv,
+    is_experiment_database,
+)
 from coordinator.experiments.target import read_run_target
 from coordinator.job_plan import Evaluation
 from coordinator.service import Ban
@@ -458,6 +465,22 @@ def test_an_experiment_does_not_go_on_from_a_damaged_agent(
             store.load_runs(store.definition())
     finally:
         store.close()
+
+
+def test_a_new_database_whose_first_write_fails_is_not_left_behind(tmp_path: Path) -> None:
+    """Whatever fails the first transaction (here a value SQLite's integers cannot hold), the
+    half-made file is removed: it would block the next start as "not an experiment database"."""
+    db = tmp_path / "es.sqlite"
+    definition = Definition("es-alone", TARGET, None, None, None, 2**70, 1, PoetConfig())
+    with pytest.raises(OverflowError):
+        ExperimentStore.create(db, definition, [], WriterLock.acquire(db))
+    assert sorted(path.name for path in tmp_path.iterdir() if path.name.startswith("es.sqlite")) in (
+        [],
+        ["es.sqlite.lock"],
+    )
+    definition = dataclasses.replace(definition, budget_es_steps=4)
+    ExperimentStore.create(db, definition, [], WriterLock.acquire(db)).close()
+    assert is_experiment_database(db)
 
 
 def test_an_experiment_keeps_its_banned_workers_for_a_restart(tmp_path: Path, table: NoiseTable) -> None:

@@ -20,7 +20,7 @@ import logging
 import sys
 from dataclasses import fields, replace
 
-from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
+from coordinator.config import MAX_COUNT, ConfigError, PoetConfig, build_config, load_toml
 from coordinator.experiments import direct_path, es_alone
 from coordinator.experiments.lineage import LineageBudget
 from coordinator.experiments.progress import RoundLines
@@ -38,6 +38,7 @@ from protocol.messages import EnvSpec
 log = logging.getLogger("poet.experiment")
 
 DEFAULT_RUNS = 5  # the paper's five runs per target
+MAX_RUNS = 1000  # every run's agent is in memory and in every round
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -85,9 +86,10 @@ def _check_flags(args: argparse.Namespace) -> None:
     if getattr(args, wrong_budget) is not None:
         right = "--es-steps" if wrong_budget == "budget" else "--budget"
         raise ConfigError(f"--{wrong_budget.replace('_', '-')} is not for {args.experiment}: use {right}")
-    for name, value in (("--runs", args.runs), ("--es-steps", args.es_steps), ("--budget", args.budget)):
-        if value is not None and value <= 0:
-            raise ConfigError(f"{name}: must be > 0, got {value}")
+    limits = (("--runs", args.runs, MAX_RUNS), ("--es-steps", args.es_steps, MAX_COUNT))
+    for name, value, most in (*limits, ("--budget", args.budget, MAX_COUNT)):
+        if value is not None and not 0 < value <= most:
+            raise ConfigError(f"{name}: must be in [1, {most:,}], got {value:,}")
 
 
 def rule_for(definition: Definition) -> Rule:

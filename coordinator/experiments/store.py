@@ -40,7 +40,7 @@ import sqlite_utils
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
-from coordinator.storage.database import Database, marker, read_only_uri, unreadable
+from coordinator.storage.database import Database, marker, read_only_uri, require_file, unreadable
 from coordinator.storage.integrity import checked, checksum, quick_check
 from coordinator.storage.schema import MAGIC as RUN_MAGIC
 from coordinator.storage.schema import create_bans_table
@@ -321,8 +321,7 @@ class ExperimentStore(Database):
     def open(cls, path: Path, readonly: bool = False, lock: WriterLock | None = None) -> ExperimentStore:
         """An existing experiment database, structurally checked; refused (untouched) if it is not one."""
         path = Path(path)
-        if not path.is_file():
-            raise StoreError(f"{path}: no such database")
+        require_file(path)
         try:
             conn = sqlite3.connect(read_only_uri(path), uri=True)
             try:

@@ -58,10 +58,12 @@ def parse_target(encoding_json: str, seed: int | None) -> EnvSpec:
         encoding = EnvEncoding.from_dict(json.loads(encoding_json))
     except json.JSONDecodeError as error:
         raise ConfigError(f"--target-encoding: not valid JSON ({error})") from None
+    except RecursionError:
+        raise ConfigError("--target-encoding: nested too deeply to be an encoding") from None
     except EncodingError as error:
         raise ConfigError(f"--target-encoding: {error}") from None
     if seed is None:
         raise ConfigError("--target-encoding needs --target-seed (the course's seed)")
     if not 0 <= seed < 2**63:
-        raise ConfigError(f"--target-seed: must be a non-negative integer, got {seed}")
+        raise ConfigError(f"--target-seed: must be in [0, 2**63), got {seed}")
     return EnvSpec(encoding, seed)

@@ -27,11 +27,24 @@ log = logging.getLogger("poet.storage")
 SQLITE_HEADER = b"SQLite format 3\x00"
 
 
+def require_file(path: Path) -> None:
+    """StoreError unless ``path`` is a file: a database to open is never made by opening it."""
+    if path.is_dir():
+        raise StoreError(f"{path}: is a folder, not a database")
+    if not path.is_file():
+        raise StoreError(f"{path}: no such database")
+
+
 def unreadable(path: Path, error: sqlite3.DatabaseError, kind: str = "POET run database") -> StoreError:
     """Why SQLite could not read ``path``: damage, no SQLite file at all, or no access."""
     code = getattr(error, "sqlite_errorcode", None)
     if code == sqlite3.SQLITE_CANTOPEN:
         return StoreError(f"{path}: cannot open it ({error}; SQLite needs to read its -wal and -shm too)")
+    if code is not None and code & 0xFF == sqlite3.SQLITE_READONLY:
+        return StoreError(
+            f"{path}: cannot read it here: SQLite must write its {path.name}-shm beside it and cannot "
+            f"({error}); copy the file, with its -wal, to a folder you can write"
+        )
     with open(path, "rb") as file:
         is_sqlite = file.read(len(SQLITE_HEADER)) == SQLITE_HEADER
     if is_sqlite and code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
@@ -137,7 +150,7 @@ class Database:
         self.wait_for_space = False
         try:
             self._write(action, what)
-        except StoreError:
+        except BaseException:
             self.close()
             for file in [self.path, *companions(self.path)]:
                 file.unlink(missing_ok=True)

@@ -32,7 +32,7 @@ import sqlite_utils
 
 from coordinator.config import PoetConfig
 from coordinator.es import OptimizerState, OptimizerStateError
-from coordinator.storage.database import Database, read_only_uri, unreadable
+from coordinator.storage.database import Database, read_only_uri, require_file, unreadable
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import FileState, WriterLock, file_state
 from coordinator.storage.integrity import checked, checksum, quick_check, verify_checksums
@@ -140,8 +140,7 @@ class RunStore(Database):
         it) says that nothing has written to it since: a resume checks its database once.
         """
         path = Path(path)
-        if not path.is_file():
-            raise StoreError(f"{path}: no such database")
+        require_file(path)
         unchanged = not readonly and checked_as is not None and checked_as == file_state(path)
         version = cls._check(path, structure=not unchanged)
         if readonly:
