@@ -34,8 +34,13 @@ DEFAULT_SEEDS = 5  # poet eval: episodes per test
 DEFAULT_MAX_SOLVED = 12  # poet report: solved pairs shown walking and evaluated (a few seconds each)
 
 
-def _int_at_least(minimum: int) -> Callable[[str], int]:
-    """An argparse type: an integer no smaller than ``minimum``."""
+SQLITE_INTEGER_MAX = 2**63 - 1  # the largest integer SQLite stores (ids and iterations are looked up there)
+MAX_EVERY = 32767  # a GIF frame lasts at most 655.35 s: at real time (50 steps/s), 32767 steps
+MAX_FPS = 100  # a GIF frame lasts a whole number of hundredths of a second
+
+
+def _int_at_least(minimum: int, maximum: int = SQLITE_INTEGER_MAX, why: str = "") -> Callable[[str], int]:
+    """An argparse type: an integer from ``minimum`` to ``maximum`` (``why``: the reason for that limit)."""
 
     def parse(text: str) -> int:
         try:
@@ -44,13 +49,23 @@ def _int_at_least(minimum: int) -> Callable[[str], int]:
             value = None
         if value is None or value < minimum:
             raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
+        if value > maximum:
+            reason = f" ({why})" if why else ""
+            raise argparse.ArgumentTypeError(f"expected an integer <= {maximum}{reason}, got {text!r}")
         return value
 
     return parse
 
 
+def _path(text: str) -> Path:
+    """An argparse type: a path, which may not be empty (``Path("")`` would mean the current folder)."""
+    if not text:
+        raise argparse.ArgumentTypeError("an empty path: give a file or folder name")
+    return Path(text)
+
+
 def _db(p: argparse.ArgumentParser, required: bool = True) -> None:
-    p.add_argument("--db", required=required, type=Path, help="the run's SQLite file")
+    p.add_argument("--db", required=required, type=_path, help="the run's SQLite file")
 
 
 def _agent_choice(p: argparse.ArgumentParser, env_required: bool) -> None:
@@ -96,17 +111,17 @@ def _report_parser(commands) -> None:
         "--db",
         action="append",
         default=[],
-        type=Path,
+        type=_path,
         help="a POET run's SQLite file (repeat for several runs)",
     )
     p.add_argument(
         "--experiment",
         action="append",
         default=[],
-        type=Path,
+        type=_path,
         help="an experiment database of poet-coordinator --experiment (es-alone or direct-path; repeat)",
     )
-    p.add_argument("--out", required=True, type=Path, help="folder for index.html and its images")
+    p.add_argument("--out", required=True, type=_path, help="folder for index.html and its images")
     p.add_argument(
         "--eval-suite",
         choices=[*suites.SUITES, "none"],
@@ -130,7 +145,7 @@ def _agent_source(p: argparse.ArgumentParser) -> None:
     """--db with --env [--iteration], or --agent: where the agent comes from."""
     _db(p, required=False)
     _agent_choice(p, env_required=False)
-    p.add_argument("--agent", type=Path, help="an agent file from poet export (instead of --db and --env)")
+    p.add_argument("--agent", type=_path, help="an agent file from poet export (instead of --db and --env)")
 
 
 def _render_parser(commands) -> None:
@@ -150,16 +165,18 @@ def _render_parser(commands) -> None:
         action="store_true",
         help="every active pair side by side in a grid (with --db, not --env)",
     )
-    p.add_argument("--out", required=True, type=Path, help="the .gif or .mp4 to write")
+    p.add_argument("--out", required=True, type=_path, help="the .gif or .mp4 to write")
     p.add_argument("--max-steps", type=_int_at_least(1), help="episode step limit (default: the run's)")
     p.add_argument(
         "--every",
-        type=_int_at_least(1),
+        type=_int_at_least(1, MAX_EVERY, "a GIF frame lasts at most 655 s, 50 steps a second"),
         default=DEFAULT_EVERY,
-        help=f"one frame every N steps (default {DEFAULT_EVERY})",
+        help=f"one frame every N steps, at most {MAX_EVERY} (default {DEFAULT_EVERY})",
     )
     p.add_argument(
-        "--fps", type=_int_at_least(1), help="frames per second (default: real time, 50 / --every)"
+        "--fps",
+        type=_int_at_least(1, MAX_FPS, "GIF frame times are whole hundredths of a second"),
+        help=f"frames per second, at most {MAX_FPS} (default: real time, 50 / --every)",
     )
 
 
@@ -189,7 +206,7 @@ def _eval_parser(commands) -> None:
         help="step limit of every episode (default: 2000 on obstacle courses, gymnasium's own limits "
         "for its walkers)",
     )
-    p.add_argument("--out", type=Path, help="a .csv file for every episode's result")
+    p.add_argument("--out", type=_path, help="a .csv file for every episode's result")
 
 
 def _export_parser(commands) -> None:
@@ -203,7 +220,7 @@ def _export_parser(commands) -> None:
     )
     _db(p)
     _agent_choice(p, env_required=True)
-    p.add_argument("--out", required=True, type=Path, help="the .npz file to write")
+    p.add_argument("--out", required=True, type=_path, help="the .npz file to write")
 
 
 def _export_metrics_parser(commands) -> None:
@@ -219,7 +236,7 @@ def _export_metrics_parser(commands) -> None:
     p.add_argument(
         "--out",
         required=True,
-        type=Path,
+        type=_path,
         help="the folder for metrics.csv and scores.csv (made if missing; its metrics files are replaced)",
     )
     p.add_argument(
@@ -240,7 +257,11 @@ def _backup_parser(commands) -> None:
     )
     _db(p)
     p.add_argument(
-        "--out", required=True, type=Path, help="the copy to write (replaced only by a checked copy)"
+        "--out",
+        required=True,
+        type=_path,
+        help="the copy to write: a new file, or an earlier backup of this run (replaced only by a checked "
+        "copy; any other existing file is refused)",
     )
 
 
@@ -291,6 +312,17 @@ def _report(args: argparse.Namespace) -> str:
     return _experiments_report(args)
 
 
+def _refuse_duplicates(paths: list[Path]) -> None:
+    """One database given twice (by any path to it) would count its runs twice."""
+    seen: dict[Path, Path] = {}
+    for path in paths:
+        resolved = path.resolve()
+        if resolved in seen:
+            again = "" if seen[resolved] == path else f" (as {seen[resolved]} and as {path})"
+            raise AnalysisError(f"{path}: given twice{again}: give each database once")
+        seen[resolved] = path
+
+
 def _run_report(args: argparse.Namespace) -> str:
     from analysis import suites
     from analysis.report import write_report
@@ -311,6 +343,7 @@ def _experiments_report(args: argparse.Namespace) -> str:
             "--eval-suite, --eval-seeds and --max-solved belong to the report of one run (one --db, "
             "no --experiment)"
         )
+    _refuse_duplicates([*args.db, *args.experiment])
     return f"wrote {write_experiments_report(args.db, args.experiment, args.out)}"
 
 

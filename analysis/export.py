@@ -74,7 +74,14 @@ def save_agent(agent: Agent, out: Path) -> None:
     """Write ``agent`` to ``out`` (a ``.npz`` path in an existing folder)."""
     check_output(out, (".npz",), "an agent")
     arrays = _arrays(agent)
-    write_atomically(out, lambda path: np.savez(path, **arrays))
+    write_atomically(out, lambda path: _savez(path, arrays))
+
+
+def _savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
+    """``arrays`` as an .npz archive at exactly ``path``: given a name, NumPy would append ".npz" to
+    any other suffix (``agent.NPZ``) and write a file of another name."""
+    with path.open("wb") as file:
+        np.savez(file, **arrays)
 
 
 def load_agent(path: Path) -> Agent:

@@ -383,7 +383,8 @@ def class_percentages(
     ax.set_ylabel("% of the run's solved environments")
     ax.set_ylim(0, 100)
     ax.grid(axis="y", alpha=0.3)
-    ax.legend(fontsize="small")
+    if ax.get_legend_handles_labels()[1]:  # no group with runs: no bars, nothing to name
+        ax.legend(fontsize="small")
     return _save(figure, path)
 
 

@@ -22,8 +22,11 @@ slow part (a few seconds per agent).
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -325,13 +328,30 @@ def page(run: RunSummary, out: Path, solved: Sequence[SolvedAgent] = (), eval_cs
 
 
 def output_folder(out: Path) -> Path:
+    """``out``, made if missing, once a file can be written in it (else why not, in one line)."""
     if out.exists() and not out.is_dir():
         raise AnalysisError(f"{out}: exists and is not a folder")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as error:
         raise AnalysisError(f"{out}: cannot create the folder ({error.strerror or error})") from None
+    try:  # a try, not os.access: that answers yes to root, and knows nothing of some file systems
+        descriptor, probe = tempfile.mkstemp(prefix=".poet-report.", suffix=".tmp", dir=out)
+    except OSError as error:
+        raise AnalysisError(f"{out}: cannot write ({error.strerror or error})") from None
+    os.close(descriptor)
+    os.unlink(probe)
     return out
+
+
+@contextmanager
+def writing_into(out: Path) -> Iterator[None]:
+    """A file of the report that cannot be written (one already there and read-only, a full disk):
+    one line naming it."""
+    try:
+        yield
+    except OSError as error:
+        raise AnalysisError(f"{error.filename or out}: cannot write ({error.strerror or error})") from None
 
 
 @dataclass(frozen=True)
@@ -378,10 +398,11 @@ def write_report(db: Path, out: Path, eval_suite: str | None, eval_seeds: int, m
     output_folder(out)
     solved = solved_agents(agents, chosen, out, eval_suite, eval_seeds)
     eval_csv = None
-    if any(agent.evaluation is not None for agent in solved):
-        eval_csv = "eval.csv"
-        write_csv([agent.evaluation for agent in solved], out / eval_csv)
-    return write_page(out, page(run, out, solved, eval_csv))
+    with writing_into(out):
+        if any(agent.evaluation is not None for agent in solved):
+            eval_csv = "eval.csv"
+            write_csv([agent.evaluation for agent in solved], out / eval_csv)
+        return write_page(out, page(run, out, solved, eval_csv))
 
 
 def write_page(out: Path, text: str) -> Path:

@@ -33,7 +33,7 @@ from analysis.html_parts import document, escape, img, note, section, table
 from analysis.paper.coverage import COVERED_CLASSES, Coverage, coverage, solved_percentages
 from analysis.paper.experiment_db import Experiment, read_experiment
 from analysis.paper.statistics import mann_whitney, one_sample_t, spread
-from analysis.report import output_folder, write_page
+from analysis.report import output_folder, write_page, writing_into
 from analysis.run import read_run
 from analysis.summary import RunSummary, difficulty_counts, genes_text, summarize
 from coordinator.environments import DIFFICULTY_CLASSES, difficulty_class
@@ -362,4 +362,5 @@ def write_experiments_report(dbs: Sequence[Path], experiments: Sequence[Path], o
     runs = load_runs(dbs)
     read = [read_experiment(path) for path in experiments]
     output_folder(out)
-    return write_page(out, page(runs, read, out))
+    with writing_into(out):
+        return write_page(out, page(runs, read, out))

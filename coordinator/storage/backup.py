@@ -5,6 +5,13 @@ blocks the coordinator), so the copy holds exactly some committed iteration. The
 is written beside its destination, checked like any database a coordinator opens
 (structure and every blob's checksum), and only then moved into place: an existing
 backup is replaced by a complete, checked one or not at all.
+
+An existing destination is replaced only if it is an earlier backup of the same run:
+a POET run database whose iteration log (each iteration's wall-clock finishing time,
+which no other run shares) is the start of the run's own. Anything else there (another
+run, a copy that went on running by itself, an experiment database, any other file) is
+refused and left as it is, and so is a destination with SQLite's -wal, -shm or
+-journal beside it, which SQLite would read as part of the new copy.
 """
 
 from __future__ import annotations
@@ -17,6 +24,7 @@ from pathlib import Path
 from coordinator.storage.errors import StoreError
 from coordinator.storage.files import companions
 from coordinator.storage.integrity import quick_check, verify_checksums
+from coordinator.storage.schema import MAGIC
 from coordinator.storage.store import RunStore
 
 
@@ -34,16 +42,29 @@ class Backup:
         return f"wrote {self.path}: {held}, {self.size / 2**20:.1f} MiB, {self.checked_blobs} blobs checked"
 
 
+REFUSED = "choose another --out or remove it"
+
+
 def backup(source: Path, out: Path) -> Backup:
     """Copy the run at ``source`` to ``out`` (StoreError, one line, for any problem)."""
     source, out = Path(source), Path(out)
+    if out.name in ("", ".", "..") or out.is_dir():
+        raise StoreError(f"{out}: is a folder; give the file to write")
     if not out.parent.is_dir():
         raise StoreError(f"{out}: the folder {out.parent} does not exist")
     if out.exists() and out.resolve() == source.resolve():
         raise StoreError(f"{out}: is the database itself; give another --out")
+    for companion in _sqlite_files_beside(out):
+        if companion.exists():
+            raise StoreError(
+                f"{companion}: exists beside {out}, and SQLite would read it as part of the new copy: "
+                "choose another --out"
+            )
     temporary = out.with_name(f".{out.name}.{os.getpid()}.tmp")
     store = RunStore.open(source, readonly=True)
     try:
+        if out.exists():
+            _check_earlier_backup(store, out)
         _copy(store, temporary)
         copy = sqlite3.connect(temporary)
         try:
@@ -59,7 +80,7 @@ def backup(source: Path, out: Path) -> Backup:
         raise StoreError(f"{out}: cannot write the backup ({error.strerror or error})") from None
     finally:
         store.close()
-        for leftover in [temporary, *companions(temporary)]:
+        for leftover in [temporary, *_sqlite_files_beside(temporary)]:
             leftover.unlink(missing_ok=True)
     return Backup(out, iteration, out.stat().st_size, checked_blobs)
 
@@ -74,3 +95,49 @@ def _copy(store: RunStore, temporary: Path) -> None:
         target.execute("PRAGMA journal_mode=DELETE")  # one self-contained file
     finally:
         target.close()
+
+
+def _sqlite_files_beside(path: Path) -> list[Path]:
+    """The files SQLite reads with ``path`` when it opens it: its log, shared memory and journal."""
+    return [*companions(path), path.with_name(path.name + "-journal")]
+
+
+def _check_earlier_backup(store: RunStore, out: Path) -> None:
+    """StoreError unless ``out`` is an earlier backup of ``store``'s run (replacing it loses nothing
+    that the run does not hold)."""
+    if not out.is_file():
+        raise StoreError(f"{out}: exists and is not a file: {REFUSED}")
+    ours = _history(store.db.conn)
+    try:  # immutable: no -shm or -journal made beside it (none is there: see backup)
+        copy = sqlite3.connect(out.resolve().as_uri() + "?mode=ro&immutable=1", uri=True)
+        try:
+            magic = copy.execute("SELECT value FROM meta WHERE key = 'magic'").fetchone()
+            reason = "not a POET run database" if magic != (MAGIC,) else _not_earlier(ours, _history(copy))
+        finally:
+            copy.close()
+    except sqlite3.Error as error:
+        reason = f"not a POET run database: {error}"
+    if reason:
+        raise StoreError(f"{out}: exists and is not an earlier backup of this run ({reason}): {REFUSED}")
+
+
+History = tuple[dict[int, tuple], int | None]
+
+
+def _history(conn: sqlite3.Connection) -> History:
+    """A run database's iteration log (iteration, finishing time, seconds), and its iteration counter."""
+    logged = conn.execute("SELECT iteration, finished_at, seconds FROM iteration_log ORDER BY iteration")
+    state = conn.execute("SELECT iteration FROM state WHERE id = 0").fetchone()
+    return {row[0]: tuple(row) for row in logged}, None if state is None else state[0]
+
+
+def _not_earlier(ours: History, theirs: History) -> str | None:
+    """Why the run database with history ``theirs`` is not an earlier copy of the run (None: it is one)."""
+    (own_log, own_iteration), (their_log, their_iteration) = ours, theirs
+    if not their_log:
+        return "no iteration logged that would tell whose run it is"
+    if any(own_log.get(iteration) != row for iteration, row in their_log.items()):
+        return "its iteration log is another run's, or it went on running by itself"
+    if their_iteration is not None and (own_iteration is None or their_iteration > own_iteration):
+        return f"it holds iterations up to {their_iteration}, later than the run's"
+    return None
