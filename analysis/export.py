@@ -86,6 +86,8 @@ def _savez(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 def load_agent(path: Path) -> Agent:
     """An agent file written by ``save_agent``; refused with a reason if it is not one."""
+    if path.is_dir():
+        raise AnalysisError(f"{path}: is a folder, not an agent file")
     if not path.is_file():
         raise AnalysisError(f"{path}: no such agent file")
     if not zipfile.is_zipfile(path):

@@ -388,3 +388,10 @@ def test_the_report_of_runs_that_solved_nothing_draws_no_empty_legend(tmp_path: 
     assert code == 0, err
     assert [str(w.message) for w in caught if "legend" in str(w.message)] == []
     assert (tmp_path / "r" / "classes.png").is_file()
+
+
+@pytest.mark.parametrize(("flag", "what"), [("--agent", "an agent file"), ("--db", "a database")])
+def test_a_folder_given_as_a_file_is_named_so(tmp_path: Path, flag: str, what: str) -> None:
+    args = ("--agent", tmp_path) if flag == "--agent" else ("--db", tmp_path, "--env", "0")
+    code, out, err = poet("eval", *args, "--suite", "single")
+    assert (code, out) == (2, "") and err == f"poet eval: {tmp_path}: is a folder, not {what}\n", err
