@@ -314,13 +314,14 @@ def _report(args: argparse.Namespace) -> str:
 
 def _refuse_duplicates(paths: list[Path]) -> None:
     """One database given twice (by any path to it) would count its runs twice."""
-    seen: dict[Path, Path] = {}
+    seen: dict[object, Path] = {}
     for path in paths:
-        resolved = path.resolve()
-        if resolved in seen:
-            again = "" if seen[resolved] == path else f" (as {seen[resolved]} and as {path})"
+        stat = path.stat() if path.exists() else None  # a hard link is the same file: same inode
+        same = path.resolve() if stat is None else (stat.st_dev, stat.st_ino)
+        if same in seen:
+            again = "" if seen[same] == path else f" (as {seen[same]} and as {path})"
             raise AnalysisError(f"{path}: given twice{again}: give each database once")
-        seen[resolved] = path
+        seen[same] = path
 
 
 def _run_report(args: argparse.Namespace) -> str:

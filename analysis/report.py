@@ -406,10 +406,7 @@ def write_report(db: Path, out: Path, eval_suite: str | None, eval_seeds: int, m
 
 
 def write_page(out: Path, text: str) -> Path:
-    """``text`` as ``out/index.html``; the page's path."""
+    """``text`` as ``out/index.html``; the page's path (called within ``writing_into``)."""
     index = out / "index.html"
-    try:
-        index.write_text(text, encoding="utf-8")
-    except OSError as error:
-        raise AnalysisError(f"{out}: cannot write the report ({error.strerror or error})") from None
+    index.write_text(text, encoding="utf-8")
     return index

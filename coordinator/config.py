@@ -21,6 +21,7 @@ from typing import Any
 
 from coordinator.environments import MUTATED_TYPES, parse_obstacles
 from coordinator.es import ESConfig
+from protocol.messages import MAX_STEPS_LIMIT
 from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 
 TRANSFER_MODES = ("on", "off")
@@ -28,7 +29,6 @@ TRANSFER_MODES = ("on", "off")
 MAX_POPULATION = 2**20  # perturbations per ES step (the paper's: 512)
 MAX_COUNT = 2**31 - 1
 COUNTS = (
-    "max_steps",
     "capacity",
     "max_children",
     "max_admitted",
@@ -116,6 +116,8 @@ class PoetConfig:
         for name in ("seed", "noise_seed"):
             if not 0 <= getattr(self, name) < 2**64:
                 raise ConfigError(f"{_flag(name)}: must be in [0, 2**64), got {getattr(self, name)}")
+        if self.max_steps > MAX_STEPS_LIMIT:  # the most a worker accepts in a job
+            raise ConfigError(f"--max-steps: at most {MAX_STEPS_LIMIT:,}, got {self.max_steps:,}")
         if self.population > MAX_POPULATION:
             raise ConfigError(f"--population: at most {MAX_POPULATION:,}, got {self.population:,}")
         for name in COUNTS:

@@ -7,8 +7,10 @@ same commands on a real run.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import shutil
+import sqlite3
 import stat
 import subprocess
 import sys
@@ -118,11 +120,25 @@ def _diverged_copy(tmp_path: Path, run: Path) -> tuple[Path, Path]:
     return run, copy
 
 
-def _unlogged_backup(tmp_path: Path, run: Path) -> tuple[Path, Path]:
-    """A run with no iteration log, so no telling whose a copy is: its own backup is not replaced."""
-    unlogged = closed_run(tmp_path / "unlogged.sqlite", logged=False)
+def _without_run_id(path: Path) -> Path:
+    """``path`` as a run made before run ids reads."""
+    with contextlib.closing(sqlite3.connect(path)) as conn:
+        conn.execute("DELETE FROM meta WHERE key = 'run_id'")
+        conn.commit()
+    return path
+
+
+def _unlogged_old_backup(tmp_path: Path, run: Path) -> tuple[Path, Path]:
+    """A run older than run ids with no iteration log: no telling whose a copy is, so its own
+    backup is not replaced."""
+    unlogged = _without_run_id(closed_run(tmp_path / "unlogged.sqlite", logged=False))
     assert poet("backup", "--db", unlogged, "--out", tmp_path / "unlogged-copy.sqlite")[0] == 0
     return unlogged, tmp_path / "unlogged-copy.sqlite"
+
+
+def _other_old_run(tmp_path: Path, run: Path) -> tuple[Path, Path]:
+    other = _without_run_id(closed_run(tmp_path / "other.sqlite", started=1_800_000_000.5))
+    return _without_run_id(run), other
 
 
 def _plain_file(tmp_path: Path, run: Path) -> tuple[Path, Path]:
@@ -135,9 +151,10 @@ def _experiment(tmp_path: Path, run: Path) -> tuple[Path, Path]:
 
 
 NOT_A_BACKUP = {
-    "another run": (_other_run, "its iteration log is another run's"),
-    "a copy that ran on": (_diverged_copy, "its iteration log is another run's, or it went on running"),
-    "an unlogged run": (_unlogged_backup, "no iteration logged that would tell whose run it is"),
+    "another run": (_other_run, "it is another run's"),
+    "a copy that ran on": (_diverged_copy, "it holds iterations up to 4, later than the run's"),
+    "another run older than run ids": (_other_old_run, "its iteration log is another run's, or it went on"),
+    "an unlogged run older than run ids": (_unlogged_old_backup, "no iteration logged that would tell whose"),
     "a plain file": (_plain_file, "not a POET run database"),
     "an experiment": (_experiment, "not a POET run database"),
 }
@@ -175,6 +192,19 @@ def test_backup_replaces_an_earlier_backup_of_the_same_run(tmp_path: Path) -> No
         run.store.close()
 
 
+def test_backup_replaces_a_backup_taken_before_the_first_iteration(tmp_path: Path) -> None:
+    """The run id tells whose it is when no iteration does (an hourly backup's first slot)."""
+    run = Run.create(tmp_path / "run.sqlite")
+    try:
+        out = tmp_path / "copy.sqlite"
+        assert poet("backup", "--db", run.store.path, "--out", out)[0] == 0
+        run.iterate(2)
+        code, stdout, err = poet("backup", "--db", run.store.path, "--out", out)
+        assert code == 0 and stdout.startswith(f"wrote {out}: iterations up to 1, "), err
+    finally:
+        run.store.close()
+
+
 @pytest.mark.parametrize("suffix", ["-wal", "-shm", "-journal"])
 @pytest.mark.parametrize("out_exists", [False, True], ids=["new-out", "earlier-backup"])
 def test_backup_refuses_sqlite_files_left_beside_out(tmp_path: Path, suffix: str, out_exists: bool) -> None:
@@ -200,7 +230,7 @@ def test_backup_refuses_sqlite_files_left_beside_out(tmp_path: Path, suffix: str
 
 def test_backup_refuses_a_folder_as_out(tmp_path: Path) -> None:
     run = closed_run(tmp_path / "run.sqlite")
-    for out in (tmp_path, Path("/"), tmp_path / "."):
+    for out in (tmp_path, Path("/")):
         assert_one_line(*poet("backup", "--db", run, "--out", out), "backup", f"{out}: is a folder")
 
 
@@ -366,10 +396,12 @@ def test_report_refuses_a_database_given_twice(tmp_path: Path) -> None:
     es = write_experiment(tmp_path / "es.sqlite", "es-alone", FLAT, [ControlRunRow(10.0)])
     (tmp_path / "sub").mkdir()
     (tmp_path / "link.sqlite").symlink_to(db)
+    (tmp_path / "hard.sqlite").hardlink_to(db)
     for dbs in [
         (db, db),
         (db, other, tmp_path / "sub" / ".." / "run.sqlite"),
         (db, tmp_path / "link.sqlite"),
+        (db, tmp_path / "hard.sqlite"),
     ]:
         args = [arg for path in dbs for arg in ("--db", path)]
         code, out, err = poet("report", *args, "--out", tmp_path / "r")

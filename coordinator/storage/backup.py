@@ -7,11 +7,12 @@ is written beside its destination, checked like any database a coordinator opens
 backup is replaced by a complete, checked one or not at all.
 
 An existing destination is replaced only if it is an earlier backup of the same run:
-a POET run database whose iteration log (each iteration's wall-clock finishing time,
-which no other run shares) is the start of the run's own. Anything else there (another
-run, a copy that went on running by itself, an experiment database, any other file) is
-refused and left as it is, and so is a destination with SQLite's -wal, -shm or
--journal beside it, which SQLite would read as part of the new copy.
+a POET run database with the run's id (made with the run, kept by its copies; for a run
+older than ids, an iteration log that is the start of the run's own: each iteration's
+wall-clock finishing time, which no other run shares) and no iteration beyond the run's.
+Anything else there (another run, a copy that went on further by itself, an experiment
+database, any other file) is refused and left as it is, and so is a destination with
+SQLite's -wal, -shm or -journal beside it, which SQLite would read as part of the new copy.
 """
 
 from __future__ import annotations
@@ -48,7 +49,7 @@ REFUSED = "choose another --out or remove it"
 def backup(source: Path, out: Path) -> Backup:
     """Copy the run at ``source`` to ``out`` (StoreError, one line, for any problem)."""
     source, out = Path(source), Path(out)
-    if out.name in ("", ".", "..") or out.is_dir():
+    if out.name in ("", "..") or out.is_dir():
         raise StoreError(f"{out}: is a folder; give the file to write")
     if not out.parent.is_dir():
         raise StoreError(f"{out}: the folder {out.parent} does not exist")
@@ -121,23 +122,36 @@ def _check_earlier_backup(store: RunStore, out: Path) -> None:
         raise StoreError(f"{out}: exists and is not an earlier backup of this run ({reason}): {REFUSED}")
 
 
-History = tuple[dict[int, tuple], int | None]
+@dataclass(frozen=True)
+class History:
+    """What tells whose run a database is: its run id (runs made before it have none), its
+    iteration log (iteration, finishing time, seconds) and its iteration counter."""
+
+    run_id: str | None
+    log: dict[int, tuple]
+    iteration: int | None
 
 
 def _history(conn: sqlite3.Connection) -> History:
-    """A run database's iteration log (iteration, finishing time, seconds), and its iteration counter."""
+    run_id = conn.execute("SELECT value FROM meta WHERE key = 'run_id'").fetchone()
     logged = conn.execute("SELECT iteration, finished_at, seconds FROM iteration_log ORDER BY iteration")
     state = conn.execute("SELECT iteration FROM state WHERE id = 0").fetchone()
-    return {row[0]: tuple(row) for row in logged}, None if state is None else state[0]
+    return History(
+        None if run_id is None else run_id[0],
+        {row[0]: tuple(row) for row in logged},
+        None if state is None else state[0],
+    )
 
 
 def _not_earlier(ours: History, theirs: History) -> str | None:
     """Why the run database with history ``theirs`` is not an earlier copy of the run (None: it is one)."""
-    (own_log, own_iteration), (their_log, their_iteration) = ours, theirs
-    if not their_log:
-        return "no iteration logged that would tell whose run it is"
-    if any(own_log.get(iteration) != row for iteration, row in their_log.items()):
-        return "its iteration log is another run's, or it went on running by itself"
-    if their_iteration is not None and (own_iteration is None or their_iteration > own_iteration):
-        return f"it holds iterations up to {their_iteration}, later than the run's"
+    if ours.run_id is not None and theirs.run_id is not None:
+        if ours.run_id != theirs.run_id:
+            return "it is another run's"
+    elif not theirs.log:
+        return "it is older than run ids and has no iteration logged that would tell whose run it is"
+    elif any(ours.log.get(iteration) != row for iteration, row in theirs.log.items()):
+        return "it is older than run ids and its iteration log is another run's, or it went on by itself"
+    if theirs.iteration is not None and (ours.iteration is None or theirs.iteration > ours.iteration):
+        return f"it holds iterations up to {theirs.iteration}, later than the run's"
     return None

@@ -40,7 +40,7 @@ def unreadable(path: Path, error: sqlite3.DatabaseError, kind: str = "POET run d
     code = getattr(error, "sqlite_errorcode", None)
     if code == sqlite3.SQLITE_CANTOPEN:
         return StoreError(f"{path}: cannot open it ({error}; SQLite needs to read its -wal and -shm too)")
-    if code is not None and code & 0xFF == sqlite3.SQLITE_READONLY:
+    if code is not None and code & 0xFF == sqlite3.SQLITE_READONLY:  # mode=ro: only its -shm is written
         return StoreError(
             f"{path}: cannot read it here: SQLite must write its {path.name}-shm beside it and cannot "
             f"({error}); copy the file, with its -wal, to a folder you can write"

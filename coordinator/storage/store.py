@@ -23,6 +23,7 @@ import json
 import logging
 import sqlite3
 import time
+import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,8 @@ STATE_TABLES = {
     "transfers": "iteration, attempt",
     "snapshots": "env_id, iteration",
 }
+# Rows of those tables that are not state: the run id names the run (a rerun has another).
+STATE_ROWS = {"meta": "key != 'run_id'"}
 
 
 @dataclass
@@ -119,6 +122,7 @@ class RunStore(Database):
     def create(cls, path: Path, config: PoetConfig, lock: WriterLock | None = None) -> RunStore:
         """A new database for a run with ``config``; the file must not exist."""
         meta = {"magic": MAGIC, "schema_version": str(SCHEMA_VERSION), "config": config.to_json()}
+        meta["run_id"] = uuid.uuid4().hex  # which run a backup is of (its copies and restores keep it)
         return cls._create(path, lock, meta, lambda store: create_tables(store.db), "the new run")
 
     @classmethod
@@ -348,6 +352,7 @@ class RunStore(Database):
         digest = hashlib.sha256()
         for table, order in STATE_TABLES.items():
             digest.update(table.encode())
-            for row in self.db.execute(f"SELECT * FROM {table} ORDER BY {order}"):
+            rows = STATE_ROWS.get(table, "1")
+            for row in self.db.execute(f"SELECT * FROM {table} WHERE {rows} ORDER BY {order}"):
                 digest.update(repr(tuple(row)).encode())
         return digest.hexdigest()
