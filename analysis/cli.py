@@ -35,8 +35,6 @@ DEFAULT_MAX_SOLVED = 12  # poet report: solved pairs shown walking and evaluated
 
 
 SQLITE_INTEGER_MAX = 2**63 - 1  # the largest integer SQLite stores (ids and iterations are looked up there)
-MAX_EVERY = 32767  # a GIF frame lasts at most 655.35 s: at real time (50 steps/s), 32767 steps
-MAX_FPS = 100  # a GIF frame lasts a whole number of hundredths of a second
 
 
 def _int_at_least(minimum: int, maximum: int = SQLITE_INTEGER_MAX, why: str = "") -> Callable[[str], int]:
@@ -169,14 +167,14 @@ def _render_parser(commands) -> None:
     p.add_argument("--max-steps", type=_int_at_least(1), help="episode step limit (default: the run's)")
     p.add_argument(
         "--every",
-        type=_int_at_least(1, MAX_EVERY, "a GIF frame lasts at most 655 s, 50 steps a second"),
+        type=_int_at_least(1),
         default=DEFAULT_EVERY,
-        help=f"one frame every N steps, at most {MAX_EVERY} (default {DEFAULT_EVERY})",
+        help=f"one frame every N steps (default {DEFAULT_EVERY})",
     )
     p.add_argument(
         "--fps",
-        type=_int_at_least(1, MAX_FPS, "GIF frame times are whole hundredths of a second"),
-        help=f"frames per second, at most {MAX_FPS} (default: real time, 50 / --every)",
+        type=_int_at_least(1),
+        help="frames per second (default: real time, 50 / --every; a GIF: at most 100)",
     )
 
 

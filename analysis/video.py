@@ -23,6 +23,8 @@ from analysis.run import AnalysisError, check_output, write_atomically
 VIDEO_SUFFIXES = (".gif", ".mp4")
 VIDEO_EXTRA = "pip install 'poet-zenoh[video]' (PyAV)"
 MP4_CODECS = ("libx264", "mpeg4")
+GIF_MAX_FPS = 100  # frame times are whole hundredths of a second
+GIF_LONGEST_FRAME_S = 655.35  # and at most 65,535 of them
 
 
 def check_video_output(out: Path) -> Path:
@@ -36,6 +38,8 @@ def check_video_output(out: Path) -> Path:
 def write_video(frames: Iterable[np.ndarray], out: Path, fps: Fraction) -> int:
     """Encode ``frames`` (each (H, W, 3) uint8) into ``out`` by its suffix; returns how many there were."""
     check_video_output(out)
+    if out.suffix.lower() == ".gif":
+        _check_gif_rate(fps)
     counted = _Counted(frames)
     write = _write_mp4 if out.suffix.lower() == ".mp4" else _write_gif
     write_atomically(out, lambda path: write(iter(counted), path, fps))
@@ -53,6 +57,19 @@ class _Counted:
         for frame in self.frames:
             self.count += 1
             yield frame
+
+
+def _check_gif_rate(fps: Fraction) -> None:
+    """A GIF frame lasts a whole number of hundredths of a second, at most 65,535 of them."""
+    if fps > GIF_MAX_FPS:
+        raise AnalysisError(
+            f"a GIF shows at most {GIF_MAX_FPS} frames a second, not {float(fps):g}: lower --fps"
+        )
+    if 1 / fps > GIF_LONGEST_FRAME_S:
+        raise AnalysisError(
+            f"a GIF frame lasts at most {GIF_LONGEST_FRAME_S} s, not {float(1 / fps):g}: "
+            "raise --fps or lower --every"
+        )
 
 
 def _write_gif(frames: Iterator[np.ndarray], path: Path, fps: Fraction) -> None:

@@ -294,15 +294,17 @@ def test_the_largest_integer_sqlite_holds_is_looked_up(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    ("flag", "value", "limit"),
-    [("--every", 40000, "<= 32767 (a GIF frame lasts at most 655 s"), ("--fps", 101, "<= 100 (GIF frame")],
+    ("args", "limit"),
+    [
+        (("--every", 40000), "a GIF frame lasts at most 655.35 s, not 800: raise --fps or lower --every"),
+        (("--every", 2, "--fps", 101), "a GIF shows at most 100 frames a second, not 101: lower --fps"),
+    ],
 )
-def test_render_refuses_frame_times_a_gif_cannot_hold(
-    tmp_path: Path, flag: str, value: int, limit: str
-) -> None:
+def test_render_refuses_frame_times_a_gif_cannot_hold(tmp_path: Path, args: tuple, limit: str) -> None:
     db = closed_run(tmp_path / "run.sqlite")
     out = tmp_path / "w.gif"
-    usage_error(*poet("render", "--db", db, "--env", 0, flag, value, "--out", out), "render", limit)
+    code, stdout, err = poet("render", "--db", db, "--env", 0, *args, "--max-steps", 20, "--out", out)
+    assert_one_line(code, stdout, err, "render", limit)
     assert not out.exists() and not list(tmp_path.glob(".*"))
 
 
