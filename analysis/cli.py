@@ -22,10 +22,10 @@ import argparse
 import json
 import os
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 from analysis.run import Agent, AnalysisError, active_agents, agent_from_run, check_output, read_run
+from coordinator import arguments
 from coordinator.metrics import MetricsError
 from coordinator.storage import StoreError
 
@@ -34,49 +34,21 @@ DEFAULT_SEEDS = 5  # poet eval: episodes per test
 DEFAULT_MAX_SOLVED = 12  # poet report: solved pairs shown walking and evaluated (a few seconds each)
 
 
-SQLITE_INTEGER_MAX = 2**63 - 1  # the largest integer SQLite stores (ids and iterations are looked up there)
-
-
-def _int_at_least(minimum: int, maximum: int = SQLITE_INTEGER_MAX, why: str = "") -> Callable[[str], int]:
-    """An argparse type: an integer from ``minimum`` to ``maximum`` (``why``: the reason for that limit)."""
-
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            value = None
-        if value is None or value < minimum:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {minimum}, got {text!r}")
-        if value > maximum:
-            reason = f" ({why})" if why else ""
-            raise argparse.ArgumentTypeError(f"expected an integer <= {maximum}{reason}, got {text!r}")
-        return value
-
-    return parse
-
-
-def _path(text: str) -> Path:
-    """An argparse type: a path, which may not be empty (``Path("")`` would mean the current folder)."""
-    if not text:
-        raise argparse.ArgumentTypeError("an empty path: give a file or folder name")
-    return Path(text)
-
-
 def _db(p: argparse.ArgumentParser, required: bool = True) -> None:
-    p.add_argument("--db", required=required, type=_path, help="the run's SQLite file")
+    p.add_argument("--db", required=required, type=arguments.path, help="the run's SQLite file")
 
 
 def _agent_choice(p: argparse.ArgumentParser, env_required: bool) -> None:
     p.add_argument(
         "--env",
         required=env_required,
-        type=_int_at_least(0),
+        type=arguments.whole_number(0),
         metavar="ID",
         help="environment id (see poet status)",
     )
     p.add_argument(
         "--iteration",
-        type=_int_at_least(0),
+        type=arguments.whole_number(0),
         metavar="N",
         help="the snapshot of iteration N (the agent scored at its start) instead of the latest agent; "
         "snapshots exist every --snapshot-interval iterations",
@@ -109,17 +81,17 @@ def _report_parser(commands) -> None:
         "--db",
         action="append",
         default=[],
-        type=_path,
+        type=arguments.path,
         help="a POET run's SQLite file (repeat for several runs)",
     )
     p.add_argument(
         "--experiment",
         action="append",
         default=[],
-        type=_path,
+        type=arguments.path,
         help="an experiment database of poet-coordinator --experiment (es-alone or direct-path; repeat)",
     )
-    p.add_argument("--out", required=True, type=_path, help="folder for index.html and its images")
+    p.add_argument("--out", required=True, type=arguments.path, help="folder for index.html and its images")
     p.add_argument(
         "--eval-suite",
         choices=[*suites.SUITES, "none"],
@@ -128,12 +100,12 @@ def _report_parser(commands) -> None:
     )
     p.add_argument(
         "--eval-seeds",
-        type=_int_at_least(1),
+        type=arguments.whole_number(1),
         help="one run's report: seeds 0..N-1 per test of the suite (default 1)",
     )
     p.add_argument(
         "--max-solved",
-        type=_int_at_least(0),
+        type=arguments.whole_number(0),
         help="one run's report: solved environments shown walking and evaluated, most difficult first "
         f"(default {DEFAULT_MAX_SOLVED})",
     )
@@ -143,7 +115,9 @@ def _agent_source(p: argparse.ArgumentParser) -> None:
     """--db with --env [--iteration], or --agent: where the agent comes from."""
     _db(p, required=False)
     _agent_choice(p, env_required=False)
-    p.add_argument("--agent", type=_path, help="an agent file from poet export (instead of --db and --env)")
+    p.add_argument(
+        "--agent", type=arguments.path, help="an agent file from poet export (instead of --db and --env)"
+    )
 
 
 def _render_parser(commands) -> None:
@@ -163,17 +137,19 @@ def _render_parser(commands) -> None:
         action="store_true",
         help="every active pair side by side in a grid (with --db, not --env)",
     )
-    p.add_argument("--out", required=True, type=_path, help="the .gif or .mp4 to write")
-    p.add_argument("--max-steps", type=_int_at_least(1), help="episode step limit (default: the run's)")
+    p.add_argument("--out", required=True, type=arguments.path, help="the .gif or .mp4 to write")
+    p.add_argument(
+        "--max-steps", type=arguments.whole_number(1), help="episode step limit (default: the run's)"
+    )
     p.add_argument(
         "--every",
-        type=_int_at_least(1),
+        type=arguments.whole_number(1),
         default=DEFAULT_EVERY,
         help=f"one frame every N steps (default {DEFAULT_EVERY})",
     )
     p.add_argument(
         "--fps",
-        type=_int_at_least(1),
+        type=arguments.whole_number(1),
         help="frames per second (default: real time, 50 / --every; a GIF: at most 100)",
     )
 
@@ -194,17 +170,17 @@ def _eval_parser(commands) -> None:
     )
     p.add_argument(
         "--seeds",
-        type=_int_at_least(1),
+        type=arguments.whole_number(1),
         default=DEFAULT_SEEDS,
         help=f"seeds 0..N-1 per test (default {DEFAULT_SEEDS})",
     )
     p.add_argument(
         "--max-steps",
-        type=_int_at_least(1),
+        type=arguments.whole_number(1),
         help="step limit of every episode (default: 2000 on obstacle courses, gymnasium's own limits "
         "for its walkers)",
     )
-    p.add_argument("--out", type=_path, help="a .csv file for every episode's result")
+    p.add_argument("--out", type=arguments.path, help="a .csv file for every episode's result")
 
 
 def _export_parser(commands) -> None:
@@ -218,7 +194,7 @@ def _export_parser(commands) -> None:
     )
     _db(p)
     _agent_choice(p, env_required=True)
-    p.add_argument("--out", required=True, type=_path, help="the .npz file to write")
+    p.add_argument("--out", required=True, type=arguments.path, help="the .npz file to write")
 
 
 def _export_metrics_parser(commands) -> None:
@@ -234,7 +210,7 @@ def _export_metrics_parser(commands) -> None:
     p.add_argument(
         "--out",
         required=True,
-        type=_path,
+        type=arguments.path,
         help="the folder for metrics.csv and scores.csv (made if missing; its metrics files are replaced)",
     )
     p.add_argument(
@@ -257,7 +233,7 @@ def _backup_parser(commands) -> None:
     p.add_argument(
         "--out",
         required=True,
-        type=_path,
+        type=arguments.path,
         help="the copy to write: a new file, or an earlier backup of this run (replaced only by a checked "
         "copy; any other existing file is refused)",
     )

@@ -21,6 +21,7 @@ import sys
 from dataclasses import dataclass, fields
 from pathlib import Path
 
+from coordinator import arguments
 from coordinator.config import (
     PRESETS,
     ConfigError,
@@ -97,7 +98,9 @@ _HELP = {
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="poet-coordinator", description=__doc__.splitlines()[0])
-    p.add_argument("--db", required=True, type=Path, help="the run's SQLite file (created or resumed)")
+    p.add_argument(
+        "--db", required=True, type=arguments.path, help="the run's SQLite file (created or resumed)"
+    )
     p.add_argument(
         "--listen",
         default=DEFAULT_LISTEN,
@@ -117,7 +120,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--preset", choices=sorted(PRESETS), help="'paper' = the paper's settings; default: 'default'"
     )
-    p.add_argument("--config", type=Path, help="TOML file with settings (same names as the flags)")
+    p.add_argument("--config", type=arguments.path, help="TOML file with settings (same names as the flags)")
     p.add_argument(
         "--override-config",
         action="store_true",
@@ -127,13 +130,15 @@ def parser() -> argparse.ArgumentParser:
         "--lease-s", type=float, default=DEFAULT_LEASE_S, help="seconds before an unanswered job is re-issued"
     )
     p.add_argument(
-        "--cache-dir", type=Path, help="noise table cache (default: $POET_CACHE_DIR or ~/.cache/poet)"
+        "--cache-dir",
+        type=arguments.path,
+        help="noise table cache (default: $POET_CACHE_DIR or ~/.cache/poet)",
     )
     p.add_argument("--log-level", default="INFO", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     security = p.add_argument_group("security (see README, Security)")
     security.add_argument(
         "--secret-file",
-        type=Path,
+        type=arguments.path,
         help="the run's secret (default: DB.secret, made for a new run, readable by its owner only)",
     )
     security.add_argument(
@@ -159,7 +164,7 @@ def parser() -> argparse.ArgumentParser:
     tracking = p.add_argument_group("tracking (see README, Looking at a run)")
     tracking.add_argument(
         "--metrics-dir",
-        type=Path,
+        type=arguments.path,
         metavar="DIR",
         help="write per-iteration metrics (metrics.csv, scores.csv) there as iterations are committed",
     )

@@ -123,6 +123,8 @@ def test_taken_endpoint_exits_before_touching_the_database(tmp_path: Path) -> No
         (["--listen", "tcp/127.0.0.1:7447", "--mutated-types", "every"], "--mutated-types: must be one of"),
         (["--listen", "tcp/127.0.0.1:7447", "--population", str(10**23)], "--population: at most"),
         (["--listen", "tcp/127.0.0.1:7447", "--noise-seed", str(2**64)], "--noise-seed: must be in"),
+        (["--listen", "tcp/127.0.0.1:7447", "--metrics-dir", ""], "--metrics-dir: an empty path"),
+        (["--listen", "tcp/127.0.0.1:7447", "--cache-dir", ""], "--cache-dir: an empty path"),
     ],
 )
 def test_bad_arguments_exit_2_without_a_database(tmp_path: Path, args: list[str], message: str) -> None:
