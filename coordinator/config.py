@@ -25,19 +25,23 @@ from protocol.messages import MAX_STEPS_LIMIT
 from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 
 TRANSFER_MODES = ("on", "off")
-# Bounds that keep every setting within what the arrays and SQLite's integers hold.
-MAX_POPULATION = 2**20  # perturbations per ES step (the paper's: 512)
+# The range of every whole-number setting: within what the arrays, the workers' jobs and
+# SQLite's integers hold.
 MAX_COUNT = 2**31 - 1
-COUNTS = (
-    "capacity",
-    "max_children",
-    "max_admitted",
-    "mutate_interval",
-    "transfer_interval",
-    "novelty_k",
-    "pairs_per_job",
-    "snapshot_interval",
-)
+WHOLE_RANGES = {
+    "seed": (0, 2**64 - 1),
+    "noise_seed": (0, 2**64 - 1),  # the noise table's seeds
+    "population": (2, 2**20),  # perturbations per ES step (the paper's: 512)
+    "max_steps": (1, MAX_STEPS_LIMIT),  # the most a worker accepts in a job
+    "capacity": (1, MAX_COUNT),
+    "max_children": (0, MAX_COUNT),
+    "max_admitted": (1, MAX_COUNT),
+    "mutate_interval": (1, MAX_COUNT),
+    "transfer_interval": (1, MAX_COUNT),
+    "novelty_k": (1, MAX_COUNT),
+    "pairs_per_job": (1, MAX_COUNT),
+    "snapshot_interval": (1, MAX_COUNT),
+}
 
 
 class ConfigError(ValueError):
@@ -93,38 +97,16 @@ class PoetConfig:
         self._check_ranges()
 
     def _check_ranges(self) -> None:
-        positive = (
-            "population",
-            "max_steps",
-            "capacity",
-            "max_admitted",
-            "mutate_interval",
-            "transfer_interval",
-            "novelty_k",
-            "pairs_per_job",
-            "snapshot_interval",
-            "learning_rate",
-            "sigma",
-        )
-        for name in positive:
+        for name, (low, high) in WHOLE_RANGES.items():
+            if not low <= getattr(self, name) <= high:
+                raise ConfigError(
+                    f"{_flag(name)}: must be in [{low:,}, {high:,}], got {getattr(self, name):,}"
+                )
+        for name in ("learning_rate", "sigma"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"{_flag(name)}: must be > 0, got {getattr(self, name)!r}")
         if self.population % 2:
             raise ConfigError(f"--population: must be even (mirrored pairs), got {self.population}")
-        if self.max_children < 0:
-            raise ConfigError(f"--max-children: must not be negative, got {self.max_children}")
-        for name in ("seed", "noise_seed"):
-            if not 0 <= getattr(self, name) < 2**64:
-                raise ConfigError(f"{_flag(name)}: must be in [0, 2**64), got {getattr(self, name)}")
-        if self.max_steps > MAX_STEPS_LIMIT:  # the most a worker accepts in a job
-            raise ConfigError(f"--max-steps: at most {MAX_STEPS_LIMIT:,}, got {self.max_steps:,}")
-        if self.population > MAX_POPULATION:
-            raise ConfigError(f"--population: at most {MAX_POPULATION:,}, got {self.population:,}")
-        for name in COUNTS:
-            if getattr(self, name) > MAX_COUNT:
-                raise ConfigError(
-                    f"{_flag(name)}: at most {MAX_COUNT:,} (2**31 - 1), got {getattr(self, name):,}"
-                )
         if self.mc_lower > self.mc_upper:
             raise ConfigError(f"--mc-lower {self.mc_lower} is above --mc-upper {self.mc_upper}")
         for name in ("learning_rate_decay", "sigma_decay"):

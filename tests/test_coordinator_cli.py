@@ -65,12 +65,15 @@ def test_flags_override_toml_override_preset(tmp_path: Path) -> None:
         ({"sigma_decay": 1.5}, "--sigma-decay"),
         ({"population": "many"}, "--population: expected int"),
         ({"mutated_types": "most"}, "--mutated-types: must be one of some, all, got 'most'"),
-        ({"population": 2**21}, "--population: at most 1,048,576, got 2,097,152"),
-        ({"max_steps": 100_001}, "--max-steps: at most 100,000, got 100,001"),
-        ({"capacity": 2**31}, "--capacity: at most 2,147,483,647"),
-        ({"noise_seed": 2**64}, re.escape("--noise-seed: must be in [0, 2**64), got 18446744073709551616")),
-        ({"seed": -1}, re.escape("--seed: must be in [0, 2**64), got -1")),
-        ({"max_children": -1}, "--max-children: must not be negative, got -1"),
+        ({"population": 2**21}, re.escape("--population: must be in [2, 1,048,576], got 2,097,152")),
+        ({"max_steps": 100_001}, re.escape("--max-steps: must be in [1, 100,000], got 100,001")),
+        ({"capacity": 2**31}, re.escape("--capacity: must be in [1, 2,147,483,647]")),
+        (
+            {"noise_seed": 2**64},
+            re.escape("--noise-seed: must be in [0, 18,446,744,073,709,551,615], got 18,446,"),
+        ),
+        ({"seed": -1}, re.escape("--seed: must be in [0, 18,446,744,073,709,551,615], got -1")),
+        ({"max_children": -1}, re.escape("--max-children: must be in [0, 2,147,483,647], got -1")),
     ],
 )
 def test_bad_settings_name_the_flag(settings: dict, message: str) -> None:
@@ -121,7 +124,10 @@ def test_taken_endpoint_exits_before_touching_the_database(tmp_path: Path) -> No
         (["--listen", "tcp/127.0.0.1:7447", "--namespace", "a b"], "namespace"),
         (["--listen", "tcp/127.0.0.1:7447", "--population", "9"], "--population: must be even"),
         (["--listen", "tcp/127.0.0.1:7447", "--mutated-types", "every"], "--mutated-types: must be one of"),
-        (["--listen", "tcp/127.0.0.1:7447", "--population", str(10**23)], "--population: at most"),
+        (
+            ["--listen", "tcp/127.0.0.1:7447", "--population", str(10**23)],
+            "--population: must be in [2, 1,048,576]",
+        ),
         (["--listen", "tcp/127.0.0.1:7447", "--noise-seed", str(2**64)], "--noise-seed: must be in"),
         (["--listen", "tcp/127.0.0.1:7447", "--metrics-dir", ""], "--metrics-dir: an empty path"),
         (["--listen", "tcp/127.0.0.1:7447", "--cache-dir", ""], "--cache-dir: an empty path"),

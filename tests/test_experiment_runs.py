@@ -343,7 +343,7 @@ def test_a_poet_run_given_as_the_experiments_database_is_refused_untouched(
                 "--population",
                 "1" + "0" * 23,
             ],
-            "--population: at most 1,048,576",
+            "--population: must be in [2, 1,048,576]",
         ),
         (
             ["--experiment", "es-alone", "--target-encoding", "[" * 100_000, "--target-seed", "3"],
