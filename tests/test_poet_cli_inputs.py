@@ -345,7 +345,9 @@ def unprivileged(tmp_path: Path) -> Iterator[Callable[..., subprocess.CompletedP
     prefix, opened = [], []
     if os.geteuid() == 0:
         prefix = NOBODY
-        for folder in tmp_path.parents:  # pytest's own are private (0700): let nobody through, not in
+        # pytest's folders are private (0700), and so may be those of the virtual environment
+        # (CI makes it with mktemp -d): let nobody through them, not in
+        for folder in dict.fromkeys([*tmp_path.parents, *Path(sys.prefix).parents]):
             mode = folder.stat().st_mode
             if not mode & stat.S_IXOTH:
                 opened.append((folder, stat.S_IMODE(mode)))

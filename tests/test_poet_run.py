@@ -13,6 +13,7 @@ from small_run import ITERATIONS, coordinator, finish, finish_failing
 
 from coordinator.status import status
 from coordinator.storage import STATE_TABLES, RunStore
+from coordinator.storage.store import STATE_ROWS
 
 
 def test_small_run_goes_through_every_part_of_poet(full_run: tuple[Path, str]) -> None:
@@ -111,9 +112,8 @@ def _differing_tables(a: Path, b: Path) -> list[str]:
     try:
         differing = []
         for table, order in STATE_TABLES.items():
-            rows = [
-                list(store.db.execute(f"SELECT * FROM {table} ORDER BY {order}")) for store in (first, second)
-            ]
+            query = f"SELECT * FROM {table} WHERE {STATE_ROWS.get(table, '1')} ORDER BY {order}"
+            rows = [list(store.db.execute(query)) for store in (first, second)]
             if rows[0] != rows[1]:
                 pairs = [(x, y) for x, y in zip(*rows) if x != y]
                 differing.append((table, len(rows[0]), len(rows[1]), str(pairs[:1])[:300]))
