@@ -108,12 +108,11 @@ def _check_earlier_backup(store: RunStore, out: Path) -> None:
     that the run does not hold)."""
     if not out.is_file():
         raise StoreError(f"{out}: exists and is not a file: {REFUSED}")
-    ours = _history(store.db.conn)
     try:  # immutable: no -shm or -journal made beside it (none is there: see backup)
         copy = sqlite3.connect(out.resolve().as_uri() + "?mode=ro&immutable=1", uri=True)
         try:
             magic = copy.execute("SELECT value FROM meta WHERE key = 'magic'").fetchone()
-            reason = "not a POET run database" if magic != (MAGIC,) else _not_earlier(ours, _history(copy))
+            reason = "not a POET run database" if magic != (MAGIC,) else _not_earlier(store.db.conn, copy)
         finally:
             copy.close()
     except sqlite3.Error as error:
@@ -122,36 +121,33 @@ def _check_earlier_backup(store: RunStore, out: Path) -> None:
         raise StoreError(f"{out}: exists and is not an earlier backup of this run ({reason}): {REFUSED}")
 
 
-@dataclass(frozen=True)
-class History:
-    """What tells whose run a database is: its run id (runs made before it have none), its
-    iteration log (iteration, finishing time, seconds) and its iteration counter."""
-
-    run_id: str | None
-    log: dict[int, tuple]
-    iteration: int | None
-
-
-def _history(conn: sqlite3.Connection) -> History:
-    run_id = conn.execute("SELECT value FROM meta WHERE key = 'run_id'").fetchone()
-    logged = conn.execute("SELECT iteration, finished_at, seconds FROM iteration_log ORDER BY iteration")
-    state = conn.execute("SELECT iteration FROM state WHERE id = 0").fetchone()
-    return History(
-        None if run_id is None else run_id[0],
-        {row[0]: tuple(row) for row in logged},
-        None if state is None else state[0],
-    )
-
-
-def _not_earlier(ours: History, theirs: History) -> str | None:
-    """Why the run database with history ``theirs`` is not an earlier copy of the run (None: it is one)."""
-    if ours.run_id is not None and theirs.run_id is not None:
-        if ours.run_id != theirs.run_id:
+def _not_earlier(ours: sqlite3.Connection, theirs: sqlite3.Connection) -> str | None:
+    """Why the run database ``theirs`` is not an earlier copy of the run ``ours`` (None: it is one).
+    The iteration logs are read only for runs made before run ids."""
+    (our_id, our_iteration), (their_id, their_iteration) = _identity(ours), _identity(theirs)
+    if our_id is not None and their_id is not None:
+        if our_id != their_id:
             return "it is another run's"
-    elif not theirs.log:
-        return "it is older than run ids and has no iteration logged that would tell whose run it is"
-    elif any(ours.log.get(iteration) != row for iteration, row in theirs.log.items()):
-        return "it is older than run ids and its iteration log is another run's, or it went on by itself"
-    if theirs.iteration is not None and (ours.iteration is None or theirs.iteration > ours.iteration):
-        return f"it holds iterations up to {theirs.iteration}, later than the run's"
+    else:
+        their_log = _log(theirs)
+        if not their_log:
+            return "it is older than run ids and has no iteration logged that would tell whose run it is"
+        our_log = _log(ours)
+        if any(our_log.get(iteration) != row for iteration, row in their_log.items()):
+            return "it is older than run ids and its iteration log is another run's, or it went on by itself"
+    if their_iteration is not None and (our_iteration is None or their_iteration > our_iteration):
+        return f"it holds iterations up to {their_iteration}, later than the run's"
     return None
+
+
+def _identity(conn: sqlite3.Connection) -> tuple[str | None, int | None]:
+    """A run database's run id (None for runs made before ids) and its iteration counter."""
+    run_id = conn.execute("SELECT value FROM meta WHERE key = 'run_id'").fetchone()
+    state = conn.execute("SELECT iteration FROM state WHERE id = 0").fetchone()
+    return None if run_id is None else run_id[0], None if state is None else state[0]
+
+
+def _log(conn: sqlite3.Connection) -> dict[int, tuple]:
+    """Its iteration log: (iteration, finishing time, seconds) by iteration."""
+    rows = conn.execute("SELECT iteration, finished_at, seconds FROM iteration_log ORDER BY iteration")
+    return {row[0]: tuple(row) for row in rows}
