@@ -1,7 +1,7 @@
 """``poet eval``: an agent's scores on a named test suite over N seeds, as a table and a CSV file.
 
 Every test (``analysis.suites``) is run at seeds 0 .. N-1.  Obstacle courses run in
-the lockstep rollouts the workers use (``worker.rollout``), so a score here is the
+the lockstep rollouts the workers use (``worker.rollouts.rollout``), so a score here is the
 one a run would record for the same agent, course and step limit, bit for bit.
 Gymnasium's walkers run through ``gymnasium.make`` itself, with their own courses,
 time limits and rewards; their courses come from NumPy's ``Generator`` and may
@@ -32,9 +32,9 @@ from analysis.run import Agent, write_atomically
 from analysis.suites import SuiteTest, suite
 from analysis.summary import genes_text
 from protocol.encoding import SOLVED_SCORE
-from worker.env import DEFAULT_MAX_STEPS
-from worker.policy import BatchedPolicy
-from worker.rollout import rollout_rows
+from worker.environment.env import DEFAULT_MAX_STEPS
+from worker.rollouts.policy import BatchedPolicy
+from worker.rollouts.rollout import rollout_rows
 
 GYMNASIUM_FINISH_X = (
     bipedal_walker.TERRAIN_LENGTH - bipedal_walker.TERRAIN_GRASS

@@ -13,7 +13,7 @@ that iteration's ES step (or an accepted transfer) replaced by these parameters.
 a plain array, so ``np.load`` needs no pickle.  To run it:
 
     import json, gymnasium, numpy as np
-    from worker.policy import BatchedPolicy  # importing worker registers the environment
+    from worker.rollouts.policy import BatchedPolicy  # importing worker registers the environment
     agent = np.load("agent.npz")
     env = gymnasium.make("poet/ObstacleCourse-v0", encoding=json.loads(str(agent["encoding"])),
                          seed=int(agent["seed"]), max_steps=int(agent["max_steps"]))

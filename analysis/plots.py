@@ -21,8 +21,8 @@ from matplotlib.ticker import MaxNLocator
 
 from analysis.summary import EnvSummary, PairTransfer
 from protocol.encoding import MAXIMA, SOLVED_SCORE, EnvEncoding
-from worker.course import FINISH_X, TERRAIN_STEP, Course, build_course
-from worker.render import FLAG, GROUND, OBSTACLE, OBSTACLE_EDGE, SKY
+from worker.environment.render import FLAG, GROUND, OBSTACLE, OBSTACLE_EDGE, SKY
+from worker.physics.course import FINISH_X, TERRAIN_STEP, Course, build_course
 
 DPI = 100
 COURSE_PANELS = 4  # the whole course (93 m) in four rows of some 23 m: each readable, none a strip

@@ -27,8 +27,8 @@ from PIL import Image, ImageDraw
 import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
 from analysis.run import Agent
 from analysis.video import write_video
-from worker.policy import BatchedPolicy
-from worker.walker_world import FPS, VIEWPORT_H, VIEWPORT_W
+from worker.physics.walker_world import FPS, VIEWPORT_H, VIEWPORT_W
+from worker.rollouts.policy import BatchedPolicy
 
 TILE = (VIEWPORT_W // 2, VIEWPORT_H // 2)  # (width, height) of a grid's tile
 LABEL = (0, 0, 0)

@@ -36,7 +36,7 @@ from analysis.html_parts import Markup, document, escape, img, note, section, ta
 from analysis.render import Walk, render
 from analysis.run import Agent, AnalysisError, agent_from_run, read_run
 from analysis.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
-from coordinator.environments import DIFFICULTY_CLASSES
+from coordinator.algorithm.environments import DIFFICULTY_CLASSES
 from protocol.encoding import SOLVED_SCORE
 
 WALK_EVERY = 4  # a walk's frames: one every 4 steps (12.5 a second of the walker's 50)

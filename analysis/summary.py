@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from coordinator.environments import DIFFICULTY_CLASSES, difficulty, difficulty_class
+from coordinator.algorithm.environments import DIFFICULTY_CLASSES, difficulty, difficulty_class
 from coordinator.status import LIVE_WITHIN_S
 from coordinator.storage import RunStore
 from protocol.encoding import SOLVED_SCORE, EnvEncoding

@@ -28,7 +28,7 @@ import numpy as np
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_sessions
 from benchmarks.tls_files import make_certificates
-from coordinator.job_plan import JobPlan
+from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT

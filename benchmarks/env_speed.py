@@ -42,8 +42,8 @@ import numpy as np
 import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker.policy import BatchedPolicy
-from worker.rollout import LOCKSTEP_WIDTH, rollout_batch
+from worker.rollouts.policy import BatchedPolicy
+from worker.rollouts.rollout import LOCKSTEP_WIDTH, rollout_batch
 
 HARDCORE_LIKE = EnvEncoding.from_dict(
     {"roughness": 1.0, "stump_height": [1.0, 2.0], "gap_width": [2.0, 3.0], "step_height": [1.0, 1.0],
@@ -101,7 +101,7 @@ def _lockstep_batch(params: np.ndarray, tally: _Tally) -> float:
 _RSS_PROBE = """
 import gymnasium as gym, worker
 from protocol.controller import initial_parameters
-from worker.policy import BatchedPolicy
+from worker.rollouts.policy import BatchedPolicy
 from benchmarks.env_speed import HARDCORE_LIKE
 env = gym.make("poet/ObstacleCourse-v0", encoding=HARDCORE_LIKE, seed=0)
 policy = BatchedPolicy(initial_parameters(0))

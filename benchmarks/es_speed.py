@@ -34,7 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-from coordinator.es import ESConfig, es_update, fresh_state
+from coordinator.algorithm.es import ESConfig, es_update, fresh_state
 from protocol.controller import initial_parameters
 from protocol.noise_table import DEFAULT_SIZE, NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom

@@ -43,14 +43,14 @@ from pathlib import Path
 
 import numpy as np
 
-import coordinator.environments as environments
-import coordinator.poet as poet_module
+import coordinator.algorithm.environments as environments
+import coordinator.algorithm.poet as poet_module
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_sessions
+from coordinator.algorithm.es import fresh_state
+from coordinator.algorithm.job_plan import JobPlan
+from coordinator.algorithm.poet import SEED_RANGE, Poet
 from coordinator.config import build_config
-from coordinator.es import fresh_state
-from coordinator.job_plan import JobPlan
-from coordinator.poet import SEED_RANGE, Poet
 from coordinator.service import RolloutService
 from coordinator.storage import Pair, RunState, RunStore
 from protocol.controller import initial_parameters
@@ -59,7 +59,7 @@ from protocol.encoding import FLAT, EnvEncoding
 from protocol.noise_table import NoiseTable
 from protocol.stable_random import StableRandom
 from protocol.transport import SessionOptions
-from worker.rollout import LOCKSTEP_WIDTH, rollout_batch
+from worker.rollouts.rollout import LOCKSTEP_WIDTH, rollout_batch
 
 PAIRS = 20
 PAPER_ITERATIONS = 25_200

@@ -1,7 +1,7 @@
 """Efficiency of the distributed service: 2 workers against 2x one process alone.
 
 Prints one JSON line.  The same mirrored jobs (Hardcore-like course, fresh controllers,
-4 pairs per job) run (a) in this process through ``worker.jobs.run_jobs`` with no
+4 pairs per job) run (a) in this process through ``worker.rollouts.jobs.run_jobs`` with no
 network, and (b) through a coordinator (``RolloutService``) with one ``poet-worker``
 program of 2 processes, connected in each of these ways, one after the other:
 
@@ -44,7 +44,7 @@ import numpy as np
 from benchmarks.env_speed import HARDCORE_LIKE
 from benchmarks.loopback import free_endpoint
 from benchmarks.tls_files import make_certificates
-from coordinator.job_plan import JobPlan
+from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
 from coordinator.service.local_workers import LocalWorkers
 from protocol.controller import initial_parameters
@@ -53,7 +53,7 @@ from protocol.messages import EnvSpec, Job, params_hash
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
 from protocol.transport import SessionOptions, TlsFiles
-from worker.jobs import ParamsCache, run_jobs
+from worker.rollouts.jobs import ParamsCache, run_jobs
 
 PAIRS_PER_JOB = 4
 WORKERS = 2

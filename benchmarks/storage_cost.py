@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
+from coordinator.algorithm.es import PARAMETER_COUNT
+from coordinator.algorithm.poet import initial_state
 from coordinator.config import build_config
-from coordinator.es import PARAMETER_COUNT
-from coordinator.poet import initial_state
 from coordinator.storage import IterationRecord, RunStore
 from coordinator.storage.backup import backup
 from coordinator.storage.integrity import checksum, quick_check, verify_checksums

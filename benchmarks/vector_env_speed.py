@@ -26,7 +26,7 @@ from gymnasium.vector import SyncVectorEnv, VectorEnv
 import worker
 from benchmarks.env_speed import HARDCORE_LIKE, MAX_STEPS
 from protocol.controller import initial_parameters
-from worker.policy import BatchedPolicy
+from worker.rollouts.policy import BatchedPolicy
 
 ROUNDS = 4
 

@@ -23,8 +23,8 @@ from pathlib import Path
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_standin
+from coordinator.algorithm.poet import Poet
 from coordinator.config import build_config
-from coordinator.poet import Poet
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
 from coordinator.storage import RunStore
 from protocol.credentials import new_secret

@@ -30,7 +30,7 @@ import numpy as np
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_sessions
-from coordinator.job_plan import JobPlan
+from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT

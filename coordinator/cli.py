@@ -22,6 +22,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from coordinator import arguments
+from coordinator.algorithm.poet import Poet
 from coordinator.config import (
     PRESETS,
     ConfigError,
@@ -35,7 +36,6 @@ from coordinator.experiments.cli import ExperimentLaunch
 from coordinator.experiments.cli import add_arguments as add_experiment_arguments
 from coordinator.launch import announce, keep_bans, local_workers, start, stop_on_sigterm
 from coordinator.metrics import LiveMetrics, MetricsError
-from coordinator.poet import Poet
 from coordinator.progress import Progress
 from coordinator.security import SecretSource, security_summary
 from coordinator.service import (

@@ -19,8 +19,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from coordinator.environments import MUTATED_TYPES, parse_obstacles
-from coordinator.es import ESConfig
+from coordinator.algorithm.environments import MUTATED_TYPES, parse_obstacles
+from coordinator.algorithm.es import ESConfig
 from protocol.messages import MAX_STEPS_LIMIT
 from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 

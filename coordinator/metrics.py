@@ -32,7 +32,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from coordinator.environments import CHILD_FATES
+from coordinator.algorithm.environments import CHILD_FATES
 from coordinator.storage import RunStore
 from protocol.encoding import SOLVED_SCORE
 

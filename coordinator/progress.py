@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import TextIO
 
-from coordinator.poet import IterationSummary
+from coordinator.algorithm.poet import IterationSummary
 from coordinator.service import RolloutService
 
 _UP = "\x1b[{}F"  # to the start of the line that many rows up

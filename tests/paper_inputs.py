@@ -12,8 +12,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from analysis.summary import EnvSummary, RunSummary, TransferStats
+from coordinator.algorithm.es import fresh_state
 from coordinator.config import PoetConfig
-from coordinator.es import fresh_state
 from coordinator.experiments.store import PATH_KIND, ControlRun, Definition, ExperimentStore, PathEnv
 from coordinator.storage import WriterLock
 from protocol.controller import initial_parameters

@@ -46,9 +46,9 @@ from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
-from worker.course import build_course
-from worker.policy import BatchedPolicy
-from worker.rollout import rollout
+from worker.physics.course import build_course
+from worker.rollouts.policy import BatchedPolicy
+from worker.rollouts.rollout import rollout
 
 LIVE_AFTER_ITERATION = 3
 SMALL_RUN = [

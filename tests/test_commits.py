@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
-from coordinator.commits import MAX_LAG, MIN_LAG, PendingCommits
+from coordinator.algorithm.commits import MAX_LAG, MIN_LAG, PendingCommits
 
 
 class StubService:

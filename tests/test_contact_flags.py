@@ -10,9 +10,9 @@ import pytest
 
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker import contact_flags
-from worker.contact_flags import ContactFlags, solve_callbacks_skip_python
-from worker.rollout import rollout_batch
+from worker.physics import contact_flags
+from worker.physics.contact_flags import ContactFlags, solve_callbacks_skip_python
+from worker.rollouts.rollout import rollout_batch
 
 COURSE = EnvEncoding.from_dict(
     {"roughness": 1.0, "stump_height": [0.3, 0.8], "step_height": [0.3, 0.6], "step_number": 2}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from protocol.encoding import EnvEncoding
-from worker.course import (
+from worker.physics.course import (
     FINISH_X,
     MIN_STUMP_HEIGHT,
     PIT_DEPTH,

@@ -21,8 +21,8 @@ import pytest
 import zenoh
 
 from benchmarks.loopback import free_endpoint
-from coordinator.es import ESConfig, es_update, fresh_state
-from coordinator.job_plan import JobPlan
+from coordinator.algorithm.es import ESConfig, es_update, fresh_state
+from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService
 from protocol.controller import initial_parameters
 from protocol.credentials import SECRET_ENV_VAR, new_secret

@@ -9,8 +9,8 @@ import pytest
 import worker  # noqa: F401
 from protocol.controller import initial_parameters
 from protocol.encoding import EncodingError, EnvEncoding
-from worker.course import FINISH_X
-from worker.policy import BatchedPolicy
+from worker.physics.course import FINISH_X
+from worker.rollouts.policy import BatchedPolicy
 
 STUMPS = {"stump_height": [0.5, 1.0]}
 
@@ -84,7 +84,7 @@ def test_fall_ends_with_minus_100() -> None:
 def test_reaching_the_end_is_reported(monkeypatch: pytest.MonkeyPatch) -> None:
     env = gym.make("poet/ObstacleCourse-v0", seed=0).unwrapped
     env.reset()
-    monkeypatch.setattr("worker.episode.FINISH_X", 0.0)  # the finish line under the walker
+    monkeypatch.setattr("worker.environment.episode.FINISH_X", 0.0)  # the finish line under the walker
     _, _, terminated, _, info = env.step(np.zeros(4))
     assert terminated and info["reached_end"]
     assert FINISH_X > 80

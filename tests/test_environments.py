@@ -7,7 +7,7 @@ from collections import Counter
 
 import pytest
 
-from coordinator.environments import (
+from coordinator.algorithm.environments import (
     ADMITTED,
     ALL_OBSTACLES,
     CHILD_FATES,

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from coordinator.es import (
+from coordinator.algorithm.es import (
     ESConfig,
     OptimizerState,
     OptimizerStateError,

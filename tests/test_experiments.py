@@ -17,10 +17,11 @@ import numpy as np
 import pytest
 from instant_service import InstantService, RevokingOnceService
 
+from coordinator.algorithm.environments import normalized_distance
+from coordinator.algorithm.es import ESConfig, OptimizerState
+from coordinator.algorithm.job_plan import Evaluation
 from coordinator.cli import parser
 from coordinator.config import PoetConfig
-from coordinator.environments import normalized_distance
-from coordinator.es import ESConfig, OptimizerState
 from coordinator.experiments.cli import ExperimentLaunch, rule_for
 from coordinator.experiments.direct_path import DirectPath, next_path_env, raisable
 from coordinator.experiments.es_alone import EsAlone
@@ -35,7 +36,6 @@ from coordinator.experiments.store import (
     is_experiment_database,
 )
 from coordinator.experiments.target import read_run_target
-from coordinator.job_plan import Evaluation
 from coordinator.service import Ban
 from coordinator.storage import DamagedDatabase, RunStore, WriterLock, encoding_json
 from protocol.controller import PARAMETER_COUNT

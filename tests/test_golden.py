@@ -23,14 +23,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from coordinator.environments import choose_parents, mutate
-from coordinator.es import _exact_power
+from coordinator.algorithm.environments import choose_parents, mutate
+from coordinator.algorithm.es import _exact_power
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
 from protocol.noise_table import CHUNK, NoiseTable
 from protocol.stable_random import StableRandom, exact_log
-from worker.course import TERRAIN_HEIGHT, TERRAIN_STARTPAD, TERRAIN_STEP, build_course
-from worker.rollout import FINGERPRINT_COURSE, rollout
+from worker.physics.course import TERRAIN_HEIGHT, TERRAIN_STARTPAD, TERRAIN_STEP, build_course
+from worker.rollouts.rollout import FINGERPRINT_COURSE, rollout
 
 # ------------------------------------------------------------------ the random stream
 # A change here redefines every run: new PROTOCOL_VERSION.
@@ -322,7 +322,7 @@ def test_mutation_and_parent_draws() -> None:
 
 # ------------------------------------------------------------------ a course
 # A change here redefines every run's environments: new PROTOCOL_VERSION and a new version of
-# poet/ObstacleCourse (worker/env.py).
+# poet/ObstacleCourse (worker/environment/env.py).
 
 COURSE = EnvEncoding.from_dict(
     {

@@ -7,9 +7,9 @@ import pytest
 from Box2D.b2 import rayCastCallback
 
 from protocol.encoding import EnvEncoding
-from worker.env import course_and_windows
-from worker.lidar import LIDAR_RAYS, RAY_DX, RAY_DY, Lidar
-from worker.walker_world import TERRAIN_CATEGORY, WalkerWorld
+from worker.environment.env import course_and_windows
+from worker.physics.lidar import LIDAR_RAYS, RAY_DX, RAY_DY, Lidar
+from worker.physics.walker_world import TERRAIN_CATEGORY, WalkerWorld
 
 COURSE = EnvEncoding.from_dict(
     {

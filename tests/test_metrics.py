@@ -20,7 +20,7 @@ from small_run import ITERATIONS, coordinator, finish, finish_failing
 
 from analysis.run import read_run
 from coordinator import metrics as metrics_module
-from coordinator.environments import CHILD_FATES
+from coordinator.algorithm.environments import CHILD_FATES
 from coordinator.metrics import EVENT_FILES, METRICS_COLUMNS, MetricsError, check_options
 from protocol.encoding import SOLVED_SCORE
 

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from coordinator.es import ESConfig, es_update, fresh_state
+from coordinator.algorithm.es import ESConfig, es_update, fresh_state
 from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.noise_table import NoiseTable, OffsetError, draw_offsets
 from protocol.stable_random import StableRandom
-from worker import rollout as rollout_module
-from worker.perturbed import perturbed_rollouts
-from worker.rollout import rollout
+from worker.rollouts import rollout as rollout_module
+from worker.rollouts.perturbed import perturbed_rollouts
+from worker.rollouts.rollout import rollout
 
 TABLE_SIZE = 2**18
 

@@ -26,8 +26,8 @@ from poet_command import poet
 from small_run import copy_run
 
 from analysis.export import load_agent
+from coordinator.algorithm.poet import initial_state
 from coordinator.config import PoetConfig
-from coordinator.poet import initial_state
 from coordinator.storage import IterationRecord, RunStore
 
 CONFIG = PoetConfig(population=8, noise_size=2**18)

@@ -28,10 +28,10 @@ import numpy as np
 import pytest
 from instant_service import InstantService, RevokingOnceService
 
-from coordinator import environments
+from coordinator.algorithm import environments
+from coordinator.algorithm.es import OptimizerState
+from coordinator.algorithm.poet import IterationSummary, Poet, initial_state
 from coordinator.config import PoetConfig
-from coordinator.es import OptimizerState
-from coordinator.poet import IterationSummary, Poet, initial_state
 from coordinator.storage import IterationRecord, Pair, RunState
 from protocol.controller import PARAMETER_COUNT, initial_parameters
 from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding

@@ -17,9 +17,9 @@ import pytest
 from instant_service import InstantService
 
 from benchmarks.standin_worker import fake_rewards
+from coordinator.algorithm.es import es_gradient, propose
+from coordinator.algorithm.poet import Poet
 from coordinator.config import build_config
-from coordinator.es import es_gradient, propose
-from coordinator.poet import Poet
 from coordinator.storage import RunStore
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec, Job, params_hash

@@ -20,7 +20,7 @@ from types import SimpleNamespace
 import pyte
 import pytest
 
-from coordinator.poet import IterationSummary
+from coordinator.algorithm.poet import IterationSummary
 from coordinator.progress import Progress
 
 END = b"<end of test output>"

@@ -9,8 +9,8 @@ import pytest
 import worker  # noqa: F401
 from protocol.controller import PARAMETER_COUNT, ParameterError, initial_parameters
 from protocol.encoding import EnvEncoding
-from worker.policy import BatchedPolicy
-from worker.rollout import rollout, rollout_batch
+from worker.rollouts.policy import BatchedPolicy
+from worker.rollouts.rollout import rollout, rollout_batch
 
 COURSE = EnvEncoding.from_dict({"roughness": 1.0, "stump_height": [0.3, 0.8], "gap_width": [0.5, 1.0]})
 
@@ -121,7 +121,7 @@ def test_wrong_parameter_shape_and_arguments() -> None:
 
 
 def test_rollout_fingerprint_is_stable_and_reflects_the_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
-    from worker import rollout as rollout_module
+    from worker.rollouts import rollout as rollout_module
 
     first = rollout_module.rollout_fingerprint()
     assert first == rollout_module.rollout_fingerprint() and len(first) == 32

@@ -21,7 +21,7 @@ from peers import Peer, StandinPool
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.tls_files import make_certificates
-from coordinator.job_plan import JobPlan
+from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
 from protocol import keys
 from protocol.credentials import new_secret, reply_proof

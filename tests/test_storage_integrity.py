@@ -17,8 +17,8 @@ import pytest
 from analysis.cli import main as poet_main
 from analysis.run import agent_from_run
 from coordinator import cli as coordinator_cli
+from coordinator.algorithm.poet import initial_state
 from coordinator.config import PoetConfig
-from coordinator.poet import initial_state
 from coordinator.storage import SCHEMA_VERSION, DamagedDatabase, IterationRecord, RunStore, StoreError, schema
 from coordinator.storage import store as store_module
 from coordinator.storage.files import FULL_RETRY_S

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from coordinator.algorithm.es import ESConfig, fresh_state
+from coordinator.algorithm.poet import initial_state
 from coordinator.config import PoetConfig
-from coordinator.es import ESConfig, fresh_state
-from coordinator.poet import initial_state
 from coordinator.storage import IterationRecord, RunStore, StoreError
 from protocol.encoding import EnvEncoding
 

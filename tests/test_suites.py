@@ -5,7 +5,7 @@ from __future__ import annotations
 import gymnasium as gym
 
 from analysis import suites
-from coordinator.environments import difficulty_class
+from coordinator.algorithm.environments import difficulty_class
 from protocol.encoding import INTERVAL_GENES, EnvEncoding
 
 

@@ -18,8 +18,8 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv
 import worker
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker.policy import BatchedPolicy
-from worker.vector_env import ObstacleCourseVectorEnv
+from worker.environment.vector_env import ObstacleCourseVectorEnv
+from worker.rollouts.policy import BatchedPolicy
 
 ENCODINGS = [
     {"stump_height": [0.5, 1.0]},

@@ -18,8 +18,8 @@ from peers import StandinPool
 
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import fake_rewards
+from coordinator.algorithm.poet import Poet
 from coordinator.config import build_config
-from coordinator.poet import Poet
 from coordinator.service import RolloutService
 from coordinator.storage import RunStore
 from protocol.credentials import new_secret

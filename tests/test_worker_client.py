@@ -55,8 +55,8 @@ from protocol.transport import SessionOptions
 from worker import client
 from worker.cli import parse_options
 from worker.client import REFUSED_EXIT
-from worker.perturbed import perturbed_rollouts
-from worker.rollout import rollout
+from worker.rollouts.perturbed import perturbed_rollouts
+from worker.rollouts.rollout import rollout
 
 NAMESPACE = "poet/test-worker"
 NOISE_SEED, NOISE_SIZE = 0, 2**18

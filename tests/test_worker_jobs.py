@@ -9,10 +9,10 @@ from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import EnvSpec, Job, JobResult, ResultBatch, decode, encode, params_hash
 from protocol.noise_table import NoiseTable
-from worker import jobs as jobs_module
-from worker.jobs import BatchSizer, ParamsCache, run_jobs
-from worker.perturbed import perturbed_rollouts
-from worker.rollout import rollout_batch, rollout_rows
+from worker.rollouts import jobs as jobs_module
+from worker.rollouts.jobs import BatchSizer, ParamsCache, run_jobs
+from worker.rollouts.perturbed import perturbed_rollouts
+from worker.rollouts.rollout import rollout_batch, rollout_rows
 
 TABLE_SIZE = 2**18
 STEPS = 50

@@ -11,13 +11,13 @@ import pytest
 import worker  # noqa: F401
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker import world_arrays as world_arrays_module
-from worker.box2d_memory import find_layout
-from worker.course import build_course
-from worker.policy import BatchedPolicy
-from worker.rollout import rollout, rollout_batch
-from worker.walker_world import WalkerWorld
-from worker.world_arrays import BindingWorlds, MemoryWorlds, verified_layout, world_arrays
+from worker.physics import world_arrays as world_arrays_module
+from worker.physics.box2d_memory import find_layout
+from worker.physics.course import build_course
+from worker.physics.walker_world import WalkerWorld
+from worker.physics.world_arrays import BindingWorlds, MemoryWorlds, verified_layout, world_arrays
+from worker.rollouts.policy import BatchedPolicy
+from worker.rollouts.rollout import rollout, rollout_batch
 
 COURSE = EnvEncoding.from_dict(
     {"roughness": 1.0, "stump_height": [0.3, 0.8], "gap_width": [0.5, 1.0], "step_height": [0.3, 0.6],

@@ -40,13 +40,13 @@ ROOT = Path(__file__).resolve().parent.parent
 # The whole-run tests that start coordinator and worker processes are left out: too slow
 # for one run a mutant, and what they cover runs in other processes anyway.
 TARGETS: dict[str, list[str]] = {
-    "coordinator/poet.py": ["tests/test_poet_decisions.py", "tests/test_poet_loop.py"],
-    "coordinator/environments.py": [
+    "coordinator/algorithm/poet.py": ["tests/test_poet_decisions.py", "tests/test_poet_loop.py"],
+    "coordinator/algorithm/environments.py": [
         "tests/test_environments.py",
         "tests/test_golden.py",
         "tests/test_poet_decisions.py",
     ],
-    "coordinator/es.py": ["tests/test_es.py", "tests/test_golden.py", "tests/test_poet_loop.py"],
+    "coordinator/algorithm/es.py": ["tests/test_es.py", "tests/test_golden.py", "tests/test_poet_loop.py"],
     "coordinator/service/scheduler.py": ["tests/test_scheduler.py", "tests/test_es.py"],
     "protocol/messages.py": ["tests/test_messages.py", "tests/test_es.py", "tests/test_scheduler.py"],
     "protocol/stable_random.py": [

@@ -65,8 +65,8 @@ from protocol.messages import (
 from protocol.noise_table import NoiseTable, NoiseTableError
 from protocol.processes import die_with_parent, package_version
 from protocol.transport import SessionOptions, client_config, zenoh_text
-from worker.jobs import BatchSizer, ParamsCache, run_jobs
-from worker.rollout import rollout_fingerprint
+from worker.rollouts.jobs import BatchSizer, ParamsCache, run_jobs
+from worker.rollouts.rollout import rollout_fingerprint
 
 QUERY_TIMEOUT_S = 5.0
 # The coordinator answers a held work query within its long-poll hold (2 s); the

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from analysis.summary import EnvSummary, difficulty_counts
-from coordinator.environments import (
+from coordinator.algorithm.environments import (
     DIFFICULTY_CLASSES,
     DISTANCE_BETA,
     DISTANCE_MAXIMA,

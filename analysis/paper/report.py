@@ -36,7 +36,7 @@ from analysis.paper.statistics import mann_whitney, one_sample_t, spread
 from analysis.report import output_folder, write_page, writing_into
 from analysis.run import read_run
 from analysis.summary import RunSummary, difficulty_counts, genes_text, summarize
-from coordinator.environments import DIFFICULTY_CLASSES, difficulty_class
+from coordinator.algorithm.environments import DIFFICULTY_CLASSES, difficulty_class
 from protocol.encoding import SOLVED_SCORE
 
 TITLE = "POET experiments report"

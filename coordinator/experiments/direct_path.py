@@ -38,11 +38,11 @@ optimizer (initial learning rate and sigma), as a child admitted in POET does.
 
 from __future__ import annotations
 
-from coordinator.environments import GeneValue, normalized_distance, on_grid
-from coordinator.es import ESConfig, fresh_state
+from coordinator.algorithm.environments import GeneValue, normalized_distance, on_grid
+from coordinator.algorithm.es import ESConfig, fresh_state
+from coordinator.algorithm.job_plan import Evaluation
+from coordinator.algorithm.poet import SEED_RANGE
 from coordinator.experiments.store import PATH_KIND, ControlRun, PathEnv
-from coordinator.job_plan import Evaluation
-from coordinator.poet import SEED_RANGE
 from protocol.encoding import FLAT, GENE_KEYS, INITIAL_VALUES, MUTATION_STEPS, ROUGHNESS_STEP_MAX, EnvEncoding
 from protocol.messages import EnvSpec
 from protocol.stable_random import StableRandom

@@ -11,8 +11,8 @@ that every run's best and last scores cover the same number of steps.
 
 from __future__ import annotations
 
+from coordinator.algorithm.job_plan import Evaluation
 from coordinator.experiments.store import ES_ALONE_KIND, ControlRun, PathEnv
-from coordinator.job_plan import Evaluation
 from protocol.messages import EnvSpec
 from protocol.stable_random import StableRandom
 

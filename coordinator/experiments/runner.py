@@ -1,13 +1,13 @@
 """The rounds of a control experiment: every unfinished run takes one ES step, all in one round trip.
 
-Each run is a randomly initialized agent optimized by ES (``coordinator.es_step``, as a
+Each run is a randomly initialized agent optimized by ES (``coordinator.algorithm.es_step``, as a
 POET pair is) on the environment its rule says, with its own random stream: its
 initial parameters, its offsets and anything its rule draws come from that stream
 alone, so a run's outcome does not depend on how many runs share the round trips, on
 the workers, or on where the experiment was interrupted.  After the round each run's
 rule (``es_alone``, ``direct_path``) looks at the score and decides what follows; the
 round is then committed as one transaction once its results are vouched for
-(``coordinator.commits``), and a caught liar's results send the rounds back to the last
+(``coordinator.algorithm.commits``), and a caught liar's results send the rounds back to the last
 commit, as in POET's loop.
 
 The score recorded at ES step ``s`` of a run is that of the agent the step starts from
@@ -22,12 +22,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from coordinator.commits import PendingCommits
-from coordinator.es import fresh_state
-from coordinator.es_step import StepRequest, request_step, step_outcome
+from coordinator.algorithm.commits import PendingCommits
+from coordinator.algorithm.es import fresh_state
+from coordinator.algorithm.es_step import StepRequest, request_step, step_outcome
+from coordinator.algorithm.job_plan import Evaluation, JobPlan
+from coordinator.algorithm.poet import SEED_RANGE
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv, RoundRecord
-from coordinator.job_plan import Evaluation, JobPlan
-from coordinator.poet import SEED_RANGE
 from coordinator.service import ResultsRevoked, RolloutService
 from protocol.controller import initial_parameters
 from protocol.noise_table import NoiseTable

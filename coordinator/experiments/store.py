@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 import sqlite_utils
 
+from coordinator.algorithm.es import OptimizerState, OptimizerStateError
 from coordinator.config import PoetConfig
-from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
 from coordinator.storage.database import Database, marker, read_only_uri, require_file, unreadable
 from coordinator.storage.integrity import checked, checksum, quick_check

@@ -86,7 +86,7 @@ _SHUFFLE = SystemRandom()  # batch orders no worker can predict
 
 POLL_HOLD_S = 2.0  # a held work request is answered (empty) after this; workers wait longer
 DEFAULT_LEASE_S = 60.0
-# A worker takes about 5 s of jobs at a time (worker.jobs.BatchSizer) and its results count
+# A worker takes about 5 s of jobs at a time (worker.rollouts.jobs.BatchSizer) and its results count
 # only while it holds their leases: a shorter lease would run out under every batch, and the
 # jobs would be handed out again and again with no result ever counting.
 MIN_LEASE_S = 10.0

@@ -25,7 +25,7 @@ from protocol.messages import Job, JobResult
 
 MAX_FAILURES = 3
 TAIL_FACTOR = 2  # factoring: a request takes at most 1/(2 x workers) of the unassigned rollouts
-MIN_SHARE_ROLLOUTS = 64  # ... but never fewer than a full lockstep batch (worker.rollout.LOCKSTEP_WIDTH)
+MIN_SHARE_ROLLOUTS = 64  # ... but never fewer than a full lockstep batch (rollout.LOCKSTEP_WIDTH)
 
 
 @dataclass

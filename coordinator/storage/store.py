@@ -31,8 +31,8 @@ from typing import Any
 import numpy as np
 import sqlite_utils
 
+from coordinator.algorithm.es import OptimizerState, OptimizerStateError
 from coordinator.config import PoetConfig
-from coordinator.es import OptimizerState, OptimizerStateError
 from coordinator.storage.database import Database, read_only_uri, require_file, unreadable
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import FileState, WriterLock, file_state

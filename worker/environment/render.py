@@ -9,8 +9,8 @@ import os
 
 import numpy as np
 
-from worker.course import FINISH_X, SCALE, TERRAIN_STEP, Course
-from worker.walker_world import VIEWPORT_H, VIEWPORT_W, WalkerWorld
+from worker.physics.course import FINISH_X, SCALE, TERRAIN_STEP, Course
+from worker.physics.walker_world import VIEWPORT_H, VIEWPORT_W, WalkerWorld
 
 os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
 import pygame  # noqa: E402  (the prompt must be hidden before the import)
@@ -71,7 +71,7 @@ class CourseRenderer:
                                                    (x + 25 / SCALE, y + 45 / SCALE)]))
 
     def _draw_lidar(self, surface, screen, world: WalkerWorld, lidar: np.ndarray) -> None:
-        from worker.lidar import RAY_DX, RAY_DY
+        from worker.physics.lidar import RAY_DX, RAY_DY
 
         x, y = world.hull.position.x, world.hull.position.y
         for dx, dy, fraction in zip(RAY_DX, RAY_DY, lidar):

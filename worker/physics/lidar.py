@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from worker.course import SCALE, TERRAIN_STEP, Course
+from worker.physics.course import SCALE, TERRAIN_STEP, Course
 
 LIDAR_RANGE = 160 / SCALE
 LIDAR_RAYS = 10

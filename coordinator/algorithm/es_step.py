@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coordinator.es import ESConfig, OptimizerState, UpdateResult, es_update
-from coordinator.job_plan import Evaluation, JobPlan
+from coordinator.algorithm.es import ESConfig, OptimizerState, UpdateResult, es_update
+from coordinator.algorithm.job_plan import Evaluation, JobPlan
 from protocol.messages import EnvSpec
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom

@@ -1,6 +1,6 @@
 """One walker's episode on one course: physics step, observation and reward.
 
-The gymnasium environment's episode; ``worker.lockstep`` computes the same episodes
+The gymnasium environment's episode; ``worker.environment.walker_rows`` computes the same episodes
 for many walkers at once, as arrays, from the same shaping and constants (tests
 compare the two bit for bit).  The reward is the paper's: 130 * dx (in 1/SCALE
 units) - 5 * d|hull angle| - 0.00035 * applied torque, -100 on a fall (the hull
@@ -11,8 +11,8 @@ at the far end of the course.
 from __future__ import annotations
 
 from protocol.encoding import SOLVED_SCORE
-from worker.course import FINISH_X, SCALE, Course
-from worker.walker_world import MOTORS_TORQUE, Action, WalkerWorld
+from worker.physics.course import FINISH_X, SCALE, Course
+from worker.physics.walker_world import MOTORS_TORQUE, Action, WalkerWorld
 
 FALL_REWARD = -100.0
 TORQUE_COST = 0.00035 * MOTORS_TORQUE
@@ -21,7 +21,7 @@ TORQUE_COST = 0.00035 * MOTORS_TORQUE
 def shaping(x: float, hull_angle: float) -> float:
     """Progress minus hull tilt; the reward is its change (gymnasium's shaping).
 
-    For floats or float64 arrays alike (``worker.lockstep`` passes arrays).
+    For floats or float64 arrays alike (``worker.environment.walker_rows`` passes arrays).
     """
     return 130.0 * x / SCALE - 5.0 * abs(hull_angle)
 

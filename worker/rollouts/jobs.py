@@ -23,8 +23,8 @@ import numpy as np
 
 from protocol.messages import Job, JobFailure, JobResult
 from protocol.noise_table import NoiseTable
-from worker.perturbed import mirrored_params
-from worker.rollout import rollout_rows
+from worker.rollouts.perturbed import mirrored_params
+from worker.rollouts.rollout import rollout_rows
 
 PARAMS_CACHE_SIZE = 64
 Fetch = Callable[[str], np.ndarray]

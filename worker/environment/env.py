@@ -17,10 +17,10 @@ import numpy as np
 from gymnasium import spaces
 
 from protocol.encoding import EnvEncoding
-from worker.course import Course, TerrainShape, build_course
-from worker.episode import Episode
-from worker.lidar import CourseWindows, Lidar
-from worker.walker_world import FPS
+from worker.environment.episode import Episode
+from worker.physics.course import Course, TerrainShape, build_course
+from worker.physics.lidar import CourseWindows, Lidar
+from worker.physics.walker_world import FPS
 
 DEFAULT_MAX_STEPS = 2000
 
@@ -150,7 +150,7 @@ class ObstacleCourseEnv(gym.Env):
         if self.render_mode != "rgb_array" or self.episode is None:
             return None
         if self._renderer is None:
-            from worker.render import CourseRenderer
+            from worker.environment.render import CourseRenderer
 
             self._renderer = CourseRenderer(self.course)
         return self._renderer.frame(self.episode.world, self._last_lidar)

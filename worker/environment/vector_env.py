@@ -5,7 +5,7 @@
 
 ``SyncVectorEnv`` steps K environments one after the other, each with its own Python
 calls per step.  This one steps them as the worker's lockstep does
-(``worker.lockstep.WalkerRows``): one batched motor write, state read and lidar cast
+(``worker.environment.walker_rows.WalkerRows``): one batched motor write, state read and lidar cast
 for all K walkers, each still in its own Box2D world.  Every row computes exactly the
 single environment's episode (the same operations in the same order), so the results
 equal ``SyncVectorEnv``'s of the same environments bit for bit, observations, rewards,
@@ -28,9 +28,15 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from protocol.encoding import SOLVED_SCORE, EnvEncoding
-from worker.env import DEFAULT_MAX_STEPS, action_space, check_max_steps, check_seed, observation_space
-from worker.lockstep import EnvId, WalkerRows, outcome, shaping
-from worker.walker_world import FPS
+from worker.environment.env import (
+    DEFAULT_MAX_STEPS,
+    action_space,
+    check_max_steps,
+    check_seed,
+    observation_space,
+)
+from worker.environment.walker_rows import EnvId, WalkerRows, outcome, shaping
+from worker.physics.walker_world import FPS
 
 _INFO_TYPES = {"score": np.float64, "steps": np.int64, "reached_end": np.bool_, "solved": np.bool_}
 
@@ -252,7 +258,7 @@ class ObstacleCourseVectorEnv(VectorEnv):
         """Each row's frame (400, 600, 3), as the single environment draws it (render_mode "rgb_array")."""
         if self.render_mode != "rgb_array" or self._rows is None:
             return None
-        from worker.render import CourseRenderer
+        from worker.environment.render import CourseRenderer
 
         frames = []
         for row, world in enumerate(self._rows.worlds.worlds):

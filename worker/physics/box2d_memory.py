@@ -3,7 +3,7 @@
 A lockstep reads 14 numbers from each of its walkers and sets 8 every step.  Through
 the binding that is 22 calls per walker (~3 us of a ~60 us walker-step); straight from
 the objects' memory it is one NumPy gather and one scatter for all of them
-(``worker.world_arrays``).  That needs the byte offsets of the fields inside
+(``worker.physics.world_arrays``).  That needs the byte offsets of the fields inside
 ``b2Body`` and ``b2RevoluteJoint``, which depend on the Box2D build.  So they are
 found here: a probe walker is stepped with changing motor commands, and after every
 step each value the binding reports is looked for among its object's 32-bit words.  A
@@ -22,8 +22,8 @@ import Box2D
 import numpy as np
 
 from protocol.encoding import EnvEncoding
-from worker.course import build_course
-from worker.walker_world import WalkerWorld
+from worker.physics.course import build_course
+from worker.physics.walker_world import WalkerWorld
 
 # Bytes searched from the start of each object: more than the fields' offsets and less
 # than the objects' sizes in the 32- and 64-bit builds of Box2D 2.3.

@@ -1,6 +1,6 @@
 """Rollouts: controller parameters on an environment -> total reward, steps, reached end.
 
-``rollout_batch`` steps K walkers in lockstep (``worker.lockstep``), each with its
+``rollout_batch`` steps K walkers in lockstep (``worker.rollouts.lockstep``), each with its
 own parameters and course: one batched controller forward pass, state read and
 lidar cast per step serve all K, so the Python cost per walker shrinks while Box2D's
 physics (one world per walker) stays untouched.  A rollout's result does not depend on the batch it
@@ -17,9 +17,10 @@ import numpy as np
 
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
-from worker.env import DEFAULT_MAX_STEPS, check_max_steps, check_seed
-from worker.lockstep import EnvId, Lockstep
-from worker.policy import BatchedPolicy
+from worker.environment.env import DEFAULT_MAX_STEPS, check_max_steps, check_seed
+from worker.environment.walker_rows import EnvId
+from worker.rollouts.lockstep import Lockstep
+from worker.rollouts.policy import BatchedPolicy
 
 # Walkers stepped together: wide enough to amortize the batched lidar and controller,
 # small enough that one episode's end does not leave most of the batch idle.

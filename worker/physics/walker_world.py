@@ -7,7 +7,7 @@ published BipedalWalker results.  What is different is only what surrounds the
 physics: a fresh world per episode (so that every reset of an environment replays the
 same episode), the terrain as one static body, lean state reads, no per-step
 ray-cast callbacks (the lidar is computed from the static course geometry, see
-``worker.lidar``) and no solver callbacks into Python (see ``worker.contact_flags``).
+``worker.physics.lidar``) and no solver callbacks into Python (see ``worker.physics.contact_flags``).
 """
 
 from __future__ import annotations
@@ -20,8 +20,8 @@ import numpy as np
 from Box2D import _Box2D
 from Box2D.b2 import edgeShape, fixtureDef, polygonShape, revoluteJointDef
 
-from worker.contact_flags import HULL_FLAG, HULL_TAG, ContactFlags
-from worker.course import SCALE, TERRAIN_HEIGHT, TERRAIN_STARTPAD, TERRAIN_STEP, Course
+from worker.physics.contact_flags import HULL_FLAG, HULL_TAG, ContactFlags
+from worker.physics.course import SCALE, TERRAIN_HEIGHT, TERRAIN_STARTPAD, TERRAIN_STEP, Course
 
 FPS = 50
 VIEWPORT_W, VIEWPORT_H = 600, 400
@@ -200,7 +200,7 @@ class WalkerWorld:
         )
 
     def wake(self) -> None:
-        """Wake the walker's bodies, as setting a motor does (see ``worker.world_arrays``)."""
+        """Wake the walker's bodies, as setting a motor does (see ``worker.physics.world_arrays``)."""
         for body in (self.hull, *self.legs):
             body.awake = True
 
@@ -208,7 +208,7 @@ class WalkerWorld:
         """Set the motors from actions in [-1, 1] and advance the physics one step.
 
         Returns the summed |action| (for the torque cost), the hull position and the 14
-        non-lidar observations in gymnasium's order.  ``worker.lockstep`` computes the
+        non-lidar observations in gymnasium's order.  ``worker.environment.walker_rows`` computes the
         same for many walkers at once, as arrays.
         """
         a0, a1, a2, a3 = action

@@ -4,7 +4,7 @@ Two ways to do it, with the same results bit for bit:
 
 * ``MemoryWorlds`` reads the bodies' state and writes the joints' motors straight in
   the C++ objects' memory, with one NumPy gather and one scatter for all worlds, at
-  the offsets ``worker.box2d_memory`` found.  It computes the joints' angles and
+  the offsets ``worker.physics.box2d_memory`` found.  It computes the joints' angles and
   speeds from their bodies as Box2D's getters do (in float32: bodyB's minus bodyA's,
   minus the reference angle).  Setting a motor through Box2D also wakes the walker's
   bodies; a raw write does not.  A walker's bodies are one island (joined), which
@@ -28,9 +28,9 @@ import Box2D
 import numpy as np
 
 from protocol.encoding import EnvEncoding
-from worker.box2d_memory import Layout, address, find_layout, memory_view, probe_actions
-from worker.course import build_course
-from worker.walker_world import POSITION_ITERATIONS, TIME_STEP, VELOCITY_ITERATIONS, WalkerWorld
+from worker.physics.box2d_memory import Layout, address, find_layout, memory_view, probe_actions
+from worker.physics.course import build_course
+from worker.physics.walker_world import POSITION_ITERATIONS, TIME_STEP, VELOCITY_ITERATIONS, WalkerWorld
 
 # Columns of the (n, 14) float32 arrays ``step`` returns (see ``WalkerWorld.observe``):
 # the hull's six numbers, then the joints' angles and speeds.

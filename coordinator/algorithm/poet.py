@@ -27,7 +27,7 @@ Each phase submits all of its rollouts at once, so workers stay busy across pair
 Every random draw comes from one seeded generator in a fixed order and every rollout
 is deterministic, so a run's outcome depends only on its config; the state after each
 iteration is committed in one transaction (once verification vouches for its results,
-``coordinator.commits``), so a killed run resumes exactly, and a run whose lying
+``coordinator.algorithm.commits``), so a killed run resumes exactly, and a run whose lying
 worker was caught goes back to its last commit and ends as an honest run would.
 """
 
@@ -40,12 +40,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from coordinator import environments
-from coordinator.commits import PendingCommits
+from coordinator.algorithm import environments
+from coordinator.algorithm.commits import PendingCommits
+from coordinator.algorithm.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
+from coordinator.algorithm.es_step import request_step, step_outcome
+from coordinator.algorithm.job_plan import JobPlan
 from coordinator.config import PoetConfig
-from coordinator.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
-from coordinator.es_step import request_step, step_outcome
-from coordinator.job_plan import JobPlan
 from coordinator.service import ResultsRevoked, RolloutService
 from coordinator.storage import IterationRecord, Pair, RunState, RunStore, encoding_json
 from protocol.controller import initial_parameters

@@ -15,7 +15,7 @@ import numpy as np
 from protocol.controller import check_parameters
 from protocol.encoding import EnvEncoding
 from protocol.noise_table import NoiseTable
-from worker.rollout import rollout_rows
+from worker.rollouts.rollout import rollout_rows
 
 
 @dataclass(frozen=True)

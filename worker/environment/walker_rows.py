@@ -1,10 +1,11 @@
-"""K walkers stepped in lockstep, each with its own controller and course, as arrays.
+"""K walkers as rows of arrays: each its own course and world, all advanced by one call.
 
-Per step, one batched controller forward pass, one batched motor write, each world's
-Box2D step, one batched state read, one batched lidar cast and the rewards of all
-live walkers in NumPy: the Python cost per walker-step is a few operations' share,
-while every walker keeps its own world, untouched physics and row-wise arithmetic.
-An episode is the one ``worker.episode.Episode`` computes for the gymnasium
+Per step, one batched motor write, each world's Box2D step, one batched state read,
+one batched lidar cast and the rewards of all live walkers in NumPy: the Python cost
+per walker-step is a few operations' share, while every walker keeps its own world,
+untouched physics and row-wise arithmetic.  ``worker.rollouts.lockstep`` drives the
+rows with controllers, ``worker.environment.vector_env`` with a caller's actions.
+An episode is the one ``worker.environment.episode.Episode`` computes for the gymnasium
 environment, bit for bit (``tests/test_rollout.py``, ``tests/test_world_arrays.py``):
 the same operations in the same order, in float64, rounded to float32 where
 gymnasium's observation is.
@@ -18,13 +19,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.encoding import EnvEncoding
-from worker.contact_flags import HULL_FLAG, LEG_FLAGS
-from worker.course import FINISH_X
-from worker.env import course_and_windows
-from worker.episode import FALL_REWARD, TORQUE_COST, shaping
-from worker.lidar import Lidar
-from worker.policy import BatchedPolicy
-from worker.walker_world import (
+from worker.environment.env import course_and_windows
+from worker.environment.episode import FALL_REWARD, TORQUE_COST, shaping
+from worker.physics.contact_flags import HULL_FLAG, LEG_FLAGS
+from worker.physics.course import FINISH_X
+from worker.physics.lidar import Lidar
+from worker.physics.walker_world import (
     ANGULAR_VELOCITY_SCALE,
     MOTORS_TORQUE,
     SPEED_HIP,
@@ -33,7 +33,7 @@ from worker.walker_world import (
     VELOCITY_Y_SCALE,
     WalkerWorld,
 )
-from worker.world_arrays import HULL_X, HULL_Y, world_arrays
+from worker.physics.world_arrays import HULL_X, HULL_Y, world_arrays
 
 EnvId = tuple[EnvEncoding, int]
 
@@ -59,14 +59,14 @@ class Advance:
     x: np.ndarray  # hull x
     hull_angle: np.ndarray  # as observed
     magnitudes: np.ndarray  # |actions| clipped to 1 (the torque cost's)
-    flags: np.ndarray  # the contact flags after the step (``worker.contact_flags``)
+    flags: np.ndarray  # the contact flags after the step (``worker.physics.contact_flags``)
 
 
 class WalkerRows:
     """K walkers, each in its own world on its own course, driven and observed as arrays.
 
-    The physics half of a lockstep, shared by ``Lockstep`` (a policy's rollouts, rows
-    dropping out as their episodes end) and ``worker.vector_env`` (gymnasium's vector
+    The physics half of a lockstep, shared by ``worker.rollouts.lockstep.Lockstep`` (a policy's rollouts, rows
+    dropping out as their episodes end) and ``worker.environment.vector_env`` (gymnasium's vector
     API, rows restarted in place).  Every operation is row-wise, so a row's episode is
     the same whichever rows are stepped beside it.
     """
@@ -131,7 +131,7 @@ class Outcome:
 
 
 def outcome(step: Advance, prev_shaping: np.ndarray) -> Outcome:
-    """The rewards of a step from the episodes' previous shaping (``worker.episode``'s, as arrays)."""
+    """The rewards of a step from the episodes' previous shaping (``episode``'s, as arrays)."""
     now = shaping(step.x, step.hull_angle)
     magnitudes = step.magnitudes
     effort = magnitudes[:, 0] + magnitudes[:, 1] + magnitudes[:, 2] + magnitudes[:, 3]
@@ -139,45 +139,3 @@ def outcome(step: Advance, prev_shaping: np.ndarray) -> Outcome:
     fallen = (step.flags[:, HULL_FLAG] > 0) | (step.x < 0)
     reward[fallen] = FALL_REWARD
     return Outcome(reward, now, fallen, step.x > FINISH_X)
-
-
-class Lockstep:
-    """K episodes advanced together until every one has ended; then ``score`` etc. hold them.
-
-    Row k is ``policy``'s k-th controller on ``envs[k]``.
-    """
-
-    def __init__(self, policy: BatchedPolicy, envs: Sequence[EnvId], max_steps: int) -> None:
-        k = len(envs)
-        self.rows = WalkerRows(envs)
-        self.max_steps = max_steps
-        self.policy = policy
-        self.live = np.arange(k)
-        self.score = np.zeros(k)
-        self.steps = np.zeros(k, dtype=np.int64)
-        self.reached_end = np.zeros(k, dtype=bool)
-        # Gymnasium's reset step: zero action, a reward baseline, nothing scored.
-        first = self.rows.advance(self.live, np.zeros((k, 4)))
-        self.observations = first.observations
-        self.prev_shaping = shaping(first.x, first.hull_angle)
-
-    def step(self) -> None:
-        """Advance every live episode by one step, score it, and drop those that ended."""
-        step = self.rows.advance(self.live, self.policy.act(self.observations))
-        result = outcome(step, self.prev_shaping)
-        self.observations, self.prev_shaping = step.observations, result.shaping
-        self.score[self.live] += result.reward
-        self.steps[self.live] += 1
-        self.reached_end[self.live] |= result.at_end
-        ended = result.fallen | result.at_end | (self.steps[self.live] >= self.max_steps)
-        if ended.any():
-            keep = np.flatnonzero(~ended)
-            self.live = self.live[keep]
-            self.observations = self.observations[keep]
-            self.prev_shaping = self.prev_shaping[keep]
-            self.policy = self.policy.rows(keep)
-
-    def run(self) -> None:
-        """Step until every episode has ended."""
-        while len(self.live):
-            self.step()
