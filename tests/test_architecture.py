@@ -60,3 +60,11 @@ def test_the_rule_sees_an_import_inside_a_function(tmp_path: Path) -> None:
     assert imported_modules(source) == {"coordinator.storage", "worker.cli"}
     assert breaks("worker.cli", FORBIDDEN["worker/rollouts"])
     assert not breaks("worker.client_side", ("worker.client",))
+
+
+@pytest.mark.parametrize("package", ["protocol", "worker", "coordinator", "analysis", "benchmarks"])
+def test_every_folder_of_modules_is_a_regular_package(package: str) -> None:
+    """A folder without ``__init__.py`` still imports (a namespace package), but unnoticed."""
+    folders = {source.parent.relative_to(ROOT) for source in (ROOT / package).rglob("*.py")}
+    bare = sorted(str(folder) for folder in folders if not (ROOT / folder / "__init__.py").is_file())
+    assert not bare, f"folders of modules without __init__.py: {bare}"
