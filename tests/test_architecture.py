@@ -1,8 +1,11 @@
 """The packages' import rules: the contract in ``protocol/`` is all that worker and coordinator share.
 
 Read from the source's syntax trees, so an import inside a function counts as much
-as one at the top of a module.  Inside ``worker/`` the rooms are layered: physics
-below the environments, those below the rollouts, and the network program on top.
+as one at the top of a module.  Each folder of modules has the list of the project's
+packages and rooms it may import (its own included); a new folder must be given one.
+Inside ``worker/`` the rooms are layered: physics below the environments, those below
+the rollouts, and the program (``client``, ``cli``) on top.  Inside ``coordinator/``
+the service knows nothing of POET, and the algorithm nothing of the experiments.
 """
 
 from __future__ import annotations
@@ -13,58 +16,107 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+PROJECT = ("protocol", "worker", "coordinator", "analysis", "benchmarks", "tests", "tools")
+CHECKED = ("protocol", "worker", "coordinator", "analysis")
+_WORKER_ROOMS = ("worker.physics", "worker.environment", "worker.rollouts")
 
-# package (a folder under the root) -> the top-level packages and rooms it may not import
-FORBIDDEN = {
-    "protocol": ("worker", "coordinator", "analysis"),
-    "worker": ("coordinator", "analysis"),
-    "coordinator": ("worker", "analysis"),
-    "worker/physics": ("worker.environment", "worker.rollouts", "worker.client", "worker.cli"),
-    "worker/environment": ("worker.rollouts", "worker.client", "worker.cli"),
-    "worker/rollouts": ("worker.client", "worker.cli"),
+# folder of modules -> what of the project its modules may import
+ALLOWED = {
+    "protocol": ("protocol",),
+    "worker": ("protocol", "worker"),
+    "worker/physics": ("protocol", *_WORKER_ROOMS[:1]),
+    "worker/environment": ("protocol", *_WORKER_ROOMS[:2]),
+    "worker/rollouts": ("protocol", *_WORKER_ROOMS),
+    "coordinator": ("protocol", "coordinator"),
+    "coordinator/service": ("protocol", "coordinator.service"),
+    # the database stores the algorithm's optimizer state and the run's config
+    "coordinator/storage": (
+        "protocol",
+        "coordinator.storage",
+        "coordinator.config",
+        "coordinator.algorithm.es",
+    ),
+    "coordinator/algorithm": (
+        "protocol",
+        "coordinator.algorithm",
+        "coordinator.config",
+        "coordinator.service",
+        "coordinator.storage",
+    ),
+    "coordinator/experiments": ("protocol", "coordinator"),
+    "analysis": ("protocol", "worker", "coordinator", "analysis"),
+    "analysis/paper": ("protocol", "worker", "coordinator", "analysis"),
 }
 
 
 def imported_modules(source: Path) -> set[str]:
-    """Every module ``source`` imports (absolute names; the project has no relative imports)."""
+    """Every name ``source`` imports, in full: ``from a import b`` gives ``a`` and ``a.b``.
+
+    ``a.b`` may be a module or a name in ``a``; either way a rule on ``a.b`` sees it,
+    so ``from worker import rollouts`` counts as importing ``worker.rollouts``.
+    """
     names: set[str] = set()
     for node in ast.walk(ast.parse(source.read_text(), filename=str(source))):
         if isinstance(node, ast.Import):
             names.update(alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
-            assert node.level == 0, f"{source}: relative import"
-            names.add(node.module or "")
+            assert node.level == 0 and node.module, f"{source}: relative import"
+            names.add(node.module)
+            names.update(f"{node.module}.{alias.name}" for alias in node.names)
     return names
 
 
-def breaks(module: str, forbidden: tuple[str, ...]) -> bool:
-    return any(module == name or module.startswith(name + ".") for name in forbidden)
+def within(module: str, prefixes: tuple[str, ...]) -> bool:
+    return any(module == prefix or module.startswith(prefix + ".") for prefix in prefixes)
 
 
-@pytest.mark.parametrize("package", sorted(FORBIDDEN))
-def test_package_imports_only_what_it_may(package: str) -> None:
-    sources = sorted((ROOT / package).rglob("*.py"))
-    assert sources, f"{package}: no modules found"
+def allowed(module: str, rule: tuple[str, ...]) -> bool:
+    """Whether a module under ``rule`` may import ``module``.
+
+    A parent package imported on the way to an allowed room (``worker`` for
+    ``from worker.physics import course``) is allowed; anything else of the project
+    must lie in one of the rule's rooms.
+    """
+    if not within(module, PROJECT):
+        return True
+    return within(module, rule) or any(room.startswith(module + ".") for room in rule)
+
+
+def folders_of_modules(package: str) -> list[str]:
+    return sorted({str(source.parent.relative_to(ROOT)) for source in (ROOT / package).rglob("*.py")})
+
+
+@pytest.mark.parametrize("folder", sorted(ALLOWED))
+def test_folder_imports_only_what_it_may(folder: str) -> None:
+    sources = sorted((ROOT / folder).glob("*.py"))
+    assert sources, f"{folder}: no modules found"
     wrong = [
         f"{source.relative_to(ROOT)} imports {module}"
         for source in sources
         for module in sorted(imported_modules(source))
-        if breaks(module, FORBIDDEN[package])
+        if not allowed(module, ALLOWED[folder])
     ]
     assert not wrong, "\n".join(wrong)
 
 
-def test_the_rule_sees_an_import_inside_a_function(tmp_path: Path) -> None:
+@pytest.mark.parametrize("package", CHECKED)
+def test_every_folder_of_modules_has_a_rule(package: str) -> None:
+    missing = [folder for folder in folders_of_modules(package) if folder not in ALLOWED]
+    assert not missing, f"give these folders their import rule in ALLOWED: {missing}"
+
+
+def test_the_rules_see_every_form_of_import(tmp_path: Path) -> None:
     source = tmp_path / "late.py"
-    source.write_text("def f():\n    from coordinator.storage import RunStore\n    import worker.cli\n")
-    assert imported_modules(source) == {"coordinator.storage", "worker.cli"}
-    assert breaks("worker.cli", FORBIDDEN["worker/rollouts"])
-    assert not breaks("worker.client_side", ("worker.client",))
+    source.write_text("import worker.cli\n\ndef f():\n    from worker import rollouts\n")
+    assert imported_modules(source) == {"worker.cli", "worker", "worker.rollouts"}
+    physics = ALLOWED["worker/physics"]
+    assert not allowed("worker.rollouts", physics) and not allowed("worker.cli", physics)
+    assert allowed("worker", physics) and allowed("numpy", physics)
+    assert not allowed("worker.physics_extra", ("worker.physics",))
 
 
-@pytest.mark.parametrize("package", ["protocol", "worker", "coordinator", "analysis", "benchmarks"])
+@pytest.mark.parametrize("package", [*CHECKED, "benchmarks"])
 def test_every_folder_of_modules_is_a_regular_package(package: str) -> None:
     """A folder without ``__init__.py`` still imports (a namespace package), but unnoticed."""
-    folders = {source.parent.relative_to(ROOT) for source in (ROOT / package).rglob("*.py")}
-    bare = sorted(str(folder) for folder in folders if not (ROOT / folder / "__init__.py").is_file())
+    bare = [folder for folder in folders_of_modules(package) if not (ROOT / folder / "__init__.py").is_file()]
     assert not bare, f"folders of modules without __init__.py: {bare}"

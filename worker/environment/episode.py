@@ -21,7 +21,7 @@ TORQUE_COST = 0.00035 * MOTORS_TORQUE
 def shaping(x: float, hull_angle: float) -> float:
     """Progress minus hull tilt; the reward is its change (gymnasium's shaping).
 
-    For floats or float64 arrays alike (``worker.environment.walker_rows`` passes arrays).
+    For floats or float64 arrays alike (the K-walker rows and the lockstep pass arrays).
     """
     return 130.0 * x / SCALE - 5.0 * abs(hull_angle)
 

@@ -35,7 +35,8 @@ from worker.environment.env import (
     check_seed,
     observation_space,
 )
-from worker.environment.walker_rows import EnvId, WalkerRows, outcome, shaping
+from worker.environment.episode import shaping
+from worker.environment.walker_rows import EnvId, WalkerRows, outcome
 from worker.physics.walker_world import FPS
 
 _INFO_TYPES = {"score": np.float64, "steps": np.int64, "reached_end": np.bool_, "solved": np.bool_}

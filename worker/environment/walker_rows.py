@@ -1,7 +1,7 @@
 """K walkers as rows of arrays: each its own course and world, all advanced by one call.
 
 Per step, one batched motor write, each world's Box2D step, one batched state read,
-one batched lidar cast and the rewards of all live walkers in NumPy: the Python cost
+one batched lidar cast and the rewards of all rows stepped, in NumPy: the Python cost
 per walker-step is a few operations' share, while every walker keeps its own world,
 untouched physics and row-wise arithmetic.  ``worker.rollouts.lockstep`` drives the
 rows with controllers, ``worker.environment.vector_env`` with a caller's actions.
@@ -65,10 +65,11 @@ class Advance:
 class WalkerRows:
     """K walkers, each in its own world on its own course, driven and observed as arrays.
 
-    The physics half of a lockstep, shared by ``worker.rollouts.lockstep.Lockstep`` (a policy's rollouts, rows
-    dropping out as their episodes end) and ``worker.environment.vector_env`` (gymnasium's vector
-    API, rows restarted in place).  Every operation is row-wise, so a row's episode is
-    the same whichever rows are stepped beside it.
+    Worlds, observations and rewards, shared by ``worker.rollouts.lockstep.Lockstep``
+    (a policy's rollouts, rows dropping out as their episodes end) and
+    ``worker.environment.vector_env`` (gymnasium's vector API, rows restarted in place).
+    Every operation is row-wise, so a row's episode is the same whichever rows are
+    stepped beside it.
     """
 
     def __init__(self, envs: Sequence[EnvId]) -> None:

@@ -47,7 +47,8 @@ class ContactFlags(contactListener):
     legs, None for everything else.  A leg's flag is set by its last Begin or End event
     (gymnasium's semantics: with two touching fixtures, the end of one clears it).  The
     flags are three floats (LEG_FLAGS, HULL_FLAG), written where they are read: a
-    lockstep passes each listener a row of one array for all its walkers.
+    lockstep passes each listener a row of one array for all its walkers
+    (``worker.environment.walker_rows``).
     """
 
     # Only called where the virtual table could not be patched (see the module's docstring):
