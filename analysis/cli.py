@@ -62,7 +62,7 @@ def _status_parser(commands) -> None:
 
 
 def _report_parser(commands) -> None:
-    from analysis import suites
+    from analysis.evaluation import suites
 
     p = commands.add_parser(
         "report",
@@ -121,7 +121,7 @@ def _agent_source(p: argparse.ArgumentParser) -> None:
 
 
 def _render_parser(commands) -> None:
-    from analysis import video
+    from analysis.video import encode
 
     p = commands.add_parser(
         "render",
@@ -129,7 +129,7 @@ def _render_parser(commands) -> None:
         description="Renders the agent of --env (its latest parameters, or its snapshot at --iteration), "
         "or an exported --agent file, walking its course, with no display; or, with --active, every "
         "active pair of the run (or every pair active at --iteration, from its snapshots) side by side "
-        f"in a grid. --out .gif needs nothing more; .mp4 needs the video extra: {video.VIDEO_EXTRA}.",
+        f"in a grid. --out .gif needs nothing more; .mp4 needs the video extra: {encode.VIDEO_EXTRA}.",
     )
     _agent_source(p)
     p.add_argument(
@@ -155,7 +155,7 @@ def _render_parser(commands) -> None:
 
 
 def _eval_parser(commands) -> None:
-    from analysis import evaluate, suites
+    from analysis.evaluation import evaluate, suites
 
     p = commands.add_parser(
         "eval",
@@ -299,8 +299,8 @@ def _refuse_duplicates(paths: list[Path]) -> None:
 
 
 def _run_report(args: argparse.Namespace) -> str:
-    from analysis import suites
-    from analysis.report import write_report
+    from analysis.evaluation import suites
+    from analysis.report.run_report import write_report
 
     suite = args.eval_suite or suites.DEFAULT_SUITE
     seeds = args.eval_seeds or 1
@@ -342,8 +342,8 @@ def _agent(args: argparse.Namespace) -> Agent:
 
 
 def _render(args: argparse.Namespace) -> str:
-    from analysis.render import render
-    from analysis.video import check_video_output
+    from analysis.video.encode import check_video_output
+    from analysis.video.render import render
 
     check_video_output(args.out)
     if args.active:
@@ -361,7 +361,7 @@ def _render(args: argparse.Namespace) -> str:
 
 
 def _render_active(args: argparse.Namespace) -> str:
-    from analysis.render import render_grid
+    from analysis.video.render import render_grid
 
     if args.db is None or args.env is not None or args.agent is not None:
         raise AnalysisError("--active: give --db (and optionally --iteration), not --env or --agent")
@@ -377,7 +377,7 @@ def _render_active(args: argparse.Namespace) -> str:
 
 
 def _eval(args: argparse.Namespace) -> str:
-    from analysis.evaluate import evaluate, format_table, write_csv
+    from analysis.evaluation.evaluate import evaluate, format_table, write_csv
 
     if args.out is not None:
         check_output(args.out, (".csv",), "an evaluation")

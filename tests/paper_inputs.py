@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis.summary import EnvSummary, RunSummary, TransferStats
+from analysis.report.summary import EnvSummary, RunSummary, TransferStats
 from coordinator.algorithm.es import fresh_state
 from coordinator.config import PoetConfig
 from coordinator.experiments.store import PATH_KIND, ControlRun, Definition, ExperimentStore, PathEnv

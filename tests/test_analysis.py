@@ -34,14 +34,15 @@ from PIL import Image, ImageSequence
 from poet_command import csv_rows, poet
 from small_run import copy_run
 
-from analysis import plots, suites
-from analysis import render as render_module
-from analysis import report as report_module
 from analysis.cli import parser
+from analysis.evaluation import suites
 from analysis.export import load_agent, loader_snippet
-from analysis.render import expected_frames
+from analysis.report import plots
+from analysis.report import run_report as report_module
+from analysis.report.summary import EnvSummary, summarize
 from analysis.run import read_run
-from analysis.summary import EnvSummary, summarize
+from analysis.video import render as render_module
+from analysis.video.render import expected_frames
 from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore

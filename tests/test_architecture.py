@@ -19,6 +19,7 @@ ROOT = Path(__file__).resolve().parent.parent
 PROJECT = ("protocol", "worker", "coordinator", "analysis", "benchmarks", "tests", "tools")
 CHECKED = ("protocol", "worker", "coordinator", "analysis")
 _WORKER_ROOMS = ("worker.physics", "worker.environment", "worker.rollouts")
+_READS_BOTH_SIDES = ("protocol", "worker", "coordinator", "analysis")  # the poet command
 
 # folder of modules -> what of the project its modules may import
 ALLOWED = {
@@ -44,8 +45,11 @@ ALLOWED = {
         "coordinator.storage",
     ),
     "coordinator/experiments": ("protocol", "coordinator"),
-    "analysis": ("protocol", "worker", "coordinator", "analysis"),
-    "analysis/paper": ("protocol", "worker", "coordinator", "analysis"),
+    "analysis": _READS_BOTH_SIDES,
+    "analysis/evaluation": _READS_BOTH_SIDES,
+    "analysis/paper": _READS_BOTH_SIDES,
+    "analysis/report": _READS_BOTH_SIDES,
+    "analysis/video": _READS_BOTH_SIDES,
 }
 
 

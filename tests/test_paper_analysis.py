@@ -35,8 +35,8 @@ from analysis.paper.coverage import (
 from analysis.paper.experiment_db import read_experiment
 from analysis.paper.report import page, reported_run
 from analysis.paper.statistics import mann_whitney, one_sample_t, spread
+from analysis.report.summary import summarize
 from analysis.run import read_run
-from analysis.summary import summarize
 from coordinator.algorithm.environments import difficulty_class, normalized_distance
 from coordinator.experiments.store import is_experiment_database
 from coordinator.storage import StoreError, is_run_database

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-from analysis import suites
+from analysis.evaluation import suites
 from coordinator.algorithm.environments import difficulty_class
 from protocol.encoding import INTERVAL_GENES, EnvEncoding
 

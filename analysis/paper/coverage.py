@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from analysis.summary import EnvSummary, difficulty_counts
+from analysis.report.summary import EnvSummary, difficulty_counts
 from coordinator.algorithm.environments import (
     DIFFICULTY_CLASSES,
     DISTANCE_BETA,

@@ -18,7 +18,7 @@ Given POET runs (``--db``, several) and experiment databases (``--experiment``, 
 
 The statistics are ``analysis.paper.statistics``'; coverage is ``analysis.paper.coverage``'.
 Every database is read read-only; the page and its PNGs are written to one folder, as
-``analysis.report`` writes one run's.
+``analysis.report.run_report`` writes one run's.
 """
 
 from __future__ import annotations
@@ -28,14 +28,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis import plots
-from analysis.html_parts import document, escape, img, note, section, table
 from analysis.paper.coverage import COVERED_CLASSES, Coverage, coverage, solved_percentages
 from analysis.paper.experiment_db import Experiment, read_experiment
 from analysis.paper.statistics import mann_whitney, one_sample_t, spread
-from analysis.report import output_folder, write_page, writing_into
+from analysis.report import plots
+from analysis.report.html_parts import document, escape, img, note, section, table
+from analysis.report.run_report import output_folder, write_page, writing_into
+from analysis.report.summary import RunSummary, difficulty_counts, genes_text, summarize
 from analysis.run import read_run
-from analysis.summary import RunSummary, difficulty_counts, genes_text, summarize
 from coordinator.algorithm.environments import DIFFICULTY_CLASSES, difficulty_class
 from protocol.encoding import SOLVED_SCORE
 

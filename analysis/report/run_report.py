@@ -11,7 +11,7 @@ Sections: run summary; score curves of every pair over the reproduction threshol
 and the minimal criterion's band; the environment tree (lifelines, parent -> child
 edges, accepted transfers, archived pairs); rose plots of the solved environments
 (paper Figure 5); the solved environments' agents walking their courses (animated
-GIFs) and their scores on an eval suite (``analysis.evaluate``); Table 2 difficulty
+GIFs) and their scores on an eval suite (``analysis.evaluation.evaluate``); Table 2 difficulty
 classes; transfer statistics (§4.3); every environment, and a picture of each whole
 course; config and throughput.
 
@@ -30,12 +30,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis import plots
-from analysis.evaluate import Evaluation, SuiteTestSummary, evaluate, write_csv
-from analysis.html_parts import Markup, document, escape, img, note, section, table
-from analysis.render import Walk, render
+from analysis.evaluation.evaluate import Evaluation, SuiteTestSummary, evaluate, write_csv
+from analysis.report import plots
+from analysis.report.html_parts import Markup, document, escape, img, note, section, table
+from analysis.report.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
 from analysis.run import Agent, AnalysisError, agent_from_run, read_run
-from analysis.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
+from analysis.video.render import Walk, render
 from coordinator.algorithm.environments import DIFFICULTY_CLASSES
 from protocol.encoding import SOLVED_SCORE
 

@@ -1,6 +1,6 @@
 """The building blocks of the report pages: escaped text, tables, images, notes and sections.
 
-Both pages (one run's, ``analysis.report``; several runs' and the experiments',
+Both pages (one run's, ``analysis.report.run_report``; several runs' and the experiments',
 ``analysis.paper.report``) are made of these, so they look alike and every piece of
 text taken from a database is HTML-escaped in one place.
 """

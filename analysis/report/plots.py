@@ -19,7 +19,7 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from matplotlib.ticker import MaxNLocator
 
-from analysis.summary import EnvSummary, PairTransfer
+from analysis.report.summary import EnvSummary, PairTransfer
 from protocol.encoding import MAXIMA, SOLVED_SCORE, EnvEncoding
 from worker.environment.render import FLAG, GROUND, OBSTACLE, OBSTACLE_EDGE, SKY
 from worker.physics.course import FINISH_X, TERRAIN_STEP, Course, build_course

@@ -4,7 +4,7 @@ Frames come from the environment's own ``render()`` (pygame surfaces, gymnasium'
 600x400 view), so the video shows exactly the episode the run scores: the same
 course, the same deterministic controller, the same step limit.  Every ``every``-th
 step becomes a frame (plus the first and the last), so a 2000-step episode stays a
-few hundred frames; the default frame rate plays it in real time.  ``analysis.video``
+few hundred frames; the default frame rate plays it in real time.  ``analysis.video.encode``
 encodes them (MP4 needs the ``video`` extra).
 
 A grid puts several agents side by side (every active pair of a run): each tile is a
@@ -26,7 +26,7 @@ from PIL import Image, ImageDraw
 
 import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
 from analysis.run import Agent
-from analysis.video import write_video
+from analysis.video.encode import write_video
 from worker.physics.walker_world import FPS, VIEWPORT_H, VIEWPORT_W
 from worker.rollouts.policy import BatchedPolicy
 

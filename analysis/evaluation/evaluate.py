@@ -1,6 +1,6 @@
 """``poet eval``: an agent's scores on a named test suite over N seeds, as a table and a CSV file.
 
-Every test (``analysis.suites``) is run at seeds 0 .. N-1.  Obstacle courses run in
+Every test (``analysis.evaluation.suites``) is run at seeds 0 .. N-1.  Obstacle courses run in
 the lockstep rollouts the workers use (``worker.rollouts.rollout``), so a score here is the
 one a run would record for the same agent, course and step limit, bit for bit.
 Gymnasium's walkers run through ``gymnasium.make`` itself, with their own courses,
@@ -28,9 +28,9 @@ import gymnasium
 import numpy as np
 from gymnasium.envs.box2d import bipedal_walker
 
+from analysis.evaluation.suites import SuiteTest, suite
+from analysis.report.summary import genes_text
 from analysis.run import Agent, write_atomically
-from analysis.suites import SuiteTest, suite
-from analysis.summary import genes_text
 from protocol.encoding import SOLVED_SCORE
 from worker.environment.env import DEFAULT_MAX_STEPS
 from worker.rollouts.policy import BatchedPolicy
