@@ -6,6 +6,7 @@ import _thread
 import logging
 import math
 import random
+import signal
 import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -374,6 +375,19 @@ def test_no_workers_means_waiting_and_saying_so(
     np.testing.assert_array_equal(plan.returns(mirrored), _expected_returns())
 
 
+@pytest.fixture
+def ctrl_c_raises() -> Iterator[None]:
+    """Python's own SIGINT handler, which ``interrupt_main`` needs.
+
+    A shell starts a background job (``pytest &``) with SIGINT ignored, and then
+    ``interrupt_main`` does nothing: the test would wait for workers forever.
+    """
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+@pytest.mark.usefixtures("ctrl_c_raises")
 def test_an_interrupted_run_withdraws_its_jobs(service: RolloutService) -> None:
     """Ctrl-C while jobs are out: they leave the queue instead of waiting for workers."""
     plan, _, _ = _plan(service)
