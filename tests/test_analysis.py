@@ -317,6 +317,16 @@ def test_rose_plot_vertices_are_normalised_by_table_1_maxima(tmp_path: Path) -> 
     assert_real_png(tmp_path / plots.rose_plots(envs, tmp_path / "roses.png"))
 
 
+
+def test_the_roses_key_fits_a_grid_of_one_rose() -> None:
+    figure, _, _ = plots._rose_grid(1)
+    key = "red: POET's target; blue: each control run's closest solved"
+    plots._rose_suptitle(figure, key, plots._rose_key())
+    renderer = FigureCanvasAgg(figure).get_renderer()
+    extent = figure._suptitle.get_window_extent(renderer)
+    assert 0 <= extent.x0 and extent.x1 <= figure.bbox.width, (extent, figure.bbox.width)
+
+
 def _summaries() -> list[EnvSummary]:
     scored = [(0, -40.0), (1, 120.0), (2, 260.0)]
     return [

@@ -8,6 +8,7 @@ through pyplot, so no display, GUI backend or global figure state is ever involv
 from __future__ import annotations
 
 import math
+import textwrap
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -274,6 +275,15 @@ def _rose_key() -> str:
     return f"outer circle: {maxima}"
 
 
+_TITLE_CHARACTERS_PER_INCH = 15  # at font size 8, with a margin
+
+
+def _rose_suptitle(figure: Figure, *lines: str) -> None:
+    """The roses' key, wrapped to the figure's width: a grid of one rose is 2.3 inches wide."""
+    width = int(figure.get_figwidth() * _TITLE_CHARACTERS_PER_INCH)
+    figure.suptitle("\n".join(textwrap.fill(line, width) for line in lines), fontsize=8)
+
+
 def rose_plots(envs: Sequence[EnvSummary], path: Path) -> str:
     """One pentagon per solved environment (the first ``MAX_ROSES`` given), as in Figure 5."""
     shown = envs[:MAX_ROSES]
@@ -283,7 +293,7 @@ def rose_plots(envs: Sequence[EnvSummary], path: Path) -> str:
             figure, lines, columns, i, f"env {env.env_id}\n{env.difficulty_class or 'below challenging'}"
         )
         _rose(ax, [env.encoding], "tab:red", 0.35)
-    figure.suptitle(_rose_key(), fontsize=8)
+    _rose_suptitle(figure, _rose_key())
     return _save(figure, path)
 
 
@@ -304,7 +314,7 @@ def control_roses(targets: Sequence[ControlRoses], path: Path) -> str:
         ax = _rose_axis(figure, lines, columns, i, target.title)
         _rose(ax, [target.target], "tab:red", 0.3)
         _rose(ax, target.closest, "tab:blue", 0.15)
-    figure.suptitle(f"red: POET's target; blue: each control run's closest solved\n{_rose_key()}", fontsize=8)
+    _rose_suptitle(figure, "red: POET's target; blue: each control run's closest solved", _rose_key())
     return _save(figure, path)
 
 
