@@ -124,3 +124,16 @@ def test_every_folder_of_modules_is_a_regular_package(package: str) -> None:
     """A folder without ``__init__.py`` still imports (a namespace package), but unnoticed."""
     bare = [folder for folder in folders_of_modules(package) if not (ROOT / folder / "__init__.py").is_file()]
     assert not bare, f"folders of modules without __init__.py: {bare}"
+
+
+def test_the_readme_layout_names_every_folder_of_modules() -> None:
+    """README's Layout is where a newcomer looks for the room of a change: it must list them all."""
+    readme = (ROOT / "README.md").read_text()
+    layout = readme.split("\n## Layout\n", 1)[1].split("\n## ", 1)[0]
+    unnamed = [
+        folder
+        for package in CHECKED
+        for folder in folders_of_modules(package)
+        if f"`{folder}/`" not in layout
+    ]
+    assert not unnamed, f"README's Layout does not name: {unnamed}"
