@@ -45,6 +45,7 @@ from coordinator.algorithm.commits import PendingCommits
 from coordinator.algorithm.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
 from coordinator.algorithm.es_step import request_step, step_outcome
 from coordinator.algorithm.job_plan import JobPlan
+from coordinator.algorithm.phases import ES_UPDATES, NO_PHASES, NOVELTY, PLANNING, WAITING, Phases, TimedStore
 from coordinator.config import PoetConfig
 from coordinator.service import ResultsRevoked, RolloutService
 from coordinator.storage import IterationRecord, Pair, RunState, RunStore, encoding_json
@@ -122,8 +123,10 @@ class Poet:
         service: RolloutService,
         table: NoiseTable,
         on_iteration: Callable[[IterationSummary], None] | None = None,
+        phases: Phases | None = None,
     ) -> None:
         self.config = config
+        self.phases = NO_PHASES if phases is None else phases  # timing hooks (coordinator.algorithm.phases)
         self.es = config.es_config()
         self.store = store
         self.service = service
@@ -131,7 +134,7 @@ class Poet:
         self.allowed = environments.parse_obstacles(config.obstacles)
         self.rng = StableRandom(0)
         self._load()
-        self.commits = PendingCommits(store, service)
+        self.commits = PendingCommits(store if phases is None else TimedStore(store, phases), service)
         self.rewinds = 0  # times a banned worker's results made the loop go back to its last commit
         self.on_iteration = on_iteration
         self._episodes = 0
@@ -211,7 +214,8 @@ class Poet:
         return list(seen.values())
 
     def _run(self, plan: JobPlan) -> None:
-        plan.run()
+        with self.phases.phase(WAITING):
+            plan.run()
         self._episodes += plan.episodes
         self._jobs += plan.job_count
         self._env_steps += plan.env_steps
@@ -220,25 +224,27 @@ class Poet:
 
     def _es_steps(self, t: int, active: list[Pair], record: IterationRecord) -> dict[int, tuple[float, bool]]:
         plan = JobPlan(self.service, self.config.pairs_per_job)
-        requests = [
-            request_step(
-                plan,
-                self.rng,
-                pair.theta,
-                pair.optimizer,
-                env_spec(pair),
-                self.es,
-                self.table.size,
-                self.config.max_steps,
-            )
-            for pair in active
-        ]
+        with self.phases.phase(PLANNING):
+            requests = [
+                request_step(
+                    plan,
+                    self.rng,
+                    pair.theta,
+                    pair.optimizer,
+                    env_spec(pair),
+                    self.es,
+                    self.table.size,
+                    self.config.max_steps,
+                )
+                for pair in active
+            ]
         self._run(plan)
         if t % self.config.snapshot_interval == 0:  # the agents whose scores are recorded at t
             record.snapshots = [replace(pair, theta=pair.theta.copy()) for pair in active]
         scores = {}
         for pair, request in zip(active, requests):
-            outcome, (pair.theta, pair.optimizer) = step_outcome(plan, request, self.table, self.es)
+            with self.phases.phase(ES_UPDATES):
+                outcome, (pair.theta, pair.optimizer) = step_outcome(plan, request, self.table, self.es)
             scores[pair.env_id] = (outcome.reward, outcome.solved)
             record.scores.append(
                 {
@@ -269,19 +275,23 @@ class Poet:
         max_steps = self.config.max_steps
         plan = JobPlan(self.service, self.config.pairs_per_job)
         pending = []
-        for index, (env, optimizer, own_id) in enumerate(targets):
-            for source in sources:
-                if source.env_id != own_id:
-                    direct = plan.evaluate(source.theta, env, max_steps)
-                    offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
-                    mirrored = plan.mirrored(source.theta, optimizer.sigma, offsets, env, max_steps)
-                    pending.append((index, env, optimizer, source, direct, offsets, mirrored))
+        with self.phases.phase(PLANNING):
+            for index, (env, optimizer, own_id) in enumerate(targets):
+                for source in sources:
+                    if source.env_id != own_id:
+                        direct = plan.evaluate(source.theta, env, max_steps)
+                        offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
+                        mirrored = plan.mirrored(source.theta, optimizer.sigma, offsets, env, max_steps)
+                        pending.append((index, env, optimizer, source, direct, offsets, mirrored))
         self._run(plan)
         proposals = JobPlan(self.service, self.config.pairs_per_job)
         proposed = []
         for _, env, optimizer, source, _, offsets, mirrored in pending:
-            theta = proposer(source.theta, optimizer, offsets, plan.returns(mirrored), self.table, self.es)
-            proposed.append((theta, proposals.evaluate(theta, env, max_steps)))
+            with self.phases.phase(ES_UPDATES):
+                returns = plan.returns(mirrored)
+                theta = proposer(source.theta, optimizer, offsets, returns, self.table, self.es)
+            with self.phases.phase(PLANNING):
+                proposed.append((theta, proposals.evaluate(theta, env, max_steps)))
         self._run(proposals)
         results: list[list[Candidate]] = [[] for _ in targets]
         for (index, _, _, source, direct, _, _), (theta, handle) in zip(pending, proposed):
@@ -376,20 +386,22 @@ class Poet:
         known = [pair.encoding for pair in self.state.pairs]
         duplicates = environments.duplicate_flags([c.encoding for c in children], known)
         plan = JobPlan(self.service, self.config.pairs_per_job)
-        handles = {
-            i: plan.evaluate(by_id[child.parent_id].theta, child.env, self.config.max_steps)
-            for i, child in enumerate(children)
-            if not duplicates[i]
-        }
+        with self.phases.phase(PLANNING):
+            handles = {
+                i: plan.evaluate(by_id[child.parent_id].theta, child.env, self.config.max_steps)
+                for i, child in enumerate(children)
+                if not duplicates[i]
+            }
         self._run(plan)
         for i, handle in handles.items():
             children[i].parent_score = plan.evaluation(handle).reward
         lower, upper = self.config.mc_lower, self.config.mc_upper
         screened = environments.screen_children(duplicates, [c.parent_score for c in children], lower, upper)
         survivors = [i for i, fate in enumerate(screened) if fate is None]
-        values = environments.novelties(
-            [children[i].encoding for i in survivors], known, self.config.novelty_k
-        )
+        with self.phases.phase(NOVELTY):
+            values = environments.novelties(
+                [children[i].encoding for i in survivors], known, self.config.novelty_k
+            )
         for i, value in zip(survivors, values):
             children[i].novelty = value
         ranked = [survivors[j] for j in sorted(range(len(values)), key=lambda j: -values[j])]
