@@ -8,9 +8,10 @@ half-second jobs).  Measured for each way of running, one after the other in the
 same run: ``insecure`` (no authentication, as before authentication existed),
 ``auth`` (the run's secret, the default), ``tls`` (secret and mutual TLS), each with
 verification off, and ``auth_verify`` (secret, verification at its default
-fraction: the checks are jobs too, not counted in jobs/s).
+fraction: the checks are jobs too, not counted in jobs/s); ``--ways`` picks some.
 
     python -m benchmarks.coordinator_capacity [--seconds 10] [--processes 2] [--sessions 2] [--want 8]
+        [--plan-jobs 2000] [--ways insecure auth tls auth_verify] [--smoke]
 """
 
 from __future__ import annotations
@@ -21,10 +22,12 @@ import multiprocessing
 import os
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_sessions
 from benchmarks.tls_files import make_certificates
@@ -36,7 +39,12 @@ from protocol.messages import EnvSpec
 from protocol.noise_table import NoiseTable
 from protocol.transport import SessionOptions, TlsFiles
 
-PLAN_JOBS = 2000
+WAYS = ("insecure", "auth", "tls", "auth_verify")
+# The JSON line's (benchmarks.smoke): ``{ways}`` stands for each of the ways measured (``ways``);
+# ``jobs_per_s`` (auth's, the default way) only with auth among them (as by default and in --smoke).
+KEYS = ("benchmark", "ways", "jobs_per_s_{ways}", "jobs_per_s", "standin_workers", "want", "seconds_each")
+# The secret alone and with TLS: the others differ from these only in their settings.
+SMOKE = {"seconds": 0.0, "processes": 1, "sessions": 1, "plan_jobs": 50, "ways": ["auth", "tls"]}
 
 
 def measure(
@@ -62,28 +70,31 @@ def measure(
                 warmup.evaluate(theta, EnvSpec(FLAT, i), 10)
             warmup.run()
             jobs, start = 0, time.perf_counter()
-            while time.perf_counter() - start < args.seconds:
+            while jobs == 0 or time.perf_counter() - start < args.seconds:  # one plan at least
                 plan = JobPlan(service)
-                for i in range(PLAN_JOBS):
+                for i in range(args.plan_jobs):
                     plan.evaluate(theta, EnvSpec(FLAT, i), 10)
                 plan.run()
-                jobs += PLAN_JOBS
+                jobs += args.plan_jobs
             return jobs / (time.perf_counter() - start), service.worker_count
         finally:
             stop.set()
+            service.close()  # first: a stand-in's held poll then ends now, not in POLL_HOLD_S
             for proc in procs:
                 proc.join(timeout=15)
                 if proc.is_alive():
                     proc.kill()
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="per way of running")
     parser.add_argument("--processes", type=int, default=2, help="stand-in worker processes")
     parser.add_argument("--sessions", type=int, default=2, help="stand-in workers (sessions) per process")
     parser.add_argument("--want", type=int, default=8, help="jobs asked for per request")
-    args = parser.parse_args()
+    parser.add_argument("--plan-jobs", type=int, default=2000, help="tiny eval jobs per plan")
+    parser.add_argument("--ways", nargs="+", default=list(WAYS), choices=WAYS, help="ways of running")
+    args = smoke.parse_args(parser, SMOKE, argv)
     secret = new_secret()
     figures: dict[str, int] = {}
     with tempfile.TemporaryDirectory() as cache:
@@ -103,15 +114,18 @@ def main() -> None:
                 DEFAULT_VERIFY_FRACTION,
             ),
         }
-        for name, (listen, coordinator, worker, verify) in ways.items():
-            rate, workers = measure(table, listen, coordinator, worker, verify, args)
+        chosen = [name for name in WAYS if name in args.ways]
+        for name in chosen:
+            rate, workers = measure(table, *ways[name], args)
             figures[f"jobs_per_s_{name}"] = round(rate)
+    if "jobs_per_s_auth" in figures:
+        figures["jobs_per_s"] = figures["jobs_per_s_auth"]
     print(
         json.dumps(
             {
                 "benchmark": "coordinator_capacity",
+                "ways": chosen,
                 **figures,
-                "jobs_per_s": figures["jobs_per_s_auth"],
                 "standin_workers": workers,
                 "want": args.want,
                 "seconds_each": args.seconds,

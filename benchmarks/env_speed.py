@@ -23,7 +23,8 @@ inside the step (gymnasium's cost a few microseconds a step; ours next to nothin
 ``b2World.Step``) is what this environment would reach with no Python around its
 physics at all.
 
-    python -m benchmarks.env_speed [--rounds 6] [--lockstep 64]
+    python -m benchmarks.env_speed [--rounds 6] [--lockstep 64] [--max-steps 2000] [--physics-seconds 2]
+        [--smoke]
 """
 
 from __future__ import annotations
@@ -33,13 +34,14 @@ import json
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import Box2D
 import gymnasium as gym
 import numpy as np
 
 import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
+from benchmarks import smoke
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
 from worker.rollouts.policy import BatchedPolicy
@@ -50,6 +52,20 @@ HARDCORE_LIKE = EnvEncoding.from_dict(
      "step_number": 4}
 )
 MAX_STEPS = 2000
+KEYS = (  # the JSON line's (benchmarks.smoke)
+    "benchmark",
+    "single_steps_per_s",
+    "lockstep_steps_per_s",
+    "lockstep_k",
+    "gymnasium_hardcore_steps_per_s",
+    "single_vs_gymnasium",
+    "lockstep_vs_gymnasium",
+    "ours_box2d_step_us",
+    "gymnasium_box2d_step_us",
+    "physics_bound_vs_gymnasium",
+    "worker_rss_mib",
+)
+SMOKE = {"rounds": 1, "lockstep": 2, "max_steps": 50, "physics_seconds": 0.02}
 
 
 class _Tally:
@@ -66,7 +82,12 @@ class _Tally:
 
 
 def _episodes(
-    env: gym.Env, controllers: list[BatchedPolicy], seconds: float, tally: _Tally, seeded: bool = False
+    env: gym.Env,
+    controllers: list[BatchedPolicy],
+    seconds: float,
+    tally: _Tally,
+    seeded: bool = False,
+    max_steps: int = MAX_STEPS,
 ) -> None:
     """Whole episodes through the gymnasium API for ``seconds``, cycling through controllers.
 
@@ -78,7 +99,7 @@ def _episodes(
     while time.perf_counter() - start < seconds:
         policy = controllers[tally.episodes % len(controllers)]
         observation, _ = env.reset(seed=tally.episodes) if seeded else env.reset()
-        for _ in range(MAX_STEPS):
+        for _ in range(max_steps):
             observation, _, terminated, truncated, _ = env.step(policy.act(observation[None])[0])
             tally.steps += 1
             if terminated or truncated:
@@ -87,10 +108,10 @@ def _episodes(
     tally.seconds += time.perf_counter() - start
 
 
-def _lockstep_batch(params: np.ndarray, tally: _Tally) -> float:
+def _lockstep_batch(params: np.ndarray, tally: _Tally, max_steps: int = MAX_STEPS) -> float:
     """One lockstep batch of every controller on a new course; returns its duration."""
     start = time.perf_counter()
-    results = rollout_batch(params, [(HARDCORE_LIKE, tally.episodes)], MAX_STEPS)
+    results = rollout_batch(params, [(HARDCORE_LIKE, tally.episodes)], max_steps)
     duration = time.perf_counter() - start
     tally.steps += sum(r.steps for r in results)
     tally.seconds += duration
@@ -141,26 +162,33 @@ def box2d_step_us(run: Callable[[], object]) -> float:
     return spent[0] / max(spent[1], 1) * 1e6
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=6, help="interleaved rounds of the three measurements")
     parser.add_argument(
         "--lockstep", type=int, default=LOCKSTEP_WIDTH, help="walkers stepped together (the worker's)"
     )
-    args = parser.parse_args()
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS, help="an episode's step limit")
+    parser.add_argument(
+        "--physics-seconds", type=float, default=2.0, help="gymnasium's instrumented pass (b2World.Step)"
+    )
+    args = smoke.parse_args(parser, SMOKE, argv)
+    steps = args.max_steps
     params = np.stack([initial_parameters(seed) for seed in range(args.lockstep)])
     controllers = [BatchedPolicy(p) for p in params]
-    ours = gym.make("poet/ObstacleCourse-v0", encoding=HARDCORE_LIKE, seed=0, max_steps=MAX_STEPS)
+    ours = gym.make("poet/ObstacleCourse-v0", encoding=HARDCORE_LIKE, seed=0, max_steps=steps)
     hardcore = gym.make("BipedalWalkerHardcore-v3").unwrapped
     single, reference, lockstep = _Tally(), _Tally(), _Tally()
     for _ in range(args.rounds):
         # Interleaved, each for as long as one lockstep batch took: slow drifts of this
         # shared machine's speed then affect all three alike, and the ratios hold.
-        duration = _lockstep_batch(params, lockstep)
-        _episodes(ours, controllers, duration, single)
-        _episodes(hardcore, controllers, duration, reference, seeded=True)
-    ours_physics = box2d_step_us(lambda: _lockstep_batch(params, _Tally()))
-    reference_physics = box2d_step_us(lambda: _episodes(hardcore, controllers, 2.0, _Tally(), seeded=True))
+        duration = _lockstep_batch(params, lockstep, steps)
+        _episodes(ours, controllers, duration, single, max_steps=steps)
+        _episodes(hardcore, controllers, duration, reference, seeded=True, max_steps=steps)
+    ours_physics = box2d_step_us(lambda: _lockstep_batch(params, _Tally(), steps))
+    reference_physics = box2d_step_us(
+        lambda: _episodes(hardcore, controllers, args.physics_seconds, _Tally(), seeded=True, max_steps=steps)
+    )
     print(json.dumps({
         "benchmark": "env_speed",
         "single_steps_per_s": round(single.rate),

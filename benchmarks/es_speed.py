@@ -18,7 +18,7 @@ Prints one JSON line:
 
 Linux only (reads ``/proc``).  The cache lives in a temporary directory, removed at exit.
 
-    python -m benchmarks.es_speed [--repeats 50]
+    python -m benchmarks.es_speed [--repeats 50] [--table-values 33554432] [--smoke]
 """
 
 from __future__ import annotations
@@ -30,10 +30,12 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks import smoke
 from coordinator.algorithm.es import ESConfig, es_update, fresh_state
 from protocol.controller import initial_parameters
 from protocol.noise_table import DEFAULT_SIZE, NoiseTable, draw_offsets
@@ -41,6 +43,21 @@ from protocol.stable_random import StableRandom
 
 SEED = 2019
 _MIB = 1024 * 1024
+KEYS = (  # the JSON line's (benchmarks.smoke)
+    "benchmark",
+    "population",
+    "parameters",
+    "update_ms_median",
+    "update_ms_min",
+    "table_values",
+    "table_mib",
+    "table_build_s",
+    "table_load_s",
+    "second_worker_private_mib",
+    "second_worker_rss_mib",
+    "baseline_private_mib",
+)
+SMOKE = {"repeats": 1, "table_values": 2**16}
 
 _CHILD = """
 import sys
@@ -53,12 +70,12 @@ sys.stdin.readline()
 """
 
 
-def time_table(cache_dir: Path) -> tuple[NoiseTable, float, float]:
-    """Build the default table into the empty ``cache_dir``, then load it; (table, build s, load s)."""
+def time_table(cache_dir: Path, size: int = DEFAULT_SIZE) -> tuple[NoiseTable, float, float]:
+    """Build the table into the empty ``cache_dir``, then load it; (table, build s, load s)."""
     start = time.perf_counter()
-    NoiseTable.open(SEED, DEFAULT_SIZE, cache_dir)
+    NoiseTable.open(SEED, size, cache_dir)
     built = time.perf_counter()
-    table = NoiseTable.open(SEED, DEFAULT_SIZE, cache_dir)
+    table = NoiseTable.open(SEED, size, cache_dir)
     return table, built - start, time.perf_counter() - built
 
 
@@ -77,9 +94,9 @@ def time_updates(table: NoiseTable, repeats: int) -> list[float]:
     return times
 
 
-def _start(mode: str, cache_dir: Path) -> subprocess.Popen[str]:
+def _start(mode: str, cache_dir: Path, size: int) -> subprocess.Popen[str]:
     child = subprocess.Popen(
-        [sys.executable, "-c", _CHILD, mode, str(SEED), str(DEFAULT_SIZE), str(cache_dir)],
+        [sys.executable, "-c", _CHILD, mode, str(SEED), str(size), str(cache_dir)],
         stdin=subprocess.PIPE,
         stdout=subprocess.PIPE,
         text=True,
@@ -99,12 +116,12 @@ def _memory_mib(pid: int) -> dict[str, float]:
     return {"rss": fields["Rss"], "private": fields["Private_Clean"] + fields["Private_Dirty"]}
 
 
-def measure_sharing(cache_dir: Path) -> dict[str, float]:
+def measure_sharing(cache_dir: Path, size: int = DEFAULT_SIZE) -> dict[str, float]:
     """Memory a second table-holding worker adds beyond a process that only imported the code."""
     children = []
     try:
         for mode in ("load", "load", "baseline"):
-            children.append(_start(mode, cache_dir))
+            children.append(_start(mode, cache_dir, size))
         _, second, baseline = (_memory_mib(child.pid) for child in children)
     finally:
         for child in children:
@@ -116,23 +133,26 @@ def measure_sharing(cache_dir: Path) -> dict[str, float]:
     }
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=50, help="timed updates (default 50)")
-    args = parser.parse_args()
+    parser.add_argument("--table-values", type=int, default=DEFAULT_SIZE, help="the noise table's size")
+    args = smoke.parse_args(parser, SMOKE, argv)
+    size = args.table_values
     with tempfile.TemporaryDirectory(prefix="poet-es-speed-") as directory:
         cache_dir = Path(directory)
-        table, build_s, load_s = time_table(cache_dir)
+        table, build_s, load_s = time_table(cache_dir, size)
         times = time_updates(table, args.repeats)
-        sharing = measure_sharing(cache_dir)
+        sharing = measure_sharing(cache_dir, size)
         del table
     result = {
+        "benchmark": "es_speed",
         "population": ESConfig().population,
         "parameters": len(initial_parameters(0)),
         "update_ms_median": round(statistics.median(times) * 1e3, 3),
         "update_ms_min": round(min(times) * 1e3, 3),
-        "table_values": DEFAULT_SIZE,
-        "table_mib": DEFAULT_SIZE * 4 / _MIB,
+        "table_values": size,
+        "table_mib": size * 4 / _MIB,
         "table_build_s": round(build_s, 3),
         "table_load_s": round(load_s, 3),
         **sharing,

@@ -2,7 +2,7 @@
 
 Prints one JSON line.  The paper preset's POET loop runs for real (service, commits to a
 SQLite file; verification off unless ``--verify-fraction``, so that each iteration's
-commit is its own) with 20 active pairs from the first iteration
+commit is its own) with 20 active pairs (``--pairs``) from the first iteration
 (capacity 20, population 512, 512 children per reproduction) on instant stand-in
 workers in other processes (``benchmarks.standin_worker``), so everything the
 coordinator process spends is the coordinator's.  Per iteration it reports, by kind
@@ -11,7 +11,10 @@ snapshots; ``reproduction``: also MUTATE_ENVS), the main thread's CPU time in ea
 (planning the jobs, ES updates and proposals, novelty, commit, the rest of the loop),
 the CPU time of the process's other threads (the dispatcher handing out jobs and taking
 results, Zenoh's threads), how long the main thread waited for rollouts, and the
-database's growth.  The schedule is shortened (transfers every ``--transfer-interval``
+database's growth (``loop``); and the service's jobs per iteration and the share of its
+rollouts that were verification's checks (``service``).  The phases are timed through the loop's own hooks
+(``coordinator.algorithm.phases.PhaseTimes``, passed to ``Poet`` as ``phases``), each
+second in one phase only.  The schedule is shortened (transfers every ``--transfer-interval``
 iterations, reproduction every 2x that, snapshots with the transfers as in the paper's
 25/25); the projection weights each kind by the paper's schedule: 25,200 iterations,
 transfers every 25, reproduction every 200.
@@ -24,7 +27,7 @@ share of it: its serial part (the main thread's work between rollout rounds, whe
 workers wait) and all of its CPU (the dispatcher's work overlaps the rollouts).
 
     python -m benchmarks.paper_scale [--plain 8] [--transfer-interval 5] [--standins 2] [--sessions 2]
-        [--cores 16 64 256 1024]
+        [--cores 16 64 256 1024] [--pairs 20] [--lockstep 64] [--smoke]
 """
 
 from __future__ import annotations
@@ -36,19 +39,18 @@ import os
 import tempfile
 import time
 from collections import defaultdict
-from collections.abc import Callable
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 import coordinator.algorithm.environments as environments
-import coordinator.algorithm.poet as poet_module
+from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_sessions
 from coordinator.algorithm.es import fresh_state
-from coordinator.algorithm.job_plan import JobPlan
+from coordinator.algorithm.phases import PHASES, PhaseTimes
 from coordinator.algorithm.poet import SEED_RANGE, Poet
 from coordinator.config import build_config
 from coordinator.service import RolloutService
@@ -69,76 +71,80 @@ EPISODE_STEPS = 2000
 # Thresholds the stand-ins' rewards reach, so that every pair is a parent and children pass.
 SETTINGS = {"repro_threshold": -1000.0, "mc_lower": 60.0, "mc_upper": 110.0, "noise_size": 2**22}
 PAPER_LIKE = EnvEncoding.from_dict({"roughness": 2.0, "stump_height": [0.4, 1.0], "gap_width": [0.8, 2.0]})
-PHASES = ("planning", "es_updates", "novelty", "commit", "waiting_for_rollouts")
+# The JSON line's keys (benchmarks.smoke): ``loop.*`` is each kind of iteration's mean,
+# ``paper_run.by_cores.*`` each ``--cores`` count's projection.
+KEYS = (
+    "benchmark",
+    "pairs",
+    "rollout.steps_per_s",
+    "rollout.episode_core_s",
+    "rollout.lockstep_k",
+    "loop.plain",
+    "loop.transfer",
+    "loop.reproduction",
+    "loop.*.iterations",
+    "loop.*.rollouts_per_iteration",
+    "loop.*.process_cpu_s",
+    "loop.*.main_cpu_s",
+    "loop.*.other_threads_cpu_s",
+    "loop.*.rest_of_loop_cpu_s",
+    "loop.*.wall_s",
+    "loop.*.serial_s",
+    "loop.*.db_growth_bytes",
+    "loop.*.planning_cpu_s",
+    "loop.*.planning_wall_s",
+    "loop.*.es_updates_cpu_s",
+    "loop.*.es_updates_wall_s",
+    "loop.*.novelty_cpu_s",
+    "loop.*.novelty_wall_s",
+    "loop.*.commit_cpu_s",
+    "loop.*.commit_wall_s",
+    "loop.*.waiting_for_rollouts_cpu_s",
+    "loop.*.waiting_for_rollouts_wall_s",
+    "service.jobs_per_iteration",
+    "service.check_share",
+    "paper_run.weights.plain",
+    "paper_run.weights.transfer",
+    "paper_run.weights.reproduction",
+    "paper_run.mean_rollouts_per_iteration",
+    "paper_run.mean_coordinator_cpu_s",
+    "paper_run.mean_serial_s",
+    "paper_run.mean_commit_s",
+    "paper_run.db_bytes_per_iteration",
+    "paper_run.db_gib_for_25200",
+    "paper_run.by_cores.*.rollout_s_per_iteration",
+    "paper_run.by_cores.*.iteration_s",
+    "paper_run.by_cores.*.serial_overhead",
+    "paper_run.by_cores.*.coordinator_cpu_share",
+    "paper_run.by_cores.*.hours_to_1000",
+    "paper_run.by_cores.*.days_to_25200",
+)
+# Seconds: 3 pairs, one iteration of each kind measured (2 transfer, 3 plain, 4 reproduction).
+SMOKE = {
+    "pairs": 3,
+    "plain": 1,
+    "transfer_interval": 2,
+    "standins": 1,
+    "sessions": 1,
+    "rollout_seconds": 0.0,
+    "lockstep": 1,
+    "cores": [256],
+}
 
 
-class PhaseClock:
-    """Main-thread CPU and wall seconds spent in named phases, for the iteration in progress."""
-
-    def __init__(self) -> None:
-        self.cpu: dict[str, float] = defaultdict(float)
-        self.wall: dict[str, float] = defaultdict(float)
-        self._depth = 0
-
-    def timed(self, phase: str, function: Callable) -> Callable:
-        def wrapper(*args, **kwargs):
-            if self._depth:  # a phase inside another (planning inside a proposal) counts once
-                return function(*args, **kwargs)
-            self._depth += 1
-            cpu, wall = time.thread_time(), time.perf_counter()
-            try:
-                return function(*args, **kwargs)
-            finally:
-                self.cpu[phase] += time.thread_time() - cpu
-                self.wall[phase] += time.perf_counter() - wall
-                self._depth -= 1
-
-        return wrapper
-
-    def reset(self) -> None:
-        self.cpu.clear()
-        self.wall.clear()
-
-
-@contextmanager
-def instrumented(clock: PhaseClock, store: RunStore):
-    """Time the loop's phases by wrapping the functions it calls (restored afterwards)."""
-    patches = [
-        (poet_module, "es_update", "es_updates"),
-        (poet_module, "propose_plain", "es_updates"),
-        (poet_module, "draw_offsets", "planning"),
-        (environments, "novelties", "novelty"),
-        (JobPlan, "mirrored", "planning"),
-        (JobPlan, "evaluate", "planning"),
-        (JobPlan, "run", "waiting_for_rollouts"),
-        (store, "commit_iteration", "commit"),
-    ]
-    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in patches]
-    defaults = Poet._evaluate_candidates.__defaults__  # main-loop proposals: the bound default
-    try:
-        for owner, name, phase in patches:
-            setattr(owner, name, clock.timed(phase, getattr(owner, name)))
-        Poet._evaluate_candidates.__defaults__ = (clock.timed("es_updates", defaults[0]),)
-        yield
-    finally:
-        for owner, name, original in originals:
-            setattr(owner, name, original)
-        Poet._evaluate_candidates.__defaults__ = defaults
-
-
-def twenty_pairs(config, iteration: int) -> RunState:
-    """20 active pairs (mutants of the flat course, fresh agents), as a run holds them at capacity."""
+def active_pairs(config, iteration: int, count: int = PAIRS) -> RunState:
+    """``count`` active pairs (mutants of the flat course, fresh agents), as a run holds them at capacity."""
     rng = StableRandom(config.seed)
     allowed = environments.parse_obstacles(config.obstacles)
     encoding, pairs = FLAT, []
-    for env_id in range(PAIRS):
+    for env_id in range(count):
         theta = initial_parameters(rng.integers(0, SEED_RANGE))
         pair = Pair(
             env_id, encoding, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es_config())
         )
         pairs.append(replace(pair, parent_id=env_id - 1 if env_id else None))
         encoding = environments.mutate(encoding, rng, allowed, config.mutated_types)
-    return RunState(iteration, rng.get_state(), PAIRS, pairs)
+    return RunState(iteration, rng.get_state(), count, pairs)
 
 
 def kind_of(t: int, transfer_interval: int, mutate_interval: int) -> str:
@@ -155,7 +161,7 @@ class Meter:
     connecting, first contact with every parameter vector) is left out.
     """
 
-    def __init__(self, clock: PhaseClock, db: Path, transfer_interval: int, mutate_interval: int) -> None:
+    def __init__(self, clock: PhaseTimes, db: Path, transfer_interval: int, mutate_interval: int) -> None:
         self.clock, self.db = clock, db
         self.intervals = (transfer_interval, mutate_interval)
         self.totals: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
@@ -192,12 +198,13 @@ class Meter:
             mean["rest_of_loop_cpu_s"] = mean["main_cpu_s"] - sum(mean[f"{phase}_cpu_s"] for phase in PHASES)
             # The main thread's time outside rollout rounds: workers wait for it.
             mean["serial_s"] = mean["wall_s"] - mean["waiting_for_rollouts_wall_s"]
-            result[kind] = {"iterations": int(n), **{key: round(value, 4) for key, value in mean.items()}}
+            result[kind] = {"iterations": int(n), **{key: round(value, 6) for key, value in mean.items()}}
         return result
 
 
-def measure_loop(args, directory: Path) -> dict:
-    """Per kind of iteration: mean seconds per phase, other threads' CPU, commit and growth."""
+def measure_loop(args, directory: Path) -> tuple[dict, dict]:
+    """Per kind of iteration: mean seconds per phase, other threads' CPU, commit and growth; and the
+    service's jobs per iteration and the share of rollouts that were verification's checks."""
     mutate = 2 * args.transfer_interval
     schedule = {"transfer_interval": args.transfer_interval, "mutate_interval": mutate}
     config = build_config("paper", {}, {**SETTINGS, **schedule, "snapshot_interval": args.transfer_interval})
@@ -207,7 +214,7 @@ def measure_loop(args, directory: Path) -> dict:
     store = RunStore.create(db, config)
     namespace = f"poet/paper-scale-{os.getpid()}"
     context = multiprocessing.get_context("spawn")
-    clock = PhaseClock()
+    clock = PhaseTimes()
     meter = Meter(clock, db, args.transfer_interval, mutate)
     service = RolloutService(
         free_endpoint(), table, options, namespace, verify_fraction=args.verify_fraction, max_workers=4096
@@ -223,41 +230,41 @@ def measure_loop(args, directory: Path) -> dict:
         for proc in procs:
             proc.start()
         try:
-            poet = Poet(config, store, service, table, meter)
+            poet = Poet(config, store, service, table, meter, phases=clock)
             start = 1  # iteration 0 would be every kind at once
-            poet.state = twenty_pairs(config, start)
+            poet.state = active_pairs(config, start, args.pairs)
             poet.rng.set_state(poet.state.rng_state)
             iterations = args.plain + args.plain // 4 + 3
-            with instrumented(clock, store):
-                meter.restart()
-                poet.run(start + iterations)
+            meter.restart()
+            poet.run(start + iterations)
             counters = service.counters
         finally:
             stop.set()
+            service.close()  # first: a stand-in's held poll then ends now, not in POLL_HOLD_S
             for proc in procs:
                 proc.join(timeout=20)
                 if proc.is_alive():
                     proc.kill()
             store.close()
-    return {
-        **meter.means(),
+    return meter.means(), {
         "jobs_per_iteration": round(counters["jobs_submitted"] / iterations),
         "check_share": round(counters["check_rollouts_submitted"] / counters["rollouts_submitted"], 4),
     }
 
 
-def rollout_core_seconds(seconds: float) -> dict[str, float]:
-    """One core, 64 walkers in lockstep on a paper-like course: steps/s and a 2,000-step episode's cost."""
+def rollout_core_seconds(seconds: float, width: int = LOCKSTEP_WIDTH) -> dict[str, float]:
+    """One core, ``width`` walkers in lockstep on a paper-like course (at least one batch): steps/s
+    and a 2,000-step episode's cost."""
     steps, spent, batch = 0, 0.0, 0
-    while spent < seconds:
-        params = np.stack([initial_parameters(batch * LOCKSTEP_WIDTH + k) for k in range(LOCKSTEP_WIDTH)])
+    while batch == 0 or spent < seconds:
+        params = np.stack([initial_parameters(batch * width + k) for k in range(width)])
         start = time.perf_counter()
         results = rollout_batch(params, [(PAPER_LIKE, batch)], EPISODE_STEPS)
         spent += time.perf_counter() - start
         steps += sum(result.steps for result in results)
         batch += 1
     rate = steps / spent
-    return {"steps_per_s": round(rate), "episode_core_s": round(EPISODE_STEPS / rate, 4)}
+    return {"steps_per_s": round(rate), "episode_core_s": round(EPISODE_STEPS / rate, 4), "lockstep_k": width}
 
 
 def paper_weights() -> dict[str, int]:
@@ -271,7 +278,7 @@ def paper_weights() -> dict[str, int]:
     }
 
 
-def projection(loop: dict, rollout: dict, cores: list[int]) -> dict:
+def projection(loop: dict, check_share: float, rollout: dict, cores: list[int]) -> dict:
     """The paper's run from the measured figures: rollout time, overhead, database, wall time."""
     weights = paper_weights()
     mean = {
@@ -279,7 +286,7 @@ def projection(loop: dict, rollout: dict, cores: list[int]) -> dict:
         for key in ("process_cpu_s", "serial_s", "db_growth_bytes", "commit_wall_s")
     }
     rollouts = {kind: loop[kind]["rollouts_per_iteration"] for kind in weights}
-    checked = 1 + loop["check_share"]  # verification's checks are rollouts too
+    checked = 1 + check_share  # verification's checks are rollouts too
     mean_rollouts = checked * sum(weights[kind] * rollouts[kind] for kind in weights) / PAPER_ITERATIONS
     by_cores = {}
     for count in cores:
@@ -305,7 +312,7 @@ def projection(loop: dict, rollout: dict, cores: list[int]) -> dict:
     }
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plain", type=int, default=8, help="about this many plain iterations are measured")
     parser.add_argument(
@@ -317,6 +324,10 @@ def main() -> None:
         "--rollout-seconds", type=float, default=5.0, help="length of the rollout measurement"
     )
     parser.add_argument("--cores", type=int, nargs="+", default=[16, 64, 256, 1024])
+    parser.add_argument("--pairs", type=int, default=PAIRS, help="active pairs (the paper's capacity: 20)")
+    parser.add_argument(
+        "--lockstep", type=int, default=LOCKSTEP_WIDTH, help="walkers in the rollout measurement (a worker's)"
+    )
     parser.add_argument(
         "--verify-fraction",
         type=float,
@@ -324,18 +335,19 @@ def main() -> None:
         help="verification (default off: each iteration's commit is then its own; its cost in rollouts is "
         "benchmarks.verification_cost's)",
     )
-    args = parser.parse_args()
-    rollout = rollout_core_seconds(args.rollout_seconds)
+    args = smoke.parse_args(parser, SMOKE, argv)
+    rollout = rollout_core_seconds(args.rollout_seconds, args.lockstep)
     with tempfile.TemporaryDirectory() as directory:
-        loop = measure_loop(args, Path(directory))
+        loop, service = measure_loop(args, Path(directory))
     print(
         json.dumps(
             {
                 "benchmark": "paper_scale",
-                "pairs": PAIRS,
+                "pairs": args.pairs,
                 "rollout": rollout,
                 "loop": loop,
-                "paper_run": projection(loop, rollout, args.cores),
+                "service": service,
+                "paper_run": projection(loop, service["check_share"], rollout, args.cores),
             }
         )
     )

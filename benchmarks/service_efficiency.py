@@ -20,10 +20,11 @@ side (each running half the jobs alone, their rates added) instead: the bound wh
 machine's two cores do not run two processes at full speed each.  ``--rounds N`` repeats
 the whole measurement (bound, side by side, service, bound) N times and reports the
 medians of each round's ratios, and the local ratios of every round: on a shared machine
-one round can fall into a slow spell of its host.
+one round can fall into a slow spell of its host.  ``checks_*``: the checks verification
+ran beside each way's jobs (only ``auth_verify`` has remote workers and verification on).
 
     python -m benchmarks.service_efficiency [--jobs 96] [--max-steps 400] [--rounds 1]
-        [--ways local auth tls auth_verify]
+        [--ways local auth tls auth_verify] [--smoke]
 """
 
 from __future__ import annotations
@@ -36,11 +37,13 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks import smoke
 from benchmarks.env_speed import HARDCORE_LIKE
 from benchmarks.loopback import free_endpoint
 from benchmarks.tls_files import make_certificates
@@ -58,6 +61,30 @@ from worker.rollouts.jobs import ParamsCache, run_jobs
 PAIRS_PER_JOB = 4
 WORKERS = 2
 WAYS = ("local", "auth", "tls", "auth_verify")
+# The JSON line's (benchmarks.smoke): ``{ways}`` stands for each of the ways measured (``ways``);
+# the last three only with local workers among them (as by default and in --smoke).
+KEYS = (
+    "benchmark",
+    "ways",
+    "jobs",
+    "episodes",
+    "max_steps",
+    "rounds",
+    "single_process_episodes_per_s",
+    "single_process_before_after",
+    "parallel_episodes_per_s",
+    "workers",
+    "service_episodes_per_s_{ways}",
+    "efficiency_{ways}",
+    "efficiency_vs_parallel_{ways}",
+    "checks_{ways}",
+    "efficiency",
+    "efficiency_local_rounds",
+    "efficiency_vs_parallel_local_rounds",
+)
+# The local workers and a poet-worker program over TLS: between them every line of the ways'
+# code (auth and auth_verify differ from tls only in their settings); each way costs seconds.
+SMOKE = {"jobs": 2, "max_steps": 10, "ways": ["local", "tls"]}
 
 
 def _plan(service: RolloutService, theta: np.ndarray, offsets: np.ndarray, max_steps: int) -> JobPlan:
@@ -180,6 +207,7 @@ def summary(args: argparse.Namespace, rounds: list[dict[str, float]]) -> dict:
     ways = [way for way in WAYS if way in args.ways]
     out = {
         "benchmark": "service_efficiency",
+        "ways": ways,
         "jobs": args.jobs,
         "episodes": args.jobs * PAIRS_PER_JOB * 2,
         "max_steps": args.max_steps,
@@ -195,22 +223,21 @@ def summary(args: argparse.Namespace, rounds: list[dict[str, float]]) -> dict:
         out[f"service_episodes_per_s_{way}"] = round(_median(rounds, way), 1)
         out[f"efficiency_{way}"] = round(float(np.median(efficiency)), 3)
         out[f"efficiency_vs_parallel_{way}"] = round(float(np.median(vs_parallel)), 3)
+        out[f"checks_{way}"] = int(_median(rounds, f"checks_{way}"))
         if way == "local":
             out["efficiency"] = out["efficiency_local"]
             out["efficiency_local_rounds"] = [round(e, 3) for e in efficiency]
             out["efficiency_vs_parallel_local_rounds"] = [round(e, 3) for e in vs_parallel]
-    if "auth_verify" in ways:
-        out["checks_auth_verify"] = int(_median(rounds, "checks_auth_verify"))
     return out
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--jobs", type=int, default=96, help="mirrored jobs of 4 pairs each")
     parser.add_argument("--max-steps", type=int, default=400, help="episode step limit")
     parser.add_argument("--ways", nargs="+", default=list(WAYS), choices=WAYS, help="ways of connecting")
     parser.add_argument("--rounds", type=int, default=1, help="rounds of bound, service, bound (medians)")
-    args = parser.parse_args()
+    args = smoke.parse_args(parser, SMOKE, argv)
     if args.rounds < 1:
         parser.error("--rounds must be at least 1")
     with tempfile.TemporaryDirectory() as cache_dir:

@@ -12,7 +12,7 @@ Prints one JSON line.
   open makes (file length and ``PRAGMA quick_check``), the checksum of every blob that a
   coordinator's open adds, and ``poet backup`` of it, each timed once.
 
-    python -m benchmarks.storage_cost [--preset default] [--commits 40] [--size-gib 1.0]
+    python -m benchmarks.storage_cost [--preset default] [--commits 40] [--size-gib 1.0] [--smoke]
 """
 
 from __future__ import annotations
@@ -22,11 +22,13 @@ import json
 import statistics
 import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks import smoke
 from coordinator.algorithm.es import PARAMETER_COUNT
 from coordinator.algorithm.poet import initial_state
 from coordinator.config import build_config
@@ -35,6 +37,21 @@ from coordinator.storage.backup import backup
 from coordinator.storage.integrity import checksum, quick_check, verify_checksums
 
 DEFAULT_ITERATION_S = 5.4  # README: the default preset on 2 cores, 554 iterations in 50 minutes
+KEYS = (  # the JSON line's (benchmarks.smoke); the last six only with --size-gib above 0
+    "benchmark",
+    "preset",
+    "commit_s",
+    "commit_with_checkpoint_s",
+    "checkpoint_s",
+    "checkpoint_share_of_iteration",
+    "iteration_s",
+    "db_gib",
+    "blobs",
+    "quick_check_s",
+    "verify_checksums_s",
+    "backup_s",
+)
+SMOKE = {"commits": 2, "size_gib": 0.0002}
 
 
 def _record(state, iteration: int, snapshot: bool) -> IterationRecord:
@@ -102,13 +119,13 @@ def open_cost(size_gib: float, directory: Path) -> dict[str, float]:
     return {"db_gib": size / 2**30, "blobs": blobs, **timings}
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--preset", default="default")
     p.add_argument("--commits", type=int, default=40)
     p.add_argument("--iteration-s", type=float, default=DEFAULT_ITERATION_S)
     p.add_argument("--size-gib", type=float, default=1.0)
-    args = p.parse_args()
+    args = smoke.parse_args(p, SMOKE, argv)
     with tempfile.TemporaryDirectory(dir=".") as directory:  # on the disk a run would use, not tmpfs
         commit = commit_cost(args.preset, args.commits, Path(directory))
         checkpoint = commit["commit_with_checkpoint_s"] - commit["commit_s"]

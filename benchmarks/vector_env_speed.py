@@ -9,7 +9,7 @@ forward pass is in both figures.  The two are measured in interleaved rounds of 
 length, so that the shared machine's drifts hit both alike.  Both step the same
 episodes bit for bit (``tests/test_vector_env.py``).
 
-    python -m benchmarks.vector_env_speed [--num-envs 16] [--seconds 4]
+    python -m benchmarks.vector_env_speed [--num-envs 16] [--seconds 4] [--smoke]
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from collections.abc import Sequence
 from functools import partial
 
 import gymnasium as gym
@@ -24,11 +25,20 @@ import numpy as np
 from gymnasium.vector import SyncVectorEnv, VectorEnv
 
 import worker
+from benchmarks import smoke
 from benchmarks.env_speed import HARDCORE_LIKE, MAX_STEPS
 from protocol.controller import initial_parameters
 from worker.rollouts.policy import BatchedPolicy
 
 ROUNDS = 4
+KEYS = (  # the JSON line's (benchmarks.smoke)
+    "benchmark",
+    "num_envs",
+    "vector_entry_point_steps_per_s",
+    "sync_vector_env_steps_per_s",
+    "vector_entry_point_vs_sync",
+)
+SMOKE = {"num_envs": 2, "seconds": 0.04}
 
 
 def _steps(envs: VectorEnv, policy: BatchedPolicy, seconds: float, state: dict) -> tuple[int, float]:
@@ -42,11 +52,11 @@ def _steps(envs: VectorEnv, policy: BatchedPolicy, seconds: float, state: dict) 
     return calls * envs.num_envs, time.perf_counter() - start
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--num-envs", type=int, default=16, help="environments stepped together (K)")
     parser.add_argument("--seconds", type=float, default=4.0, help="measuring time, split between the two")
-    args = parser.parse_args()
+    args = smoke.parse_args(parser, SMOKE, argv)
     k, seeds = args.num_envs, list(range(args.num_envs))
     ours = gym.make_vec(
         worker.ENV_ID,

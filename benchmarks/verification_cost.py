@@ -9,7 +9,7 @@ faster.  For each worker count it reports the checks' rollouts as a share of the
 run's own rollouts, at ``--verify-fraction`` (default: the coordinator's default).
 
     python -m benchmarks.verification_cost [--preset default] [--iterations 60] [--workers 2 8]
-        [--verify-fraction F]
+        [--verify-fraction F] [--smoke]
 """
 
 from __future__ import annotations
@@ -19,8 +19,10 @@ import json
 import os
 import tempfile
 import threading
+from collections.abc import Sequence
 from pathlib import Path
 
+from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_standin
 from coordinator.algorithm.poet import Poet
@@ -34,6 +36,18 @@ from protocol.transport import SessionOptions
 # The preset with thresholds that fake rewards reach, so reproductions and transfers
 # (and their jobs) happen from the start.
 SETTINGS = {"repro_threshold": -1000.0, "mc_lower": 60.0, "mc_upper": 110.0, "noise_size": 2**20}
+KEYS = (  # the JSON line's (benchmarks.smoke): ``*`` is each worker count's run
+    "benchmark",
+    "preset",
+    "verify_fraction",
+    "iterations",
+    "runs.*.workers",
+    "runs.*.jobs",
+    "runs.*.checks",
+    "runs.*.extra_rollouts",
+    "runs.*.bans",
+)
+SMOKE = {"iterations": 3, "workers": [2]}
 
 
 def measure(preset: str, workers: int, iterations: int, fraction: float, directory: Path) -> dict[str, float]:
@@ -55,6 +69,7 @@ def measure(preset: str, workers: int, iterations: int, fraction: float, directo
             counters = service.counters
         finally:
             stop.set()
+            service.close()  # first: a stand-in's held poll then ends now, not in POLL_HOLD_S
             for thread in threads:
                 thread.join(timeout=15)
             store.close()
@@ -68,13 +83,13 @@ def measure(preset: str, workers: int, iterations: int, fraction: float, directo
     }
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="default", help="the run's preset (default or paper)")
     parser.add_argument("--iterations", type=int, default=60)
     parser.add_argument("--workers", type=int, nargs="+", default=[2, 8])
     parser.add_argument("--verify-fraction", type=float, default=DEFAULT_VERIFY_FRACTION)
-    args = parser.parse_args()
+    args = smoke.parse_args(parser, SMOKE, argv)
     with tempfile.TemporaryDirectory() as directory:
         runs = [
             measure(args.preset, count, args.iterations, args.verify_fraction, Path(directory))

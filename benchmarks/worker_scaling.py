@@ -13,7 +13,7 @@ grow.  Verification is off unless ``--verify-fraction`` (checks are jobs too, an
 counted).
 
     python -m benchmarks.worker_scaling [--workers 10 100 500] [--per-process 50] [--seconds 10]
-        [--verify-fraction F]
+        [--verify-fraction F] [--smoke]
 """
 
 from __future__ import annotations
@@ -25,9 +25,11 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Sequence
 
 import numpy as np
 
+from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import run_sessions
 from coordinator.algorithm.job_plan import JobPlan
@@ -39,6 +41,20 @@ from protocol.noise_table import NoiseTable
 from protocol.transport import SessionOptions
 
 ADMISSION_TIMEOUT_S = 120
+KEYS = (  # the JSON line's (benchmarks.smoke): ``*`` is each worker count's run
+    "benchmark",
+    "want",
+    "plan_jobs",
+    "verify_fraction",
+    "runs.*.workers",
+    "runs.*.admitted",
+    "runs.*.admission_s",
+    "runs.*.processes",
+    "runs.*.jobs_per_s",
+    "runs.*.cpu_us_per_result",
+    "runs.*.coordinator_rss_mib",
+)
+SMOKE = {"workers": [2], "per_process": 2, "seconds": 0.0, "plan_jobs": 50}
 
 
 def resident_mib() -> float:
@@ -81,7 +97,7 @@ def measure(table: NoiseTable, workers: int, args) -> dict[str, float]:
             admitted, admission_s = service.worker_count, time.monotonic() - started
             _plan(service, args.plan_jobs).run()  # every worker has asked once
             results, cpu, start = 0, time.process_time(), time.perf_counter()
-            while time.perf_counter() - start < args.seconds:
+            while results == 0 or time.perf_counter() - start < args.seconds:  # one plan at least
                 _plan(service, args.plan_jobs).run()
                 results += args.plan_jobs
             seconds, cpu = time.perf_counter() - start, time.process_time() - cpu
@@ -96,13 +112,14 @@ def measure(table: NoiseTable, workers: int, args) -> dict[str, float]:
             }
         finally:
             stop.set()
+            service.close()  # first: a stand-in's held poll then ends now, not in POLL_HOLD_S
             for proc in procs:
                 proc.join(timeout=30)
                 if proc.is_alive():
                     proc.kill()
 
 
-def main() -> None:
+def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", type=int, nargs="+", default=[10, 100, 500])
     parser.add_argument("--per-process", type=int, default=50, help="stand-in sessions per process")
@@ -112,7 +129,7 @@ def main() -> None:
     parser.add_argument(
         "--verify-fraction", type=float, default=0.0, help="verification (default off: the transport's cost)"
     )
-    args = parser.parse_args()
+    args = smoke.parse_args(parser, SMOKE, argv)
     with tempfile.TemporaryDirectory() as cache:
         table = NoiseTable.open(seed=0, size=2**16, cache_dir=cache)
         runs = []
