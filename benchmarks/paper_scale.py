@@ -119,7 +119,8 @@ KEYS = (
     "paper_run.by_cores.*.hours_to_1000",
     "paper_run.by_cores.*.days_to_25200",
 )
-# Seconds: 3 pairs, one iteration of each kind measured (2 transfer, 3 plain, 4 reproduction).
+# Seconds: 3 pairs, one iteration of each kind measured (2 a transfer, 3 plain, 4 a reproduction;
+# the first, 1, is never measured).
 SMOKE = {
     "pairs": 3,
     "plain": 1,
