@@ -29,11 +29,13 @@ class ControlRunRow:
     """One control run as the test chooses it."""
 
     final_score: float
-    closest: EnvEncoding | None = None
+    closest: EnvEncoding | None = None  # solved
     closest_distance: float | None = None
     reached_target: bool = False
     path_solved: int = 0  # direct-path: curriculum environments solved (one more is started, unsolved)
     finished: bool = True
+    closest_reached: EnvEncoding | None = None  # direct-path
+    closest_reached_distance: float | None = None
 
 
 def write_experiment(
@@ -73,6 +75,8 @@ def _control_run(kind: str, index: int, row: ControlRunRow) -> ControlRun:
         final_score=row.final_score,
         closest_encoding=row.closest,
         closest_distance=row.closest_distance,
+        closest_reached_encoding=row.closest_reached,
+        closest_reached_distance=row.closest_reached_distance,
         reached_target=row.reached_target,
     )
 

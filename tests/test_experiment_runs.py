@@ -227,6 +227,8 @@ def test_direct_path_walks_towards_the_target_within_the_lineage_budget(
         assert starts == list(range(len(path)))
         assert (run["es_steps"], run["finished"]) == (budget, 1) or run["reached_target"] == 1
         assert run["closest_distance"] is not None and run["closest_encoding"] is not None
+        # Every environment it moved on from was reached (-200), and every solved one too: none is closer.
+        assert run["closest_reached_distance"] <= run["closest_distance"]
 
 
 def test_a_killed_direct_path_experiment_resumes_to_the_same_outcome(

@@ -6,9 +6,11 @@ experiments" (and the module docstrings of ``coordinator.experiments``), not by 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import re
+import shutil
 import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,7 +18,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from instant_service import InstantService, RevokingOnceService
+from poet_command import poet
 
+from analysis.paper.experiment_db import read_experiment
+from analysis.paper.report import page
 from coordinator.algorithm.environments import normalized_distance
 from coordinator.algorithm.es import ESConfig, OptimizerState
 from coordinator.algorithm.job_plan import Evaluation
@@ -186,9 +191,51 @@ def test_a_solved_environment_on_the_way_is_the_closest_one() -> None:
 def test_a_runs_status_line_names_its_closest_environment_by_its_obstacles() -> None:
     run = control_run([PathEnv(FLAT, 5, 0)])
     DirectPath(EnvSpec(EnvEncoding(roughness=1.0), 4), 200.0, ES).start(run)
-    assert outcome(run).endswith("target not solved, closest solved flat (distance 0.056)")
+    assert outcome(run).endswith(
+        "target not solved, closest reached flat (distance 0.056), closest solved flat (distance 0.056)"
+    )
     run.closest_encoding = EnvEncoding(roughness=0.5, gap_width=(0.4, 0.8))
     assert "closest solved roughness=0.5, gap_width=[0.4, 0.8] (" in outcome(run)
+    run.closest_reached_encoding = None  # ES alone has no closest reached: the line leaves it out
+    assert "reached" not in outcome(run)
+
+
+# Flat ground, then stumps appear at Table 1's (0, 0.4), then the only parameter left, the hi end,
+# rises 0.2 to the target's 0.6: a path with no choice in it.  Distances to the target (stumps
+# over E_Max's 3, over sqrt 5): flat 0.6 / 3 / sqrt 5 = 0.08944, the middle 0.2 / 3 / sqrt 5 = 0.02981.
+STUMPS = EnvSpec(EnvEncoding(stump_height=(0.0, 0.6)), 99)
+MIDDLE = EnvEncoding(stump_height=(0.0, 0.4))
+FLAT_TO_STUMPS, MIDDLE_TO_STUMPS = 0.6 / 3 / 5**0.5, 0.2 / 3 / 5**0.5
+
+
+def test_a_run_that_reaches_but_does_not_solve_the_next_to_last_environment_reports_it_reached() -> None:
+    """Reached (200, the move-on rule) and solved (230 and the far end) are kept apart: the run
+    solves flat ground, reaches the middle without solving it, then never reaches the target."""
+    rule = DirectPath(STUMPS, 200.0, ES)
+    run = control_run([PathEnv(FLAT, 5, 0)])
+    rule.start(run)
+    assert run.closest_reached_encoding == FLAT
+    assert run.closest_reached_distance == pytest.approx(FLAT_TO_STUMPS)
+    rule.after_step(run, 0, Evaluation(240.0, 10, True), StableRandom(1))  # flat: solved, reached
+    assert run.path[1].encoding == MIDDLE
+    rule.after_step(run, 1, Evaluation(210.0, 10, False), StableRandom(1))  # the middle: reached only
+    assert run.path[2].env == STUMPS and run.path[1].solved_es_step is None
+    rule.after_step(run, 2, Evaluation(150.0, 10, False), StableRandom(1))  # the target: neither
+    rule.after_step(run, 3, Evaluation(199.9, 10, True), StableRandom(1), last=True)  # below 200
+    assert run.closest_reached_encoding == MIDDLE
+    assert run.closest_reached_distance == pytest.approx(MIDDLE_TO_STUMPS)
+    assert (run.closest_encoding, run.closest_distance) == (FLAT, pytest.approx(FLAT_TO_STUMPS))
+    assert not run.reached_target
+
+
+def test_a_run_that_scores_200_on_the_target_reached_it_without_solving_it() -> None:
+    """The target reached (200) is distance 0 reached, while the run goes on: only solving it ends it."""
+    rule = DirectPath(STUMPS, 200.0, ES)
+    run = control_run([PathEnv(MIDDLE, 5, 0), PathEnv(STUMPS.encoding, 99, 3)])
+    rule.start(run)
+    rule.after_step(run, 4, Evaluation(205.0, 10, False), StableRandom(1))
+    assert (run.closest_reached_encoding, run.closest_reached_distance) == (STUMPS.encoding, 0.0)
+    assert run.closest_encoding == FLAT and not run.reached_target and not run.finished
 
 
 def test_es_alone_records_the_best_and_whether_the_target_was_solved() -> None:
@@ -364,10 +411,17 @@ def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
     return NoiseTable.open(0, 2**18, tmp_path_factory.mktemp("noise"))
 
 
+ROUGH_GAPS = EnvSpec(EnvEncoding(roughness=0.9, gap_width=(0.0, 0.8)), 3)
+
+
 def run_experiment(
-    path: Path, table: NoiseTable, service: InstantService, kind: str = "es-alone", runs: int = 2
+    path: Path,
+    table: NoiseTable,
+    service: InstantService,
+    kind: str = "es-alone",
+    runs: int = 2,
+    target: EnvSpec = ROUGH_GAPS,
 ) -> tuple[ControlExperiment, dict[str, list[tuple]]]:
-    target = EnvSpec(EnvEncoding(roughness=0.9, gap_width=(0.0, 0.8)), 3)
     config = PoetConfig(population=8, max_steps=50, noise_size=2**18)
     definition = Definition(kind, target, None, None, None, 4 if kind == "es-alone" else 50, runs, config)
     rule = rule_for(definition)
@@ -415,8 +469,10 @@ def test_a_direct_path_run_that_solves_everything_walks_straight_to_the_target(
     step it started, the target's own seed at the end, distance 0."""
     _, tables = run_experiment(tmp_path / "dp.sqlite", table, SolvingService(agent_rewards), "direct-path", 1)
     paths = tables["path_envs"]
-    ((_, _, es_steps, finished, best, final, closest, distance, reached),) = tables["control_runs"]
-    assert (es_steps, finished, reached, distance) == (len(paths), 1, 1, 0.0)
+    ((_, _, es_steps, finished, best, final, closest, distance, _, reached_distance, reached),) = tables[
+        "control_runs"
+    ]
+    assert (es_steps, finished, reached, distance, reached_distance) == (len(paths), 1, 1, 0.0, 0.0)
     assert (best, final) == (250.0, 250.0) and EnvEncoding.from_dict(json.loads(closest)).gap_width == (
         0.0,
         0.8,
@@ -424,6 +480,127 @@ def test_a_direct_path_run_that_solves_everything_walks_straight_to_the_target(
     assert [(row[1], row[4], row[5]) for row in paths] == [(i, i, i) for i in range(len(paths))]
     assert json.loads(paths[0][2])["roughness"] == 0.0 and paths[-1][3] == 3
     assert [row[2] for row in tables["control_scores"]] == list(range(len(paths)))
+
+
+def reaching_rewards(job: Job, theta: np.ndarray) -> np.ndarray:
+    """Evaluations score 210 (never the far end) everywhere but on ``STUMPS``, where they score 150:
+    every environment before the target is reached at once and none is solved."""
+    if job.kind == "eval":
+        return np.array([150.0 if job.env == STUMPS else 210.0])
+    return agent_rewards(job, theta)
+
+
+@pytest.fixture(scope="module")
+def reaching(tmp_path_factory: pytest.TempPathFactory, table: NoiseTable) -> Path:
+    """One direct-path run towards ``STUMPS`` that reaches flat ground and the middle, solving nothing,
+    and spends its budget (50) on the target (each test works on a copy)."""
+    db = tmp_path_factory.mktemp("reaching") / "dp.sqlite"
+    run_experiment(db, table, InstantService(reaching_rewards), "direct-path", 1, STUMPS)
+    return db
+
+
+def reaching_experiment(reaching: Path, folder: Path) -> Path:
+    return Path(shutil.copy(reaching, folder / "dp.sqlite"))
+
+
+def as_version_1(path: Path) -> Path:
+    """``path`` as the first release wrote it: no reached columns, schema version 1."""
+    with contextlib.closing(sqlite3.connect(path)) as conn:
+        conn.execute("ALTER TABLE control_runs DROP COLUMN closest_reached_encoding")
+        conn.execute("ALTER TABLE control_runs DROP COLUMN closest_reached_distance")
+        conn.execute("UPDATE meta SET value = '1' WHERE key = 'schema_version'")
+        conn.commit()
+    return path
+
+
+def _reached(path: Path) -> list[tuple]:
+    with contextlib.closing(sqlite3.connect(path)) as conn:
+        return list(
+            conn.execute(
+                "SELECT closest_reached_encoding, closest_reached_distance, closest_encoding, "
+                "closest_distance, reached_target, es_steps FROM control_runs"
+            )
+        )
+
+
+# What the reaching run records: the middle reached (0.02981), flat ground its closest solved (0.08944).
+REACHING = (encoding_json(MIDDLE), MIDDLE_TO_STUMPS, encoding_json(FLAT), FLAT_TO_STUMPS, 0, 50)
+
+
+def test_a_direct_path_experiment_records_the_closest_reached_and_the_closest_solved(reaching: Path) -> None:
+    assert _reached(reaching) == [pytest.approx(REACHING)]
+
+
+def test_the_report_measures_from_the_closest_environment_reached_and_shows_the_closest_solved(
+    tmp_path: Path, reaching: Path
+) -> None:
+    """The paper's Figures 6 and 7: a run that reached the environment before the target (0.030
+    from it) is 0.030 away, not flat ground's 0.089, which is its closest solved."""
+    text = page([], [read_experiment(reaching)], tmp_path)
+    (row,) = re.findall(r"<tr><td>dp.sqlite</td>(.*?)</tr>", text)
+    cells = re.findall(r"<td[^>]*>(.*?)</td>", row)
+    assert cells[-2:] == ["0.030 (sd -, 0.030-0.030, n = 1)", "0.089 (sd -, 0.089-0.089, n = 1)"]
+
+
+def test_a_version_1_experiment_reads_with_its_reached_environment_worked_out_from_its_scores(
+    tmp_path: Path, reaching: Path
+) -> None:
+    """Read-only (``poet status``, the report) a version 1 file is read as it is, not changed."""
+    db = as_version_1(reaching_experiment(reaching, tmp_path))
+    store = ExperimentStore.open(db, readonly=True)
+    try:
+        (run,) = store.read()[1]
+    finally:
+        store.close()
+    assert (run.closest_reached_encoding, run.closest_reached_distance) == (
+        MIDDLE,
+        pytest.approx(MIDDLE_TO_STUMPS),
+    )
+    assert (run.closest_encoding, run.closest_distance) == (FLAT, pytest.approx(FLAT_TO_STUMPS))
+    with contextlib.closing(sqlite3.connect(db)) as conn:
+        assert conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("1",)
+    assert not list(tmp_path.glob("*.backup"))
+
+
+def test_a_version_1_experiment_is_upgraded_when_the_command_goes_on_with_it(
+    tmp_path: Path, reaching: Path
+) -> None:
+    """A backup copy of the old file first, then the columns, filled as the run would have filled them."""
+    db = as_version_1(reaching_experiment(reaching, tmp_path))
+    store = ExperimentStore.open(db, lock=WriterLock.acquire(db))
+    try:
+        (run,) = store.load_runs(store.definition())
+    finally:
+        store.close()
+    assert run.closest_reached_encoding == MIDDLE
+    assert _reached(db) == [pytest.approx(REACHING)]
+    (backup,) = tmp_path.glob("*.backup")
+    assert backup.name == "dp.sqlite.schema-1.backup"
+    with contextlib.closing(sqlite3.connect(db)) as conn, contextlib.closing(sqlite3.connect(backup)) as old:
+        assert conn.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("2",)
+        assert old.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == ("1",)
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (
+            "UPDATE control_scores SET env_index = 7 WHERE es_step = 1",
+            "control_scores row (0, 1) is on env_index 7, which run 0 has no row of in path_envs",
+        ),
+        ("UPDATE meta SET value = '3' WHERE key = 'schema_version'", "'3' was written by a newer release"),
+    ],
+    ids=["a score on no environment", "a newer release's file"],
+)
+def test_an_experiment_that_cannot_be_read_is_refused_in_one_line(
+    tmp_path: Path, reaching: Path, damage: str, message: str
+) -> None:
+    db = reaching_experiment(reaching, tmp_path)
+    with contextlib.closing(sqlite3.connect(as_version_1(db))) as conn:
+        conn.execute(damage)
+        conn.commit()
+    code, out, err = poet("status", "--db", db)
+    assert code == 2 and out == "" and err.count("\n") == 1 and message in err, err
 
 
 def test_a_direct_path_run_without_its_environments_is_damaged(tmp_path: Path, table: NoiseTable) -> None:

@@ -195,8 +195,10 @@ def _es_alone(folder: Path, **options) -> Path:
 
 
 def _direct_path(folder: Path, name: str, target: EnvEncoding, distances: list[float], **options) -> Path:
-    unfinished = ControlRunRow(50.0, FLAT, 0.9, False, 1, finished=False)  # listed, in no statistic
-    runs = [*(ControlRunRow(50.0, A, d, False, 2) for d in distances), unfinished]
+    """Runs whose closest reached environment is A at ``distances`` from the target (as the test
+    says, not worked out) and whose closest solved one is flat ground at 0.9 + each distance."""
+    unfinished = ControlRunRow(50.0, FLAT, 0.9, False, 1, False, FLAT, 0.9)  # listed, in no statistic
+    runs = [*(ControlRunRow(50.0, FLAT, 0.9 + d, False, 2, True, A, d) for d in distances), unfinished]
     return write_experiment(folder / name, "direct-path", target, runs, **options)
 
 
@@ -209,12 +211,14 @@ def test_an_experiment_database_reads_as_written(tmp_path: Path) -> None:
     assert [run.final_score for run in es.finished] == [1.0, 2.0, 3.0]
     dp = read_experiment(_direct_path(tmp_path, "dp.sqlite", B, [0.1, 0.2]))
     outcomes = [
-        (run.closest_encoding, run.closest_distance, run.path_solved, run.finished) for run in dp.runs
-    ]
+        (run.closest_reached_encoding, run.closest_reached_distance, run.closest_encoding,
+         run.closest_distance, run.path_solved, run.finished)
+        for run in dp.runs
+    ]  # fmt: skip
     assert outcomes == [
-        (A, 0.1, 2, True),
-        (A, 0.2, 2, True),
-        (FLAT, 0.9, 1, False),
+        (A, 0.1, FLAT, 1.0, 2, True),
+        (A, 0.2, FLAT, 1.1, 2, True),
+        (FLAT, 0.9, FLAT, 0.9, 1, False),
     ]
     assert is_experiment_database(tmp_path / "es.sqlite")
     assert not is_experiment_database(tmp_path / "none.sqlite")
@@ -395,8 +399,10 @@ def test_the_report_shows_each_run_the_groups_spread_and_the_tests(tmp_path: Pat
     p_230 = 0.5 + t / (2 * math.sqrt(2 + t * t))
     assert es[9] == f"t = -395, p = {p_230:.2e} (less, n = 3)" == "t = -395, p = 3.21e-06 (less, n = 3)"
     # Direct path: distances by the target's class, tests against 0 and between classes (exact U).
+    # The tests are on the closest reached (0.1, 0.2, 0.3); the closest solved (0.9 more) only beside.
     assert _cells(text, "challenging", table=1) == ["3", "0.200 (sd 0.100, 0.100-0.300, n = 3)",
-                                                _t_text([0.1, 0.2, 0.3])]  # fmt: skip
+                                                _t_text([0.1, 0.2, 0.3]),
+                                                "1.100 (sd 0.100, 1.000-1.200, n = 3)"]  # fmt: skip
     assert (
         "<td>very challenging greater than challenging</td><td>U = 9, p = 0.05 (greater, n = 3 and 3)</td>"
         in text

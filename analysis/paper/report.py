@@ -12,9 +12,12 @@ Given POET runs (``--db``, several) and experiment databases (``--experiment``, 
 - ES alone against POET per target (Figures 3 and 4): the ES runs' final scores, POET's
   score, and one-sided one-sample t-tests against POET's score and against 230;
 - the direct-path control (Figure 6): rose plots of each target (red) with each control
-  run's closest solved environment (blue), and the distances to the targets by the
-  target's class (Figure 7) with one-sample t-tests against 0 and Mann-Whitney U tests
-  between consecutive classes.
+  run's closest reached environment (blue; the closest solved one outlined beside), and
+  the distances to the targets by the target's class (Figure 7) with one-sample t-tests
+  against 0 and Mann-Whitney U tests between consecutive classes.  Distances and tests
+  are the closest *reached* environment's (scored the reproduction threshold, the rule by
+  which a run moves on: "the closest environment reached by the control", as the paper's
+  tests are), the closest *solved* one's shown beside them (``coordinator.experiments.closest``).
 
 The statistics are ``analysis.paper.statistics``'; coverage is ``analysis.paper.coverage``'.
 Every database is read read-only; the page and its PNGs are written to one folder, as
@@ -259,6 +262,13 @@ def _es_alone_row(experiment: Experiment) -> tuple[object, ...]:
 
 
 def _distances(experiment: Experiment) -> list[float]:
+    """The finished runs' distances from their closest reached environment to the target (the tests')."""
+    found = (run.closest_reached_distance for run in experiment.finished)
+    return [distance for distance in found if distance is not None]
+
+
+def _solved_distances(experiment: Experiment) -> list[float]:
+    """The same from the closest solved environment (230 and the far end), shown beside."""
     return [run.closest_distance for run in experiment.finished if run.closest_distance is not None]
 
 
@@ -278,6 +288,7 @@ def _direct_path(experiments: Sequence[Experiment], out: Path) -> str:
         plots.ControlRoses(
             f"{e.label}\n{_target_class(e)}",
             e.target,
+            [run.closest_reached_encoding for run in e.finished if run.closest_reached_encoding],
             [run.closest_encoding for run in e.finished if run.closest_encoding],
         )
         for e in chosen
@@ -293,17 +304,32 @@ def _direct_path(experiments: Sequence[Experiment], out: Path) -> str:
             sum(run.reached_target for run in e.finished),
             spread([run.path_solved for run in e.finished]).text(),
             spread(_distances(e)).text(3),
+            spread(_solved_distances(e)).text(3),
         )
         for e in chosen
     ]
     headers = (
         "target", "genes", "class", "control runs", "ES steps per run", "reached target",
-        "curriculum envs solved: mean (sd, min-max, n)", "distance closest-target: mean (sd, min-max, n)",
+        "curriculum envs solved: mean (sd, min-max, n)",
+        "distance closest reached-target: mean (sd, min-max, n)",
+        "distance closest solved-target: mean (sd, min-max, n)",
     )  # fmt: skip
     return section(
         title,
-        img(name, "rose plots: targets in red, the control runs' closest solved environments in blue"),
+        img(
+            name,
+            "rose plots: targets in red, the control runs' closest reached environments in blue, "
+            "their closest solved ones outlined in black",
+        ),
         table(headers, rows),
+        note(
+            "Reached target: on the target and solved it (230 and the far end). Closest reached: the "
+            "environment closest to the target on which the run scored at least the reproduction "
+            "threshold (the rule by which it moves on; the target itself counts once it scored that "
+            "there); closest solved: the closest it solved (230 and the far end). Each is flat ground "
+            "if none. A run moves on at the threshold, so it rarely solves an environment before the "
+            "target: the paper's tests are on the closest reached, and so are this page's."
+        ),
         _distance_classes(chosen, out),
     )
 
@@ -313,13 +339,18 @@ def _distance_classes(chosen: Sequence[Experiment], out: Path) -> str:
         name: [d for e in chosen if _target_class(e) == name for d in _distances(e)]
         for name in COVERED_CLASSES
     }
-    name = plots.distances_by_class(list(by_class.items()), out / "distances.png")
+    solved = {
+        name: [d for e in chosen if _target_class(e) == name for d in _solved_distances(e)]
+        for name in COVERED_CLASSES
+    }
+    name = plots.distances_by_class(list(by_class.items()), out / "distances.png", list(solved.values()))
     rows = [
         (
             name,
             len(values),
             spread(values).text(3),
             one_sample_t(values, 0.0, "greater").text(),
+            spread(solved[name]).text(3),
         )
         for name, values in by_class.items()
     ]
@@ -331,14 +362,30 @@ def _distance_classes(chosen: Sequence[Experiment], out: Path) -> str:
     return "\n".join(
         [
             "<h3>Distances by the target's difficulty class (Figure 7)</h3>",
-            img(name, "distance from each control run's closest solved environment to its target, by class"),
-            table(("class", "distances", "mean (sd, min-max, n)", "t-test: above 0"), rows),
-            table(("Mann-Whitney U", "result"), tests),
+            img(
+                name,
+                "distance from each control run's closest reached environment to its target, by class "
+                "(boxes and blue points; the closest solved ones as black crosses beside)",
+            ),
+            table(
+                (
+                    "class",
+                    "distances",
+                    "closest reached: mean (sd, min-max, n)",
+                    "t-test: reached above 0",
+                    "closest solved, beside: mean (sd, min-max, n)",
+                ),
+                rows,
+            ),
+            table(("Mann-Whitney U (closest reached)", "result"), tests),
             note(
                 "Distance: the paper's normalized distance (E_Max roughness 8, gap 8, stump 3, over "
-                "sqrt(5)) from the closest-to-target environment a control run solved to the target. "
-                "One-sample t-tests against 0 (one-sided, alternative 'greater'); Mann-Whitney U of the "
-                "harder class's distances against the easier's (one-sided, alternative 'greater'). Targets "
+                "sqrt(5)) from the closest-to-target environment a control run reached to the target (the "
+                "paper's \"distance between the closest environment reached by the control and the "
+                "POET-generated target\"); the closest solved one's is shown beside and enters no test. "
+                "One-sample t-tests against 0 (one-sided, alternative 'greater': the control stays away "
+                "from the target); Mann-Whitney U of the harder class's distances against the easier's "
+                "(one-sided, alternative 'greater': harder targets stay farther out of reach). Targets "
                 "below challenging are in the table above but in no class here; only finished runs count."
             ),
         ]

@@ -255,6 +255,14 @@ def _rose(ax, encodings: Sequence[EnvEncoding], color: str, alpha: float) -> Non
         ax.plot(closed, np.append(values, values[0]), color=color, linewidth=1.5)
 
 
+def _rose_outline(ax, encodings: Sequence[EnvEncoding]) -> None:
+    """Pentagons of ``encodings``, dashed black outlines only (drawn over the filled ones)."""
+    closed = np.append(_ROSE_ANGLES, _ROSE_ANGLES[0])
+    for encoding in encodings:
+        values = rose_values(encoding)
+        ax.plot(closed, np.append(values, values[0]), color="black", linewidth=1.0, linestyle="--")
+
+
 def _rose_grid(count: int) -> tuple[Figure, int, int]:
     columns = min(ROSE_COLUMNS, count)
     lines = math.ceil(count / columns)
@@ -299,22 +307,30 @@ def rose_plots(envs: Sequence[EnvSummary], path: Path) -> str:
 
 @dataclass(frozen=True)
 class ControlRoses:
-    """One rose of Figure 6: a POET target, and the closest environment each control run solved."""
+    """One rose of Figure 6: a POET target, the closest environment each control run reached
+    (scored the reproduction threshold), and the closest each solved."""
 
     title: str
     target: EnvEncoding
-    closest: Sequence[EnvEncoding]
+    closest: Sequence[EnvEncoding]  # reached
+    solved: Sequence[EnvEncoding] = ()
 
 
 def control_roses(targets: Sequence[ControlRoses], path: Path) -> str:
-    """Figure 6: each target in red, each control run's closest solved environment in blue."""
+    """Figure 6: each target in red, each control run's closest reached environment in blue, its
+    closest solved one outlined in black."""
     shown = targets[:MAX_ROSES]
     figure, lines, columns = _rose_grid(len(shown))
     for i, target in enumerate(shown):
         ax = _rose_axis(figure, lines, columns, i, target.title)
         _rose(ax, [target.target], "tab:red", 0.3)
         _rose(ax, target.closest, "tab:blue", 0.15)
-    _rose_suptitle(figure, "red: POET's target; blue: each control run's closest solved", _rose_key())
+        _rose_outline(ax, target.solved)
+    _rose_suptitle(
+        figure,
+        "red: POET's target; blue: each control run's closest reached; black outline: its closest solved",
+        _rose_key(),
+    )
     return _save(figure, path)
 
 
@@ -364,12 +380,17 @@ def _score_legend() -> list[Line2D]:
     ]
 
 
-def distances_by_class(groups: Sequence[tuple[str, Sequence[float]]], path: Path) -> str:
-    """Figure 7: the direct-path control's distances to its targets, by the target's class."""
+def distances_by_class(
+    groups: Sequence[tuple[str, Sequence[float]]], path: Path, solved: Sequence[Sequence[float]] = ()
+) -> str:
+    """Figure 7: the direct-path control's distances to its targets (closest reached), by the target's
+    class; ``solved``, per group, the closest solved ones' distances, drawn beside as crosses."""
     figure = Figure(figsize=(6.5, 4.0), layout="constrained")
     ax = figure.add_subplot()
     _boxes_with_points(ax, groups)
-    ax.set_ylabel("normalized distance: closest solved to target")
+    for x, values in enumerate(solved, start=1):
+        ax.plot([x + 0.32] * len(values), values, "x", color="black", alpha=0.7)
+    ax.set_ylabel("normalized distance to target: closest reached (x: closest solved)")
     ax.set_ylim(bottom=0)
     return _save(figure, path)
 

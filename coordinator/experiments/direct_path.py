@@ -28,12 +28,14 @@ where the paper leaves one:
   stairs (lo, hi), step number; then roughness's step if its coin said increase; then the
   new environment's course seed, except for the target itself, which keeps its own.
 
-What a run reports (``closest_encoding``) is the environment closest to the target by
-the paper's normalized distance among those it *solved* (230 and the far end, POET's
-"solved"), flat ground if none.  Moving on takes the reproduction threshold (200 by
-default) on the current environment, so a run may leave an environment it did not
-solve.  On each new environment the agent keeps its parameters and starts a fresh
-optimizer (initial learning rate and sigma), as a child admitted in POET does.
+What a run reports is the environment closest to the target by the paper's normalized
+distance among those it *reached* (``closest_reached_encoding``: scored at least the
+reproduction threshold, 200 by default, on it: the rule by which it moves on), and among
+those it *solved* (``closest_encoding``: 230 and the far end, POET's "solved"), each flat
+ground if none (the rule's one home: ``coordinator.experiments.closest``).  A run moves
+on at 200, so it may leave an environment it did not solve.  On each new environment the
+agent keeps its parameters and starts a fresh optimizer (initial learning rate and sigma),
+as a child admitted in POET does.
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from coordinator.algorithm.environments import GeneValue, normalized_distance, o
 from coordinator.algorithm.es import ESConfig, fresh_state
 from coordinator.algorithm.job_plan import Evaluation
 from coordinator.algorithm.poet import SEED_RANGE
+from coordinator.experiments.closest import closer, flat_start, reaches
 from coordinator.experiments.store import PATH_KIND, ControlRun, PathEnv
 from protocol.encoding import FLAT, GENE_KEYS, INITIAL_VALUES, MUTATION_STEPS, ROUGHNESS_STEP_MAX, EnvEncoding
 from protocol.messages import EnvSpec
@@ -118,25 +121,28 @@ class DirectPath:
         return PathEnv(FLAT, self._seed(FLAT, rng), 0)
 
     def start(self, run: ControlRun) -> None:
-        """Before anything is solved the closest environment reported is flat ground."""
-        run.closest_encoding = FLAT
-        run.closest_distance = normalized_distance(FLAT, self.target.encoding)
+        """Before anything is reached or solved the closest environment reported is flat ground."""
+        run.closest_encoding, run.closest_distance = flat_start(self.target.encoding)
+        run.closest_reached_encoding, run.closest_reached_distance = flat_start(self.target.encoding)
 
     def after_step(
         self, run: ControlRun, step: int, evaluation: Evaluation, rng: StableRandom, last: bool = False
     ) -> None:
         env = run.current
         run.keep_best(evaluation.reward)
+        distance = normalized_distance(env.encoding, self.target.encoding)
+        reached = reaches(evaluation.reward, self.threshold)
+        if reached and closer(distance, run.closest_reached_distance):
+            run.closest_reached_encoding, run.closest_reached_distance = env.encoding, distance
         if evaluation.solved and env.solved_es_step is None:
             env.solved_es_step = step
-            distance = normalized_distance(env.encoding, self.target.encoding)
-            if distance <= run.closest_distance:  # the later of equally close ones: further along
+            if closer(distance, run.closest_distance):
                 run.closest_encoding, run.closest_distance = env.encoding, distance
         if env.encoding == self.target.encoding:
             if evaluation.solved:
                 run.reached_target = run.finished = True
             return
-        if evaluation.reward >= self.threshold and not last:  # after the last step nothing follows
+        if reached and not last:  # after the last step nothing follows
             encoding = next_path_env(env.encoding, self.target.encoding, rng)
             run.path.append(PathEnv(encoding, self._seed(encoding, rng), step + 1))
             run.optimizer = fresh_state(self.es)

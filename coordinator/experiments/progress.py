@@ -1,11 +1,12 @@
 """A control experiment's progress lines, shown as POET's are (``coordinator.progress.Progress``).
 
     step 12 | 2 running, 0 finished | workers 2 | 410 episodes/s | 0.4 s/step | ETA 0m05s
-      runs  run 0:  -23.1 env 0  run 1:  -18.4 env 0
+      runs  run 0:  -23.1  env 0 (closest reached 0.10, solved 0.10)  run 1: ...
 
 A run's entry is its latest score, ``*`` once it reached and solved the target; for the
 direct-path control also the index of the environment it is on and the normalized
-distance to the target of the closest environment it solved.
+distances to the target of the closest environments it reached and solved
+(``coordinator.experiments.closest``).
 """
 
 from __future__ import annotations
@@ -42,5 +43,8 @@ class RoundLines:
         score = "   n/a" if run.final_score is None else f"{run.final_score:7.1f}"
         text = f"run {run.index}: {score}{'*' if run.reached_target else ' '}"
         if self.definition.kind == "direct-path":
-            text += f" env {len(run.path) - 1} (closest {run.closest_distance:.2f})"
+            text += (
+                f" env {len(run.path) - 1} (closest reached {run.closest_reached_distance:.2f}, "
+                f"solved {run.closest_distance:.2f})"
+            )
         return text

@@ -11,21 +11,35 @@ from typing import Any
 
 from coordinator.experiments.store import ExperimentStore, RunOutcome
 from coordinator.status import genes
+from protocol.encoding import EnvEncoding
 
 
 def outcome(run: RunOutcome) -> str:
-    """A run in one line (a direct-path run that just moved on has no best score yet: n/a)."""
-    closest = "none" if run.closest_encoding is None else genes(run.closest_encoding.to_dict())
-    distance = "n/a" if run.closest_distance is None else f"{run.closest_distance:.3f}"
+    """A run in one line (a direct-path run that just moved on has no best score yet: n/a): for the
+    direct path the closest environment reached (what the report's tests use), then the closest solved."""
+    reached = (
+        ""
+        if run.closest_reached_encoding is None
+        else f"closest reached {_closest(run.closest_reached_encoding, run.closest_reached_distance)}, "
+    )
     return (
         f"run {run.index} (seed {run.seed}): {run.es_steps} ES steps, best {_score(run.best_score)}, "
         f"final {_score(run.final_score)}, target {'solved' if run.reached_target else 'not solved'}, "
-        f"closest solved {closest} (distance {distance})"
+        f"{reached}closest solved {_closest(run.closest_encoding, run.closest_distance)}"
     )
+
+
+def _closest(encoding: EnvEncoding | None, distance: float | None) -> str:
+    where = "none" if encoding is None else genes(encoding.to_dict())
+    return f"{where} (distance {'n/a' if distance is None else f'{distance:.3f}'})"
 
 
 def _score(value: float | None) -> str:
     return "n/a" if value is None else f"{value:.1f}"
+
+
+def _dict(encoding: EnvEncoding | None) -> dict[str, Any] | None:
+    return None if encoding is None else encoding.to_dict()
 
 
 def _run(run: RunOutcome) -> dict[str, Any]:
@@ -37,8 +51,10 @@ def _run(run: RunOutcome) -> dict[str, Any]:
         "best_score": run.best_score,
         "final_score": run.final_score,
         "reached_target": run.reached_target,
-        "closest_encoding": None if run.closest_encoding is None else run.closest_encoding.to_dict(),
+        "closest_encoding": _dict(run.closest_encoding),
         "closest_distance": run.closest_distance,
+        "closest_reached_encoding": _dict(run.closest_reached_encoding),
+        "closest_reached_distance": run.closest_reached_distance,
         "environments": len(run.path),
         "line": outcome(run),
     }

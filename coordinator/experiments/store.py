@@ -11,7 +11,8 @@ is wrong:
   it, the budget in ES steps per run, the config (JSON), the time it was created;
 - ``control_runs``: per run its seed, ES steps taken, whether it is finished, its best
   and last score, the closest-to-target environment it solved and its normalized
-  distance to the target, whether it reached and solved the target;
+  distance to the target, the same for the closest it reached (direct-path; the rule is
+  ``coordinator.experiments.closest``'s), whether it reached and solved the target;
 - ``control_scores``: every evaluation, ``(run_index, es_step)``: the score of the agent
   that ES step started from, on the environment (``env_index``) it was on;
 - ``path_envs`` (direct-path): each run's sequence of environments, with the ES step it
@@ -22,12 +23,19 @@ Beyond them ``meta`` (marker, schema version) and ``run_state``: each run's para
 optimizer state and random-stream position, each with a CRC32 as in a POET run.  A
 round (one ES step of every unfinished run) is one transaction, random states
 included, so a killed experiment resumes exactly where its last round left it.
+
+Schema versions: 1 had no closest reached environment; 2 adds it.  A version 1 file is
+read as it is (``poet status``, the report), the reached columns worked out from its
+recorded scores (``control_scores`` holds every evaluation and the environment it was
+on), and upgraded to 2 when the experiment command opens it to go on: a backup copy
+first, then one transaction that adds the columns and fills them the same way.
 """
 
 from __future__ import annotations
 
 import functools
 import json
+import logging
 import sqlite3
 import time
 from dataclasses import dataclass, field
@@ -39,16 +47,21 @@ import sqlite_utils
 
 from coordinator.algorithm.es import OptimizerState, OptimizerStateError
 from coordinator.config import PoetConfig
+from coordinator.experiments.closest import closest_reached
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
 from coordinator.storage.database import Database, marker, read_only_uri, require_file, unreadable
 from coordinator.storage.integrity import checked, checksum, quick_check
 from coordinator.storage.schema import MAGIC as RUN_MAGIC
-from coordinator.storage.schema import create_bans_table
+from coordinator.storage.schema import backup_copy, create_bans_table
 from protocol.encoding import EncodingError, EnvEncoding
 from protocol.messages import EnvSpec
 
+log = logging.getLogger("poet.experiment")
+
 MAGIC = "poet-zenoh experiment database"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: control_runs.closest_reached_encoding, closest_reached_distance
+# The columns each version added: an older file lacks them (and is upgraded, or read without them).
+ADDED_COLUMNS = {2: {"control_runs": ("closest_reached_encoding", "closest_reached_distance")}}
 KIND = "control experiment database"
 ES_ALONE_KIND = "es-alone"
 PATH_KIND = "direct-path"  # the experiment whose runs store their environments (path_envs)
@@ -75,8 +88,11 @@ COLUMN_TYPES = {
         "final_score": "number?",
         "closest_encoding": "text?",
         "closest_distance": "number?",
+        "closest_reached_encoding": "text?",
+        "closest_reached_distance": "number?",
         "reached_target": "whole",
     },
+    "control_scores": {"run_index": "whole", "es_step": "whole", "env_index": "whole", "score": "number"},
     "path_envs": {
         "run_index": "whole",
         "env_index": "whole",
@@ -151,8 +167,10 @@ class RunOutcome:
     finished: bool = False
     best_score: float | None = None
     final_score: float | None = None
-    closest_encoding: EnvEncoding | None = None
+    closest_encoding: EnvEncoding | None = None  # the closest solved (es-alone: the target once solved)
     closest_distance: float | None = None
+    closest_reached_encoding: EnvEncoding | None = None  # direct-path: the closest reached (``closest``)
+    closest_reached_distance: float | None = None
     reached_target: bool = False
 
     @property
@@ -207,10 +225,16 @@ def _run_row(run: ControlRun) -> dict[str, Any]:
         "finished": int(run.finished),
         "best_score": run.best_score,
         "final_score": run.final_score,
-        "closest_encoding": None if run.closest_encoding is None else encoding_json(run.closest_encoding),
+        "closest_encoding": _encoding_text(run.closest_encoding),
         "closest_distance": run.closest_distance,
+        "closest_reached_encoding": _encoding_text(run.closest_reached_encoding),
+        "closest_reached_distance": run.closest_reached_distance,
         "reached_target": int(run.reached_target),
     }
+
+
+def _encoding_text(encoding: EnvEncoding | None) -> str | None:
+    return None if encoding is None else encoding_json(encoding)
 
 
 def _state_row(run: ControlRun) -> dict[str, Any]:
@@ -265,6 +289,8 @@ def _create_tables(db: sqlite_utils.Database) -> None:
             "final_score": float,
             "closest_encoding": str,
             "closest_distance": float,
+            "closest_reached_encoding": str,
+            "closest_reached_distance": float,
             "reached_target": int,
         },
         pk="run_index",
@@ -300,6 +326,8 @@ def _create_tables(db: sqlite_utils.Database) -> None:
 class ExperimentStore(Database):
     """Read and write one control experiment's database."""
 
+    version = SCHEMA_VERSION  # an older file's, when opened read-only
+
     @classmethod
     def create(
         cls, path: Path, definition: Definition, runs: list[ControlRun], lock: WriterLock
@@ -319,25 +347,69 @@ class ExperimentStore(Database):
 
     @classmethod
     def open(cls, path: Path, readonly: bool = False, lock: WriterLock | None = None) -> ExperimentStore:
-        """An existing experiment database, structurally checked; refused (untouched) if it is not one."""
+        """An existing experiment database, structurally checked; refused (untouched) if it is not one.
+
+        Read-only, an older schema is read as it is; for writing (the experiment command going
+        on) it is first upgraded to ``SCHEMA_VERSION``, after a backup copy."""
         path = Path(path)
         require_file(path)
         try:
             conn = sqlite3.connect(read_only_uri(path), uri=True)
             try:
-                _check_marker(conn, path)
+                version = _check_marker(conn, path)
                 quick_check(conn, path)
-                _check_tables(conn, path)
+                _check_tables(conn, path, version)
             finally:
                 conn.close()
         except sqlite3.DatabaseError as error:
             raise unreadable(path, error, KIND) from None
         if readonly:
             conn = sqlite3.connect(read_only_uri(path), uri=True, check_same_thread=False)
-            return cls(path, sqlite_utils.Database(conn), readonly=True)
+            store = cls(path, sqlite_utils.Database(conn), readonly=True)
+            store.version = version
+            return store
         store = cls(path, sqlite_utils.Database(path), readonly=False, lock=lock)
-        store._write(store.db.enable_wal, "the journal mode")
+        store.version = version
+        try:
+            store._write(store.db.enable_wal, "the journal mode")
+            if version < SCHEMA_VERSION:
+                store._upgrade()
+        except BaseException:
+            store.close()
+            raise
         return store
+
+    def _upgrade(self) -> None:
+        """Version 1 -> 2 after a backup copy, in one transaction: the reached columns, filled from
+        the recorded scores as the runs would have filled them (NULL for ES alone)."""
+        old = self.version
+        definition = self.definition()
+        reached = self._derived_reached(definition, self._stored_paths())
+        self.wait_for_space = False  # nothing is computed yet (and an upgrade is not retried)
+        backup = self._write(lambda: backup_copy(self.db, self.path, old), "the backup before the upgrade")
+
+        def upgrade() -> None:
+            with self.db.atomic():
+                self.db.execute("ALTER TABLE control_runs ADD COLUMN closest_reached_encoding TEXT")
+                self.db.execute("ALTER TABLE control_runs ADD COLUMN closest_reached_distance FLOAT")
+                self.db.conn.executemany(
+                    "UPDATE control_runs SET closest_reached_encoding = ?, closest_reached_distance = ? "
+                    "WHERE run_index = ?",
+                    [(encoding_json(enc), distance, index) for index, (enc, distance) in reached.items()],
+                )
+                self.db["meta"].upsert({"key": "schema_version", "value": str(SCHEMA_VERSION)}, pk="key")
+
+        self._write(upgrade, "the schema upgrade")
+        self.wait_for_space = True
+        self.version = SCHEMA_VERSION
+        log.warning(
+            "%s: upgraded experiment schema %d -> %d (the closest reached environments, from the "
+            "recorded scores); the old database is kept in %s",
+            self.path,
+            old,
+            SCHEMA_VERSION,
+            backup,
+        )
 
     # ------------------------------------------------------------ reading
 
@@ -426,8 +498,8 @@ class ExperimentStore(Database):
             )
         return runs
 
-    def _outcomes(self, definition: Definition) -> list[dict[str, Any]]:
-        """Each run's ``RunOutcome`` fields, every value checked."""
+    def _stored_paths(self) -> dict[int, list[PathEnv]]:
+        """Every run's rows of ``path_envs``, each value checked."""
         paths: dict[int, list[PathEnv]] = {}
         for row in self.db.query("SELECT * FROM path_envs ORDER BY run_index, env_index"):
             which = f"row ({row['run_index']}, {row['env_index']})"
@@ -435,8 +507,45 @@ class ExperimentStore(Database):
             encoding = self._encoding(f"path_envs {which}", row["encoding"])
             env = PathEnv(encoding, row["seed"], row["started_es_step"], row["solved_es_step"])
             paths.setdefault(row["run_index"], []).append(env)
+        return paths
+
+    def _derived_reached(
+        self, definition: Definition, paths: dict[int, list[PathEnv]]
+    ) -> dict[int, tuple[EnvEncoding, float]]:
+        """For a file from before the reached columns: each direct-path run's closest reached
+        environment from its recorded scores (none for ES alone, which has no such column's value)."""
+        if definition.kind != PATH_KIND:
+            return {}
+        scores: dict[int, list[tuple[int, float]]] = {}
+        for row in self.db.query("SELECT * FROM control_scores ORDER BY run_index, es_step"):
+            which = f"row ({row['run_index']}, {row['es_step']})"
+            row = self._typed("control_scores", which, row)
+            path = paths.get(row["run_index"], [])
+            if not 0 <= row["env_index"] < len(path):
+                raise DamagedDatabase(
+                    self.path,
+                    f"control_scores {which} is on env_index {row['env_index']}, which run "
+                    f"{row['run_index']} has no row of in path_envs: its closest reached environment "
+                    "cannot be worked out",
+                )
+            scores.setdefault(row["run_index"], []).append((row["env_index"], row["score"]))
+        threshold, target = definition.config.repro_threshold, definition.target.encoding
+        return {
+            index: closest_reached([env.encoding for env in path], scores.get(index, []), target, threshold)
+            for index, path in paths.items()
+        }
+
+    def _outcomes(self, definition: Definition) -> list[dict[str, Any]]:
+        """Each run's ``RunOutcome`` fields, every value checked (an older file's reached columns
+        worked out from its scores)."""
+        paths = self._stored_paths()
+        derived = self._derived_reached(definition, paths) if self.version < SCHEMA_VERSION else None
         runs = []
         for row in self.db.query("SELECT * FROM control_runs ORDER BY run_index"):
+            if derived is not None:
+                encoding, distance = derived.get(row["run_index"], (None, None))
+                row["closest_reached_encoding"] = _encoding_text(encoding)
+                row["closest_reached_distance"] = distance
             row = self._typed("control_runs", f"run {row['run_index']!r}", row)
             index = row["run_index"]
             runs.append(
@@ -452,6 +561,10 @@ class ExperimentStore(Database):
                         f"control run {index}'s closest_encoding", row["closest_encoding"]
                     ),
                     "closest_distance": row["closest_distance"],
+                    "closest_reached_encoding": self._encoding(
+                        f"control run {index}'s closest_reached_encoding", row["closest_reached_encoding"]
+                    ),
+                    "closest_reached_distance": row["closest_reached_distance"],
                     "reached_target": bool(row["reached_target"]),
                 }
             )
@@ -514,28 +627,35 @@ def is_experiment_database(path: Path) -> bool:
     return marker(Path(path)) == MAGIC
 
 
-def _check_marker(conn: sqlite3.Connection, path: Path) -> None:
-    """StoreError unless ``path`` is an experiment database of this schema (a POET run is named as one)."""
+def _check_marker(conn: sqlite3.Connection, path: Path) -> int:
+    """The schema version of ``path``; StoreError unless it is an experiment database this release
+    reads (this schema or an older one; a POET run is named as one)."""
     tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
     rows = dict(conn.execute("SELECT key, value FROM meta")) if "meta" in tables else {}
     if rows.get("magic") == RUN_MAGIC:
         raise StoreError(f"{path}: is a POET run database, not a {KIND}")
     if rows.get("magic") != MAGIC:
         raise StoreError(f"{path}: not a {KIND} (no marker)")
-    if rows.get("schema_version") != str(SCHEMA_VERSION):
+    text = rows.get("schema_version")
+    version = int(text) if isinstance(text, str) and text.isdigit() else None
+    if version is None or not 1 <= version <= SCHEMA_VERSION:
+        newer = version is not None and version > SCHEMA_VERSION
         raise StoreError(
-            f"{path}: {KIND} schema version {rows.get('schema_version')!r}; "
-            f"this release reads version {SCHEMA_VERSION}"
+            f"{path}: {KIND} schema version {text!r}"
+            + (" was written by a newer release" if newer else "")
+            + f"; this release reads versions 1-{SCHEMA_VERSION}"
         )
+    return version
 
 
-def _check_tables(conn: sqlite3.Connection, path: Path) -> None:
-    """DamagedDatabase naming the first table or column of the schema that ``path`` lacks."""
+def _check_tables(conn: sqlite3.Connection, path: Path, version: int) -> None:
+    """DamagedDatabase naming the first table or column of schema ``version`` that ``path`` lacks."""
     for table, columns in _schema().items():
         present = {row[1] for row in conn.execute(f"PRAGMA table_info({table})")}
         if not present:
             raise DamagedDatabase(path, f"it lacks its table {table}")
-        missing = [column for column in columns if column not in present]
+        later = {c for added, new in ADDED_COLUMNS.items() if added > version for c in new.get(table, ())}
+        missing = [column for column in columns if column not in present and column not in later]
         if missing:
             raise DamagedDatabase(path, f"table {table} lacks column(s) {', '.join(missing)}")
 

@@ -179,16 +179,23 @@ UPGRADES: dict[int, Callable[[sqlite_utils.Database], None]] = {1: _add_checksum
 
 def upgrade(db: sqlite_utils.Database, path: Path, version: int) -> Path:
     """Bring a version ``version`` database to ``SCHEMA_VERSION``; returns the backup's path."""
+    backup = backup_copy(db, path, version)
+    with db.atomic():
+        for step in range(version, SCHEMA_VERSION):
+            UPGRADES[step](db)
+        db["meta"].upsert({"key": "schema_version", "value": str(SCHEMA_VERSION)}, pk="key")
+    return backup
+
+
+def backup_copy(db: sqlite_utils.Database, path: Path, version: int) -> Path:
+    """A consistent copy of ``db`` (at ``path``, schema ``version``) beside it, before an upgrade:
+    ``<db>.schema-<version>.backup``, never over an earlier one (a run's and an experiment's)."""
     backup = _free_name(path.with_name(f"{path.name}.schema-{version}.backup"))
     target = sqlite3.connect(backup)
     try:
         db.conn.backup(target)
     finally:
         target.close()
-    with db.atomic():
-        for step in range(version, SCHEMA_VERSION):
-            UPGRADES[step](db)
-        db["meta"].upsert({"key": "schema_version", "value": str(SCHEMA_VERSION)}, pk="key")
     return backup
 
 
