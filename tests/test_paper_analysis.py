@@ -137,7 +137,9 @@ def test_one_sample_t_test_against_the_closed_form_with_two_degrees_of_freedom()
     assert less.statistic == pytest.approx(-2 * math.sqrt(3)) and less.p == pytest.approx(one_sided)
     assert one_sample_t([1.0, 2.0, 3.0], 4.0, "two-sided").p == pytest.approx(2 * one_sided)
     assert one_sample_t([1.0, 2.0, 3.0], 4.0, "greater").p == pytest.approx(1 - one_sided)
-    assert less.text() == "t = -3.46, p = 0.03709 (less, n = 3)"
+    assert less.text() == "t = -3.46, one-sided p = 0.03709 (less, n = 3)"
+    two_sided = one_sample_t([1.0, 2.0, 3.0], 4.0, "two-sided")
+    assert two_sided.text() == "t = -3.46, two-sided p = 0.07418 (n = 3)"  # 2 x 0.037089
 
 
 def test_mann_whitney_u_against_its_exact_distribution() -> None:
@@ -394,18 +396,19 @@ def test_the_report_shows_each_run_the_groups_spread_and_the_tests(tmp_path: Pat
     es = _cells(text, "poet-run.sqlite env 7")
     assert es[2:6] == ["4.0", "4 (3 finished)", "1,000", "0"]  # the unfinished run's 500 counts nowhere
     assert es[6:8] == ["2.0 (sd 1.0, 1.0-3.0, n = 3)", "4.0"]
-    assert es[8] == "t = -3.46, p = 0.03709 (less, n = 3)"
+    assert es[8] == "t = -3.46, one-sided p = 0.03709 (less, n = 3)"
     t = (2.0 - 230.0) * math.sqrt(3)  # -394.9; the CDF with 2 degrees of freedom as above: 3.21e-6
     p_230 = 0.5 + t / (2 * math.sqrt(2 + t * t))
-    assert es[9] == f"t = -395, p = {p_230:.2e} (less, n = 3)" == "t = -395, p = 3.21e-06 (less, n = 3)"
+    assert es[9] == f"t = -395, one-sided p = {p_230:.2e} (less, n = 3)"
+    assert es[9] == "t = -395, one-sided p = 3.21e-06 (less, n = 3)"
     # Direct path: distances by the target's class, tests against 0 and between classes (exact U).
     # The tests are on the closest reached (0.1, 0.2, 0.3); the closest solved (0.9 more) only beside.
     assert _cells(text, "challenging", table=1) == ["3", "0.200 (sd 0.100, 0.100-0.300, n = 3)",
                                                 _t_text([0.1, 0.2, 0.3]),
                                                 "1.100 (sd 0.100, 1.000-1.200, n = 3)"]  # fmt: skip
     assert (
-        "<td>very challenging greater than challenging</td><td>U = 9, p = 0.05 (greater, n = 3 and 3)</td>"
-        in text
+        "<td>very challenging greater than challenging</td>"
+        "<td>U = 9, one-sided p = 0.05 (greater, n = 3 and 3)</td>" in text
     )
     assert "extremely challenging greater than very challenging</td><td>n too small: a group is empty" in text
     for heading in (
@@ -421,7 +424,7 @@ def test_the_report_shows_each_run_the_groups_spread_and_the_tests(tmp_path: Pat
 def _t_text(values: list[float]) -> str:
     # mean 0.2, sd 0.1, t = 0.2 / (0.1 / sqrt 3) = 3.46; P(T > 2 sqrt 3) with 2 df = 0.03709, as above.
     assert one_sample_t(values, 0.0, "greater").p == pytest.approx(0.5 - math.sqrt(3 / 14))
-    return "t = 3.46, p = 0.03709 (greater, n = 3)"
+    return "t = 3.46, one-sided p = 0.03709 (greater, n = 3)"
 
 
 def test_poet_covers_better_than_a_run_without_transfer_that_solved_less(tmp_path: Path) -> None:
@@ -434,7 +437,8 @@ def test_poet_covers_better_than_a_run_without_transfer_that_solved_less(tmp_pat
     assert np.all(runs[0].coverage.per_sample <= runs[1].coverage.per_sample)
     text = page(runs, [], tmp_path)
     (result,) = re.findall(r"smaller than without transfer&#x27;s</td><td>(.*?)</td>", text)
-    statistic, p = re.fullmatch(r"U = (\S+), p = (\S+) \(less, n = 3000 and 3000\)", result).groups()
+    found = re.fullmatch(r"U = (\S+), one-sided p = (\S+) \(less, n = 3000 and 3000\)", result)
+    statistic, p = found.groups()
     assert float(p) < 1e-6 and float(statistic) < 3000 * 3000 / 2
     assert "No es-alone experiment given (--experiment)." in text
 
@@ -474,7 +478,7 @@ def test_poet_report_over_two_runs_and_two_experiments(full_run: tuple[Path, str
     assert _cells(text, copy.name)[-1] == f"{to_a:.1f}"
     assert _cells(text, copy.name)[4] == "1"  # one challenging env solved
     assert _cells(text, "coverage")[0] == f"{to_a:.1f} (sd -, {to_a:.1f}-{to_a:.1f}, n = 1)"
-    assert "t = -3.46, p = 0.03709 (less, n = 3)" in text  # ES alone [1, 2, 3] against POET's 4
+    assert "t = -3.46, one-sided p = 0.03709 (less, n = 3)" in text  # ES alone [1, 2, 3] against POET's 4
     for image in ("classes.png", "es-alone.png", "control-roses.png", "distances.png"):
         assert f'src="{image}"' in text
         assert_real_png(out / image)

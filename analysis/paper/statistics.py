@@ -1,13 +1,17 @@
 """The paper's significance tests, through ``scipy.stats``, honest about tiny samples.
 
+Every test the report makes is one-sided, in the direction of the paper's claim (README,
+"Decisions where the paper leaves a choice", says why for each), and its text says so
+next to the p-value:
+
 - ES alone against POET (§5.1): a one-sample t-test of the ES runs' scores against the
-  single POET score, one-sided, "whether the direct optimization distribution's mean is
+  single POET score, "whether the direct optimization distribution's mean is
   statistically significantly lower" (``alternative="less"``).
 - The direct-path control's distances to its target against 0 (one-sample t-test,
   ``alternative="greater"``: the closest environment reached is away from the target).
-- Mann-Whitney U between difficulty classes (are the distances greater the harder the
-  class) and between POET and POET without transfer (per-sample nearest distances of
-  coverage: are POET's smaller).
+- Mann-Whitney U between difficulty classes (``greater``: are the distances greater the
+  harder the class) and between POET and POET without transfer (``less``: per-sample
+  nearest distances of coverage, are POET's smaller).
 
 A test that cannot be computed (fewer than 2 values for a t-test, an empty group, every
 value equal) is returned with NaN statistic and p and a ``reason`` that the report
@@ -42,13 +46,22 @@ class Significance:
     def computed(self) -> bool:
         return not self.reason
 
+    @property
+    def sides(self) -> str:
+        """``one-sided`` or ``two-sided``: printed with the p-value, which it changes by a factor of 2."""
+        return "two-sided" if self.alternative == "two-sided" else "one-sided"
+
     def text(self) -> str:
-        """For a report cell, e.g. ``t = -3.46, p = 0.0371 (less, n = 3)``, or why it was not computed."""
+        """For a report cell, e.g. ``t = -3.46, one-sided p = 0.0371 (less, n = 3)``, or why it was not
+        computed."""
         sizes = " and ".join(map(str, self.sizes))
         if not self.computed:
             return f"{self.reason} (n = {sizes})"
         symbol = "t" if self.test == "t" else "U"
-        return f"{symbol} = {self.statistic:.3g}, p = {format_p(self.p)} ({self.alternative}, n = {sizes})"
+        direction = "" if self.alternative == "two-sided" else f"{self.alternative}, "
+        return (
+            f"{symbol} = {self.statistic:.3g}, {self.sides} p = {format_p(self.p)} ({direction}n = {sizes})"
+        )
 
 
 def format_p(p: float) -> str:
