@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -49,16 +50,49 @@ def _environments(store: RunStore) -> list[dict[str, Any]]:
     return environments
 
 
-def _transfer_stats(store: RunStore) -> dict[str, Any]:
-    stats: dict[str, Any] = {"attempts": 0, "accepted": 0, "direct_accepted": 0, "proposal_accepted": 0}
-    for row in store.db.query(
-        "SELECT kind, COUNT(*) AS n, SUM(accepted) AS accepted FROM transfers WHERE target_id IS NOT NULL "
-        "GROUP BY kind"
+TRANSFER_KINDS = ("direct", "proposal")
+
+
+@dataclass
+class Replacements:
+    """The paper's counts of transfer (§4.3): a *replacement attempt* is one environment taking, in
+    one transfer round, the incoming transfer attempts from all the other active environments (each
+    agent and its proposal: the candidates); it is *successful* when the best of them beats the
+    environment's own agent, by a *direct* or a *proposal transfer*.  Child tests are not counted."""
+
+    attempts: int = 0
+    successful: int = 0
+    successful_by_kind: dict[str, int] = field(default_factory=dict)
+    candidates_by_kind: dict[str, int] = field(default_factory=dict)  # candidates evaluated
+
+    @property
+    def candidates(self) -> int:
+        return sum(self.candidates_by_kind.values())
+
+
+def replacements(store: RunStore) -> Replacements:
+    """A run's ``Replacements``, counted in SQL (a paper-sized run records about a million candidates)."""
+    counted = Replacements()
+    counted.attempts, counted.successful = store.db.execute(
+        "SELECT COUNT(*), COALESCE(SUM(ok), 0) FROM (SELECT MAX(accepted) AS ok FROM transfers "
+        "WHERE target_id IS NOT NULL GROUP BY iteration, target_id)"
+    ).fetchone()
+    for kind, candidates, accepted in store.db.execute(
+        "SELECT kind, COUNT(*), SUM(accepted) FROM transfers WHERE target_id IS NOT NULL GROUP BY kind"
     ):
-        stats["attempts"] += row["n"]
-        stats["accepted"] += row["accepted"] or 0
-        stats[f"{row['kind']}_accepted"] = row["accepted"] or 0
-    return stats
+        counted.candidates_by_kind[kind] = candidates
+        counted.successful_by_kind[kind] = accepted or 0
+    return counted
+
+
+def _transfer_stats(store: RunStore) -> dict[str, Any]:
+    counted = replacements(store)
+    return {
+        "replacement_attempts": counted.attempts,
+        "successful_replacements": counted.successful,
+        **{f"{kind}_transfers": counted.successful_by_kind.get(kind, 0) for kind in TRANSFER_KINDS},
+        "candidates_evaluated": counted.candidates,
+    }
 
 
 def _children_stats(store: RunStore) -> dict[str, int]:
@@ -136,9 +170,15 @@ def format_status(report: dict[str, Any]) -> str:
             f"{genes(env['encoding'])}"
         )
     t = report["transfers"]
+    share = (
+        f" ({100.0 * t['successful_replacements'] / t['replacement_attempts']:.1f}%)"
+        if t["replacement_attempts"]
+        else ""
+    )
     lines.append(
-        f"transfers: {t['attempts']} attempts, {t['accepted']} accepted "
-        f"({t['direct_accepted']} direct, {t['proposal_accepted']} proposal)"
+        f"transfers: {t['replacement_attempts']} replacement attempts, {t['successful_replacements']} "
+        f"successful{share}: {t['direct_transfers']} by a direct transfer, {t['proposal_transfers']} by a "
+        f"proposal transfer; {t['candidates_evaluated']} candidates evaluated"
     )
     children = ", ".join(f"{n} {fate}" for fate, n in sorted(report["children"].items())) or "none yet"
     lines.append(f"children: {children}")

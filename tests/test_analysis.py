@@ -33,6 +33,7 @@ from paper_inputs import ControlRunRow, write_experiment
 from PIL import Image, ImageSequence
 from poet_command import csv_rows, poet
 from small_run import copy_run
+from test_experiments import _staged_run
 
 from analysis.cli import parser
 from analysis.evaluation import suites
@@ -171,6 +172,37 @@ def test_status_shows_each_environments_parent_and_a_dash_for_none(run: Run) -> 
     parents = _query(run.db, "SELECT env_id, parent_id FROM environments")
     assert shown == {env_id: "-" if parent is None else str(parent) for env_id, parent in parents}
     assert shown[0] == "-"
+
+
+def test_status_counts_transfers_as_the_paper_does(tmp_path: Path) -> None:
+    """The staged run's transfer rounds onto a pair (child tests are not counted): at 3 onto env 0,
+    at 5 onto envs 2 and 1, at 6 onto env 1, each successful (1 direct candidate accepted at 3, 5 and
+    6, 1 proposal at 5); and one more here, at 7 onto env 3, whose 2 candidates are both refused.
+    5 replacement attempts, 4 successful (80.0%), 3 direct and 1 proposal; 7 candidates evaluated."""
+    db = tmp_path / "run.sqlite"
+    store = _staged_run(db)
+    refused = {"child": None, "score": 0.0, "target_score": 1.0, "accepted": 0}
+    store.db["transfers"].insert_all(
+        [
+            {"iteration": 7, "attempt": 9, "source_id": 0, "target_id": 3, "kind": "direct", **refused},
+            {"iteration": 7, "attempt": 10, "source_id": 1, "target_id": 3, "kind": "proposal", **refused},
+        ]
+    )
+    store.close()
+    code, out, err = poet("status", "--db", db)
+    assert code == 0, err
+    assert (
+        "transfers: 5 replacement attempts, 4 successful (80.0%): 3 by a direct transfer, 1 by a proposal "
+        "transfer; 7 candidates evaluated\n"
+    ) in out
+    code, out, err = poet("status", "--db", db, "--json")
+    assert json.loads(out)["transfers"] == {
+        "replacement_attempts": 5,
+        "successful_replacements": 4,
+        "direct_transfers": 3,
+        "proposal_transfers": 1,
+        "candidates_evaluated": 7,
+    }
 
 
 # ------------------------------------------------------------------ report

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from coordinator.algorithm.environments import DIFFICULTY_CLASSES, difficulty, difficulty_class
-from coordinator.status import LIVE_WITHIN_S
+from coordinator.status import LIVE_WITHIN_S, replacements
 from coordinator.storage import RunStore
 from protocol.encoding import SOLVED_SCORE, EnvEncoding
 
@@ -126,16 +126,10 @@ def _one(store: RunStore, sql: str) -> tuple:
 
 def _transfer_stats(store: RunStore) -> TransferStats:
     stats = TransferStats()
-    stats.replacement_attempts, stats.replacements = _one(
-        store,
-        "SELECT COUNT(*), COALESCE(SUM(ok), 0) FROM (SELECT MAX(accepted) AS ok FROM transfers "
-        "WHERE target_id IS NOT NULL GROUP BY iteration, target_id)",
-    )
-    for kind, attempts, accepted in store.db.execute(
-        "SELECT kind, COUNT(*), SUM(accepted) FROM transfers WHERE target_id IS NOT NULL GROUP BY kind"
-    ):
-        stats.candidates_by_kind[kind] = attempts
-        stats.accepted_by_kind[kind] = accepted or 0
+    counted = replacements(store)  # the counts poet status shows too
+    stats.replacement_attempts, stats.replacements = counted.attempts, counted.successful
+    stats.candidates_by_kind = counted.candidates_by_kind
+    stats.accepted_by_kind = counted.successful_by_kind
     stats.child_tests, stats.children_given_an_agent = _one(
         store,
         "SELECT COUNT(*), COALESCE(SUM(ok), 0) FROM (SELECT MAX(accepted) AS ok FROM transfers "
