@@ -390,7 +390,7 @@ def distances_by_class(
     _boxes_with_points(ax, groups)
     for x, values in enumerate(solved, start=1):
         ax.plot([x + 0.32] * len(values), values, "x", color="black", alpha=0.7)
-    ax.set_ylabel("normalized distance to target: closest reached (x: closest solved)")
+    ax.set_ylabel("normalized distance to target\n(points: closest reached; x: closest solved)", fontsize=9)
     ax.set_ylim(bottom=0)
     return _save(figure, path)
 
