@@ -169,7 +169,7 @@ class RunOutcome:
     final_score: float | None = None
     closest_encoding: EnvEncoding | None = None  # the closest solved (es-alone: the target once solved)
     closest_distance: float | None = None
-    closest_reached_encoding: EnvEncoding | None = None  # direct-path: the closest reached (``closest``)
+    closest_reached_encoding: EnvEncoding | None = None  # direct-path: the closest reached (see closest.py)
     closest_reached_distance: float | None = None
     reached_target: bool = False
 
