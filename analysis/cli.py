@@ -19,6 +19,7 @@ output path) are reported in one line on stderr with exit status 2.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -241,9 +242,16 @@ def _backup_parser(commands) -> None:
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
-        prog="poet", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+        prog="poet",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        allow_abbrev=False,  # a prefix of a flag is an error, never another flag
     )
-    commands = p.add_subparsers(dest="command", required=True)
+    commands = p.add_subparsers(
+        dest="command",
+        required=True,
+        parser_class=functools.partial(argparse.ArgumentParser, allow_abbrev=False),
+    )
     for add in (
         _status_parser,
         _report_parser,

@@ -29,7 +29,7 @@ import numpy as np
 
 from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import run_sessions
+from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from benchmarks.tls_files import make_certificates
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
@@ -53,7 +53,9 @@ def measure(
     """Jobs/s of plans of tiny eval jobs through one service, and how many stand-ins served them."""
     context = multiprocessing.get_context("spawn")
     namespace = f"poet/capacity-{os.getpid()}"
-    with RolloutService(listen, table, coordinator, namespace, verify_fraction=verify) as service:
+    with RolloutService(
+        listen, table, coordinator, namespace, verify_fraction=verify, fingerprint=STANDIN_FINGERPRINT
+    ) as service:
         stop = context.Event()
         procs = [
             context.Process(

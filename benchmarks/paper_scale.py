@@ -48,7 +48,7 @@ import numpy as np
 import coordinator.algorithm.environments as environments
 from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import run_sessions
+from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from coordinator.algorithm.es import fresh_state
 from coordinator.algorithm.phases import PHASES, PhaseTimes
 from coordinator.algorithm.poet import SEED_RANGE, Poet
@@ -218,7 +218,13 @@ def measure_loop(args, directory: Path) -> tuple[dict, dict]:
     clock = PhaseTimes()
     meter = Meter(clock, db, args.transfer_interval, mutate)
     service = RolloutService(
-        free_endpoint(), table, options, namespace, verify_fraction=args.verify_fraction, max_workers=4096
+        free_endpoint(),
+        table,
+        options,
+        namespace,
+        verify_fraction=args.verify_fraction,
+        max_workers=4096,
+        fingerprint=STANDIN_FINGERPRINT,
     )
     with service:
         stop = context.Event()

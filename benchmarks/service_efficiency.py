@@ -57,6 +57,7 @@ from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
 from protocol.transport import SessionOptions, TlsFiles
 from worker.rollouts.jobs import ParamsCache, run_jobs
+from worker.rollouts.rollout import rollout_fingerprint
 
 PAIRS_PER_JOB = 4
 WORKERS = 2
@@ -156,7 +157,10 @@ def through_service(
     and how many checks verification ran beside them."""
     name, listen, coordinator, worker, verify = way
     namespace = f"poet/bench-{os.getpid()}"
-    with RolloutService(listen, table, coordinator, namespace, verify_fraction=verify) as service:
+    reference = None if name == "local" else rollout_fingerprint()  # local workers settle it themselves
+    with RolloutService(
+        listen, table, coordinator, namespace, verify_fraction=verify, fingerprint=reference
+    ) as service:
         with _workers(name, service, cache_dir, worker):
             service.wait_for_workers(WORKERS, timeout=60)
             warmup = _plan(service, theta, offsets[: WORKERS * PAIRS_PER_JOB], 20)

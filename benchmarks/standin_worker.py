@@ -34,6 +34,7 @@ from protocol.processes import package_version
 from protocol.transport import SessionOptions, client_config
 
 GET_TIMEOUT_S = 5.0
+STANDIN_FINGERPRINT = "standin"  # their rollouts are no episodes: a service they serve expects this one
 
 
 def fake_rewards(job: Job) -> np.ndarray:
@@ -87,7 +88,12 @@ def run_standin(
         assert isinstance(info, RunInfo)
         token = session.liveliness().declare_token(keys.worker_token_key(namespace, worker_id))
         hello = Hello(
-            worker_id, package_version(), info.noise_checksum, host="standin", nonce=os.urandom(16).hex()
+            worker_id,
+            package_version(),
+            info.noise_checksum,
+            STANDIN_FINGERPRINT,
+            host="standin",
+            nonce=os.urandom(16).hex(),
         )
         reply = None
         while reply is None and not stop.is_set():  # no answer yet: hundreds may say hello at once
@@ -110,7 +116,13 @@ def run_standin(
 
 
 def run_sessions(
-    connect: str, namespace: str, options: SessionOptions, sessions: int, want: int, stop
+    connect: str,
+    namespace: str,
+    options: SessionOptions,
+    sessions: int,
+    want: int,
+    stop,
+    rewards: Callable[[Job], np.ndarray] = fake_rewards,
 ) -> None:
     """``sessions`` stand-in workers in this process (one thread each) until ``stop`` is set.
 
@@ -119,7 +131,7 @@ def run_sessions(
     """
     local_stop = threading.Event()
     threads = [
-        threading.Thread(target=run_standin, args=(connect, namespace, local_stop, options, want))
+        threading.Thread(target=run_standin, args=(connect, namespace, local_stop, options, want, rewards))
         for _ in range(sessions)
     ]
     for thread in threads:

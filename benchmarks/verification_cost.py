@@ -24,7 +24,7 @@ from pathlib import Path
 
 from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import run_standin
+from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_standin
 from coordinator.algorithm.poet import Poet
 from coordinator.config import build_config
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
@@ -56,7 +56,9 @@ def measure(preset: str, workers: int, iterations: int, fraction: float, directo
     table = NoiseTable.open(config.noise_seed, config.noise_size, directory)
     store = RunStore.create(directory / f"run-{preset}-{workers}.sqlite", config)
     namespace = f"poet/verification-cost-{os.getpid()}-{workers}"
-    with RolloutService(free_endpoint(), table, options, namespace, verify_fraction=fraction) as service:
+    with RolloutService(
+        free_endpoint(), table, options, namespace, verify_fraction=fraction, fingerprint=STANDIN_FINGERPRINT
+    ) as service:
         stop = threading.Event()
         threads = [
             threading.Thread(target=run_standin, args=(service.listen, namespace, stop, options, 64))

@@ -31,7 +31,7 @@ import numpy as np
 
 from benchmarks import smoke
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import run_sessions
+from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService
 from protocol.credentials import new_secret
@@ -80,7 +80,13 @@ def measure(table: NoiseTable, workers: int, args) -> dict[str, float]:
     namespace = f"poet/scaling-{os.getpid()}-{workers}"
     listen = free_endpoint()
     service = RolloutService(
-        listen, table, options, namespace, verify_fraction=args.verify_fraction, max_workers=4096
+        listen,
+        table,
+        options,
+        namespace,
+        verify_fraction=args.verify_fraction,
+        max_workers=4096,
+        fingerprint=STANDIN_FINGERPRINT,
     )
     with service:
         stop = context.Event()

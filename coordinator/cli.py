@@ -34,7 +34,7 @@ from coordinator.config import (
 )
 from coordinator.experiments.cli import ExperimentLaunch
 from coordinator.experiments.cli import add_arguments as add_experiment_arguments
-from coordinator.launch import announce, keep_bans, local_workers, start, stop_on_sigterm
+from coordinator.launch import announce, keep_service_records, local_workers, start, stop_on_sigterm
 from coordinator.metrics import LiveMetrics, MetricsError
 from coordinator.progress import Progress
 from coordinator.security import SecretSource, security_summary
@@ -48,6 +48,7 @@ from coordinator.service import (
 )
 from coordinator.storage import RunStore, StoreError, WriterLock
 from coordinator.storage.files import FileState, file_state
+from protocol.credentials import NoSecretFlag
 from protocol.keys import DEFAULT_NAMESPACE
 
 log = logging.getLogger("poet.coordinator")
@@ -97,7 +98,9 @@ _HELP = {
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="poet-coordinator", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(
+        prog="poet-coordinator", description=__doc__.splitlines()[0], allow_abbrev=False
+    )
     p.add_argument(
         "--db", required=True, type=arguments.path, help="the run's SQLite file (created or resumed)"
     )
@@ -141,6 +144,7 @@ def parser() -> argparse.ArgumentParser:
         type=arguments.path,
         help="the run's secret (default: DB.secret, made for a new run, readable by its owner only)",
     )
+    security.add_argument("--secret", action=NoSecretFlag)
     security.add_argument(
         "--insecure", action="store_true", help="no authentication: anyone who reaches --listen may join"
     )
@@ -160,6 +164,13 @@ def parser() -> argparse.ArgumentParser:
     )
     security.add_argument(
         "--max-workers", type=int, default=DEFAULT_MAX_WORKERS, help="most worker processes the run admits"
+    )
+    security.add_argument(
+        "--fingerprint",
+        metavar="HEX",
+        help="the rollout fingerprint every worker must show, for workers that compute episodes unlike "
+        "this machine (poet-worker --print-fingerprint prints a host's); default: the one the run "
+        "adopted, else this machine's",
     )
     tracking = p.add_argument_group("tracking (see README, Looking at a run)")
     tracking.add_argument(
@@ -188,6 +199,7 @@ class StoredRun:
     config: PoetConfig
     predates: list[str]  # settings the stored config lacks (ADDED_SETTINGS)
     bans: tuple[Ban, ...]
+    fingerprint: str | None
     checked_as: FileState  # the file's state when it was checked whole
 
 
@@ -199,7 +211,8 @@ def _stored_run(path: Path) -> StoredRun | None:
     store = RunStore.open(path, readonly=True, before_resume=True)
     try:
         bans = tuple(Ban(**row) for row in store.bans())
-        return StoredRun(store.config, settings_added_since(store.config_json), bans, state)
+        predates = settings_added_since(store.config_json)
+        return StoredRun(store.config, predates, bans, store.rollout_fingerprint(), state)
     finally:
         store.close()
 
@@ -246,6 +259,10 @@ class PoetLaunch:
     def bans(self) -> tuple[Ban, ...]:
         return self.stored.bans if self.stored else ()
 
+    @property
+    def fingerprint(self) -> str | None:
+        return self.stored.fingerprint if self.stored else None
+
     def read(self, args: argparse.Namespace) -> None:
         for name in EXPERIMENT_ONLY:
             value = getattr(args, name)
@@ -290,6 +307,7 @@ def _run(
     lock: WriterLock,
 ) -> int:
     store = _open_store(args, config, stored, lock)
+    keep_service_records(store, service)  # a fingerprint settled at start is the run's from now on
     try:
         metrics = LiveMetrics(args.metrics_dir, args.tensorboard, store) if args.metrics_dir else None
     except MetricsError:
@@ -300,12 +318,17 @@ def _run(
     progress = Progress(service, args.iterations)
     security = security_summary(service.options, args.verify_fraction)
 
-    def on_iteration(summary) -> None:
-        keep_bans(store, service)
+    def live() -> None:
         store.set_live(service.worker_count, args.listen, security, dict(service.counters))
+
+    def on_iteration(summary) -> None:
+        keep_service_records(store, service)
+        live()
         if metrics is not None:
             metrics.update()
         progress(summary)
+
+    service.while_waiting = live  # an iteration that takes long still shows its workers in poet status
 
     poet: Poet | None = None
     try:
@@ -348,7 +371,7 @@ def _kept(store: RunStore, db: Path) -> str:
 def _close_store(store: RunStore, service: RolloutService) -> None:
     """Last writes of a stopping run, each given up at once on a full disk (the run is kept)."""
     store.wait_for_space = False
-    for write in (lambda: keep_bans(store, service), store.clear_live):
+    for write in (lambda: keep_service_records(store, service), store.clear_live):
         try:
             write()
         except StoreError as error:

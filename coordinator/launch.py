@@ -4,15 +4,16 @@ A POET run (``coordinator.cli``) and each of the paper's control experiments
 (``coordinator.experiments.cli``) is a ``Launch``: it reads its existing database (read
 only and checked), then, once the arguments, the database's folder and files and the
 run's lock are known to be fine, gives its config; ``start`` then opens the secret, the
-noise table and the listening endpoint and hands the started service to the launch's
-``run``.  Every wrong input before that is one line and exit code 2; a failure to
-start the service, 1.
+noise table, settles the run's rollout fingerprint and the listening endpoint, and hands
+the started service to the launch's ``run``.  Every wrong input before that is one line
+and exit code 2; a failure to start the service, 1.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import re
 import signal
 import sys
 from dataclasses import asdict
@@ -24,7 +25,7 @@ from coordinator.metrics import MetricsError
 from coordinator.metrics import check_options as check_metrics_options
 from coordinator.security import SecretSource, worker_command
 from coordinator.service import MIN_LEASE_S, Ban, RolloutService, ServiceError
-from coordinator.service.local_workers import LocalWorkers
+from coordinator.service.local_workers import FingerprintError, LocalWorkers, host_fingerprint
 from coordinator.service.router import router_config
 from coordinator.storage import StoreError, WriterLock, check_writable
 from coordinator.storage.database import Database
@@ -36,12 +37,14 @@ from protocol.transport import EndpointError, SessionOptions, TlsFiles, Transpor
 log = logging.getLogger("poet.coordinator")
 
 MAX_LOCAL_WORKERS = 4096  # poet-worker's own limit
+_FINGERPRINT = re.compile(r"^[0-9a-f]{32}$")  # what poet-worker --print-fingerprint prints
 
 
 class Launch(Protocol):
     """One kind of coordinator command: its database, its config and its work."""
 
     bans: tuple[Ban, ...]  # workers its database says are banned (read by ``read``)
+    fingerprint: str | None  # the rollout fingerprint its database holds (read by ``read``)
 
     def read(self, args: argparse.Namespace) -> None:
         """Read the existing database, if any, without writing anything."""
@@ -82,6 +85,11 @@ def check_args(args: argparse.Namespace) -> None:
         )
     if args.insecure and args.secret_file:
         raise ConfigError("--insecure and --secret-file: choose one")
+    if args.fingerprint is not None and not _FINGERPRINT.match(args.fingerprint):
+        raise ConfigError(
+            f"--fingerprint: {args.fingerprint!r} is not 32 lowercase hex digits (poet-worker "
+            "--print-fingerprint prints a host's)"
+        )
     check_metrics_options(args.metrics_dir, args.tensorboard)
 
 
@@ -103,6 +111,28 @@ def _session_options(args: argparse.Namespace, secret: SecretSource) -> SessionO
     return options
 
 
+def given_fingerprint(args: argparse.Namespace, stored: str | None) -> str | None:
+    """The fingerprint the run is told or holds (ConfigError if they differ); None: none yet."""
+    if args.fingerprint is not None and stored is not None and args.fingerprint != stored:
+        raise ConfigError(
+            f"--fingerprint {args.fingerprint}: {args.db} adopted {stored} when it started, and a run's "
+            "episodes must all be computed alike; resume it without --fingerprint"
+        )
+    return args.fingerprint or stored
+
+
+def settle_fingerprint(args: argparse.Namespace, service: RolloutService) -> None:
+    """Without one given and without local workers to settle it (a remote worker never does), the run's
+    fingerprint is this machine's: computed once the service listens (a taken endpoint fails first),
+    remote hellos waiting until then."""
+    if service.fingerprint is None and args.local_workers == 0:
+        fingerprint = host_fingerprint()
+        service.settle_fingerprint(fingerprint)
+        log.info(
+            "rollout fingerprint %s: this machine's (no local workers); workers must show it", fingerprint
+        )
+
+
 def start(args: argparse.Namespace, launch: Launch) -> int:
     """Check everything, open the table and the endpoint, then run; see the module docstring."""
     lock: WriterLock | None = None
@@ -115,6 +145,7 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
             config = launch.configure(args)
             secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
             options = _session_options(args, secret)
+            given = given_fingerprint(args, launch.fingerprint)
         except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 2
@@ -129,14 +160,16 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
                 verify_fraction=args.verify_fraction,
                 max_workers=args.max_workers,
                 bans=launch.bans,
+                fingerprint=given,
             ).start()
         except (ServiceError, NoiseTableError, OSError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 1
         try:
+            settle_fingerprint(args, service)
             secret.keep()
             return launch.run(args, config, service, secret, lock)
-        except (SecretError, StoreError, OSError, MetricsError) as error:
+        except (SecretError, StoreError, OSError, MetricsError, FingerprintError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 1
         finally:
@@ -146,13 +179,16 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
             lock.release()
 
 
-def keep_bans(store: Database, service: RolloutService) -> None:
-    """Write the bans the service made since the last call (its queue is filled by its own thread):
-    a restarted coordinator, of a run or of an experiment, refuses those workers still."""
+def keep_service_records(store: Database, service: RolloutService) -> None:
+    """Write the bans the service made since the last call (its queue is filled by its own thread)
+    and the rollout fingerprint once settled: a restarted coordinator, of a run or of an
+    experiment, refuses those workers still, and admits only workers computing as before."""
     bans = []
     while not service.new_bans.empty():
         bans.append(asdict(service.new_bans.get()))
     store.record_bans(bans)
+    if service.fingerprint is not None:
+        store.record_fingerprint(service.fingerprint)
 
 
 def announce(args: argparse.Namespace, service: RolloutService, secret: SecretSource) -> None:

@@ -12,10 +12,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from coordinator.storage import RunStore
+from coordinator.storage import RunStore, WriterLock
 from protocol.encoding import SOLVED_SCORE
-
-LIVE_WITHIN_S = 120.0
 
 
 def _latest_scores(store: RunStore) -> dict[int, dict[str, Any]]:
@@ -100,22 +98,25 @@ def _children_stats(store: RunStore) -> dict[str, int]:
     return {row["fate"]: row["n"] for row in rows}
 
 
-def _live(store: RunStore) -> dict[str, Any] | None:
-    """The coordinator's last live update, if recent: it writes one per iteration, so an
-    update counts as live for 2 minutes or 3 times the last iteration's duration."""
-    rows = list(store.db.query("SELECT * FROM live WHERE id = 0"))
-    last = list(store.db.query("SELECT seconds FROM iteration_log ORDER BY iteration DESC LIMIT 1"))
-    within = max(LIVE_WITHIN_S, 3 * last[0]["seconds"]) if last else LIVE_WITHIN_S
-    if not rows or time.time() - rows[0]["updated_at"] > within:
-        return None
+def coordinator_state(store: RunStore) -> dict[str, Any]:
+    """Whether a coordinator runs the run (it holds the run's lock), and its latest live update.
+
+    The update (written per iteration, and every few seconds while one takes long) is shown
+    only while the lock is held: a stopped or killed coordinator's last one says nothing now.
+    """
+    running = WriterLock.held(store.path)
+    rows = list(store.db.query("SELECT * FROM live WHERE id = 0")) if running is not False else []
+    if not rows:
+        return {"running": running, "live": None}
     row = rows[0]
-    return {
+    live = {
         "workers": row["workers"],
         "listen": row["listen"],
         "security": row.get("security") or "unknown",
         "counters": json.loads(row.get("counters") or "{}"),
         "updated_at": row["updated_at"],
     }
+    return {"running": running, "live": live}
 
 
 def status(path: Path) -> dict[str, Any]:
@@ -129,7 +130,8 @@ def status(path: Path) -> dict[str, Any]:
             "environments": _environments(store),
             "transfers": _transfer_stats(store),
             "children": _children_stats(store),
-            "live": _live(store),
+            **coordinator_state(store),
+            "rollout_fingerprint": store.rollout_fingerprint(),
             "bans": store.bans(),
             "state_digest": store.state_digest(),
         }
@@ -142,17 +144,27 @@ def genes(encoding: dict[str, Any]) -> str:
     return ", ".join(f"{k}={v}" for k, v in encoding.items() if v not in (None, 0.0)) or "flat"
 
 
+def _coordinator_line(running: bool | None, live: dict[str, Any] | None, db: str) -> str:
+    if running is None:
+        return f"coordinator: unknown (its lock file {db}.lock cannot be read here)"
+    if not running:
+        return "coordinator: not running"
+    if live is None:
+        return "coordinator: running (starting: no live status yet)"
+    seen = time.strftime("%H:%M:%S", time.localtime(live["updated_at"]))
+    where = f"{live['listen']} ({live['security']})"
+    return f"coordinator: running on {where}, {live['workers']} workers at {seen}"
+
+
 def format_status(report: dict[str, Any]) -> str:
     """The human-readable form of ``status``."""
     iteration = report["iteration"]
     progress = "no iteration committed yet" if iteration is None else f"iteration {iteration}"
     lines = [f"{report['db']}: {progress}"]
     live = report["live"]
-    lines.append(
-        f"coordinator: running on {live['listen']} ({live['security']}), {live['workers']} workers"
-        if live
-        else "coordinator: not running (no recent live update)"
-    )
+    lines.append(_coordinator_line(report["running"], live, report["db"]))
+    if report["rollout_fingerprint"]:
+        lines.append(f"rollout fingerprint: {report['rollout_fingerprint']} (every worker must show it)")
     if live and live["counters"]:
         counts = ", ".join(f"{reason.replace('_', ' ')} {n}" for reason, n in live["counters"].items())
         lines.append(f"service: {counts}")

@@ -14,6 +14,7 @@ only its owner can read (``<db>.secret``, mode 0600).  Workers get it from a fil
 
 from __future__ import annotations
 
+import argparse
 import hmac
 import os
 import re
@@ -36,6 +37,19 @@ _SECRET_TEXT = re.compile(r"^[A-Za-z0-9_+/=.\-]+$")
 
 class SecretError(ValueError):
     """A secret that is missing, unreadable or malformed; the text names the source."""
+
+
+class NoSecretFlag(argparse.Action):
+    """``--secret``: refused without repeating its value (a command line is visible to every user)."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, nargs="?", help=argparse.SUPPRESS, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        parser.error(
+            f"{option_string}: a secret is never given on the command line (other users can read it in "
+            "the process list): give --secret-file PATH"
+        )
 
 
 def new_secret() -> str:

@@ -42,13 +42,16 @@ from protocol.controller import PARAMETER_COUNT, ParameterError, check_parameter
 from protocol.encoding import EncodingError, EnvEncoding
 from protocol.noise_table import MAX_SIZE as NOISE_MAX_SIZE
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3  # 3: a refusal is an error reply of ERROR_ENCODING (Zenoh's timeout is none)
 # Size limits, checked before a message is decoded.  A results payload may also be
 # no larger than ``results_allowance`` of what its sender holds.
 MAX_MESSAGE_BYTES = 16 * 1024  # info, hello, params and the work request header
 MAX_RESULTS_BYTES = 16 * 1024 * 1024
 _ALLOWANCE_BASE, _ALLOWANCE_PER_JOB, _ALLOWANCE_PER_ROLLOUT = 4096, 320, 32
 MAX_REASON_CHARS = 200
+# The coordinator refuses a query with an error reply of this encoding; any other error reply is
+# Zenoh's own (its query timeout comes as an error reply too), which refuses nothing.
+ERROR_ENCODING = "text/plain"
 MAX_STEPS_LIMIT = 100_000
 MAX_ID = 2**63 - 1
 KINDS = ("mirrored", "eval")

@@ -64,8 +64,11 @@ class InstantService:
     def wait_vouched(self, mark: int) -> None:
         pass
 
-    def rewound(self) -> None:
+    def rewound(self, workers: frozenset[str]) -> None:
         pass
+
+    def take_contributors(self) -> frozenset[str]:
+        return frozenset()
 
     @property
     def jobs(self) -> list[Job]:
@@ -81,5 +84,36 @@ class RevokingOnceService(InstantService):
     def vouched_through(self, mark: int) -> bool:
         if not self.revoked:
             self.revoked = True
-            raise ResultsRevoked("a banned worker's results were in use")
+            raise ResultsRevoked(frozenset({"liar"}))
         return True
+
+
+class CaughtLateService(InstantService):
+    """A remote worker, "liar", answers every round trip from the ``lies_from``-th on with rewards a
+    little off; its results are vouched for (so committed) until the ``caught_at``-th round trip,
+    where it is banned (ResultsRevoked naming it); from then on every result is honest."""
+
+    def __init__(self, rewards: Rewards, lies_from: int, caught_at: int) -> None:
+        super().__init__(rewards)
+        self.lies_from, self.caught_at = lies_from, caught_at
+        self.trips = 0
+        self.banned = False
+        self.lied_in: set[int] = set()  # the round trips it lied in
+        self._contributors: set[str] = set()
+
+    def run(self, jobs: Sequence[Job]) -> list[JobResult]:
+        self.trips += 1
+        if not self.banned and self.trips == self.caught_at:
+            self.banned = True
+            raise ResultsRevoked(frozenset({"liar"}))
+        results = super().run(jobs)
+        if not self.banned and self.trips >= self.lies_from:
+            self._contributors.add("liar")
+            self.lied_in.add(self.trips)
+            for result in results:
+                result.rewards[:] += 0.25
+        return results
+
+    def take_contributors(self) -> frozenset[str]:
+        taken, self._contributors = frozenset(self._contributors), set()
+        return taken

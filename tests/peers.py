@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from benchmarks.standin_worker import fake_rewards, run_standin
+from benchmarks.standin_worker import STANDIN_FINGERPRINT, fake_rewards, run_standin
 from protocol import keys
 from protocol.messages import (
     Hello,
@@ -82,7 +82,13 @@ class Peer:
         info = self.info()
         if token and worker_id not in self.tokens:
             self.token(worker_id)
-        fields = {"package": package, "noise_checksum": info.noise_checksum, "nonce": "ab" * 16, **changes}
+        fields = {
+            "package": package,
+            "noise_checksum": info.noise_checksum,
+            "fingerprint": STANDIN_FINGERPRINT,
+            "nonce": "ab" * 16,
+            **changes,
+        }
         reply = self.ask(keys.hello_key(self.namespace), Hello(worker_id, **fields))
         return decode(reply.ok.payload.to_bytes(), HelloReply)
 
@@ -108,6 +114,7 @@ class StandinPool:
         self.endpoint, self.namespace, self.options, self.service = endpoint, namespace, options, service
         self.stop = threading.Event()
         self.threads: list[threading.Thread] = []
+        self.ids: set[str] = set()
 
     def add(
         self,
@@ -120,6 +127,12 @@ class StandinPool:
             args = (self.endpoint, self.namespace, self.stop, self.options, want, rewards, worker_id)
             self.threads.append(threading.Thread(target=run_standin, args=args))
             self.threads[-1].start()
+            if worker_id is not None:
+                self.ids.add(worker_id)
+
+    def joined(self, workers: dict[str, Callable]) -> bool:
+        """Whether stand-ins of all these ids were added."""
+        return set(workers) <= self.ids
 
     def close(self) -> None:
         self.stop.set()

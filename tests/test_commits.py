@@ -15,6 +15,11 @@ class StubService:
         self.remote_workers = remote
         self.vouched = 0
         self.calls: list[tuple[str, int]] = []
+        self.contributors: frozenset[str] = frozenset()  # what the next take returns
+
+    def take_contributors(self) -> frozenset[str]:
+        taken, self.contributors = self.contributors, frozenset()
+        return taken
 
     def vouched_through(self, mark: int) -> bool:
         return mark <= self.vouched
@@ -30,9 +35,24 @@ class StubService:
 class StubStore:
     def __init__(self) -> None:
         self.committed: list[str] = []
+        self.contributors: dict[str, frozenset[str]] = {}
+        self.rewinds: list[frozenset[str]] = []
+        self.banned: list[str] = []
 
-    def commit_iteration(self, record: str) -> None:
+    def commit_iteration(self, record: str, contributors: frozenset[str] = frozenset()) -> None:
         self.committed.append(record)
+        self.contributors[record] = contributors
+
+    def rewind_before(self, workers: frozenset[str]) -> int | None:
+        self.rewinds.append(workers)
+        first = [i for i, record in enumerate(self.committed) if self.contributors[record] & workers]
+        if not first:
+            return None
+        del self.committed[first[0] :]
+        return first[0] - 1
+
+    def bans(self) -> list[dict]:
+        return [{"worker_id": worker} for worker in self.banned]
 
 
 def test_the_lag_makes_forced_checks_cost_about_the_verify_fraction() -> None:
@@ -70,4 +90,31 @@ def test_checks_are_forced_at_the_lag_and_waited_for_at_twice_it() -> None:
     assert service.calls[-1] == ("wait", 1) and store.committed == ["it0"]
     commits.flush()
     assert service.calls[-1] == ("wait", 4) and store.committed == ["it0", "it1", "it2", "it3"]
-    assert commits.drop() == 0
+    assert commits.undo(frozenset()) == (0, None)
+
+
+def test_each_commit_names_the_remote_workers_its_results_came_from() -> None:
+    service, store = StubService(), StubStore()
+    commits = PendingCommits(store, service)
+    service.contributors = frozenset({"a", "b"})
+    commits.add("it0", mark=1, jobs=1)  # waits: nothing vouched yet
+    service.contributors = frozenset({"b"})
+    commits.add("it1", mark=2, jobs=1)
+    service.vouched = 2
+    commits.commit_ready()
+    assert store.contributors == {"it0": frozenset({"a", "b"}), "it1": frozenset({"b"})}
+
+
+def test_undo_drops_the_queue_and_every_commit_from_a_banned_workers_first() -> None:
+    service, store = StubService(), StubStore()
+    commits = PendingCommits(store, service)
+    for i, workers in enumerate([{"h"}, {"h", "liar"}, {"h"}]):
+        service.contributors, service.vouched = frozenset(workers), i + 1
+        commits.add(f"it{i}", mark=i + 1, jobs=1)
+    commits.add("it3", mark=9, jobs=1)  # computed, not vouched for
+    service.contributors = frozenset({"liar"})  # results of the iteration the ban cut short
+    assert commits.undo(frozenset({"liar"})) == (1, 0)  # it3 dropped; it1 and it2 undone, it0 kept
+    assert store.committed == ["it0"] and len(commits) == 0
+    assert service.take_contributors() == frozenset()  # the cut-short iteration's are forgotten
+    store.banned = ["liar"]
+    assert commits.undo_banned() is None  # nothing of the liar is left

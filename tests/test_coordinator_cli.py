@@ -11,12 +11,16 @@ import sys
 from pathlib import Path
 
 import pytest
+from peers import Peer
 
 from benchmarks.loopback import free_endpoint
 from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
 from coordinator.security import SecretSource, worker_command
+from coordinator.status import format_status, status
 from coordinator.storage import RunStore
-from protocol.transport import TlsFiles
+from protocol.processes import package_version
+from protocol.transport import SessionOptions, TlsFiles
+from worker.rollouts.rollout import rollout_fingerprint
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -281,3 +285,50 @@ def test_transfer_takes_on_or_off() -> None:
     assert build_config(None, {}, {"transfer": "off"}).transfer == "off"
     with pytest.raises(ConfigError, match="--transfer: must be one of on, off, got 'sometimes'"):
         build_config(None, {}, {"transfer": "sometimes"})
+
+
+def test_without_local_workers_the_runs_fingerprint_is_this_machines_and_kept(tmp_path: Path) -> None:
+    """No remote worker decides the fingerprint (issue 26): a made-up one is refused for good at
+    once, naming both values, while a worker computing as this machine does is admitted; the run
+    keeps it (``poet status`` shows it), and a resume told another one is refused."""
+    listen, namespace = free_endpoint(), "poet/test-fingerprint"
+    env = {**os.environ, "POET_CACHE_DIR": str(tmp_path / "cache")}
+    command = [sys.executable, "-m", "coordinator", "--db", "run.sqlite", "--listen", listen]
+    command += ["--local-workers", "0", "--namespace", namespace, "--noise-size", "65536"]
+    proc = subprocess.Popen(command, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        for line in proc.stderr:
+            if "workers on other machines join with" in line:
+                break
+        ours = rollout_fingerprint()
+        secret = (tmp_path / "run.sqlite.secret").read_text().strip()
+        with Peer(listen, SessionOptions(secret), namespace) as peer:
+            liar = peer.hello("liar", package_version(), fingerprint="f" * 32)
+            assert not liar.accepted and liar.final and f"worker {'f' * 32}, this run {ours}" in liar.reason
+            assert peer.hello("honest", package_version(), fingerprint=ours).accepted
+        report = status(tmp_path / "run.sqlite")
+        assert report["rollout_fingerprint"] == ours and report["running"]
+        assert f"rollout fingerprint: {ours}" in format_status(report)
+    finally:
+        proc.terminate()
+        proc.communicate(timeout=30)
+    assert not status(tmp_path / "run.sqlite")["running"]  # its lock went with it, at once
+    other = _run(
+        "--db",
+        "run.sqlite",
+        "--listen",
+        listen,
+        "--local-workers",
+        "0",
+        "--fingerprint",
+        "e" * 32,
+        cwd=tmp_path,
+    )
+    assert other.returncode == 2 and f"adopted {ours}" in other.stderr and "Traceback" not in other.stderr
+
+
+@pytest.mark.parametrize("value", ["abc", "E" * 32, "g" * 32])
+def test_a_malformed_fingerprint_is_refused(tmp_path: Path, value: str) -> None:
+    done = _run("--db", "run.sqlite", "--fingerprint", value, cwd=tmp_path)
+    assert done.returncode == 2 and "--fingerprint" in done.stderr and "32 lowercase hex" in done.stderr
+    assert not (tmp_path / "run.sqlite").exists()

@@ -31,6 +31,7 @@ from protocol.messages import EnvSpec, ParamsRequest, decode, params_hash
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
 from protocol.transport import SessionOptions
+from worker.rollouts.rollout import rollout_fingerprint
 
 ENV = EnvSpec(EnvEncoding.from_dict({"stump_height": [0.2, 0.5], "roughness": 0.5}), 5)
 ES = ESConfig(population=16)
@@ -139,7 +140,10 @@ def _with_workers(
     # Half of the jobs checked on the other worker: the checks must run (their parameters kept
     # after the plan that needed them ended) and change nothing.
     options = SessionOptions(SECRET)
-    with service_class(free_endpoint(), table, options, namespace, verify_fraction=0.5) as service:
+    reference = rollout_fingerprint()  # the workers run on this machine, as remote ones
+    with service_class(
+        free_endpoint(), table, options, namespace, verify_fraction=0.5, fingerprint=reference
+    ) as service:
         workers = [_worker(service, cache) for _ in range(count)]
         try:
             return _es_run(service, table, lambda step: between_steps(step, service, workers)), service

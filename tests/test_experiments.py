@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from instant_service import InstantService, RevokingOnceService
+from instant_service import CaughtLateService, InstantService, RevokingOnceService
 from poet_command import poet
 
 from analysis.paper.experiment_db import read_experiment
@@ -459,6 +459,21 @@ def test_revoked_results_send_the_rounds_back_and_end_as_an_honest_experiment(
     revoking = RevokingOnceService(agent_rewards)
     experiment, revoked = run_experiment(tmp_path / "revoked.sqlite", table, revoking)
     assert experiment.rewinds == 1 and revoked == honest
+
+
+def test_a_liar_caught_after_its_rounds_were_committed_is_undone_in_both_kinds(
+    tmp_path: Path, table: NoiseTable
+) -> None:
+    """Its results from the 2nd round on were committed; banned at the 4th, the rounds from its first
+    one on are undone (the start's checkpoint kept), and the experiment ends as the honest one."""
+    for kind in ("es-alone", "direct-path"):
+        _, honest = run_experiment(
+            tmp_path / f"honest-{kind}.sqlite", table, InstantService(agent_rewards), kind
+        )
+        caught = CaughtLateService(agent_rewards, 2, 4)
+        experiment, undone = run_experiment(tmp_path / f"caught-{kind}.sqlite", table, caught, kind)
+        assert caught.lied_in == {2, 3} and experiment.rewinds == 1
+        assert undone == honest, kind
 
 
 def test_a_direct_path_run_that_solves_everything_walks_straight_to_the_target(

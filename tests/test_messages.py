@@ -96,19 +96,19 @@ RESULT = {
 }
 WIRE: dict[str, dict[str, Any]] = {
     "run_info": {
-        "v": 2,
+        "v": 3,
         "type": "run_info",
-        "protocol": 2,
+        "protocol": 3,
         "noise_seed": 0,
         "noise_size": 2**18,
         "noise_checksum": CHECKSUM,
         "epoch": "e1",
     },
     "hello": {
-        "v": 2,
+        "v": 3,
         "type": "hello",
         "worker_id": "host-12-abc",
-        "protocol": 2,
+        "protocol": 3,
         "package": "0.1.0",
         "noise_checksum": CHECKSUM,
         "fingerprint": "f" * 32,
@@ -118,7 +118,7 @@ WIRE: dict[str, dict[str, Any]] = {
         "session": "",
     },
     "hello_reply": {
-        "v": 2,
+        "v": 3,
         "type": "hello_reply",
         "accepted": True,
         "final": False,
@@ -127,19 +127,19 @@ WIRE: dict[str, dict[str, Any]] = {
         "session": SESSION,
         "proof": "cd" * 32,
     },
-    "jobs": {"v": 2, "type": "jobs", "epoch": "e1", "jobs": [MIRRORED_JOB, EVAL_JOB], "refused": ""},
+    "jobs": {"v": 3, "type": "jobs", "epoch": "e1", "jobs": [MIRRORED_JOB, EVAL_JOB], "refused": ""},
     "work": {
-        "v": 2,
+        "v": 3,
         "type": "work",
         "worker_id": "host-12-abc",
         "epoch": "e1",
         "session": SESSION,
         "want": 4,
     },
-    "results": {"v": 2, "type": "results", "results": [RESULT], "failures": [{"id": 8, "reason": "boom"}]},
-    "params": {"v": 2, "type": "params", "params": "ab" * 16, "worker_id": "host-12-abc", "session": SESSION},
+    "results": {"v": 3, "type": "results", "results": [RESULT], "failures": [{"id": 8, "reason": "boom"}]},
+    "params": {"v": 3, "type": "params", "params": "ab" * 16, "worker_id": "host-12-abc", "session": SESSION},
     "params_reply": {
-        "v": 2,
+        "v": 3,
         "type": "params_reply",
         "params": params_hash(THETA),
         "values": THETA.astype("<f8").tobytes(),
@@ -230,10 +230,10 @@ def test_decoded_arrays_have_the_wire_types() -> None:
 
 
 def test_a_refusal_of_another_protocol_version_is_still_read() -> None:
-    """Version-tolerant handshake: a v3 reply reads as a final refusal that says what differs."""
-    future = {"v": 3, "type": "hello_reply", "accepted": True, "reason": "protocol 3", "epoch": "e9"}
-    assert decode(packed(future), HelloReply) == HelloReply(False, "protocol 3", "e9", True, "", "")
-    assert decode(packed({**WIRE["run_info"], "v": 3}), RunInfo) == DECODED["run_info"]
+    """Version-tolerant handshake: a v4 reply reads as a final refusal that says what differs."""
+    future = {"v": 4, "type": "hello_reply", "accepted": True, "reason": "protocol 4", "epoch": "e9"}
+    assert decode(packed(future), HelloReply) == HelloReply(False, "protocol 4", "e9", True, "", "")
+    assert decode(packed({**WIRE["run_info"], "v": 4}), RunInfo) == DECODED["run_info"]
 
 
 def test_params_hash_is_the_sha256_of_the_little_endian_values() -> None:
@@ -690,9 +690,9 @@ def envelope(**changes: object) -> bytes:
             envelope(v=True), None, "message.v: expected an integer protocol version, got True", id="v-bool"
         ),
         pytest.param(
-            envelope(v=3),
+            envelope(v=4),
             None,
-            f"message.v: protocol version 3, this side speaks {PROTOCOL_VERSION}",
+            f"message.v: protocol version 4, this side speaks {PROTOCOL_VERSION}",
             id="v-other",
         ),
         pytest.param(

@@ -116,8 +116,14 @@ class StagedStore:
     def load_state(self) -> RunState:
         return self.state
 
-    def commit_iteration(self, record: IterationRecord) -> None:
+    def commit_iteration(self, record: IterationRecord, contributors: frozenset[str] = frozenset()) -> None:
         self.records.append(record)
+
+    def rewind_before(self, workers: frozenset[str]) -> int | None:
+        return None  # the stand-in service's results come from no remote worker
+
+    def bans(self) -> list[dict]:
+        return []
 
 
 @pytest.fixture(scope="module")

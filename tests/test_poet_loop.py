@@ -14,7 +14,7 @@ from collections.abc import Iterator, Sequence
 
 import numpy as np
 import pytest
-from instant_service import InstantService
+from instant_service import CaughtLateService, InstantService, job_rewards
 
 from benchmarks.standin_worker import fake_rewards
 from coordinator.algorithm.es import es_gradient, propose
@@ -117,3 +117,23 @@ def test_a_main_loop_transfer_proposes_an_adam_step_with_the_targets_state(run) 
         adam = propose(theta, state, offsets, returns, poet.table, poet.es)
         adam_found += params_hash(adam) in evaluated(service, env)
     assert adam_found == len(active) * (len(active) - 1)
+
+
+def test_a_liar_caught_after_its_lies_were_committed_is_undone_to_before_its_first_result(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    """Its results of iteration 1 on were vouched for and committed; banned in iteration 3, all of
+    them go (the commits from its first one on), and the run ends as the honest run."""
+    root = tmp_path_factory.mktemp("caught")
+    table = NoiseTable.open(CONFIG.noise_seed, CONFIG.noise_size, root / "noise")
+    digests = {}
+    for name, service in (("honest", InstantService()), ("caught", CaughtLateService(job_rewards, 4, 12))):
+        store = RunStore.create(root / f"{name}.sqlite", CONFIG)
+        poet = Poet(CONFIG, store, service, table)  # type: ignore[arg-type]
+        poet.run(5)
+        digests[name] = store.state_digest()
+        if name == "caught":
+            assert service.lied_in and poet.rewinds == 1
+            assert store.db.execute("SELECT COUNT(*) FROM contributors").fetchone()[0] == 0  # none left
+        store.close()
+    assert digests["caught"] == digests["honest"]

@@ -132,18 +132,35 @@ def test_expired_leases_are_reissued_and_the_first_result_wins() -> None:
 
 
 def test_only_the_lease_holder_can_complete_a_job() -> None:
-    scheduler = Scheduler(lease_s=1)
+    scheduler = Scheduler(lease_s=100)
     ticket = scheduler.submit(_jobs(1))
     scheduler.take("a", 1, now=0)
     assert scheduler.complete(_result(0), "intruder") == "not_lease_holder"
+    assert scheduler.pending == 0 and not ticket.done
+    assert scheduler.complete(_result(0), "a") == "accepted" and ticket.done
+    assert scheduler.counters["results_not_lease_holder"] == 1
+
+
+def test_a_late_result_counts_until_the_job_is_finished() -> None:
+    """A worker whose lease ran out (slow, or its reply delayed) still finishes the job, and its
+    later request ends that: nothing of the leases it held can come after it."""
+    scheduler = Scheduler(lease_s=1)
+    ticket = scheduler.submit(_jobs(3))
+    scheduler.take("a", 3, now=0)
     scheduler.expire(now=2)
-    assert scheduler.pending == 1
-    assert scheduler.complete(_result(0), "a") == "not_lease_holder"  # too late: no lease any more
-    assert scheduler.pending == 1 and not ticket.done
-    scheduler.take("b", 1, now=3)
-    assert scheduler.complete(_result(0), "a") == "not_lease_holder"
-    assert scheduler.complete(_result(0), "b") == "accepted" and ticket.done
-    assert scheduler.counters["results_not_lease_holder"] == 3
+    assert scheduler.pending == 3 and scheduler.held_by("a")[0] == 3  # its late results are allowed
+    assert scheduler.complete(_result(0), "a") == "accepted"  # pending: taken out of the queue
+    assert scheduler.pending == 2
+    assert [job.job_id for job in scheduler.take("b", 1, now=3)] == [1]
+    assert scheduler.complete(_result(1), "a") == "accepted"  # leased to b meanwhile: first wins
+    assert scheduler.leased == 0 and scheduler.held_by("b") == (0, 0)
+    assert scheduler.complete(_result(1), "b") == "duplicate"
+    assert scheduler.complete(_result(2), "intruder") == "not_lease_holder"
+    scheduler.abandoned("a", {0, 1})  # a asked again: job 2's result can no longer come from it
+    assert scheduler.complete(_result(2), "a") == "not_lease_holder"
+    assert scheduler.held_by("a") == (0, 0) and not ticket.done
+    assert [job.job_id for job in scheduler.take("c", 1, now=4)] == [2]
+    assert scheduler.complete(_result(2), "c") == "accepted" and ticket.done
 
 
 def test_lost_worker_jobs_are_requeued() -> None:

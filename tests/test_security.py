@@ -20,6 +20,7 @@ import zenoh
 from peers import Peer, StandinPool
 
 from benchmarks.loopback import free_endpoint
+from benchmarks.standin_worker import STANDIN_FINGERPRINT
 from benchmarks.tls_files import make_certificates
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
@@ -54,7 +55,9 @@ def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
 
 @pytest.fixture
 def service(table: NoiseTable) -> Iterator[RolloutService]:
-    with RolloutService(free_endpoint(), table, OPTIONS, NS, lease_s=30, max_workers=32) as svc:
+    with RolloutService(
+        free_endpoint(), table, OPTIONS, NS, lease_s=30, max_workers=32, fingerprint=STANDIN_FINGERPRINT
+    ) as svc:
         yield svc
 
 
@@ -188,14 +191,15 @@ def test_a_flood_of_hellos_cannot_grow_the_run_beyond_its_limit(
         assert not any(reply.final for reply in replies if not reply.accepted)  # the worker may retry
     counters = service.counters
     refused = sum(n for reason, n in counters.items() if reason.startswith("hello_refused_"))
-    assert refused == 10_000 - 32 and counters["hello_refused_run_full"] > 5000
+    assert refused == 10_000 - 32 and counters["hello_refused_run_full"] > 0
+    reasons = [reason for reason in counters if reason.startswith("hello_refused_")]
     refusal_lines = [r for r in caplog.records if "hello refused" in r.getMessage()]
-    assert len(refusal_lines) <= 3  # one per reason and minute, not one per hello
+    assert len(refusal_lines) == len(reasons)  # one per reason and minute, not one per hello
     honest.finish()  # the flood's session is gone, and with it its tokens and workers
 
 
 def _hello_payload(worker_id: str, package: str, checksum: str) -> bytes:
-    return encode(Hello(worker_id, package, checksum, nonce="cd" * 16))
+    return encode(Hello(worker_id, package, checksum, STANDIN_FINGERPRINT, nonce="cd" * 16))
 
 
 def _decoded(reply: zenoh.Reply) -> HelloReply:
@@ -219,7 +223,9 @@ def test_a_banned_worker_is_refused_for_good(table: NoiseTable) -> None:
     from coordinator.service import Ban
 
     ban = Ban("cheat", "host-x", "its result for job 3 differs from a's", 0.0)
-    with RolloutService(free_endpoint(), table, OPTIONS, NS, bans=(ban,)) as service:
+    with RolloutService(
+        free_endpoint(), table, OPTIONS, NS, bans=(ban,), fingerprint=STANDIN_FINGERPRINT
+    ) as service:
         with _peer(service) as peer:
             refused = peer.hello("cheat", service.package)
     assert not refused.accepted and refused.final and "banned" in refused.reason
@@ -230,7 +236,7 @@ def test_mutual_tls_admits_only_certificates_of_the_runs_ca(table: NoiseTable, t
     other = make_certificates(tmp_path / "other", workers=["w1"])
     listen = free_endpoint().replace("tcp/", "tls/")
     server = SessionOptions(SECRET, TlsFiles(*pki.coordinator, pki.ca))
-    with RolloutService(listen, table, server, NS) as service:
+    with RolloutService(listen, table, server, NS, fingerprint=STANDIN_FINGERPRINT) as service:
         with Peer(listen, SessionOptions(SECRET, TlsFiles(*pki.worker("w1"), pki.ca)), NS) as peer:
             assert peer.hello("tls-worker", service.package).accepted
         for options in (
@@ -244,7 +250,9 @@ def test_mutual_tls_admits_only_certificates_of_the_runs_ca(table: NoiseTable, t
 
 
 def test_insecure_mode_admits_clients_without_credentials(table: NoiseTable) -> None:
-    with RolloutService(free_endpoint(), table, SessionOptions(None), NS) as service:
+    with RolloutService(
+        free_endpoint(), table, SessionOptions(None), NS, fingerprint=STANDIN_FINGERPRINT
+    ) as service:
         with _peer(service, SessionOptions(None)) as peer:
             reply = peer.hello("anyone", service.package)
     assert reply.accepted and reply.proof == ""
@@ -261,28 +269,47 @@ def test_a_zenoh_file_that_conflicts_with_the_projects_settings_is_named(
     compatible = tmp_path / "ok.json5"
     compatible.write_text("{ transport: { link: { tx: { batch_size: 32768 } } } }")
     with RolloutService(
-        free_endpoint(), table, SessionOptions(SECRET, zenoh_config=str(compatible)), NS
+        free_endpoint(),
+        table,
+        SessionOptions(SECRET, zenoh_config=str(compatible)),
+        NS,
+        fingerprint=STANDIN_FINGERPRINT,
     ) as svc:
         with _peer(svc) as peer:
             assert peer.hello("w", svc.package).accepted
 
 
-def test_a_remote_worker_cannot_lock_the_coordinators_own_workers_out_with_its_fingerprint(
-    service: RolloutService,
-) -> None:
-    with _peer(service) as peer:
-        assert peer.hello("first", service.package, fingerprint="a" * 32).accepted  # sets the reference
-        other = peer.hello("second", service.package, fingerprint="b" * 32)
-        assert not other.accepted and not other.final  # a remote reference does not refuse for good
+def test_no_remote_worker_decides_the_runs_fingerprint(table: NoiseTable) -> None:
+    """Without a given fingerprint, remote hellos wait (not refused for good) until the first of the
+    coordinator's own workers settles it; then a made-up one is refused for good, both values named."""
+    with RolloutService(free_endpoint(), table, OPTIONS, NS) as service, _peer(service) as peer:
+        liar = peer.hello("first", service.package, fingerprint="a" * 32)
+        assert not liar.accepted and not liar.final and "not settled yet" in liar.reason
         local = peer.hello("local", service.package, fingerprint="c" * 32, local_key=service.local_key)
-        assert local.accepted  # the coordinator's own worker replaces it
-        assert "first" not in service.registry.workers  # the worker of the other fingerprint is out
-        again = peer.hello("second", service.package, fingerprint="b" * 32)
-        assert not again.accepted and again.final and "rollout fingerprint" in again.reason
+        assert local.accepted and service.fingerprint == "c" * 32
+        again = peer.hello("first", service.package, fingerprint="a" * 32)
+        assert not again.accepted and again.final
+        assert f"worker {'a' * 32}, this run {'c' * 32}" in again.reason
+        assert peer.hello("honest", service.package, fingerprint="c" * 32).accepted
+        other_local = peer.hello(
+            "local-2", service.package, fingerprint="d" * 32, local_key=service.local_key
+        )
+        assert not other_local.accepted and other_local.final  # settled: nobody changes it
+
+
+def test_a_given_fingerprint_is_the_only_one_admitted(service: RolloutService) -> None:
+    with _peer(service) as peer:
+        liar = peer.hello("made-up", service.package, fingerprint="a" * 32)
+        assert not liar.accepted and liar.final and f"this run {STANDIN_FINGERPRINT}" in liar.reason
+        local = peer.hello("local", service.package, fingerprint="a" * 32, local_key=service.local_key)
+        assert not local.accepted and local.final  # not even the coordinator's own workers
+        assert peer.hello("honest", service.package).accepted and service.fingerprint == STANDIN_FINGERPRINT
 
 
 def test_a_check_retired_by_invalid_results_does_not_block_commits(table: NoiseTable) -> None:
-    with RolloutService(free_endpoint(), table, OPTIONS, NS, verify_fraction=1.0) as service:
+    with RolloutService(
+        free_endpoint(), table, OPTIONS, NS, verify_fraction=1.0, fingerprint=STANDIN_FINGERPRINT
+    ) as service:
         plan = JobPlan(service)
         handle = plan.evaluate(np.zeros(2804), ENV, 10)
         runner = threading.Thread(target=plan.run)

@@ -328,3 +328,31 @@ def test_a_database_written_after_the_first_look_is_checked_again(
     with pytest.raises(DamagedDatabase, match="theta"):
         RunStore.open(db, checked_as=stored.checked_as)
     assert calls == ["quick_check", "verify_checksums"]
+
+
+def test_status_and_backup_of_a_damaged_blob_name_the_damaged_file(tmp_path: Path, capsys) -> None:
+    """``poet status`` printed a digest of a run whose theta failed its checksum, and ``poet backup``
+    named its own temporary file: both refuse, naming the run's file."""
+    path = _closed_run(tmp_path / "run.sqlite")
+    _overwrite_first(path, _latest_theta(path), at=8000)
+    assert poet_main(["status", "--db", str(path)]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"poet status: {path}: damaged: pairs.theta") and error.count("\n") == 1
+    assert poet_main(["backup", "--db", str(path), "--out", str(tmp_path / "copy.sqlite")]) == 2
+    error = capsys.readouterr().err
+    assert f"{path}: damaged: pairs.theta" in error and ".tmp" not in error
+    assert not (tmp_path / "copy.sqlite").exists()
+
+
+def test_a_run_killed_before_its_first_commit_is_named_so(tmp_path: Path, capsys) -> None:
+    """Its first transaction was in the -wal, which went: the 4 KiB left is no run, but not foreign."""
+    path = tmp_path / "run.sqlite"
+    conn = sqlite3.connect(path)
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.close()  # the file's header page, in WAL mode, and not a table
+    assert path.stat().st_size == 4096
+    for reader in (lambda: RunStore.open(path, readonly=True), lambda: RunStore.open(path)):
+        with pytest.raises(StoreError, match="killed before its first commit"):
+            reader()
+    assert poet_main(["status", "--db", str(path)]) == 2
+    assert f"remove {path} and start the run again" in capsys.readouterr().err

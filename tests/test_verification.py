@@ -108,7 +108,8 @@ def test_a_disagreement_goes_to_a_third_worker_who_decides() -> None:
     assert staged.scheduler.take("liar", 1, now=0) == [] and staged.scheduler.take("honest", 1, now=0) == []
     _, verdict = staged.run_check("third", 1.0)
     assert [liar.worker_id for liar in verdict.liars] == ["liar"] and verdict.agreeing == ("honest", "third")
-    assert staged.verifier.discard("liar") is True and staged.held == 0
+    staged.verifier.discard("liar")
+    assert staged.held == 0
 
 
 def test_a_trusted_checker_decides_at_once_and_is_never_banned() -> None:
@@ -130,11 +131,12 @@ def test_a_liar_checking_others_is_caught_too() -> None:
     assert [liar.worker_id for liar in verdict.liars] == ["liar"]
 
 
-def test_a_discarded_worker_reports_whether_unvouched_results_were_in_use() -> None:
+def test_a_discarded_workers_results_no_longer_hold_commits_back() -> None:
     staged = Staged()
     staged.record(0, "a", 1.0)
-    assert staged.verifier.discard("a") is True
-    assert staged.verifier.discard("a") is False
+    assert staged.verifier.vouched_mark(staged.seq) == 0
+    staged.verifier.discard("a")
+    staged.verifier.discard("a")  # again: nothing left to forget
     assert staged.verifier.vouched_mark(staged.seq) == staged.seq
 
 
@@ -207,7 +209,7 @@ def test_a_dispute_goes_to_a_trusted_worker_when_one_is_connected() -> None:
 def test_a_banned_workers_open_checks_are_dropped() -> None:
     staged = Staged(draws=[0.0])
     staged.record(0, "liar", 9.0)
-    assert staged.verifier.discard("liar") is True
+    staged.verifier.discard("liar")
     assert staged.scheduler.pending == 0 and not staged.verifier.cases and staged.held == 0
 
 

@@ -8,6 +8,7 @@ the run's digest must equal the honest run's.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -17,10 +18,10 @@ import pytest
 from peers import StandinPool
 
 from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import fake_rewards
-from coordinator.algorithm.poet import Poet
+from benchmarks.standin_worker import STANDIN_FINGERPRINT, fake_rewards
+from coordinator.algorithm.poet import IterationSummary, Poet
 from coordinator.config import build_config
-from coordinator.service import RolloutService
+from coordinator.service import RolloutService, rollout_service
 from coordinator.storage import RunStore
 from protocol.credentials import new_secret
 from protocol.messages import Job
@@ -52,6 +53,11 @@ def biased(job: Job) -> np.ndarray:
     return fake_rewards(job) + 1e-9
 
 
+def sometimes_biased(job: Job) -> np.ndarray:
+    """Biased on a tenth of its jobs (by their content, so the same job always alike)."""
+    return biased(job) if zlib.crc32(repr(job.fields()).encode()) % 10 == 0 else fake_rewards(job)
+
+
 @pytest.fixture(scope="module")
 def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
     return NoiseTable.open(CONFIG.noise_seed, CONFIG.noise_size, tmp_path_factory.mktemp("noise"))
@@ -59,11 +65,22 @@ def table(tmp_path_factory: pytest.TempPathFactory) -> NoiseTable:
 
 @contextmanager
 def _run(
-    tmp_path: Path, table: NoiseTable, name: str, verify: float, workers: dict[str, Callable]
+    tmp_path: Path,
+    table: NoiseTable,
+    name: str,
+    verify: float,
+    workers: dict[str, Callable],
+    later: dict[str, Callable] | None = None,
 ) -> Iterator[tuple[str, RolloutService, Poet]]:
+    """A run of ``workers`` from its first job, and ``later`` ones from once it committed one."""
     store = RunStore.create(tmp_path / f"{name}.sqlite", CONFIG)
     with RolloutService(
-        free_endpoint(), table, OPTIONS, f"poet/verified-{name}", verify_fraction=verify
+        free_endpoint(),
+        table,
+        OPTIONS,
+        f"poet/verified-{name}",
+        verify_fraction=verify,
+        fingerprint=STANDIN_FINGERPRINT,
     ) as service:
         fleet = StandinPool(service.listen, service.namespace, OPTIONS)
         try:
@@ -71,7 +88,14 @@ def _run(
                 fleet.add(rewards=rewards, worker_id=worker_id)
             # Every worker in from the first job: a late one (a loaded machine) might get none.
             assert service.wait_for_workers(len(workers), timeout=60)
-            poet = Poet(CONFIG, store, service, table)
+
+            def join_later(summary: IterationSummary) -> None:
+                if later and store.last_iteration() is not None and not fleet.joined(later):
+                    for worker_id, rewards in later.items():
+                        fleet.add(rewards=rewards, worker_id=worker_id)
+                    assert service.wait_for_workers(len(workers) + len(later), timeout=60)
+
+            poet = Poet(CONFIG, store, service, table, join_later)
             poet.run(ITERATIONS)
             yield store.state_digest(), service, poet
         finally:
@@ -110,4 +134,29 @@ def test_a_biased_worker_is_caught_banned_and_its_results_undone(
         # Its results void the uncommitted past only if the loop had used them before it was caught
         # (timing decides); each such voiding made the loop go back exactly once.
         assert poet.rewinds == service.revocations
+        assert digest == honest_digest
+
+
+def test_lies_committed_while_the_liar_was_alone_are_undone_once_it_is_caught(
+    tmp_path: Path, table: NoiseTable, honest_digest: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Alone, its results cannot be compared and are committed as unverifiable; once honest workers
+    join, it is caught, and the run goes back to before its first result (issue 26): not one of
+    its results stays, and the run ends as the honest run."""
+    monkeypatch.setattr(rollout_service, "LONE_GRACE_S", 0.2)
+    honest = {"h1": fake_rewards, "h2": fake_rewards}
+    with _run(tmp_path, table, "lone", 0.5, {"liar": biased}, later=honest) as (digest, service, poet):
+        assert list(service.registry.banned) == ["liar"] and poet.rewinds >= 1
+        assert service.counters["results_unverifiable"] > 0  # its lies were committed
+        assert digest == honest_digest
+
+
+def test_a_worker_lying_on_a_tenth_of_its_jobs_leaves_no_lie_in_the_run(
+    tmp_path: Path, table: NoiseTable, honest_digest: str
+) -> None:
+    """A lie of it may be vouched for by a later, honest-looking check and committed before another
+    lie is caught: once it is banned, every commit from its first result on is recomputed."""
+    workers = {"liar": sometimes_biased, "h1": fake_rewards, "h2": fake_rewards}
+    with _run(tmp_path, table, "tenth", 0.5, workers) as (digest, service, poet):
+        assert list(service.registry.banned) == ["liar"]
         assert digest == honest_digest

@@ -35,6 +35,7 @@ from protocol.controller import initial_parameters
 from protocol.credentials import SECRET_ENV_VAR, new_secret, reply_proof
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import (
+    ERROR_ENCODING,
     EnvSpec,
     Hello,
     HelloReply,
@@ -56,7 +57,7 @@ from worker import client
 from worker.cli import parse_options
 from worker.client import REFUSED_EXIT
 from worker.rollouts.perturbed import perturbed_rollouts
-from worker.rollouts.rollout import rollout
+from worker.rollouts.rollout import rollout, rollout_fingerprint
 
 NAMESPACE = "poet/test-worker"
 NOISE_SEED, NOISE_SIZE = 0, 2**18
@@ -69,6 +70,7 @@ PARAMS = {params_hash(theta): theta for theta in THETAS}
 HASHES = list(PARAMS)
 SECRET = new_secret()
 SESSION_KEY = "5e" * 16
+ANSWER, ZENOH_TIMEOUT = object(), object()  # canned replies of the fake coordinator
 
 
 def wait_until(condition: Callable[[], object], timeout: float, what: str) -> None:
@@ -101,7 +103,9 @@ class FakeCoordinator:
     Callbacks only queue the query (never block Zenoh's delivery); work requests that
     find no job are held for HOLD_S, then answered with an empty batch.  ``canned``
     holds, per key kind, replies given before the real ones: bytes as the payload,
-    text as an error reply, a callable as a function of the hello it answers.  It
+    text as the coordinator's error reply, ``ZENOH_TIMEOUT`` as the error reply Zenoh gives
+    a query unanswered in time, ``ANSWER`` as the real reply, a callable as a function of
+    the hello it answers.  It
     authenticates workers with ``SECRET`` (or ``secret``) and proves it in hello replies.
     """
 
@@ -153,7 +157,7 @@ class FakeCoordinator:
             try:
                 kind, query = self._inbox.get(timeout=0.05)
                 if self.canned.get(kind):
-                    self._reply_canned(query, self.canned[kind].pop(0))
+                    self._reply_canned(query, self.canned[kind].pop(0), kind)
                 else:
                     getattr(self, f"_on_{kind}")(query, query.payload.to_bytes() if query.payload else b"")
             except queue.Empty:
@@ -167,11 +171,18 @@ class FakeCoordinator:
         query.reply(query.key_expr, payload)
         query.drop()
 
-    def _reply_canned(self, query: zenoh.Query, reply) -> None:
+    def _reply_canned(self, query: zenoh.Query, reply, kind: str) -> None:
+        if reply is ANSWER:
+            getattr(self, f"_on_{kind}")(query, query.payload.to_bytes() if query.payload else b"")
+            return
+        if reply is ZENOH_TIMEOUT:  # as Zenoh's router answers a query nobody answered in time
+            query.reply_err(b"Timeout")
+            query.drop()
+            return
         if callable(reply):
             reply = reply(decode(query.payload.to_bytes(), Hello), self.secret)
         if isinstance(reply, str):
-            query.reply_err(reply.encode())
+            query.reply_err(reply.encode(), encoding=zenoh.Encoding(ERROR_ENCODING))
             query.drop()
         else:
             self._reply(query, reply)
@@ -314,11 +325,11 @@ def start(cache_dir: Path, table: NoiseTable, tmp_path: Path) -> Iterator[Launch
 
 def refused_by_version(epoch: str):
     """A hello reply of a future protocol version, readable because the handshake is version-tolerant."""
-    reason = "protocol version: worker 2, coordinator 3"
+    reason = "protocol version: worker 3, coordinator 4"
 
     def reply(hello: Hello, secret: str) -> bytes:
         proof = reply_proof(secret, hello.nonce, False, True, reason, epoch, "")
-        fields = {"v": 3, "type": "hello_reply", "accepted": False, "epoch": epoch, "reason": reason}
+        fields = {"v": 4, "type": "hello_reply", "accepted": False, "epoch": epoch, "reason": reason}
         return msgpack.packb({**fields, "proof": proof}, use_bin_type=True)
 
     return reply
@@ -334,7 +345,7 @@ def test_a_refused_hello_ends_the_program_with_the_reason(
         reason = f"noise table checksum: worker {table.checksum} differs"
     else:
         fake = start.fake(endpoint, table.checksum, "e1", canned={"hello": [refused_by_version("e1")]})
-        reason = "protocol version: worker 2, coordinator 3"
+        reason = "protocol version: worker 3, coordinator 4"
     program = start.worker(endpoint, processes=2)
     assert program.finish(timeout=30) == REFUSED_EXIT
     assert reason in program.output and "refused" in program.output
@@ -439,6 +450,18 @@ def test_bad_replies_are_reported_and_retried(start: Launcher, table: NoiseTable
     ]:
         assert text in program.output
     assert program.proc.poll() is None
+
+
+def test_a_query_timeout_keeps_the_results_for_the_next_try(start: Launcher, table: NoiseTable) -> None:
+    """Zenoh's own timeout reply (an error reply, but not the coordinator's) refuses nothing: the
+    worker sends the same results again, without a new hello."""
+    endpoint = free_endpoint()
+    canned = {"work": [ANSWER, ZENOH_TIMEOUT, ZENOH_TIMEOUT]}  # the results come back twice unanswered
+    fake = start.fake(endpoint, table.checksum, "e1", [mirrored(1, [3])], canned=canned)
+    program = start.worker(endpoint)
+    wait_until(lambda: 1 in fake.results, 30, f"the result; output:\n{program.output}")
+    assert len(fake.hellos) == 1, program.output
+    assert "dropping" not in program.output and "rejected" not in program.output
 
 
 def test_workers_exit_when_the_program_is_killed(start: Launcher, table: NoiseTable) -> None:
@@ -660,3 +683,37 @@ def test_a_refusal_that_does_not_prove_the_secret_is_not_final(start: Launcher, 
     wait_until(lambda: 1 in fake.results, 30, f"a result; output:\n{program.output}")
     assert "does not prove the run's secret" in program.output and "go away" not in program.output
     assert program.proc.poll() is None
+
+
+def test_a_secret_on_the_command_line_is_refused_without_repeating_it(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """``--secret X`` was taken for ``--secret-file`` (argparse's abbreviations), naming X as a file:
+    no flag may be abbreviated, and a secret is never echoed."""
+    for arguments in (["--secret", "hunter2hunter2"], ["--secret=hunter2hunter2"], ["--secret-fil", "s"]):
+        with pytest.raises(SystemExit) as exit_info:
+            parse_options(["--connect", "tcp/h:1", *arguments])
+        error = capsys.readouterr().err
+        assert exit_info.value.code == 2 and "hunter2" not in error, error
+    with pytest.raises(SystemExit):
+        parse_options(["--connect", "tcp/h:1", "--secret", "hunter2hunter2"])
+    assert "never given on the command line" in capsys.readouterr().err
+
+
+def test_a_secret_file_others_can_read_is_warned_about(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch
+) -> None:
+    monkeypatch.delenv(SECRET_ENV_VAR, raising=False)
+    secret = Path(_files(tmp_path)["good.secret"])
+    secret.chmod(0o644)
+    parse_options(["--connect", "tcp/h:1", "--secret-file", str(secret)])
+    assert f"the secret file {secret} is readable by other users" in capsys.readouterr().err
+    secret.chmod(0o600)
+    parse_options(["--connect", "tcp/h:1", "--secret-file", str(secret)])
+    assert "readable" not in capsys.readouterr().err
+
+
+def test_print_fingerprint_needs_no_coordinator(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        parse_options(["--print-fingerprint"])
+    assert exit_info.value.code == 0 and capsys.readouterr().out.split() == [rollout_fingerprint()]

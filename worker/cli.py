@@ -27,7 +27,9 @@ from protocol.credentials import (
     LOCAL_KEY_ENV_VAR,
     SECRET_ENV_VAR,
     SECRET_FILE_ENV_VAR,
+    NoSecretFlag,
     SecretError,
+    readable_by_others,
     secret_from_environment,
 )
 from protocol.keys import DEFAULT_NAMESPACE, check_namespace
@@ -72,9 +74,30 @@ def _namespace(text: str) -> str:
         raise argparse.ArgumentTypeError(str(error)) from None
 
 
+class PrintFingerprint(argparse.Action):
+    """``--print-fingerprint``: this host's rollout fingerprint, printed at once (no --connect needed),
+    for ``poet-coordinator --fingerprint`` when the coordinator's host computes differently."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs) -> None:
+        super().__init__(option_strings, dest, nargs=0, **kwargs)
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        from worker.rollouts.rollout import rollout_fingerprint
+
+        print(rollout_fingerprint())
+        parser.exit()
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="poet-worker", description="Run POET rollout worker processes for a coordinator."
+        prog="poet-worker",
+        description="Run POET rollout worker processes for a coordinator.",
+        allow_abbrev=False,  # a mistyped --secret must not be taken for --secret-file
+    )
+    parser.add_argument(
+        "--print-fingerprint",
+        action=PrintFingerprint,
+        help="print this host's rollout fingerprint and exit (a run admits only workers showing its own)",
     )
     parser.add_argument(
         "--connect",
@@ -108,6 +131,7 @@ def _parser() -> argparse.ArgumentParser:
         help=f"the run's secret, as the coordinator printed it (default: ${SECRET_ENV_VAR} itself, "
         f"or the file ${SECRET_FILE_ENV_VAR})",
     )
+    security.add_argument("--secret", action=NoSecretFlag)
     security.add_argument(
         "--insecure",
         action="store_true",
@@ -152,6 +176,11 @@ def _session(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Sessi
         client_config(args.connect, session)
     except (SecretError, TransportError) as error:
         parser.error(str(error))
+    secret_file = args.secret_file or (
+        None if os.environ.get(SECRET_ENV_VAR) else os.environ.get(SECRET_FILE_ENV_VAR)
+    )
+    if secret_file and readable_by_others(Path(secret_file)):
+        _say(f"the secret file {secret_file} is readable by other users: chmod 600 it")
     return session
 
 

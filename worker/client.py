@@ -13,9 +13,10 @@ queryables (``protocol.keys``), so no compute ever runs inside a Zenoh callback:
    stop.
 3. ``work`` in a loop: the last batch's results out, the next batch in.  A refusal
    (the coordinator restarted, or this worker's epoch is stale) means: hello again and
-   drop the old epoch's results.  No reply at all (coordinator down or restarting)
-   means: keep the results, retry with backoff, and say so (again, with the time
-   waited, ever less often: ``Waiting``).
+   drop the old epoch's results.  No reply at all (coordinator down, restarting or
+   too busy to answer in time: Zenoh's own timeout reply) means: keep the results,
+   retry with backoff, and say so (again, with the time waited, ever less often:
+   ``Waiting``).  Only the coordinator's own error reply (``ERROR_ENCODING``) refuses.
 
 SIGTERM raises ``StopRequested`` in the main thread, which interrupts even a long
 lockstep rollout at once; the session is closed in ``finally`` (an unclosed session
@@ -46,6 +47,7 @@ import zenoh
 from protocol import keys
 from protocol.credentials import reply_proof, same_text
 from protocol.messages import (
+    ERROR_ENCODING,
     NONCE_HEX,
     Hello,
     HelloReply,
@@ -472,7 +474,7 @@ class Worker:
                         return decode(reply.ok.payload.to_bytes(), expected)
                     except ProtocolError as error:
                         problem = BadReply(f"on {key}: {error}")
-                elif reply.replier_id is None:  # Zenoh's own timeout reply
+                elif str(reply.err.encoding) != ERROR_ENCODING:  # Zenoh's own: its timeout
                     problem = NoAnswer(f"no reply on {key} within {timeout:g} s")
                 else:
                     problem = Rejected(

@@ -8,13 +8,12 @@ needs counts and the few thousand accepted ones.
 from __future__ import annotations
 
 import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from coordinator.algorithm.environments import DIFFICULTY_CLASSES, difficulty, difficulty_class
-from coordinator.status import LIVE_WITHIN_S, replacements
+from coordinator.status import coordinator_state, replacements
 from coordinator.storage import RunStore
 from protocol.encoding import SOLVED_SCORE, EnvEncoding
 
@@ -154,8 +153,9 @@ def _accepted_transfers(store: RunStore) -> list[PairTransfer]:
 
 
 def _live_updated_at(store: RunStore) -> float | None:
-    row = store.db.execute("SELECT updated_at FROM live WHERE id = 0").fetchone()
-    return row[0] if row and time.time() - row[0] <= LIVE_WITHIN_S else None
+    """When a running coordinator last said how it runs (None: none runs the run now)."""
+    live = coordinator_state(store)["live"]
+    return None if live is None else live["updated_at"]
 
 
 def summarize(store: RunStore) -> RunSummary:

@@ -5,10 +5,12 @@ that worker has been checked on another worker (``coordinator.service.verificati
 The loop goes on computing meanwhile; an iteration is written to the database only
 when every result up to its *mark* (the service's result count when it ended) is
 vouched for, so a committed iteration never holds a result that may still turn out
-to be a lie.  If a worker is caught, the service raises ``ResultsRevoked``, the
-uncommitted iterations are dropped and recomputed from the last commit, and the run
-ends as an honest run would.  With only trusted workers, or verification off, every
-iteration is committed at once, as without this queue.
+to be a lie.  If a worker is caught, the service raises ``ResultsRevoked``: the
+uncommitted iterations are dropped, and so is every committed one from the first
+that used a result of the banned worker on (each commit records the remote workers
+whose results it used: ``coordinator.storage.history``); the loop recomputes from
+there and the run ends as an honest run would.  With only trusted workers, or
+verification off, every iteration is committed at once, as without this queue.
 
 The queue is short.  With ``lag`` iterations waiting, the results holding the oldest
 back are checked at once (one *forced* check per worker that has any); at twice that
@@ -36,7 +38,11 @@ class Store(Protocol):
     """Where committed iterations go: a POET run's ``RunStore``, or a control experiment's store,
     whose iterations are rounds of ES steps."""
 
-    def commit_iteration(self, record: Any) -> None: ...
+    def commit_iteration(self, record: Any, contributors: frozenset[str]) -> None: ...
+
+    def rewind_before(self, workers: frozenset[str]) -> int | None: ...
+
+    def bans(self) -> list[dict[str, Any]]: ...
 
 
 class PendingCommits:
@@ -45,14 +51,16 @@ class PendingCommits:
     def __init__(self, store: Store, service: RolloutService) -> None:
         self.store = store
         self.service = service
-        self._records: deque[tuple[Any, int]] = deque()
+        self._records: deque[tuple[Any, int, frozenset[str]]] = deque()
 
     def __len__(self) -> int:
         return len(self._records)
 
     def add(self, record: Any, mark: int, jobs: int) -> None:
-        """Queue a computed iteration (that ran ``jobs`` jobs) and commit what can be; may block."""
-        self._records.append((record, mark))
+        """Queue a computed iteration (that ran ``jobs`` jobs) and commit what can be; may block.
+
+        The remote workers whose results it used are those that returned any since the last one."""
+        self._records.append((record, mark, self.service.take_contributors()))
         self.commit_ready()
         lag = self.lag(jobs)
         if len(self._records) >= lag:
@@ -71,7 +79,8 @@ class PendingCommits:
     def commit_ready(self) -> None:
         """Commit, oldest first, every queued iteration whose results are all vouched for."""
         while self._records and self.service.vouched_through(self._records[0][1]):
-            self.store.commit_iteration(self._records.popleft()[0])
+            record, _, contributors = self._records.popleft()
+            self.store.commit_iteration(record, contributors)
 
     def flush(self) -> None:
         """Wait until every queued iteration is vouched for and committed."""
@@ -79,8 +88,16 @@ class PendingCommits:
             self.service.wait_vouched(self._records[-1][1])
             self.commit_ready()
 
-    def drop(self) -> int:
-        """Forget the queued iterations (their results were revoked); returns how many."""
+    def undo(self, workers: frozenset[str]) -> tuple[int, int | None]:
+        """Forget the queued iterations, and every committed one from the first that used results
+        of ``workers`` (banned) on; returns how many were queued, and the last iteration the store
+        keeps (-1: none) or None if no commit held their results (the last commit stays)."""
         dropped = len(self._records)
         self._records.clear()
-        return dropped
+        self.service.take_contributors()  # those of the iteration the revocation cut short
+        return dropped, self.store.rewind_before(workers)
+
+    def undo_banned(self) -> int | None:
+        """At start-up: undo what workers the store lists as banned left in it (a coordinator stopped
+        between a ban and its rewind); returns the last iteration kept, or None if nothing changed."""
+        return self.store.rewind_before(frozenset(ban["worker_id"] for ban in self.store.bans()))

@@ -86,6 +86,9 @@ class TimedStore:
     def __init__(self, store: Any, phases: Phases) -> None:
         self.store, self.phases = store, phases
 
-    def commit_iteration(self, record: Any) -> None:
+    def commit_iteration(self, record: Any, contributors: frozenset[str] = frozenset()) -> None:
         with self.phases.phase(COMMIT):
-            self.store.commit_iteration(record)
+            self.store.commit_iteration(record, contributors)
+
+    def __getattr__(self, name: str) -> Any:  # the rest of the store, untimed
+        return getattr(self.store, name)

@@ -28,7 +28,7 @@ Every random draw comes from one seeded generator in a fixed order and every rol
 is deterministic, so a run's outcome depends only on its config; the state after each
 iteration is committed in one transaction (once verification vouches for its results,
 ``coordinator.algorithm.commits``), so a killed run resumes exactly, and a run whose lying
-worker was caught goes back to its last commit and ends as an honest run would.
+worker was caught goes back to before its first result and ends as an honest run would.
 """
 
 from __future__ import annotations
@@ -150,21 +150,27 @@ class Poet:
 
     def run(self, iterations: int | None) -> None:
         """Iterate until ``iterations`` iterations exist in total (forever if None), all committed."""
+        if self.commits.undo_banned() is not None:
+            self._load()
+            log.warning(
+                "results of banned workers were in the run: recomputing from iteration %d",
+                self.state.iteration,
+            )
         while True:
             try:
                 while iterations is None or self.state.iteration < iterations:
                     self.iterate()
                 self.commits.flush()
                 return
-            except ResultsRevoked:
-                self._rewind()
+            except ResultsRevoked as revoked:
+                self._rewind(revoked.workers)
 
-    def _rewind(self) -> None:
-        """Drop what was computed since the last commit and go on from there."""
-        dropped = self.commits.drop()
+    def _rewind(self, banned: frozenset[str]) -> None:
+        """Drop everything the banned workers' results reached, and go on from before it."""
+        dropped, _ = self.commits.undo(banned)
         self.rewinds += 1
         self._load()
-        self.service.rewound()
+        self.service.rewound(banned)
         log.warning(
             "a banned worker's results were in use: %d computed iterations dropped; "
             "recomputing from iteration %d",

@@ -28,7 +28,7 @@ from coordinator.experiments.runner import ControlExperiment, RoundSummary, Rule
 from coordinator.experiments.status import outcome
 from coordinator.experiments.store import KINDS, Definition, ExperimentStore
 from coordinator.experiments.target import parse_target, read_run_target
-from coordinator.launch import announce, keep_bans, local_workers
+from coordinator.launch import announce, keep_service_records, local_workers
 from coordinator.progress import Progress
 from coordinator.security import SecretSource
 from coordinator.service import Ban, RolloutService, ServiceError
@@ -106,6 +106,7 @@ class ExperimentLaunch:
         self.stored: Definition | None = None
         self.definition: Definition | None = None
         self.bans: tuple[Ban, ...] = ()
+        self.fingerprint: str | None = None
 
     def read(self, args: argparse.Namespace) -> None:
         _check_flags(args)
@@ -116,6 +117,7 @@ class ExperimentLaunch:
             try:
                 self.stored = store.definition()
                 self.bans = tuple(Ban(**row) for row in store.bans())
+                self.fingerprint = store.rollout_fingerprint()
             finally:
                 store.close()
         self.definition = self._requested(args)
@@ -179,13 +181,14 @@ class ExperimentLaunch:
             store = ExperimentStore.create(args.db, definition, new_runs(definition, rule), lock)
         else:
             store = ExperimentStore.open(args.db, lock=lock)
+        keep_service_records(store, service)  # a fingerprint settled at start is the run's from now on
         announce(args, service, secret)
         workers = local_workers(args, service, secret)
         progress = Progress(service, None)
         lines = RoundLines(definition)
 
         def on_round(summary: RoundSummary) -> None:
-            keep_bans(store, service)
+            keep_service_records(store, service)
             progress.show(lines(summary, service.worker_count))
 
         try:
@@ -223,7 +226,7 @@ class ExperimentLaunch:
             workers.stop()
             store.wait_for_space = False
             try:
-                keep_bans(store, service)
+                keep_service_records(store, service)
             except StoreError as error:  # a full disk at the end: the rounds are kept, the bans not
                 log.warning("%s", error)
             store.close()

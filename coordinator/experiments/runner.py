@@ -7,8 +7,8 @@ alone, so a run's outcome does not depend on how many runs share the round trips
 the workers, or on where the experiment was interrupted.  After the round each run's
 rule (``es_alone``, ``direct_path``) looks at the score and decides what follows; the
 round is then committed as one transaction once its results are vouched for
-(``coordinator.algorithm.commits``), and a caught liar's results send the rounds back to the last
-commit, as in POET's loop.
+(``coordinator.algorithm.commits``), and a caught liar's results send the rounds back to
+before its first result, as in POET's loop.
 
 The score recorded at ES step ``s`` of a run is that of the agent the step starts from
 (theta_s), evaluated in the step's own round trip: as POET records iteration t.
@@ -134,17 +134,20 @@ class ControlExperiment:
 
     def run(self) -> None:
         """Rounds until every run is finished, all committed."""
+        if self.commits.undo_banned() is not None:
+            self._load()
+            log.warning("results of banned workers were in the experiment: their rounds are recomputed")
         while True:
             try:
                 while self.unfinished:
                     self.round()
                 self.commits.flush()
                 return
-            except ResultsRevoked:
-                dropped = self.commits.drop()
+            except ResultsRevoked as revoked:
+                dropped, _ = self.commits.undo(revoked.workers)
                 self.rewinds += 1
                 self._load()
-                self.service.rewound()
+                self.service.rewound(revoked.workers)
                 log.warning("a banned worker's results were in use: %d computed rounds dropped", dropped)
 
     def round(self) -> None:

@@ -50,6 +50,7 @@ from coordinator.config import PoetConfig
 from coordinator.experiments.closest import closest_reached
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
 from coordinator.storage.database import Database, marker, read_only_uri, require_file, unreadable
+from coordinator.storage.history import HISTORY_TABLES, History, InPlace, create_history_tables
 from coordinator.storage.integrity import checked, checksum, quick_check
 from coordinator.storage.schema import MAGIC as RUN_MAGIC
 from coordinator.storage.schema import backup_copy, create_bans_table
@@ -266,6 +267,7 @@ def _path_row(run_index: int, env_index: int, env: PathEnv) -> dict[str, Any]:
 def _create_tables(db: sqlite_utils.Database) -> None:
     db["meta"].create({"key": str, "value": str}, pk="key")
     create_bans_table(db)
+    create_history_tables(db)
     db["experiment"].create(
         {
             "kind": str,
@@ -327,6 +329,11 @@ class ExperimentStore(Database):
     """Read and write one control experiment's database."""
 
     version = SCHEMA_VERSION  # an older file's, when opened read-only
+    # A round changes the runs' rows in place and appends its scores (``es_step`` is the round).
+    HISTORY = History(
+        in_place=(InPlace("control_runs"), InPlace("run_state"), InPlace("path_envs")),
+        appended={"control_scores": "es_step"},
+    )
 
     @classmethod
     def create(
@@ -374,6 +381,7 @@ class ExperimentStore(Database):
             store._write(store.db.enable_wal, "the journal mode")
             if version < SCHEMA_VERSION:
                 store._upgrade()
+            store._open_history()
         except BaseException:
             store.close()
             raise
@@ -592,13 +600,15 @@ class ExperimentStore(Database):
 
     # ------------------------------------------------------------ writing
 
-    def commit_iteration(self, record: RoundRecord) -> None:
-        """Write one round atomically, then fold the WAL into the main file (``PendingCommits`` calls it)."""
-        self._write(lambda: self._commit(record), f"round {record.step}")
+    def commit_iteration(self, record: RoundRecord, contributors: frozenset[str] = frozenset()) -> None:
+        """Write one round atomically, then fold the WAL into the main file (``PendingCommits`` calls it);
+        ``contributors``: the remote workers whose results it used."""
+        self._write(lambda: self._commit(record, contributors), f"round {record.step}")
         self._checkpoint("PASSIVE")
 
-    def _commit(self, record: RoundRecord) -> None:
+    def _commit(self, record: RoundRecord, contributors: frozenset[str]) -> None:
         with self.db.atomic():
+            self._note_contributors(record.step, contributors)
             self._insert_round(record)
 
     def _insert_round(self, record: RoundRecord) -> None:
@@ -663,8 +673,9 @@ def _check_tables(conn: sqlite3.Connection, path: Path, version: int) -> None:
 @functools.cache
 def _schema() -> dict[str, tuple[str, ...]]:
     """Every table's columns as ``_create_tables`` makes them (read from an in-memory copy), but
-    ``bans``: the first experiment databases had none, which reads as no bans (and is made when
-    one is recorded)."""
+    ``bans`` and the history tables: the first experiment databases had none, which reads as no
+    bans and nothing to undo (a writer makes them)."""
     db = sqlite_utils.Database(memory=True)
     _create_tables(db)
-    return {t.name: tuple(column.name for column in t.columns) for t in db.tables if t.name != "bans"}
+    skipped = ("bans", *HISTORY_TABLES)
+    return {t.name: tuple(column.name for column in t.columns) for t in db.tables if t.name not in skipped}

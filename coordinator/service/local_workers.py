@@ -26,6 +26,26 @@ from protocol.processes import die_with_parent
 log = logging.getLogger("poet.local_workers")
 
 STOP_TIMEOUT_S = 5.0
+FINGERPRINT_TIMEOUT_S = 120.0
+
+
+class FingerprintError(RuntimeError):
+    """This machine's rollout fingerprint could not be computed (the worker program failed)."""
+
+
+def host_fingerprint() -> str:
+    """This machine's rollout fingerprint, computed by the worker program (``--print-fingerprint``)
+    as the coordinator's own workers would: the reference when no local worker runs."""
+    command = [sys.executable, "-m", "worker", "--print-fingerprint"]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=FINGERPRINT_TIMEOUT_S)
+    except (OSError, subprocess.TimeoutExpired) as error:
+        raise FingerprintError(f"cannot compute this machine's rollout fingerprint: {error}") from None
+    lines = done.stdout.split()
+    if done.returncode != 0 or len(lines) != 1:
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise FingerprintError(f"cannot compute this machine's rollout fingerprint ({last})")
+    return lines[0]
 
 
 class LocalWorkers:

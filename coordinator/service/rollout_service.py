@@ -5,24 +5,27 @@ control, limits) that workers (clients) connect to: on the user's ``--listen``
 endpoint, and on a unix socket in a private directory for the coordinator's own
 local workers.  It serves four queryables under the run's namespace
 (``protocol.keys``): ``info``, ``hello``, ``work`` (long poll: results in, the next
-batch out) and ``params``.  Zenoh callbacks only put the query on a queue; one
-dispatcher thread owns all state (the ``Scheduler``, the ``WorkerRegistry``, the
-``Verifier``, the held polls), so there are no locks around it and a slow or
-malicious message can never stall Zenoh's own threads.
+batch out) and ``params``.  ``info`` and ``params`` are answered in Zenoh's callback
+(a lookup each); hellos, work and liveliness changes are checked there and kept in
+bounded inboxes (``intake``) that one dispatcher thread takes in batches between its
+own events.  It owns all state (the ``Scheduler``, the ``WorkerRegistry``, the
+``Verifier``, the held polls), so there are no locks around it, and no flood of
+queries can stall Zenoh's threads, grow memory without bound, or starve dispatch.
 
 Nothing from the network is trusted before it is checked, in this order: its size,
 then who sent it (an admitted worker of this epoch with its session key and live
 liveliness token), then, and only then, the results it carries, each of which must
-come from the worker holding its job's lease.  Every refusal and drop is counted by
+come from the worker that was leased its job.  Every refusal and drop is counted by
 reason (``counters``) and logged at most once a minute per reason.
 
 The algorithm calls ``run(jobs)`` (from any thread): it blocks until every job has a
 result and returns them in job order.  Several environments' jobs submitted in one
 call (or in concurrent calls) are in flight together, so no worker idles while any
 work is left.  With verification on, the algorithm also asks which of the results it
-got are vouched for (``vouched_through``) before it commits them; when a worker is
-caught lying, every blocked or later call raises ``ResultsRevoked`` until the
-algorithm has gone back to its last commit (``rewound``).
+got are vouched for (``vouched_through``) before it commits them, and which remote
+workers' results each iteration used (``take_contributors``); when a worker is
+caught lying, every blocked or later call raises ``ResultsRevoked`` naming it until
+the algorithm has gone back to before its first result (``rewound``).
 """
 
 from __future__ import annotations
@@ -43,6 +46,8 @@ from random import SystemRandom
 import numpy as np
 import zenoh
 
+from coordinator.service import replies
+from coordinator.service.intake import Intake, TokenChange
 from coordinator.service.params import ParamsStore
 from coordinator.service.router import open_router
 from coordinator.service.scheduler import Scheduler, Ticket
@@ -58,10 +63,9 @@ from coordinator.service.workers import (
     WorkerRegistry,
 )
 from protocol import keys
-from protocol.credentials import reply_proof, same_text
+from protocol.credentials import same_text
 from protocol.messages import (
     MAX_MESSAGE_BYTES,
-    MAX_RESULTS_BYTES,
     Hello,
     HelloReply,
     Job,
@@ -73,8 +77,6 @@ from protocol.messages import (
     ResultBatch,
     RunInfo,
     WorkRequest,
-    decode,
-    encode,
     results_allowance,
 )
 from protocol.noise_table import NoiseTable
@@ -92,6 +94,8 @@ DEFAULT_LEASE_S = 60.0
 MIN_LEASE_S = 10.0
 WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
+HELLO_BATCH = 32  # hellos the dispatcher admits between its other events
+WAIT_CALLBACK_S = 5.0  # how often a caller blocked in run() has ``while_waiting`` called
 _REVOKED = "a banned worker's results were in use"
 LONE_GRACE_S = 10.0  # how long a lone worker waits for company before its results count unverified
 
@@ -101,11 +105,16 @@ class ServiceError(RuntimeError):
 
 
 class ResultsRevoked(RuntimeError):
-    """Results the algorithm received since its last commit came from a banned worker.
+    """Workers were banned (``workers``): none of their results may stay in the run.
 
-    The algorithm must drop what it computed since its last commit and go on from
-    there (then call ``rewound``); the recomputation gets honest results.
+    The algorithm must drop what it computed since its last commit, and every commit
+    that used their results, and go on from there (then call ``rewound``); the
+    recomputation gets honest results.
     """
+
+    def __init__(self, workers: frozenset[str] = frozenset()) -> None:
+        super().__init__(_REVOKED + (f": {', '.join(sorted(workers))}" if workers else ""))
+        self.workers = workers
 
 
 @dataclass(frozen=True)
@@ -152,7 +161,7 @@ class _Submission:
     jobs: Sequence[Job]
     done: threading.Event = field(default_factory=threading.Event)
     ticket: Ticket | None = None
-    revoked: bool = False
+    revoked: frozenset[str] | None = None  # the banned workers, if its results were revoked
 
 
 @dataclass(eq=False)
@@ -162,10 +171,16 @@ class _CountersRequest:
 
 
 @dataclass(eq=False)
+class _FingerprintRequest:
+    fingerprint: str
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+@dataclass(eq=False)
 class _VouchWaiter:
     mark: int
     done: threading.Event = field(default_factory=threading.Event)
-    revoked: bool = False
+    revoked: frozenset[str] | None = None
 
 
 class RolloutService:
@@ -181,8 +196,11 @@ class RolloutService:
         verify_fraction: float = DEFAULT_VERIFY_FRACTION,
         max_workers: int = DEFAULT_MAX_WORKERS,
         bans: tuple[Ban, ...] = (),
+        fingerprint: str | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
+        """``fingerprint``: the rollout fingerprint every worker must show (None: the first of this
+        coordinator's own workers settles it, remote ones waiting until then)."""
         self.listen = listen
         self.options = options
         self.namespace = keys.check_namespace(namespace)
@@ -194,25 +212,30 @@ class RolloutService:
         self.scheduler = Scheduler(lease_s)
         self.params = ParamsStore()
         match = RunMatch(self.package, table.checksum, table.seed, table.size)
-        self.registry = WorkerRegistry(match, self.local_key, max_workers, bans)
+        self.registry = WorkerRegistry(match, self.local_key, max_workers, bans, fingerprint)
         self.verifier = Verifier(verify_fraction, _Checks(self.scheduler, self.params, self.registry))
         self.tally = Tally(log)
         self.new_bans: queue.SimpleQueue[Ban] = queue.SimpleQueue()  # for the owner to persist
+        self.while_waiting: Callable[[], None] | None = None  # called now and then from a blocked run()
         self._clock = clock
         self._events: queue.Queue = queue.Queue()
-        self._sessions: dict[str, str] = {}  # worker -> session key, replaced whole (read by callbacks)
+        self.intake = Intake(
+            self.tally, self.epoch, options.secret, lambda: self._events.put(("intake", None))
+        )
+        self._info = RunInfo(table.seed, table.size, table.checksum, self.epoch)
         # One held poll per worker, oldest first (so in deadline order): a worker's own poll, and the
-        # ones that expire, are found without looking at the others.
+        # ones that expire, are found without looking at the others; held hellos likewise.
         self._held: dict[str, _HeldPoll] = {}
-        self._hellos: list[_HeldHello] = []
+        self._hellos: dict[str, _HeldHello] = {}
         self._submissions: list[_Submission] = []
         self._waiters: list[_VouchWaiter] = []
         self._reported_checks: set[int] = set()
         self._wire_ids: dict[str, dict[int, int]] = {}  # worker -> the ids its current batch wears
         self._seq = 0  # accepted results so far
         self._vouched = 0  # every result up to this sequence number is vouched for
-        self._revoked = False
-        self.revocations = 0  # times a banned worker's handed-out results voided the uncommitted past
+        self._revoked: set[str] = set()  # banned workers the algorithm has not gone back from yet
+        self._contributors: set[str] = set()  # remote workers with results accepted since the last take
+        self.revocations = 0  # times a ban voided the algorithm's results since its last commit
         self._vouch_lock = threading.Lock()
         self._runtime_dir: Path | None = None
         self._session: zenoh.Session | None = None
@@ -244,12 +267,12 @@ class RolloutService:
         ns = self.namespace
         declare = self._session.declare_queryable
         self._entities = [
-            declare(keys.info_key(ns), lambda q: self._events.put(("info", q))),
-            declare(keys.hello_key(ns), lambda q: self._events.put(("hello", q))),
-            declare(keys.work_key(ns), lambda q: self._events.put(("work", q))),
+            declare(keys.info_key(ns), self._serve_info),
+            declare(keys.hello_key(ns), self.intake.on_hello),
+            declare(keys.work_key(ns), self.intake.on_work),
             declare(keys.params_key(ns), self._serve_params),
             self._session.liveliness().declare_subscriber(
-                keys.workers_pattern(ns), lambda s: self._events.put(("liveliness", s)), history=True
+                keys.workers_pattern(ns), self.intake.on_liveliness, history=True
             ),
         ]
         self._thread = threading.Thread(target=self._dispatch, name="poet-dispatcher", daemon=True)
@@ -304,8 +327,8 @@ class RolloutService:
         submission = _Submission(jobs)
         self._events.put(("submit", submission))
         self._wait(submission.done, lambda: self._events.put(("withdraw", submission)))
-        if submission.revoked:
-            raise ResultsRevoked(_REVOKED)
+        if submission.revoked is not None:
+            raise ResultsRevoked(submission.revoked)
         ticket = submission.ticket
         if ticket is not None and ticket.error:
             raise ServiceError(ticket.error)
@@ -322,8 +345,26 @@ class RolloutService:
         """Whether every result up to ``mark`` is vouched for; ResultsRevoked if some never will be."""
         with self._vouch_lock:
             if self._revoked:
-                raise ResultsRevoked(_REVOKED)
+                raise ResultsRevoked(frozenset(self._revoked))
             return mark <= self._vouched
+
+    def take_contributors(self) -> frozenset[str]:
+        """The remote workers whose results were accepted since the last call: at the end of an
+        iteration, those it used (what a ban must undo, ``coordinator.storage.history``)."""
+        with self._vouch_lock:
+            taken, self._contributors = frozenset(self._contributors), set()
+        return taken
+
+    @property
+    def fingerprint(self) -> str | None:
+        """The run's rollout fingerprint, once settled (for the owner to store with the run)."""
+        return self.registry.fingerprint
+
+    def settle_fingerprint(self, fingerprint: str) -> None:
+        """Make ``fingerprint`` the run's, unless one is settled already; returns once it is applied."""
+        request = _FingerprintRequest(fingerprint)
+        self._events.put(("fingerprint", request))
+        self._wait(request.done, lambda: None)
 
     def request_vouch(self, mark: int) -> None:
         """Have every result up to ``mark`` verified soon (checks at once), without waiting."""
@@ -334,20 +375,26 @@ class RolloutService:
         waiter = _VouchWaiter(mark)
         self._events.put(("vouch", waiter))
         self._wait(waiter.done, lambda: None)
-        if waiter.revoked:
-            raise ResultsRevoked(_REVOKED)
+        if waiter.revoked is not None:
+            raise ResultsRevoked(waiter.revoked)
         if not self.vouched_through(mark):
             raise ServiceError("the rollout service was closed while results were being verified")
 
-    def rewound(self) -> None:
-        """The algorithm dropped everything since its last commit: new results count again."""
-        self._events.put(("rewound", None))
+    def rewound(self, workers: frozenset[str]) -> None:
+        """The algorithm dropped everything ``workers``' results reached (those of a ResultsRevoked):
+        new results count again, unless more workers were banned meanwhile."""
+        self._events.put(("rewound", workers))
 
     def _wait(self, done: threading.Event, on_interrupt: Callable[[], None]) -> None:
+        """Block until ``done``, calling ``while_waiting`` every ``WAIT_CALLBACK_S`` (a live status)."""
+        called = time.monotonic()
         try:
             while not done.wait(timeout=0.5):
                 if self._stopping.is_set():
                     break
+                if self.while_waiting is not None and time.monotonic() - called >= WAIT_CALLBACK_S:
+                    called = time.monotonic()
+                    self.while_waiting()
         except BaseException:  # Ctrl-C or SIGTERM while waiting: nobody wants these jobs now
             on_interrupt()
             raise
@@ -386,17 +433,14 @@ class RolloutService:
 
     def _dispatch(self) -> None:
         handlers = {
-            "info": self._on_info,
-            "hello": self._on_hello,
-            "work": self._on_work,
-            "liveliness": self._on_liveliness,
+            "intake": self._on_intake,
             "submit": self._on_submit,
             "withdraw": self._on_withdraw,
             "vouch": self._on_vouch,
             "force": self._on_force,
             "rewound": self._on_rewound,
             "counters": self._on_counters,
-            "token": self._on_token,
+            "fingerprint": self._on_fingerprint,
         }
         while True:
             try:
@@ -414,9 +458,9 @@ class RolloutService:
                 log.exception("error while handling %s", kind)
         for poll in self._held.values():
             self._reply(poll.query, JobBatch(self.epoch))
-        for hello in self._hellos:
-            self._reply_error(hello.query, "the coordinator is shutting down")
-        self._held, self._hellos = {}, []
+        for query in [held.query for held in self._hellos.values()] + self.intake.drain():
+            self._reply_error(query, "the coordinator is shutting down")
+        self._held, self._hellos = {}, {}
         for submission in self._submissions:
             submission.done.set()
         for waiter in self._waiters:
@@ -486,7 +530,7 @@ class RolloutService:
 
     def _on_submit(self, submission: _Submission) -> None:
         if self._revoked:  # the algorithm has not gone back yet: these jobs belong to a dropped past
-            submission.revoked = True
+            submission.revoked = frozenset(self._revoked)
             submission.done.set()
             return
         submission.ticket = self.scheduler.submit(submission.jobs)
@@ -510,7 +554,7 @@ class RolloutService:
         waiting = []
         for waiter in self._waiters:
             if waiter.mark <= self._vouched or self._revoked:
-                waiter.revoked = self._revoked
+                waiter.revoked = frozenset(self._revoked) if self._revoked else None
                 waiter.done.set()
             else:
                 waiting.append(waiter)
@@ -551,9 +595,16 @@ class RolloutService:
         request.counts = self._count_all()
         request.done.set()
 
-    def _on_rewound(self, _: object) -> None:
+    def _on_fingerprint(self, request: _FingerprintRequest) -> None:
+        if self.registry.fingerprint is None:
+            self.registry.fingerprint = request.fingerprint
+        request.done.set()
+
+    def _on_rewound(self, workers: frozenset[str]) -> None:
         with self._vouch_lock:
-            self._revoked = False
+            self._revoked -= workers
+            if self._revoked:  # banned meanwhile: the algorithm goes back once more
+                self.revocations += 1
 
     def _judge(self, verdict: Verdict) -> None:
         """Ban the workers whose result differed (the reason they are told names no other worker)."""
@@ -563,6 +614,8 @@ class RolloutService:
             "differs from other workers'"
         )
         for liar in verdict.liars:
+            if liar.worker_id in self.registry.banned:  # another of its cases decided after its ban
+                continue
             record = self.registry.workers.get(liar.worker_id)
             host = record.host if record is not None else "unknown"
             agreeing = ", ".join(verdict.agreeing) or "no two workers agreed"
@@ -573,86 +626,85 @@ class RolloutService:
         self.new_bans.put(self.registry.ban(worker_id, host, reason))
         self._worker_gone(worker_id)
         self._refresh_sessions()
-        if self.verifier.discard(worker_id):
-            self._revoke()
+        self.verifier.discard(worker_id)
+        self._revoke(worker_id)
 
-    def _revoke(self) -> None:
-        """A banned worker's unvouched results were handed out: everything since the last commit is void."""
+    def _revoke(self, worker_id: str) -> None:
+        """A worker is banned: whatever of its results the algorithm used, committed or not, is void."""
         with self._vouch_lock:
-            self._revoked = True
-        self.revocations += 1
-        log.warning("results of the banned worker were in use: the run goes back to its last commit")
+            self.revocations += not self._revoked
+            self._revoked.add(worker_id)
+            revoked = frozenset(self._revoked)
+        log.warning("worker %s is banned: the run goes back to before its first result", worker_id)
         for submission in self._submissions:
             if submission.ticket is not None:
                 self.scheduler.cancel(submission.ticket)
-            submission.revoked = True
+            submission.revoked = revoked
             submission.done.set()
         self._submissions = []
 
     # ------------------------------------------------------------ queries
 
-    def _payload(self, query: zenoh.Query, expected: type, limit: int = MAX_MESSAGE_BYTES):
-        """The query's message, its size checked before it is copied or decoded."""
-        return _decoded(query.payload, "message", expected, limit)
+    def _serve_info(self, query: zenoh.Query) -> None:
+        """Answered in Zenoh's callback: the same message for everyone."""
+        replies.send(query, self._info, self.tally)
 
-    def _refuse(self, query: zenoh.Query, kind: str, error: Exception) -> None:
-        self.tally.count(f"rejected_{kind}", str(error))
-        self._reply_error(query, str(error))
-
-    def _on_info(self, query: zenoh.Query) -> None:
-        info = RunInfo(self.table.seed, self.table.size, self.table.checksum, self.epoch)
-        self._reply(query, info)
+    def _on_intake(self, _: object) -> None:
+        """What the callbacks kept (``intake``): token changes, then work, then a batch of hellos."""
+        taken = self.intake.take(HELLO_BATCH)
+        for worker_id, change in taken.tokens.items():
+            self._on_token_change(worker_id, change)
+        for query, request in taken.work:
+            self._on_work(query, request)
+        for query, hello in taken.hellos:
+            self._on_hello(query, hello)
+        if taken.more:  # the rest after the events queued meanwhile: admission never starves dispatch
+            self._events.put(("intake", None))
 
     # ------------------------------------------------------------ hello
 
-    def _on_hello(self, query: zenoh.Query) -> None:
-        """Check a hello, then hold it until its worker's liveliness token is seen (or not)."""
-        try:
-            hello = self._payload(query, Hello)
-        except ProtocolError as error:
-            self._refuse(query, "hello", error)
-            return
+    def _on_hello(self, query: zenoh.Query, hello: Hello) -> None:
+        """Admit a hello whose token is live; hold one whose token was not seen yet (or refuse it)."""
         refusal = self.registry.refusal(hello)
         if refusal is not None:
             self._refuse_hello(query, hello, refusal)
-        elif len(self._hellos) >= self.registry.max_workers:
-            self._refuse_hello(query, hello, Refusal("hellos_waiting", "too many hellos wait at once"))
+        elif hello.worker_id in self.intake.tokens:
+            self._admit(query, hello)
         else:
-            self._hellos.append(_HeldHello(query, hello, self._clock() + HELLO_TOKEN_WAIT_S))
-            self._ask_token(hello.worker_id)
-
-    def _ask_token(self, worker_id: str) -> None:
-        """Ask Zenoh whether the worker's token is live; the answer comes back as an event."""
-        key = keys.worker_token_key(self.namespace, worker_id)
-
-        def seen(reply: zenoh.Reply) -> None:  # on Zenoh's thread: only queue it
-            if reply.ok is not None:
-                self._events.put(("token", worker_id))
-
-        try:
-            self._session.liveliness().get(key, zenoh.handlers.Callback(seen), timeout=HELLO_TOKEN_WAIT_S)
-        except zenoh.ZError as error:  # the token may still come as a liveliness sample
-            self.tally.count("token_queries_failed", zenoh_text(error), level=logging.INFO)
-
-    def _on_token(self, worker_id: str) -> None:
-        """A worker's token is live: its waiting hellos are answered."""
-        waiting = []
-        for held in self._hellos:
-            if held.hello.worker_id != worker_id:
-                waiting.append(held)
-                continue
-            refusal = self.registry.refusal(held.hello)  # the run may have changed meanwhile
-            if refusal is None:
-                self._admit(held.query, held.hello)
+            older = self._hellos.pop(hello.worker_id, None)
+            if older is not None:
+                older.query.drop()
+            if len(self._hellos) >= self.registry.max_workers:
+                self._refuse_hello(query, hello, Refusal("hellos_waiting", "too many hellos wait at once"))
             else:
-                self._refuse_hello(held.query, held.hello, refusal)
-        self._hellos = waiting
+                self._hellos[hello.worker_id] = _HeldHello(query, hello, self._clock() + HELLO_TOKEN_WAIT_S)
+
+    def _on_token_change(self, worker_id: str, change: TokenChange) -> None:
+        """A token went away (its worker, if admitted, is gone) or is live (its held hello is answered)."""
+        if change.deleted:
+            self._token_gone(worker_id)
+        if not change.live:
+            return
+        held = self._hellos.pop(worker_id, None)
+        if held is None:
+            return
+        refusal = self.registry.refusal(held.hello)  # the run may have changed meanwhile
+        if refusal is None:
+            self._admit(held.query, held.hello)
+        else:
+            self._refuse_hello(held.query, held.hello, refusal)
+
+    def _token_gone(self, worker_id: str) -> None:
+        held = self._hellos.pop(worker_id, None)
+        if held is not None:
+            held.query.drop()
+        if self.registry.remove(worker_id) is not None:
+            lost = self._worker_gone(worker_id)
+            self._refresh_sessions()
+            self.tally.count("workers_left", f"{worker_id}, {len(lost)} jobs re-queued", level=logging.INFO)
 
     def _admit(self, query: zenoh.Query, hello: Hello) -> None:
-        record, removed = self.registry.admit(hello)
-        for worker in removed:  # another fingerprint than a local worker's: they must not compute
-            self._worker_gone(worker.worker_id)
-            self.tally.count("workers_removed_fingerprint", worker.worker_id)
+        record = self.registry.admit(hello)
         self._worker_gone(record.worker_id)  # a renewed hello: its old jobs go back
         self._refresh_sessions()
         self.tally.count("workers_joined", f"{record.worker_id} on {record.host}", level=logging.INFO)
@@ -665,33 +717,24 @@ class RolloutService:
         self._reply_hello(query, hello, HelloReply(False, refusal.reason, self.epoch, final=refusal.final))
 
     def _reply_hello(self, query: zenoh.Query, hello: Hello, reply: HelloReply) -> None:
-        if self.options.secret is not None:
-            proof = reply_proof(self.options.secret, *reply.proof_fields(hello.nonce))
-            reply = replace(reply, proof=proof)
-        self._reply(query, reply)
+        replies.send_hello_reply(query, hello, reply, self.options.secret, self.tally)
 
     def _expire_hellos(self, now: float) -> None:
-        waiting = []
-        for held in self._hellos:
-            if held.deadline <= now:
-                key = keys.worker_token_key(self.namespace, held.hello.worker_id)
-                reason = f"no liveliness token {key} was seen: declare it before saying hello"
-                self._refuse_hello(held.query, held.hello, Refusal("no_token", reason))
-            else:
-                waiting.append(held)
-        self._hellos = waiting
+        """Refuse the hellos whose token did not come in time (held in arrival, so deadline, order)."""
+        while self._hellos:
+            held = next(iter(self._hellos.values()))
+            if held.deadline > now:
+                break
+            del self._hellos[held.hello.worker_id]
+            key = keys.worker_token_key(self.namespace, held.hello.worker_id)
+            reason = f"no liveliness token {key} was seen: declare it before saying hello"
+            self._refuse_hello(held.query, held.hello, Refusal("no_token", reason))
 
     # ------------------------------------------------------------ work
 
-    def _on_work(self, query: zenoh.Query) -> None:
-        """Size, sender, size against what it holds; only then its results, then more work."""
-        try:
-            if len(query.payload or b"") > MAX_RESULTS_BYTES:
-                raise ProtocolError(f"results: {len(query.payload)} bytes, more than {MAX_RESULTS_BYTES}")
-            request = _decoded(query.attachment, "work request", WorkRequest, MAX_MESSAGE_BYTES)
-        except ProtocolError as error:
-            self._refuse(query, "work", error)
-            return
+    def _on_work(self, query: zenoh.Query, request: WorkRequest) -> None:
+        """Sender (checked again: it may have left since), size against what it holds; only then its
+        results, then more work."""
         worker = self._sender(request)
         if isinstance(worker, Refusal):
             self.tally.count(f"work_refused_{worker.code}", f"{request.worker_id}: {worker.reason}")
@@ -699,12 +742,12 @@ class RolloutService:
             return
         held, rollouts = self.scheduler.held_by(worker.worker_id)
         try:
-            batch = self._payload(query, ResultBatch, results_allowance(held, rollouts))
+            batch = replies.decoded(query.payload, "message", ResultBatch, results_allowance(held, rollouts))
             answers = len(batch.results) + len(batch.failures)
             if answers > held:
                 raise ProtocolError(f"results: {answers} answers for the {held} jobs this worker holds")
         except ProtocolError as error:
-            self._refuse(query, "work", error)
+            replies.refuse(query, "work", error, self.tally)
             return
         self._take_results(worker, batch)
         older = self._held.pop(worker.worker_id, None)
@@ -764,6 +807,9 @@ class RolloutService:
             self._seq += 1
         if outcome == "accepted":
             self.verifier.recorded(self._seq, job, result, worker.worker_id, worker.trusted)
+            if not worker.trusted:
+                with self._vouch_lock:
+                    self._contributors.add(worker.worker_id)
         elif outcome == "check":
             verdict = self.verifier.checked(job_id, self._seq, result, worker.worker_id, worker.trusted)
             if verdict is not None:
@@ -783,17 +829,6 @@ class RolloutService:
         else:
             self.tally.count("failures_dropped_not_lease_holder", f"from {worker.worker_id}")
 
-    def _on_liveliness(self, sample: zenoh.Sample) -> None:
-        worker_id = str(sample.key_expr).rsplit("/", 1)[-1]
-        if sample.kind != zenoh.SampleKind.DELETE:
-            self._on_token(worker_id)
-            return
-        self._hellos = [held for held in self._hellos if held.hello.worker_id != worker_id]
-        if self.registry.remove(worker_id) is not None:
-            lost = self._worker_gone(worker_id)
-            self._refresh_sessions()
-            self.tally.count("workers_left", f"{worker_id}, {len(lost)} jobs re-queued", level=logging.INFO)
-
     def _worker_gone(self, worker_id: str) -> list[int]:
         """Re-queue what a worker held and forget its polls and wire ids."""
         lost = self.scheduler.worker_lost(worker_id)
@@ -802,17 +837,18 @@ class RolloutService:
         return lost
 
     def _refresh_sessions(self) -> None:
-        """Publish the session keys to the params callback (a new dict: no lock needed to read it)."""
-        self._sessions = {worker_id: record.session for worker_id, record in self.registry.workers.items()}
+        """Publish the session keys to the callbacks (a new dict: no lock needed to read it)."""
+        sessions = {worker_id: record.session for worker_id, record in self.registry.workers.items()}
+        self.intake.sessions = sessions
 
     def _serve_params(self, query: zenoh.Query) -> None:
         """Answered in Zenoh's callback: a session-key check and a dictionary lookup, nothing more."""
         try:
-            request = self._payload(query, ParamsRequest)
+            request = replies.decoded(query.payload, "message", ParamsRequest, MAX_MESSAGE_BYTES)
         except ProtocolError as error:
-            self._refuse(query, "params", error)
+            replies.refuse(query, "params", error, self.tally)
             return
-        session = self._sessions.get(request.worker_id)
+        session = self.intake.sessions.get(request.worker_id)
         if session is None or not same_text(session, request.session):
             self.tally.count("params_refused_unknown_session", request.worker_id)
             self._reply_error(query, f"unknown worker or session key for {request.worker_id}: say hello")
@@ -824,29 +860,10 @@ class RolloutService:
             self._reply(query, ParamsReply(request.params, values))
 
     def _reply(self, query: zenoh.Query, message) -> None:
-        try:
-            query.reply(query.key_expr, encode(message))
-        except zenoh.ZError as error:
-            self.tally.count("reply_failures", zenoh_text(error), level=logging.INFO)
-        finally:
-            query.drop()
+        replies.send(query, message, self.tally)
 
     def _reply_error(self, query: zenoh.Query, text: str) -> None:
-        try:
-            query.reply_err(text.encode())
-        except zenoh.ZError as error:
-            self.tally.count("reply_failures", zenoh_text(error), level=logging.INFO)
-        finally:
-            query.drop()
-
-
-def _decoded(data: zenoh.ZBytes | None, what: str, expected: type, limit: int):
-    """A message from a query's payload or attachment: present, not too large, valid."""
-    if data is None:
-        raise ProtocolError(f"{what}: missing")
-    if len(data) > limit:
-        raise ProtocolError(f"{what}: {len(data)} bytes, more than the {limit} allowed")
-    return decode(data.to_bytes(), expected)
+        replies.send_error(query, text, self.tally)
 
 
 def _listen_problem(listen: str, error: Exception) -> str:

@@ -3,10 +3,11 @@
 Jobs are deterministic (an environment's seed fixes its course and push, and noise
 comes from the shared table), so any copy of a job's result is equal: a job whose
 worker vanished or whose lease expired is simply handed out again.  A result counts
-only when it comes from the worker holding the job's lease; everything else is
-dropped with its reason.  Pending jobs are handed out oldest first.  A ticket's
-results are returned in job order, so what the algorithm sees does not depend on the
-number of workers, their speed or their failures.
+only when it comes from the worker holding the job's lease, or from the one whose
+lease ran out while the job is still unfinished (a slow or delayed worker's results
+are not wasted); everything else is dropped with its reason.  Pending jobs are
+handed out oldest first.  A ticket's results are returned in job order, so what the
+algorithm sees does not depend on the number of workers, their speed or their failures.
 
 Besides tickets' jobs the queue holds *checks*: copies of finished jobs that
 verification has another worker run (``submit_check``).  Checks, and jobs that
@@ -72,6 +73,7 @@ class Scheduler:
         self._pending: list[int] = []
         self._leases: dict[int, _Lease] = {}
         self._held_by: dict[str, set[int]] = {}  # worker -> its leased jobs, for O(own) lookups
+        self._expired_from: dict[str, set[int]] = {}  # worker -> jobs its lease of ran out (until it asks)
         self._failures: dict[int, list[tuple[str, str]]] = {}  # job -> (worker, reason) of each failure
         self._checks: set[int] = set()
         self._excludes: dict[int, frozenset[str]] = {}  # jobs some workers may not run
@@ -120,8 +122,7 @@ class Scheduler:
         """Forget a check (verification no longer needs it); its late result counts as a duplicate."""
         if job_id in self._checks:
             if self._drop_lease(job_id) is None:
-                self._pending_restricted.remove(job_id)
-                self._pending_rollouts -= self._jobs[job_id].rollouts
+                self._unqueue(job_id)
             self._forget(job_id)
 
     @property
@@ -152,9 +153,14 @@ class Scheduler:
         return min(even, max(guided, MIN_SHARE_ROLLOUTS))
 
     def held_by(self, worker_id: str) -> tuple[int, int]:
-        """How many jobs a worker holds, and their rollouts (what its next results may hold)."""
-        held = self._held_by.get(worker_id, ())
+        """How many jobs a worker holds or held until its lease ran out, and their rollouts (what its
+        next results may hold)."""
+        held = [*self._held_by.get(worker_id, ()), *self._late(worker_id)]
         return len(held), sum(self._jobs[job_id].rollouts for job_id in held)
+
+    def _late(self, worker_id: str) -> list[int]:
+        """The unfinished jobs whose lease of this worker ran out."""
+        return [job_id for job_id in self._expired_from.get(worker_id, ()) if job_id in self._jobs]
 
     def take(
         self,
@@ -208,26 +214,31 @@ class Scheduler:
     def complete(self, result: JobResult, worker_id: str) -> str:
         """Record a result; returns what happened to it (also counted in ``counters``).
 
-        ``accepted``: the result of a ticket's job, from the worker holding its lease.
-        ``check``: the same for a check (the caller hands it to verification).
-        ``not_lease_holder``: the job is live, but leased to another worker or to
-        none.  ``duplicate``: the job was issued and is no longer live (it has its
-        result, or it was cancelled).  ``unknown``: no such job was issued.
-        ``invalid``: the lease holder's result does not fit the job, which counts as a
-        failure of it.
+        ``accepted``: the result of a ticket's job, from the worker holding its lease
+        (or holding it until it ran out: the job goes back no more).  ``check``: the
+        same for a check (the caller hands it to verification).  ``not_lease_holder``:
+        the job is live, but leased to another worker or to none.  ``duplicate``: the
+        job was issued and is no longer live (it has its result, or it was cancelled).
+        ``unknown``: no such job was issued.  ``invalid``: the lease holder's result does
+        not fit the job, which counts as a failure of it.
         """
         job, lease = self._jobs.get(result.job_id), self._leases.get(result.job_id)
+        holder = lease is not None and lease.worker_id == worker_id
         if job is None:
             outcome = "duplicate" if 0 <= result.job_id < self._next_id else "unknown"
-        elif lease is None or lease.worker_id != worker_id:
+        elif not holder and result.job_id not in self._expired_from.get(worker_id, ()):
             outcome = "not_lease_holder"
         elif len(result.rewards) != job.rollouts:
             outcome = "invalid"
             reason = f"{len(result.rewards)} rollouts in the result, {job.rollouts} in the job"
-            self.fail(result.job_id, worker_id, reason)
+            if holder:
+                self.fail(result.job_id, worker_id, reason)
         else:
             outcome = "check" if result.job_id in self._checks else "accepted"
-            self._drop_lease(result.job_id)
+            if lease is None:
+                self._unqueue(result.job_id)
+            else:
+                self._drop_lease(result.job_id)
             if outcome == "accepted":
                 ticket = self._ticket_of[result.job_id]
                 ticket.results[result.job_id] = result
@@ -294,11 +305,7 @@ class Scheduler:
         for job_id in ticket.job_ids:
             if job_id in self._jobs:
                 if self._drop_lease(job_id) is None:
-                    if job_id in self._pending_restricted:
-                        self._pending_restricted.remove(job_id)
-                    else:
-                        self._pending.remove(job_id)
-                    self._pending_rollouts -= self._jobs[job_id].rollouts
+                    self._unqueue(job_id, reorder=False)
                 self._forget(job_id)
         heapq.heapify(self._pending)
 
@@ -307,8 +314,10 @@ class Scheduler:
 
         A worker runs one batch at a time, so when it asks for more work every job still
         leased to it that its request does not answer was lost (a reply that never
-        reached it) and can be handed out again at once instead of after its lease.
+        reached it) and can be handed out again at once instead of after its lease; and
+        no late result of an expired lease of it can come any more.
         """
+        self._expired_from.pop(worker_id, None)
         lost = sorted(self._held_by.get(worker_id, set()) - keep)
         for job_id in lost:
             self._requeue(job_id)
@@ -317,14 +326,16 @@ class Scheduler:
 
     def expire(self, now: float) -> list[int]:
         """Re-queue jobs whose lease has run out; returns their ids."""
-        expired = [job_id for job_id, lease in self._leases.items() if lease.deadline <= now]
-        for job_id in expired:
+        expired = [(job_id, lease) for job_id, lease in self._leases.items() if lease.deadline <= now]
+        for job_id, lease in expired:
+            self._expired_from.setdefault(lease.worker_id, set()).add(job_id)
             self._requeue(job_id)
         self.counters["leases_expired"] += len(expired)
-        return expired
+        return [job_id for job_id, _ in expired]
 
     def worker_lost(self, worker_id: str) -> list[int]:
         """Re-queue every job leased to a worker that is gone; returns their ids."""
+        self._expired_from.pop(worker_id, None)
         lost = sorted(self._held_by.get(worker_id, ()))
         for job_id in lost:
             self._requeue(job_id)
@@ -338,6 +349,16 @@ class Scheduler:
             else:
                 heapq.heappush(self._pending, job_id)
             self._pending_rollouts += self._jobs[job_id].rollouts
+
+    def _unqueue(self, job_id: int, reorder: bool = True) -> None:
+        """Take a pending job out of its queue (``reorder``: restore the heap now, else the caller will)."""
+        if job_id in self._pending_restricted:
+            self._pending_restricted.remove(job_id)
+        else:
+            self._pending.remove(job_id)
+            if reorder:
+                heapq.heapify(self._pending)
+        self._pending_rollouts -= self._jobs[job_id].rollouts
 
     def _drop_lease(self, job_id: int) -> _Lease | None:
         lease = self._leases.pop(job_id, None)

@@ -19,9 +19,9 @@ lie is found and undone:
   still holding it back has its latest result checked at once.
 - Equal results vouch for both workers.  Different ones go to a further worker (a
   trusted one if one is connected, whose result decides) until two agree; whoever
-  disagrees with them is banned, and its unvouched results are void: the service
-  makes the algorithm recompute everything after its last commit, so the run ends
-  as an honest run would.
+  disagrees with them is banned, and all its results are void: the service makes
+  the algorithm recompute everything from before its first one, so the run ends as
+  an honest run would.
 - A check no other connected worker can run (a single worker) cannot be done: when a
   commit waits on one, the worker's results are vouched as *unverifiable* and the
   service says so.  A dispute is never given up: it waits for a worker to decide it.
@@ -217,16 +217,14 @@ class Verifier:
             self._give_up_on(worker_id)
         return sorted(unverifiable)
 
-    def discard(self, worker_id: str) -> bool:
-        """Forget a banned worker's results; True if some were unvouched (now void)."""
+    def discard(self, worker_id: str) -> None:
+        """Forget a banned worker's results: the algorithm undoes them all (``ResultsRevoked``)."""
         for check_id, case in list(self.cases.items()):
             if case.exclude == {worker_id}:  # its results are void: no need to check them
                 self._cancel(check_id, case)
         mine = self._workers.pop(worker_id, None)
-        if mine is None:
-            return False
-        self._set_latest(mine, None)
-        return bool(mine.unvouched)
+        if mine is not None:
+            self._set_latest(mine, None)
 
     def waiting(self, can_run: Callable[[frozenset[str]], bool]) -> list[Case]:
         """Cases whose check no connected worker may run (for the service to report)."""

@@ -9,10 +9,12 @@ workers may learn, proves nothing by itself.  Its token going away removes it (a
 re-queues its jobs).  Banned ids are refused for good.  No network and no threads
 here: the service's dispatcher thread calls it.
 
-The run's rollout fingerprint is the first admitted worker's, or a trusted (local)
-worker's as soon as one joins: a remote worker cannot lock the coordinator's own
-workers out with a made-up fingerprint, and a remote reference is given up when no
-admitted worker holds it any more.
+The run's rollout fingerprint is settled before any remote worker is admitted: given
+(computed on the coordinator's host, named by the user, or stored with the run), or
+else taken from the first of the coordinator's own (trusted) workers, remote hellos
+waiting until then.  No remote worker ever decides it, so none can lock the honest
+workers out with a made-up one; a worker whose fingerprint differs is refused for
+good, both values named.
 """
 
 from __future__ import annotations
@@ -77,14 +79,14 @@ class WorkerRegistry:
         local_key: str,
         max_workers: int = DEFAULT_MAX_WORKERS,
         bans: tuple[Ban, ...] = (),
+        fingerprint: str | None = None,
     ) -> None:
         if max_workers < 1:
             raise ValueError(f"max_workers must be >= 1, got {max_workers}")
         self.match = match
         self.local_key = local_key
         self.max_workers = max_workers
-        self.fingerprint = ""
-        self.fingerprint_trusted = False
+        self.fingerprint = fingerprint  # None: the first trusted worker's settles it
         self.workers: dict[str, WorkerRecord] = {}
         self.untrusted = 0  # how many of them are not local: kept as a number other threads may read
         self.banned: dict[str, Ban] = {ban.worker_id: ban for ban in bans}
@@ -101,9 +103,10 @@ class WorkerRegistry:
         mismatch = self._mismatch(hello)
         if mismatch:
             return Refusal("mismatch", mismatch, final=True)
-        if self._fingerprint_differs(hello.fingerprint, trusted):
-            final = self.fingerprint_trusted
-            return Refusal("fingerprint", _fingerprint_text(hello.fingerprint, final), final=final)
+        if self.fingerprint is None and not trusted:
+            return Refusal("fingerprint_unsettled", UNSETTLED)
+        if self.fingerprint is not None and hello.fingerprint != self.fingerprint:
+            return Refusal("fingerprint", _fingerprint_text(hello.fingerprint, self.fingerprint), final=True)
         record = self.workers.get(hello.worker_id)
         if record is not None and not same_text(hello.session, record.session):
             return Refusal("id_taken", f"worker id {hello.worker_id} belongs to a connected worker")
@@ -124,42 +127,24 @@ class WorkerRegistry:
             )
         return "; ".join(differences)
 
-    def _fingerprint_differs(self, fingerprint: str, trusted: bool) -> bool:
-        if not self.fingerprint or fingerprint == self.fingerprint:
-            return False
-        return self.fingerprint_trusted or not trusted  # a trusted worker replaces a remote reference
-
-    def admit(self, hello: Hello) -> tuple[WorkerRecord, list[WorkerRecord]]:
-        """Admit a worker whose hello has no ``refusal`` (its token checked by the caller).
-
-        It gets a new session key.  Returns its record and the workers it removes: those
-        of another fingerprint, when a trusted worker's fingerprint becomes the run's.
-        """
+    def admit(self, hello: Hello) -> WorkerRecord:
+        """Admit a worker whose hello has no ``refusal`` (its token checked by the caller); it gets
+        a new session key, and if it is the first trusted one, settles the run's fingerprint."""
         trusted = bool(hello.local_key)
-        removed: list[WorkerRecord] = []
-        if not self.fingerprint or (trusted and not self.fingerprint_trusted):
-            if self.fingerprint != hello.fingerprint:
-                removed = [r for r in self.workers.values() if r.fingerprint != hello.fingerprint]
-            self.fingerprint, self.fingerprint_trusted = hello.fingerprint, trusted
+        if self.fingerprint is None:  # only a trusted worker gets here (``refusal``)
+            self.fingerprint = hello.fingerprint
         session = secrets.token_hex(SESSION_HEX // 2)
         record = WorkerRecord(hello.worker_id, hello.host, session, trusted, hello.fingerprint)
-        for worker in removed:
-            self.remove(worker.worker_id)
         self.remove(hello.worker_id)  # a worker saying hello again: its new key replaces the old
         self.workers[hello.worker_id] = record
         self.untrusted += not record.trusted
-        return record, removed
+        return record
 
     def remove(self, worker_id: str) -> WorkerRecord | None:
         """A worker leaves (its token is gone, or it was removed); returns its record if it was admitted."""
         record = self.workers.pop(worker_id, None)
-        if record is None:
-            return None
-        self.untrusted -= not record.trusted
-        if not self.fingerprint_trusted and not any(
-            r.fingerprint == self.fingerprint for r in self.workers.values()
-        ):
-            self.fingerprint = ""  # nobody holds the remote reference any more: the next worker sets it
+        if record is not None:
+            self.untrusted -= not record.trusted
         return record
 
     # ------------------------------------------------------------ requests
@@ -196,9 +181,14 @@ class WorkerRegistry:
         return self.untrusted < len(self.workers)
 
 
-def _fingerprint_text(fingerprint: str, final: bool) -> str:
-    text = (
-        f"rollout fingerprint: worker {fingerprint} differs from this run's workers' "
-        "(this host computes episodes differently: another CPU kind, NumPy or Box2D build)"
+UNSETTLED = (
+    "the run's rollout fingerprint is not settled yet (the coordinator's own workers settle it as they "
+    "start); try again"
+)
+
+
+def _fingerprint_text(fingerprint: str, reference: str) -> str:
+    return (
+        f"rollout fingerprint: worker {fingerprint or '(none)'}, this run {reference} (this host computes "
+        "episodes differently from the run's: another CPU kind, NumPy or Box2D build)"
     )
-    return text if final else text + "; it may join once the workers holding the other one have left"

@@ -68,9 +68,9 @@ def backup(source: Path, out: Path) -> Backup:
             _check_earlier_backup(store, out)
         _copy(store, temporary)
         copy = sqlite3.connect(temporary)
-        try:
-            quick_check(copy, temporary)
-            checked_blobs = verify_checksums(copy, temporary)
+        try:  # the copy holds the source's pages and bytes: what is damaged is the source
+            quick_check(copy, source)
+            checked_blobs = verify_checksums(copy, source)
             iteration = next(iter(copy.execute("SELECT iteration FROM state WHERE id = 0")), (None,))[0]
         finally:
             copy.close()

@@ -19,12 +19,14 @@ from typing import Any
 
 import sqlite_utils
 
+from coordinator.storage import history
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import DiskFullWait, WriterLock, companions, on_read_only_mount
 
 log = logging.getLogger("poet.storage")
 
 SQLITE_HEADER = b"SQLite format 3\x00"
+FINGERPRINT_KEY = "rollout_fingerprint"  # meta: the fingerprint every worker of the run must show
 
 
 def require_file(path: Path) -> None:
@@ -49,7 +51,21 @@ def unreadable(path: Path, error: sqlite3.DatabaseError, kind: str = "POET run d
         is_sqlite = file.read(len(SQLITE_HEADER)) == SQLITE_HEADER
     if is_sqlite and code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
         return DamagedDatabase(path, f"SQLite cannot read it ({error})")
+    if is_sqlite and _no_tables(path):
+        return StoreError(
+            f"{path}: an SQLite file without a single table: a run killed before its first commit, whose "
+            f"{path.name}-wal was then lost; nothing of it was kept: remove {path} and start the run again"
+        )
     return StoreError(f"{path}: not a {kind} ({error})")
+
+
+def _no_tables(path: Path) -> bool:
+    """Whether ``path`` is an SQLite file whose schema is empty (what a first commit never reached)."""
+    try:
+        with contextlib.closing(sqlite3.connect(read_only_uri(path), uri=True)) as conn:
+            return conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0] == 0
+    except sqlite3.Error:
+        return False
 
 
 def read_only_uri(path: Path) -> str:
@@ -88,8 +104,10 @@ class Database:
 
     Every write goes through ``_write``: a full disk makes it wait and retry (the data
     stays in memory, nothing is lost) and any other SQLite failure becomes one
-    StoreError line.
+    StoreError line.  ``HISTORY`` says what its iterations change, for ``rewind_before``.
     """
+
+    HISTORY: history.History
 
     def __init__(
         self, path: Path, db: sqlite_utils.Database, readonly: bool, lock: WriterLock | None = None
@@ -182,6 +200,44 @@ class Database:
         if "bans" not in self.db.table_names():
             return []
         return list(self.db.query("SELECT * FROM bans ORDER BY at"))
+
+    def rollout_fingerprint(self) -> str | None:
+        """The rollout fingerprint the run adopted (None: not yet, or a run made before it was kept)."""
+        row = self.db.execute("SELECT value FROM meta WHERE key = ?", [FINGERPRINT_KEY]).fetchone()
+        return None if row is None else row[0]
+
+    def record_fingerprint(self, fingerprint: str) -> None:
+        """Keep the fingerprint the run adopted: a resumed run admits only workers that show it."""
+        if self.rollout_fingerprint() != fingerprint:
+            row = {"key": FINGERPRINT_KEY, "value": fingerprint}
+            self._write(lambda: self._upsert("meta", [row], "key"), "the rollout fingerprint")
+
+    def _open_history(self) -> None:
+        """A writer's tables of contributors and checkpoints, made if the file predates them."""
+        self._write(lambda: history.create_history_tables(self.db), "the history tables")
+
+    def _note_contributors(self, iteration: int, contributors: frozenset[str]) -> None:
+        """In an iteration's transaction, before its writes (``history.note_contributors``)."""
+        if contributors:
+            history.note_contributors(self.db, self.HISTORY, iteration, contributors)
+
+    def rewind_before(self, workers: frozenset[str]) -> int | None:
+        """Undo every committed iteration from the first one holding a result of ``workers`` on
+        (``history``); returns the last iteration kept (-1: none), or None if none held one."""
+        first = history.first_iteration(self.db, workers)
+        if first is None:
+            return None
+
+        def rewind() -> int:
+            with self.db.atomic():
+                return history.rewind_before(self.db, self.HISTORY, first)
+
+        try:
+            kept = self._write(rewind, f"the rewind to before iteration {first}")
+        except (LookupError, ValueError) as error:
+            raise DamagedDatabase(self.path, str(error)) from None
+        self._checkpoint("PASSIVE")
+        return kept
 
     def close(self) -> None:
         """Close; a writer first empties the WAL into the main file (a clean stop leaves one file)."""

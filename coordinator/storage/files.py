@@ -21,6 +21,7 @@ from coordinator.storage.errors import StoreError
 log = logging.getLogger("poet.storage")
 
 FULL_RETRY_S = 5.0  # a full disk: seconds between attempts to commit
+LOCK_TRIES = 10  # ... and a lock someone holds: attempts 0.1 s apart (a reader's probe is brief)
 FULL_LOG_PERIOD_S = 60.0  # ... and between lines saying so
 
 
@@ -82,8 +83,17 @@ def check_writable(path: Path) -> None:
             raise StoreError(f"{file}: not writable by this user (permission denied)")
 
 
+def lock_path(path: Path) -> Path:
+    return path.with_name(path.name + ".lock")
+
+
 class WriterLock:
-    """Exclusive use of a run by one coordinator: a second one is refused, never corrupting it."""
+    """Exclusive use of a run by one coordinator: a second one is refused, never corrupting it.
+
+    Whether a coordinator runs a run is whether its lock is held (``held``): unlike the
+    age of its last live update, this is true the moment it stops, and while it is too
+    busy to write.
+    """
 
     def __init__(self, path: Path, file: IO, created: bool) -> None:
         self.path = path
@@ -92,21 +102,42 @@ class WriterLock:
 
     @classmethod
     def acquire(cls, path: Path) -> WriterLock:
-        lock_path = path.with_name(path.name + ".lock")
-        created = not lock_path.exists()
+        lock = lock_path(path)
+        created = not lock.exists()
         try:
-            file = open(lock_path, "a")
+            file = open(lock, "a")
         except OSError as error:
-            raise StoreError(f"{lock_path}: cannot create the run's lock file ({error.strerror})") from None
+            raise StoreError(f"{lock}: cannot create the run's lock file ({error.strerror})") from None
+        for attempt in range(LOCK_TRIES):
+            try:
+                fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                return cls(path, file, created)
+            except BlockingIOError:
+                if attempt + 1 < LOCK_TRIES:
+                    time.sleep(0.1)
+        file.close()
+        raise StoreError(
+            f"{path}: another coordinator is running this run (it holds {lock}); "
+            "stop it first, or watch it with `poet status`"
+        )
+
+    @staticmethod
+    def held(path: Path) -> bool | None:
+        """Whether a coordinator holds the run's lock now (None: its lock file cannot be read); a
+        reader's probe, creating nothing and holding a shared lock for an instant."""
         try:
-            fcntl.flock(file, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            file.close()
-            raise StoreError(
-                f"{path}: another coordinator is running this run (it holds {lock_path}); "
-                "stop it first, or watch it with `poet status`"
-            ) from None
-        return cls(path, file, created)
+            file = open(lock_path(path))
+        except FileNotFoundError:
+            return False
+        except OSError:
+            return None
+        with file:
+            try:
+                fcntl.flock(file, fcntl.LOCK_SH | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(file, fcntl.LOCK_UN)
+            return False
 
     def release(self) -> None:
         """Let go; a lock file made for a run that was never created is removed again."""

@@ -17,6 +17,7 @@ import sqlite_utils
 
 from coordinator.storage.database import marker
 from coordinator.storage.errors import StoreError
+from coordinator.storage.history import create_history_tables
 from coordinator.storage.integrity import CHECKSUMMED, checksum
 
 SCHEMA_VERSION = 2  # 2: a CRC32 column beside every blob
@@ -128,6 +129,7 @@ def create_tables(db: sqlite_utils.Database) -> None:
         pk="iteration",
     )
     _create_service_tables(db)
+    create_history_tables(db)
 
 
 def _create_service_tables(db: sqlite_utils.Database) -> None:

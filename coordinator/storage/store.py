@@ -33,10 +33,11 @@ import sqlite_utils
 
 from coordinator.algorithm.es import OptimizerState, OptimizerStateError
 from coordinator.config import PoetConfig
-from coordinator.storage.database import Database, read_only_uri, require_file, unreadable
+from coordinator.storage.database import FINGERPRINT_KEY, Database, read_only_uri, require_file, unreadable
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import FileState, WriterLock, file_state
-from coordinator.storage.integrity import checked, checksum, quick_check, verify_checksums
+from coordinator.storage.history import History, InPlace
+from coordinator.storage.integrity import CHECKSUMMED, checked, checksum, quick_check, verify_checksums
 from coordinator.storage.schema import MAGIC, SCHEMA_VERSION, create_tables, read_version, upgrade
 from protocol.encoding import EnvEncoding
 
@@ -53,8 +54,22 @@ STATE_TABLES = {
     "transfers": "iteration, attempt",
     "snapshots": "env_id, iteration",
 }
-# Rows of those tables that are not state: the run id names the run (a rerun has another).
-STATE_ROWS = {"meta": "key != 'run_id'"}
+# Rows of those tables that are not state: the run id names the run (a rerun has another), and the
+# rollout fingerprint says which kind of host computed it.
+STATE_ROWS = {"meta": f"key NOT IN ('run_id', '{FINGERPRINT_KEY}')"}
+_ARCHIVED = "SELECT env_id FROM environments WHERE archived_iteration IS NOT NULL"
+# What an iteration changes: the state row, environments (admitted, archived) and the active pairs in
+# place (an archived pair never changes again), and the rest by appending rows of its iteration.
+RUN_HISTORY = History(
+    in_place=(
+        InPlace("state"),
+        InPlace("environments"),
+        InPlace("pairs", kept=f"env_id NOT IN ({_ARCHIVED})", replaced=f"env_id NOT IN ({_ARCHIVED})"),
+    ),
+    appended={
+        table: "iteration" for table in ("scores", "children", "transfers", "snapshots", "iteration_log")
+    },
+)
 
 
 @dataclass
@@ -116,6 +131,8 @@ class RunStore(Database):
     un-copied ``-wal`` costs nothing).
     """
 
+    HISTORY = RUN_HISTORY
+
     # ------------------------------------------------------------ opening
 
     @classmethod
@@ -176,6 +193,7 @@ class RunStore(Database):
                 )
             if not unchanged or version < SCHEMA_VERSION:  # an older schema had no checksums to check
                 verify_checksums(store.db.conn, path)
+            store._open_history()
         except BaseException:
             store.close()
             raise
@@ -250,16 +268,19 @@ class RunStore(Database):
 
     # ------------------------------------------------------------ writing
 
-    def commit_iteration(self, record: IterationRecord) -> None:
-        """Write one iteration's changes atomically, then fold the WAL into the main file."""
-        self._write(lambda: self._commit(record), f"iteration {record.iteration}")
+    def commit_iteration(self, record: IterationRecord, contributors: frozenset[str] = frozenset()) -> None:
+        """Write one iteration's changes atomically, then fold the WAL into the main file.
+
+        ``contributors``: the remote workers whose results it used (``history``)."""
+        self._write(lambda: self._commit(record, contributors), f"iteration {record.iteration}")
         self._checkpoint("PASSIVE")
 
-    def _commit(self, record: IterationRecord) -> None:
+    def _commit(self, record: IterationRecord, contributors: frozenset[str]) -> None:
         db = self.db
         state = record.state
         rng_state = json.dumps(state.rng_state)
         with db.atomic():
+            self._note_contributors(record.iteration, contributors)
             db["state"].upsert(
                 {
                     "id": 0,
@@ -348,11 +369,17 @@ class RunStore(Database):
     # ------------------------------------------------------------ digest
 
     def state_digest(self) -> str:
-        """sha256 over all persisted POET state (not wall-clock data), table by table."""
+        """sha256 over all persisted POET state (not wall-clock data), table by table; every blob it
+        reads is checked against its checksum on the way (DamagedDatabase), as every read is."""
         digest = hashlib.sha256()
         for table, order in STATE_TABLES.items():
             digest.update(table.encode())
             rows = STATE_ROWS.get(table, "1")
-            for row in self.db.execute(f"SELECT * FROM {table} WHERE {rows} ORDER BY {order}"):
+            cursor = self.db.execute(f"SELECT * FROM {table} WHERE {rows} ORDER BY {order}")
+            names = [column[0] for column in cursor.description]
+            blobs = [value for value, _ in CHECKSUMMED.get(table, ("", []))[1]]
+            for row in cursor:
+                for column in blobs:
+                    self.checked(table, dict(zip(names, row)), column)
                 digest.update(repr(tuple(row)).encode())
         return digest.hexdigest()
