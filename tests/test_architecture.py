@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
-PROJECT = ("protocol", "worker", "coordinator", "analysis", "benchmarks", "tests", "tools")
-CHECKED = ("protocol", "worker", "coordinator", "analysis")
+PROJECT = ("protocol", "worker", "coordinator", "analysis", "poet_zenoh", "benchmarks", "tests", "tools")
+CHECKED = ("protocol", "worker", "coordinator", "analysis", "poet_zenoh")
 _WORKER_ROOMS = ("worker.physics", "worker.environment", "worker.rollouts")
 _READS_BOTH_SIDES = ("protocol", "worker", "coordinator", "analysis")  # the poet command
 
@@ -50,6 +50,7 @@ ALLOWED = {
     "analysis/paper": _READS_BOTH_SIDES,
     "analysis/report": _READS_BOTH_SIDES,
     "analysis/video": _READS_BOTH_SIDES,
+    "poet_zenoh": (*_READS_BOTH_SIDES, "poet_zenoh"),  # the public API: over everything of the product
 }
 
 
