@@ -52,9 +52,10 @@ from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from coordinator.algorithm.es import fresh_state
 from coordinator.algorithm.phases import PHASES, PhaseTimes
 from coordinator.algorithm.poet import SEED_RANGE, Poet
+from coordinator.algorithm.state import Pair, RunState
 from coordinator.config import build_config
 from coordinator.service import RolloutService
-from coordinator.storage import Pair, RunState, RunStore
+from coordinator.storage import RunStore
 from protocol.controller import initial_parameters
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT, EnvEncoding

@@ -31,8 +31,9 @@ import numpy as np
 from benchmarks import smoke
 from coordinator.algorithm.es import PARAMETER_COUNT
 from coordinator.algorithm.poet import initial_state
+from coordinator.algorithm.state import IterationRecord, Score
 from coordinator.config import build_config
-from coordinator.storage import IterationRecord, RunStore
+from coordinator.storage import RunStore
 from coordinator.storage.backup import backup
 from coordinator.storage.integrity import checksum, quick_check, verify_checksums
 
@@ -58,10 +59,7 @@ def _record(state, iteration: int, snapshot: bool) -> IterationRecord:
     for pair in state.pairs:
         pair.theta = pair.theta + 1e-3  # an ES step changes every active pair
     state.iteration = iteration + 1
-    scores = [
-        {"iteration": iteration, "env_id": p.env_id, "score": 1.0, "steps": 2000, "reached_end": 0}
-        for p in state.pairs
-    ]
+    scores = [Score(iteration, p.env_id, 1.0, 2000, False) for p in state.pairs]
     snapshots = list(state.pairs) if snapshot else []
     return IterationRecord(iteration, state, list(state.pairs), scores=scores, snapshots=snapshots)
 

@@ -46,6 +46,13 @@ DEFAULT_STEP_NUMBER = INITIAL_VALUES["step_number"]
 # with a score of at least this.
 SOLVED_SCORE = 230.0
 
+
+def is_solved(score: float, reached_end: bool) -> bool:
+    """The paper's success, the one rule the loop and every reader apply: the far end reached with
+    at least ``SOLVED_SCORE``."""
+    return bool(reached_end) and score >= SOLVED_SCORE
+
+
 # Names of the entries of the gene vector, in order.
 GENE_VECTOR_NAMES = (
     "roughness",

@@ -5,7 +5,8 @@ as one at the top of a module.  Each folder of modules has the list of the proje
 packages and rooms it may import (its own included); a new folder must be given one.
 Inside ``worker/`` the rooms are layered: physics below the environments, those below
 the rollouts, and the program (``client``, ``cli``) on top.  Inside ``coordinator/``
-the service knows nothing of POET, and the algorithm nothing of the experiments.
+the service knows nothing of POET, the algorithm nothing of the experiments nor of the
+database (storage imports the algorithm's state types, never the reverse).
 """
 
 from __future__ import annotations
@@ -30,19 +31,13 @@ ALLOWED = {
     "worker/rollouts": ("protocol", *_WORKER_ROOMS),
     "coordinator": ("protocol", "coordinator"),
     "coordinator/service": ("protocol", "coordinator.service"),
-    # the database stores the algorithm's optimizer state and the run's config
-    "coordinator/storage": (
-        "protocol",
-        "coordinator.storage",
-        "coordinator.config",
-        "coordinator.algorithm.es",
-    ),
+    # the database stores the algorithm's state and the run's config; the algorithm knows no database
+    "coordinator/storage": ("protocol", "coordinator.storage", "coordinator.config", "coordinator.algorithm"),
     "coordinator/algorithm": (
         "protocol",
         "coordinator.algorithm",
         "coordinator.config",
         "coordinator.service",
-        "coordinator.storage",
     ),
     "coordinator/experiments": ("protocol", "coordinator"),
     "analysis": _READS_BOTH_SIDES,

@@ -8,16 +8,10 @@ from collections import Counter
 import pytest
 
 from coordinator.algorithm.environments import (
-    ADMITTED,
     ALL_OBSTACLES,
     CHILD_FATES,
-    DUPLICATE,
-    FAILED_MC,
-    FAILED_MC_AFTER_TRANSFER,
-    FATES,
-    NOT_ELIGIBLE,
     OBSTACLE_GENES,
-    OVER_CAP,
+    Fate,
     ObstacleSet,
     choose_parents,
     combine_fates,
@@ -354,7 +348,14 @@ def test_minimal_criterion_bounds_are_inclusive() -> None:
 def test_screen_children_in_the_papers_order() -> None:
     duplicates = [True, False, False, False, False, True]
     scores = [None, 49.0, 50.0, 300.5, 300.0, 150.0]
-    assert screen_children(duplicates, scores) == [DUPLICATE, FAILED_MC, None, FAILED_MC, None, DUPLICATE]
+    assert screen_children(duplicates, scores) == [
+        Fate.DUPLICATE,
+        Fate.FAILED_MC,
+        None,
+        Fate.FAILED_MC,
+        None,
+        Fate.DUPLICATE,
+    ]
     assert screen_children([False], [30.0], lower=25.0) == [None]
 
 
@@ -446,10 +447,10 @@ def test_transfer_tests_go_in_novelty_order_until_the_cap() -> None:
     assert next_to_transfer(ranked, [20.0], 1) == 1
     assert next_to_transfer(ranked, [20.0, 100.0], 1) is None
     assert select_admitted(ranked, [20.0, 100.0], 1) == [
-        (4, FAILED_MC_AFTER_TRANSFER),
-        (1, ADMITTED),
-        (3, OVER_CAP),
-        (0, OVER_CAP),
+        (4, Fate.FAILED_MC_AFTER_TRANSFER),
+        (1, Fate.ADMITTED),
+        (3, Fate.OVER_CAP),
+        (0, Fate.OVER_CAP),
     ]
 
 
@@ -458,27 +459,29 @@ def test_several_admitted_and_the_mc_after_transfer() -> None:
     scores = [20.0, 100.0, 400.0, 300.0]
     assert next_to_transfer(ranked, scores, 2) is None
     assert select_admitted(ranked, scores, 2) == [
-        (4, FAILED_MC_AFTER_TRANSFER),
-        (1, ADMITTED),
-        (3, FAILED_MC_AFTER_TRANSFER),
-        (0, ADMITTED),
-        (2, OVER_CAP),
+        (4, Fate.FAILED_MC_AFTER_TRANSFER),
+        (1, Fate.ADMITTED),
+        (3, Fate.FAILED_MC_AFTER_TRANSFER),
+        (0, Fate.ADMITTED),
+        (2, Fate.OVER_CAP),
     ]
-    assert select_admitted([7], [30.0], 1, lower=25.0) == [(7, ADMITTED)]
+    assert select_admitted([7], [30.0], 1, lower=25.0) == [(7, Fate.ADMITTED)]
 
 
 def test_all_tested_when_none_pass() -> None:
     ranked = [2, 0, 1]
     assert next_to_transfer(ranked, [10.0, 500.0], 1) == 1
     assert next_to_transfer(ranked, [10.0, 500.0, 0.0], 1) is None
-    assert select_admitted(ranked, [10.0, 500.0, 0.0], 1) == [(c, FAILED_MC_AFTER_TRANSFER) for c in ranked]
+    assert select_admitted(ranked, [10.0, 500.0, 0.0], 1) == [
+        (c, Fate.FAILED_MC_AFTER_TRANSFER) for c in ranked
+    ]
     assert select_admitted([], [], 1) == [] and next_to_transfer([], [], 1) is None
 
 
 def test_scores_beyond_the_cap_are_ignored() -> None:
     fates = select_admitted([0, 1, 2], [100.0, 100.0, 100.0], 1)
-    assert fates == [(0, ADMITTED), (1, OVER_CAP), (2, OVER_CAP)]
-    assert select_admitted([0, 1], [], 0) == [(0, OVER_CAP), (1, OVER_CAP)]
+    assert fates == [(0, Fate.ADMITTED), (1, Fate.OVER_CAP), (2, Fate.OVER_CAP)]
+    assert select_admitted([0, 1], [], 0) == [(0, Fate.OVER_CAP), (1, Fate.OVER_CAP)]
 
 
 def test_select_admitted_refuses_undecided_or_inconsistent_input() -> None:
@@ -491,20 +494,19 @@ def test_select_admitted_refuses_undecided_or_inconsistent_input() -> None:
 
 
 def test_combine_fates_in_creation_order() -> None:
-    screened = [DUPLICATE, None, FAILED_MC, None]
-    decided = [(3, ADMITTED), (1, OVER_CAP)]
-    assert combine_fates(screened, decided) == [DUPLICATE, OVER_CAP, FAILED_MC, ADMITTED]
+    screened = [Fate.DUPLICATE, None, Fate.FAILED_MC, None]
+    decided = [(3, Fate.ADMITTED), (1, Fate.OVER_CAP)]
+    assert combine_fates(screened, decided) == [Fate.DUPLICATE, Fate.OVER_CAP, Fate.FAILED_MC, Fate.ADMITTED]
     with pytest.raises(ValueError, match="child 1 needs exactly one fate"):
-        combine_fates(screened, [(3, ADMITTED)])
+        combine_fates(screened, [(3, Fate.ADMITTED)])
     with pytest.raises(ValueError, match="child 0 needs exactly one fate"):
-        combine_fates(screened, [(0, ADMITTED), (1, ADMITTED), (3, ADMITTED)])
+        combine_fates(screened, [(0, Fate.ADMITTED), (1, Fate.ADMITTED), (3, Fate.ADMITTED)])
     with pytest.raises(ValueError, match="unknown children"):
-        combine_fates(screened, [(1, ADMITTED), (3, ADMITTED), (9, ADMITTED)])
+        combine_fates(screened, [(1, Fate.ADMITTED), (3, Fate.ADMITTED), (9, Fate.ADMITTED)])
 
 
 def test_fate_constants() -> None:
-    assert NOT_ELIGIBLE in FATES and NOT_ELIGIBLE not in CHILD_FATES
-    assert set(CHILD_FATES) == {DUPLICATE, FAILED_MC, FAILED_MC_AFTER_TRANSFER, ADMITTED, OVER_CAP}
+    assert set(CHILD_FATES) == {"duplicate", "failed_mc", "failed_mc_after_transfer", "admitted", "over_cap"}
 
 
 def test_one_reproduction_composes_end_to_end() -> None:
@@ -535,9 +537,9 @@ def test_one_reproduction_composes_end_to_end() -> None:
     fates = combine_fates(screened, select_admitted(ranked, transferred, 1))
     first_gap, first_both = children.index(gap), children.index(both)
     assert ranked == [first_gap] and tested == [first_gap]
-    assert fates[first_gap] == ADMITTED and fates[first_both] == FAILED_MC
+    assert fates[first_gap] == Fate.ADMITTED and fates[first_both] == Fate.FAILED_MC
     others = [fate for i, fate in enumerate(fates) if i not in (first_gap, first_both)]
-    assert others == [DUPLICATE] * (len(children) - 2)
+    assert others == [Fate.DUPLICATE] * (len(children) - 2)
 
 
 # --- parents and the archive -------------------------------------------------------------------------

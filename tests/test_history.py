@@ -14,8 +14,9 @@ from pathlib import Path
 import pytest
 
 from coordinator.algorithm.poet import initial_state
+from coordinator.algorithm.state import IterationRecord, RunState, Score
 from coordinator.config import PoetConfig
-from coordinator.storage import IterationRecord, RunState, RunStore
+from coordinator.storage import RunStore
 from coordinator.storage import history as history_module
 from protocol.encoding import EnvEncoding
 
@@ -47,10 +48,7 @@ def _records(liar_from: int | None = None):
             state.pairs.append(child)
             state.next_env_id += 1
             changed.append(child)
-        scores = [
-            {"iteration": t, "env_id": p.env_id, "score": float(p.theta[0]), "steps": 5, "reached_end": 0}
-            for p in state.active
-        ]
+        scores = [Score(t, p.env_id, float(p.theta[0]), 5, False) for p in state.active]
         record = IterationRecord(
             t,
             RunState(t + 1, state.rng_state, state.next_env_id, []),

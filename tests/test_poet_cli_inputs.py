@@ -27,8 +27,9 @@ from small_run import copy_run
 
 from analysis.export import load_agent
 from coordinator.algorithm.poet import initial_state
+from coordinator.algorithm.state import IterationLog, IterationRecord, Score
 from coordinator.config import PoetConfig
-from coordinator.storage import IterationRecord, RunStore
+from coordinator.storage import RunStore
 
 CONFIG = PoetConfig(population=8, noise_size=2**18)
 SQLITE_INTEGER_MAX = 2**63 - 1
@@ -53,15 +54,8 @@ class Run:
             iteration = self.state.iteration
             self.state.iteration = iteration + 1
             self.state.pairs[0].theta = self.state.pairs[0].theta + 0.5
-            log = {
-                "finished_at": self.started + 7.5 * iteration,
-                "seconds": 7.5,
-                "episodes": 8,
-                "env_steps": 800,
-                "workers": 1,
-                "processes": 1,
-            }
-            score = {"iteration": iteration, "env_id": 0, "score": -50.0, "steps": 10, "reached_end": 0}
+            log = IterationLog(self.started + 7.5 * iteration, 7.5, 8, 800, 1)
+            score = Score(iteration, 0, -50.0, 10, False)
             self.store.commit_iteration(
                 IterationRecord(
                     iteration,
@@ -69,7 +63,7 @@ class Run:
                     changed_pairs=list(self.state.pairs),
                     scores=[score],
                     snapshots=list(self.state.pairs),
-                    log=log if self.logged else {},
+                    log=log if self.logged else None,
                 )
             )
         return self

@@ -18,7 +18,6 @@ Algorithms 1-4 with the differences listed there), not from running the code.
 from __future__ import annotations
 
 import copy
-import json
 import math
 import time
 from collections.abc import Iterable
@@ -31,8 +30,8 @@ from instant_service import InstantService, RevokingOnceService
 from coordinator.algorithm import environments
 from coordinator.algorithm.es import OptimizerState
 from coordinator.algorithm.poet import IterationSummary, Poet, initial_state
+from coordinator.algorithm.state import IterationRecord, Pair, RunState
 from coordinator.config import PoetConfig
-from coordinator.storage import IterationRecord, Pair, RunState
 from protocol.controller import PARAMETER_COUNT, initial_parameters
 from protocol.encoding import FLAT, SOLVED_SCORE, EnvEncoding
 from protocol.messages import Job, JobResult
@@ -187,14 +186,14 @@ class Outcome:
     def transfers(self) -> list[tuple]:
         """(source, target, child, kind, score, target score, accepted) of each attempt, in order."""
         rows = self.record.transfers
-        assert [row["attempt"] for row in rows] == list(range(len(rows)))
-        assert {row["iteration"] for row in rows} <= {self.record.iteration}
+        assert [row.attempt for row in rows] == list(range(len(rows)))
+        assert {row.iteration for row in rows} <= {self.record.iteration}
         fields = ("source_id", "target_id", "child", "kind", "score", "target_score", "accepted")
-        return [tuple(row[name] for name in fields) for row in rows]
+        return [tuple(getattr(row, name) for name in fields) for row in rows]
 
     def scores(self) -> dict[int, float]:
-        assert {row["iteration"] for row in self.record.scores} <= {self.record.iteration}
-        return {row["env_id"]: row["score"] for row in self.record.scores}
+        assert {row.iteration for row in self.record.scores} <= {self.record.iteration}
+        return {row.env_id: row.score for row in self.record.scores}
 
 
 def iterate(
@@ -388,8 +387,8 @@ def test_each_phase_runs_at_its_interval(
         obstacles="stump",
         max_children=2,
     )
-    assert [row["fate"] for row in outcome.record.children] == (["duplicate"] * 2 if mutates else [])
-    targets = {row["target_id"] for row in outcome.record.transfers}
+    assert [row.fate for row in outcome.record.children] == (["duplicate"] * 2 if mutates else [])
+    targets = {row.target_id for row in outcome.record.transfers}
     assert targets == ({0, 1} if transfers else set())
     assert outcome.scores() == dict(list({0: 250.0, 1: 100.0}.items())[:pair_count])  # ES steps: always
 
@@ -525,7 +524,7 @@ def test_mutate_envs_screens_ranks_tests_and_admits_children(
     golden_ratio = (1 + math.sqrt(5)) / 2
     rows = outcome.record.children
     fields = ("child", "parent_id", "fate", "parent_score", "novelty", "transfer_score", "env_id")
-    assert [tuple(row[name] for name in fields) for row in rows] == [
+    assert [tuple(getattr(row, name) for name in fields) for row in rows] == [
         (0, 0, "duplicate", None, None, None, None),
         (1, 0, "duplicate", None, None, None, None),
         (2, 2, "failed_mc_after_transfer", 300.0, 3.0, 310.0, None),
@@ -536,11 +535,11 @@ def test_mutate_envs_screens_ranks_tests_and_admits_children(
         (7, 2, "failed_mc", 300.01, None, None, None),
         (8, 0, "over_cap", 200.0, golden_ratio, None, None),
     ]
-    assert [EnvEncoding.from_dict(json.loads(row["encoding"])) for row in rows] == children
+    assert [row.encoding for row in rows] == children
     # A new seed for every child: the stream's next draws in [0, 2**31) (the scripted parent
     # draw and mutation take none), so most of them differ from draws over [1, 2**31).
     stream = StableRandom(BASE_SETTINGS["seed"])
-    assert [row["seed"] for row in rows] == [stream.integers(0, 2**31) for _ in range(9)]
+    assert [row.seed for row in rows] == [stream.integers(0, 2**31) for _ in range(9)]
 
     candidates = [(source, kind) for source in (0, 2, 3) for kind in ("direct", "proposal")]
     expected = [
@@ -565,7 +564,7 @@ def test_mutate_envs_screens_ranks_tests_and_admits_children(
     assert (first.encoding, first.parent_id, first.created_iteration) == (c5, 2, 6)
     assert (second.encoding, second.parent_id, second.created_iteration) == (c6, 0, 6)
     assert (first.novelty, second.novelty) == (golden_ratio, 2.0)
-    assert (first.seed, second.seed) == (rows[5]["seed"], rows[6]["seed"])
+    assert (first.seed, second.seed) == (rows[5].seed, rows[6].seed)
     np.testing.assert_array_equal(first.theta, stage.evaluated(("a", "c5", MOVED)))  # not its parent's agent
     np.testing.assert_array_equal(second.theta, agent("a"))
     for child in (first, second):  # a fresh optimizer, then this iteration's ES step
@@ -606,13 +605,13 @@ def test_without_transfer_a_child_keeps_its_parents_agent_and_no_round_runs(
 
     rows = outcome.record.children
     fields = ("child", "parent_id", "fate", "parent_score", "transfer_score", "env_id")
-    assert [tuple(row[name] for name in fields) for row in rows] == [
+    assert [tuple(getattr(row, name) for name in fields) for row in rows] == [
         (0, 0, "admitted", 120.0, 120.0, 2),
         (1, 1, "admitted", 60.0, 60.0, 3),
         (2, 1, "failed_mc", 40.0, None, None),
     ]
-    assert rows[0]["novelty"] == pytest.approx(1 + math.sqrt(2))
-    assert rows[1]["novelty"] == pytest.approx((1 + math.sqrt(5)) / 2)
+    assert rows[0].novelty == pytest.approx(1 + math.sqrt(2))
+    assert rows[1].novelty == pytest.approx((1 + math.sqrt(5)) / 2)
     assert outcome.record.transfers == []
     np.testing.assert_array_equal(outcome.pairs[2].theta, agent("a"))
     np.testing.assert_array_equal(outcome.pairs[3].theta, agent("b"))
@@ -640,14 +639,14 @@ def test_children_of_flat_ground_with_stumps_only(table: NoiseTable) -> None:
     settings = {"mutate_interval": 5, "obstacles": "stump", "max_children": 3, "capacity": 1}
     outcome = iterate(table, stage, [pair(0, FLAT, "a")], 5, **settings)
     rows = outcome.record.children
-    assert [(row["fate"], row["novelty"], row["env_id"]) for row in rows] == [
+    assert [(row.fate, row.novelty, row.env_id) for row in rows] == [
         ("admitted", 2.0, 1),  # two stump steps from flat ground: 2 units
         ("duplicate", None, None),
         ("duplicate", None, None),
     ]
     assert {i: p.archived_iteration for i, p in outcome.pairs.items()} == {0: 5, 1: None}
     child = outcome.pairs[1]
-    assert (child.encoding, child.seed, child.parent_id) == (STUMP, rows[0]["seed"], 0)
+    assert (child.encoding, child.seed, child.parent_id) == (STUMP, rows[0].seed, 0)
     np.testing.assert_array_equal(child.theta, agent("a"))
     assert outcome.scores() == {1: 150.0}
 
@@ -724,9 +723,9 @@ def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(tabl
     episodes = sum(2 * len(job.offsets) if job.kind == "mirrored" else 1 for job in service.jobs)
     assert episodes == 2 * (BASE_SETTINGS["population"] + 1)
     assert (summary.episodes, summary.env_steps) == (episodes, episodes)
-    assert (record.log["episodes"], record.log["env_steps"]) == (episodes, episodes)
+    assert (record.log.episodes, record.log.env_steps) == (episodes, episodes)
     assert queued_jobs == [len(service.jobs)]  # the iteration's jobs, counted from zero
-    assert 0.0 <= summary.seconds == record.log["seconds"] <= after - before
+    assert 0.0 <= summary.seconds == record.log.seconds <= after - before
     assert (record.state.iteration, record.state.next_env_id) == (4, 3)
     assert record.state.rng_state == poet.state.rng_state == poet.rng.get_state()
     assert poet.rewinds == 0

@@ -18,8 +18,9 @@ from analysis.cli import main as poet_main
 from analysis.run import agent_from_run
 from coordinator import cli as coordinator_cli
 from coordinator.algorithm.poet import initial_state
+from coordinator.algorithm.state import IterationRecord, Score
 from coordinator.config import PoetConfig
-from coordinator.storage import SCHEMA_VERSION, DamagedDatabase, IterationRecord, RunStore, StoreError, schema
+from coordinator.storage import SCHEMA_VERSION, DamagedDatabase, RunStore, StoreError, schema
 from coordinator.storage import store as store_module
 from coordinator.storage.files import FULL_RETRY_S
 from coordinator.storage.integrity import CHECKSUMMED
@@ -33,9 +34,7 @@ def _record(state, iteration: int) -> IterationRecord:
         iteration,
         state,
         changed_pairs=list(state.pairs),
-        scores=[
-            {"iteration": iteration, "env_id": 0, "score": float(iteration), "steps": 10, "reached_end": 0}
-        ],
+        scores=[Score(iteration, 0, float(iteration), 10, False)],
         snapshots=list(state.pairs),
     )
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sqlite3
 import struct
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -12,9 +13,10 @@ import pytest
 
 from coordinator.algorithm.es import ESConfig, fresh_state
 from coordinator.algorithm.poet import initial_state
+from coordinator.algorithm.state import CandidateKind, IterationLog, IterationRecord, Score, TransferCandidate
 from coordinator.config import PoetConfig
 from coordinator.status import coordinator_state
-from coordinator.storage import IterationRecord, RunStore, StoreError
+from coordinator.storage import RunStore, StoreError
 from protocol.encoding import EnvEncoding
 
 CONFIG = PoetConfig(population=8, noise_size=2**18)
@@ -25,16 +27,9 @@ def _record(store_state, iteration: int, score: float = 1.0) -> IterationRecord:
         iteration,
         store_state,
         changed_pairs=list(store_state.pairs),
-        scores=[{"iteration": iteration, "env_id": 0, "score": score, "steps": 10, "reached_end": 0}],
+        scores=[Score(iteration, 0, score, 10, False)],
         snapshots=list(store_state.pairs),
-        log={
-            "finished_at": 1.0 + iteration,
-            "seconds": 0.5,
-            "episodes": 3,
-            "env_steps": 30,
-            "workers": 1,
-            "processes": 1,
-        },
+        log=IterationLog(1.0 + iteration, 0.5, 3, 30, 1),
     )
 
 
@@ -66,7 +61,8 @@ def test_an_iteration_is_all_or_nothing(store: RunStore) -> None:
     store.commit_iteration(_record(state, 0))
     digest = store.state_digest()
     broken = _record(state, 1, score=2.0)
-    broken.children = [{"iteration": 1, "child": 0, "no_such_column": 1}]  # fails after other writes
+    twice = TransferCandidate(1, 0, 0, CandidateKind.DIRECT, 1.0, 0.0, False, target_id=0)
+    broken.transfers = [twice, twice]  # one attempt number twice: fails after the other writes
     with pytest.raises(StoreError, match="cannot write iteration 1"):
         store.commit_iteration(broken)
     assert store.last_iteration() == 0
@@ -79,7 +75,7 @@ def test_digest_covers_poet_state_but_not_wall_clock(tmp_path: Path) -> None:
     for name, score, finished in [("a", 1.0, 5.0), ("b", 1.0, 99.0), ("c", 1.5, 5.0)]:
         store = RunStore.create(tmp_path / f"{name}.sqlite", CONFIG)
         record = _record(initial_state(CONFIG), 0, score)
-        record.log["finished_at"] = finished
+        record.log = replace(record.log, finished_at=finished)
         store.commit_iteration(record)
         store.set_live(3, "tcp/127.0.0.1:1", "authenticated", {"results_dropped_unknown": 2})
         if name == "b":  # a ban is service data: a run that caught a liar has an honest run's digest

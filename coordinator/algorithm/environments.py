@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from enum import StrEnum
 
 import numpy as np
 
@@ -82,15 +83,19 @@ _STEP_NUMBER_ENTRY = GENE_VECTOR_NAMES.index("step_number")
 
 GeneValue = float | int | Interval | None
 
-# Fates recorded for parents (NOT_ELIGIBLE) and children (all others).
-NOT_ELIGIBLE = "not_eligible"
-DUPLICATE = "duplicate"
-FAILED_MC = "failed_mc"
-FAILED_MC_AFTER_TRANSFER = "failed_mc_after_transfer"
-ADMITTED = "admitted"
-OVER_CAP = "over_cap"
-FATES = (NOT_ELIGIBLE, DUPLICATE, FAILED_MC, FAILED_MC_AFTER_TRANSFER, ADMITTED, OVER_CAP)
-CHILD_FATES = FATES[1:]
+
+
+class Fate(StrEnum):
+    """What became of a child in MUTATE_ENVS (stored as its value in ``children.fate``)."""
+
+    DUPLICATE = "duplicate"
+    FAILED_MC = "failed_mc"
+    FAILED_MC_AFTER_TRANSFER = "failed_mc_after_transfer"
+    ADMITTED = "admitted"
+    OVER_CAP = "over_cap"
+
+
+CHILD_FATES = tuple(Fate)
 
 # Table 2 of the paper: top of the stump-height range, top of the gap-width range, roughness.
 DIFFICULTY_THRESHOLDS = {"stump_height": 2.4, "gap_width": 6.0, "roughness": 4.5}
@@ -241,21 +246,21 @@ def screen_children(
     parent_scores: Sequence[float | None],
     lower: float = DEFAULT_MC_LOWER,
     upper: float = DEFAULT_MC_UPPER,
-) -> list[str | None]:
+) -> list[Fate | None]:
     """Per child: ``DUPLICATE``, ``FAILED_MC`` (parent's agent on the child) or None (survives).
 
     Duplicates are screened first so the loop need not evaluate them: their score may be None.
     """
     if len(duplicates) != len(parent_scores):
         raise ValueError(f"{len(duplicates)} duplicate flags but {len(parent_scores)} scores")
-    fates: list[str | None] = []
+    fates: list[Fate | None] = []
     for index, (duplicate, score) in enumerate(zip(duplicates, parent_scores)):
         if duplicate:
-            fates.append(DUPLICATE)
+            fates.append(Fate.DUPLICATE)
         elif score is None:
             raise ValueError(f"child {index} is not a duplicate but has no score")
         else:
-            fates.append(None if minimal_criterion(score, lower, upper) else FAILED_MC)
+            fates.append(None if minimal_criterion(score, lower, upper) else Fate.FAILED_MC)
     return fates
 
 
@@ -345,7 +350,7 @@ def select_admitted(
     max_admitted: int,
     lower: float = DEFAULT_MC_LOWER,
     upper: float = DEFAULT_MC_UPPER,
-) -> list[tuple[int, str]]:
+) -> list[tuple[int, Fate]]:
     """``(child, fate)`` for every ranked child, in novelty order.
 
     In order each tested child is ``ADMITTED`` if its best transferred score passes the MC,
@@ -360,28 +365,28 @@ def select_admitted(
 
 def _walk_ranked(
     ranked: Sequence[int], scores: Sequence[float], max_admitted: int, lower: float, upper: float
-) -> tuple[list[tuple[int, str]], int | None]:
+) -> tuple[list[tuple[int, Fate]], int | None]:
     """The fates decided by ``scores`` and the first ranked child still lacking a score."""
     if max_admitted < 0:
         raise ValueError(f"max_admitted must not be negative, got {max_admitted}")
     if len(scores) > len(ranked):
         raise ValueError(f"{len(scores)} transfer scores for {len(ranked)} ranked children")
-    decided: list[tuple[int, str]] = []
+    decided: list[tuple[int, Fate]] = []
     admitted = 0
     for position, child in enumerate(ranked):
         if admitted >= max_admitted:
-            decided.append((child, OVER_CAP))
+            decided.append((child, Fate.OVER_CAP))
         elif position >= len(scores):
             return decided, child
         elif minimal_criterion(scores[position], lower, upper):
-            decided.append((child, ADMITTED))
+            decided.append((child, Fate.ADMITTED))
             admitted += 1
         else:
-            decided.append((child, FAILED_MC_AFTER_TRANSFER))
+            decided.append((child, Fate.FAILED_MC_AFTER_TRANSFER))
     return decided, None
 
 
-def combine_fates(screened: Sequence[str | None], decided: Iterable[tuple[int, str]]) -> list[str]:
+def combine_fates(screened: Sequence[Fate | None], decided: Iterable[tuple[int, Fate]]) -> list[Fate]:
     """Every child's fate, in creation order: the screen's, else the admission step's."""
     admission = dict(decided)
     fates = []

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coordinator.service import RolloutService
-from protocol.encoding import SOLVED_SCORE
+from protocol.encoding import is_solved
 from protocol.messages import EnvSpec, Job, JobResult
 
 DEFAULT_PAIRS_PER_JOB = 4
@@ -29,8 +29,7 @@ class Evaluation:
 
     @property
     def solved(self) -> bool:
-        """The paper's success: the far end reached with a score of at least ``SOLVED_SCORE``."""
-        return self.reached_end and self.reward >= SOLVED_SCORE
+        return is_solved(self.reward, self.reached_end)
 
 
 @dataclass(frozen=True)

@@ -37,18 +37,28 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
+from typing import Protocol
 
 import numpy as np
 
 from coordinator.algorithm import environments
-from coordinator.algorithm.commits import PendingCommits
+from coordinator.algorithm.commits import PendingCommits, Store
 from coordinator.algorithm.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
 from coordinator.algorithm.es_step import request_step, step_outcome
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.algorithm.phases import ES_UPDATES, NO_PHASES, NOVELTY, PLANNING, WAITING, Phases, TimedStore
+from coordinator.algorithm.state import (
+    CandidateKind,
+    ChildOutcome,
+    IterationLog,
+    IterationRecord,
+    Pair,
+    RunState,
+    Score,
+    TransferCandidate,
+)
 from coordinator.config import PoetConfig
 from coordinator.service import ResultsRevoked, RolloutService
-from coordinator.storage import IterationRecord, Pair, RunState, RunStore, encoding_json
 from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import EnvSpec
@@ -73,9 +83,23 @@ class Candidate:
     """One agent tried on a target environment (EVALUATE_CANDIDATES)."""
 
     source_id: int
-    kind: str  # "direct" or "proposal"
+    kind: CandidateKind
     theta: np.ndarray
     score: float
+
+
+@dataclass(frozen=True)
+class _Trial:
+    """A source's two candidates on a target while their rollouts are out: its direct evaluation,
+    and the ES rollouts its proposal is made from."""
+
+    target: int  # index into the targets
+    env: EnvSpec
+    optimizer: OptimizerState
+    source: Pair
+    direct: int
+    offsets: np.ndarray
+    mirrored: object
 
 
 @dataclass(frozen=True)
@@ -109,6 +133,13 @@ class _Child:
         return EnvSpec(self.encoding, self.seed)
 
 
+class RunStorage(Store, Protocol):
+    """Where a run's state comes from and its iterations go (``coordinator.storage.RunStore``)."""
+
+    def load_state(self) -> RunState | None:
+        """The state after the last committed iteration (None before the first)."""
+
+
 def env_spec(pair: Pair) -> EnvSpec:
     return EnvSpec(pair.encoding, pair.seed)
 
@@ -119,7 +150,7 @@ class Poet:
     def __init__(
         self,
         config: PoetConfig,
-        store: RunStore,
+        store: RunStorage,
         service: RolloutService,
         table: NoiseTable,
         on_iteration: Callable[[IterationSummary], None] | None = None,
@@ -197,14 +228,9 @@ class Poet:
         self.state.rng_state = self.rng.get_state()
         record.state = RunState(t + 1, self.state.rng_state, self.state.next_env_id, [])
         seconds = time.monotonic() - started
-        record.log = {
-            "finished_at": time.time(),
-            "seconds": seconds,
-            "episodes": self._episodes,
-            "env_steps": self._env_steps,
-            "workers": self.service.worker_count,
-            "processes": self.service.worker_count,
-        }
+        record.log = IterationLog(
+            time.time(), seconds, self._episodes, self._env_steps, self.service.worker_count
+        )
         self.commits.add(record, self.service.result_mark, self._jobs)
         if self.on_iteration is not None:
             archived = sum(1 for pair in self.state.pairs if pair.archived_iteration is not None)
@@ -252,15 +278,7 @@ class Poet:
             with self.phases.phase(ES_UPDATES):
                 outcome, (pair.theta, pair.optimizer) = step_outcome(plan, request, self.table, self.es)
             scores[pair.env_id] = (outcome.reward, outcome.solved)
-            record.scores.append(
-                {
-                    "iteration": t,
-                    "env_id": pair.env_id,
-                    "score": outcome.reward,
-                    "steps": outcome.steps,
-                    "reached_end": int(outcome.reached_end),
-                }
-            )
+            record.scores.append(Score(t, pair.env_id, outcome.reward, outcome.steps, outcome.reached_end))
         return scores
 
     # ------------------------------------------------------------ EVALUATE_CANDIDATES
@@ -280,7 +298,7 @@ class Poet:
         """
         max_steps = self.config.max_steps
         plan = JobPlan(self.service, self.config.pairs_per_job)
-        pending = []
+        trials = []
         with self.phases.phase(PLANNING):
             for index, (env, optimizer, own_id) in enumerate(targets):
                 for source in sources:
@@ -288,25 +306,29 @@ class Poet:
                         direct = plan.evaluate(source.theta, env, max_steps)
                         offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
                         mirrored = plan.mirrored(source.theta, optimizer.sigma, offsets, env, max_steps)
-                        pending.append((index, env, optimizer, source, direct, offsets, mirrored))
+                        trials.append(_Trial(index, env, optimizer, source, direct, offsets, mirrored))
         self._run(plan)
         proposals = JobPlan(self.service, self.config.pairs_per_job)
         proposed = []
-        for _, env, optimizer, source, _, offsets, mirrored in pending:
+        for trial in trials:
             with self.phases.phase(ES_UPDATES):
-                returns = plan.returns(mirrored)
-                theta = proposer(source.theta, optimizer, offsets, returns, self.table, self.es)
+                returns = plan.returns(trial.mirrored)
+                theta = proposer(
+                    trial.source.theta, trial.optimizer, trial.offsets, returns, self.table, self.es
+                )
             with self.phases.phase(PLANNING):
-                proposed.append((theta, proposals.evaluate(theta, env, max_steps)))
+                proposed.append((theta, proposals.evaluate(theta, trial.env, max_steps)))
         self._run(proposals)
         results: list[list[Candidate]] = [[] for _ in targets]
-        for (index, _, _, source, direct, _, _), (theta, handle) in zip(pending, proposed):
-            results[index].append(
-                Candidate(source.env_id, "direct", source.theta, plan.evaluation(direct).reward)
+        for trial, (theta, handle) in zip(trials, proposed):
+            source_id = trial.source.env_id
+            direct = Candidate(
+                source_id, CandidateKind.DIRECT, trial.source.theta, plan.evaluation(trial.direct).reward
             )
-            results[index].append(
-                Candidate(source.env_id, "proposal", theta, proposals.evaluation(handle).reward)
+            proposal = Candidate(
+                source_id, CandidateKind.PROPOSAL, theta, proposals.evaluation(handle).reward
             )
+            results[trial.target] += [direct, proposal]
         return results
 
     @staticmethod
@@ -358,19 +380,19 @@ class Poet:
         target_id: int | None = None,
         child: int | None = None,
     ) -> None:
-        """One transfer attempt: onto an active pair (``target_id``) or a child being tested."""
+        """One candidate tried: onto an active pair (``target_id``) or a child being tested."""
         record.transfers.append(
-            {
-                "iteration": t,
-                "attempt": len(record.transfers),
-                "source_id": candidate.source_id,
-                "target_id": target_id,
-                "child": child,
-                "kind": candidate.kind,
-                "score": candidate.score,
-                "target_score": target_score,
-                "accepted": int(accepted),
-            }
+            TransferCandidate(
+                t,
+                len(record.transfers),
+                candidate.source_id,
+                candidate.kind,
+                candidate.score,
+                target_score,
+                accepted,
+                target_id=target_id,
+                child=child,
+            )
         )
 
     # ------------------------------------------------------------ MUTATE_ENVS
@@ -414,7 +436,7 @@ class Poet:
         decided = self._admission_tests(t, record, active, children, ranked)
         fates = environments.combine_fates(screened, decided)
         for i, fate in enumerate(fates):
-            if fate == environments.ADMITTED:
+            if fate == environments.Fate.ADMITTED:
                 self._admit(t, record, children[i])
         self._record_children(record, t, children, fates)
         self._archive_oldest(t, record)
@@ -463,7 +485,7 @@ class Poet:
         """Without transfer the child keeps its parent's agent (the paper's clone, Algorithm 2) and
         its test is the screen's evaluation of that agent on it: no other agent, no proposal."""
         parent = next(pair for pair in active if pair.env_id == child.parent_id)
-        return Candidate(parent.env_id, "direct", parent.theta, child.parent_score)
+        return Candidate(parent.env_id, CandidateKind.DIRECT, parent.theta, child.parent_score)
 
     def _admit(self, t: int, record: IterationRecord, child: _Child) -> None:
         pair = Pair(
@@ -500,21 +522,24 @@ class Poet:
         return children
 
     @staticmethod
-    def _record_children(record: IterationRecord, t: int, children: list[_Child], fates: list[str]) -> None:
+    def _record_children(
+        record: IterationRecord, t: int, children: list[_Child], fates: list[environments.Fate]
+    ) -> None:
         for i, (child, fate) in enumerate(zip(children, fates)):
+            transfer_score = None if child.best is None else child.best.score
             record.children.append(
-                {
-                    "iteration": t,
-                    "child": i,
-                    "parent_id": child.parent_id,
-                    "encoding": encoding_json(child.encoding),
-                    "seed": child.seed,
-                    "fate": fate,
-                    "parent_score": child.parent_score,
-                    "novelty": child.novelty,
-                    "transfer_score": None if child.best is None else child.best.score,
-                    "env_id": child.env_id,
-                }
+                ChildOutcome(
+                    t,
+                    i,
+                    child.parent_id,
+                    child.encoding,
+                    child.seed,
+                    fate,
+                    child.parent_score,
+                    child.novelty,
+                    transfer_score,
+                    child.env_id,
+                )
             )
 
     def _archive_oldest(self, t: int, record: IterationRecord) -> None:

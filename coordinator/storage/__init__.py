@@ -14,22 +14,12 @@ from coordinator.storage.database import read_only_uri
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import WriterLock, check_writable
 from coordinator.storage.schema import SCHEMA_VERSION, is_run_database
-from coordinator.storage.store import (
-    STATE_TABLES,
-    IterationRecord,
-    Pair,
-    RunState,
-    RunStore,
-    encoding_json,
-)
+from coordinator.storage.store import STATE_TABLES, RunStore, encoding_json
 
 __all__ = [
     "SCHEMA_VERSION",
     "STATE_TABLES",
     "DamagedDatabase",
-    "IterationRecord",
-    "Pair",
-    "RunState",
     "RunStore",
     "StoreError",
     "WriterLock",

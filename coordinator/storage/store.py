@@ -24,7 +24,7 @@ import logging
 import sqlite3
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,14 @@ import numpy as np
 import sqlite_utils
 
 from coordinator.algorithm.es import OptimizerState, OptimizerStateError
+from coordinator.algorithm.state import (
+    ChildOutcome,
+    IterationRecord,
+    Pair,
+    RunState,
+    Score,
+    TransferCandidate,
+)
 from coordinator.config import PoetConfig
 from coordinator.storage.database import FINGERPRINT_KEY, Database, read_only_uri, require_file, unreadable
 from coordinator.storage.errors import DamagedDatabase, StoreError
@@ -72,55 +80,25 @@ RUN_HISTORY = History(
 )
 
 
-@dataclass
-class Pair:
-    """An environment with its paired agent (active or archived)."""
-
-    env_id: int
-    encoding: EnvEncoding
-    seed: int
-    parent_id: int | None
-    created_iteration: int
-    theta: np.ndarray
-    optimizer: OptimizerState
-    novelty: float | None = None
-    archived_iteration: int | None = None
-
-
-@dataclass
-class RunState:
-    """What the main loop needs to continue: the next iteration and everything it reads."""
-
-    iteration: int  # the next iteration to run
-    rng_state: dict
-    next_env_id: int
-    pairs: list[Pair]  # active and archived, in creation order
-
-    @property
-    def active(self) -> list[Pair]:
-        return [pair for pair in self.pairs if pair.archived_iteration is None]
-
-
-@dataclass
-class IterationRecord:
-    """Everything one iteration changed, written in one transaction."""
-
-    iteration: int
-    state: RunState
-    changed_pairs: list[Pair]
-    scores: list[dict[str, Any]] = field(default_factory=list)
-    children: list[dict[str, Any]] = field(default_factory=list)
-    transfers: list[dict[str, Any]] = field(default_factory=list)
-    snapshots: list[Pair] = field(default_factory=list)  # agents at the start of the iteration
-    log: dict[str, Any] = field(default_factory=dict)
-
-
 def encoding_json(encoding: EnvEncoding) -> str:
     return json.dumps(encoding.to_dict(), sort_keys=True)
 
 
 def _theta_blob(theta: np.ndarray) -> bytes:
     return np.asarray(theta, dtype="<f8").tobytes()
+
+
+def _score_row(score: Score) -> dict[str, Any]:
+    return {**asdict(score), "reached_end": int(score.reached_end)}
+
+
+def _child_row(child: ChildOutcome) -> dict[str, Any]:
+    row = asdict(child)
+    return {**row, "encoding": encoding_json(child.encoding), "fate": child.fate.value}
+
+
+def _transfer_row(candidate: TransferCandidate) -> dict[str, Any]:
+    return {**asdict(candidate), "kind": candidate.kind.value, "accepted": int(candidate.accepted)}
 
 
 class RunStore(Database):
@@ -316,9 +294,9 @@ class RunStore(Database):
                     },
                     pk="env_id",
                 )
-            db["scores"].insert_all(record.scores, pk=("iteration", "env_id"))
-            db["children"].insert_all(record.children, pk=("iteration", "child"))
-            db["transfers"].insert_all(record.transfers, pk=("iteration", "attempt"))
+            db["scores"].insert_all(map(_score_row, record.scores), pk=("iteration", "env_id"))
+            db["children"].insert_all(map(_child_row, record.children), pk=("iteration", "child"))
+            db["transfers"].insert_all(map(_transfer_row, record.transfers), pk=("iteration", "attempt"))
             snapshots = [(p.env_id, _theta_blob(p.theta)) for p in record.snapshots]
             db["snapshots"].insert_all(
                 [
@@ -332,8 +310,10 @@ class RunStore(Database):
                 ],
                 pk=("env_id", "iteration"),
             )
-            if record.log:
-                db["iteration_log"].upsert({"iteration": record.iteration, **record.log}, pk="iteration")
+            if record.log is not None:
+                # ``processes`` is kept for older readers: since protocol 2 each worker is one process.
+                row = {"iteration": record.iteration, **asdict(record.log), "processes": record.log.workers}
+                db["iteration_log"].upsert(row, pk="iteration")
 
     def set_live(self, workers: int, listen: str, security: str, counters: dict[str, int]) -> None:
         """Record the coordinator's live status (not POET state; not in the digest).
