@@ -8,7 +8,6 @@ the loop asked for (which agents, which environments, which sigma) and in which 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -31,7 +30,7 @@ class InstantService:
     worker_count = 1
     remote_workers = 0
     result_mark = 0
-    verifier = SimpleNamespace(fraction=0.0)
+    verify_fraction = 0.0
 
     def __init__(self, rewards: Rewards = job_rewards) -> None:
         self.rewards = rewards

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 from coordinator.algorithm.commits import MAX_LAG, MIN_LAG, PendingCommits
 
 
@@ -11,7 +9,7 @@ class StubService:
     """What the queue asks of the service: verification's state, scripted by the test."""
 
     def __init__(self, fraction: float = 0.05, remote: int = 0) -> None:
-        self.verifier = SimpleNamespace(fraction=fraction)
+        self.verify_fraction = fraction
         self.remote_workers = remote
         self.vouched = 0
         self.calls: list[tuple[str, int]] = []

@@ -206,7 +206,7 @@ def iterate(
     store = StagedStore(state)
     service = InstantService(stage.rewards)
     poet = Poet(config, store, service, table)  # type: ignore[arg-type]
-    poet.iterate()
+    poet.driver.step()
     (record,) = store.records
     assert record.iteration == iteration and poet.state.iteration == iteration + 1
     return Outcome(poet, record, service, stage)
@@ -713,7 +713,7 @@ def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(tabl
     queue = poet.commits.add
     poet.commits.add = lambda record, mark, jobs: (queued_jobs.append(jobs), queue(record, mark, jobs))[1]
     before = time.monotonic()
-    poet.iterate()
+    poet.driver.step()
     after = time.monotonic()
     (record,) = store.records
     (summary,) = summaries

@@ -28,7 +28,7 @@ import math
 from collections import deque
 from typing import Any, Protocol
 
-from coordinator.service import RolloutService
+from coordinator.service import Rollouts
 
 MIN_LAG = 2
 MAX_LAG = 32
@@ -48,7 +48,7 @@ class Store(Protocol):
 class PendingCommits:
     """Computed iterations in order, each with its mark, committed once vouched for."""
 
-    def __init__(self, store: Store, service: RolloutService) -> None:
+    def __init__(self, store: Store, service: Rollouts) -> None:
         self.store = store
         self.service = service
         self._records: deque[tuple[Any, int, frozenset[str]]] = deque()
@@ -71,7 +71,7 @@ class PendingCommits:
 
     def lag(self, jobs: int) -> int:
         """Iterations allowed to wait before their results are checked at once (module docstring)."""
-        fraction, remote = self.service.verifier.fraction, self.service.remote_workers
+        fraction, remote = self.service.verify_fraction, self.service.remote_workers
         if fraction == 0 or remote == 0:
             return MIN_LAG
         return min(MAX_LAG, max(MIN_LAG, math.ceil(remote / (fraction * max(jobs, 1)))))

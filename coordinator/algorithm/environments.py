@@ -84,7 +84,6 @@ _STEP_NUMBER_ENTRY = GENE_VECTOR_NAMES.index("step_number")
 GeneValue = float | int | Interval | None
 
 
-
 class Fate(StrEnum):
     """What became of a child in MUTATE_ENVS (stored as its value in ``children.fate``)."""
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coordinator.service import RolloutService
+from coordinator.service import Rollouts
 from protocol.encoding import is_solved
 from protocol.messages import EnvSpec, Job, JobResult
 
@@ -41,7 +41,7 @@ class _Request:
 class JobPlan:
     """Requests collected for one round trip through the service."""
 
-    def __init__(self, service: RolloutService, pairs_per_job: int = DEFAULT_PAIRS_PER_JOB) -> None:
+    def __init__(self, service: Rollouts, pairs_per_job: int = DEFAULT_PAIRS_PER_JOB) -> None:
         if pairs_per_job < 1:
             raise ValueError(f"pairs_per_job must be >= 1, got {pairs_per_job}")
         self.service = service

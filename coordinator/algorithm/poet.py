@@ -43,6 +43,7 @@ import numpy as np
 
 from coordinator.algorithm import environments
 from coordinator.algorithm.commits import PendingCommits, Store
+from coordinator.algorithm.driver import Driver, Stepped
 from coordinator.algorithm.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
 from coordinator.algorithm.es_step import request_step, step_outcome
 from coordinator.algorithm.job_plan import JobPlan
@@ -58,7 +59,7 @@ from coordinator.algorithm.state import (
     TransferCandidate,
 )
 from coordinator.config import PoetConfig
-from coordinator.service import ResultsRevoked, RolloutService
+from coordinator.service import Rollouts
 from protocol.controller import initial_parameters
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import EnvSpec
@@ -114,6 +115,14 @@ class IterationSummary:
     env_steps: int
     uncommitted: int = 0  # computed iterations waiting for their results to be vouched for
 
+    @classmethod
+    def of(cls, record: IterationRecord, state: RunState, uncommitted: int) -> IterationSummary:
+        """The summary of a computed iteration (``state``: the run's after it)."""
+        scores = {score.env_id: (score.score, score.solved) for score in record.scores}
+        archived = sum(1 for pair in state.pairs if pair.archived_iteration is not None)
+        log = record.log
+        return cls(record.iteration, scores, archived, log.seconds, log.episodes, log.env_steps, uncommitted)
+
 
 @dataclass
 class _Child:
@@ -151,7 +160,7 @@ class Poet:
         self,
         config: PoetConfig,
         store: RunStorage,
-        service: RolloutService,
+        service: Rollouts,
         table: NoiseTable,
         on_iteration: Callable[[IterationSummary], None] | None = None,
         phases: Phases | None = None,
@@ -164,53 +173,41 @@ class Poet:
         self.table = table
         self.allowed = environments.parse_obstacles(config.obstacles)
         self.rng = StableRandom(0)
-        self._load()
-        self.commits = PendingCommits(store if phases is None else TimedStore(store, phases), service)
-        self.rewinds = 0  # times a banned worker's results made the loop go back to its last commit
+        self.reload()
+        timed = store if phases is None else TimedStore(store, phases)
+        self.driver = Driver(self, timed, service, self._report)
         self.on_iteration = on_iteration
+        self.iterations: int | None = None  # where ``run`` stops (None: never)
         self._episodes = 0
         self._jobs = 0
         self._env_steps = 0
 
     # ------------------------------------------------------------ main loop
 
-    def _load(self) -> None:
+    def reload(self) -> None:
         """The state after the last committed iteration (or the initial state)."""
         self.state = self.store.load_state() or initial_state(self.config)
         self.rng.set_state(self.state.rng_state)
 
     def run(self, iterations: int | None) -> None:
         """Iterate until ``iterations`` iterations exist in total (forever if None), all committed."""
-        if self.commits.undo_banned() is not None:
-            self._load()
-            log.warning(
-                "results of banned workers were in the run: recomputing from iteration %d",
-                self.state.iteration,
-            )
-        while True:
-            try:
-                while iterations is None or self.state.iteration < iterations:
-                    self.iterate()
-                self.commits.flush()
-                return
-            except ResultsRevoked as revoked:
-                self._rewind(revoked.workers)
+        self.iterations = iterations
+        self.driver.run()
 
-    def _rewind(self, banned: frozenset[str]) -> None:
-        """Drop everything the banned workers' results reached, and go on from before it."""
-        dropped, _ = self.commits.undo(banned)
-        self.rewinds += 1
-        self._load()
-        self.service.rewound(banned)
-        log.warning(
-            "a banned worker's results were in use: %d computed iterations dropped; "
-            "recomputing from iteration %d",
-            dropped,
-            self.state.iteration,
-        )
+    @property
+    def commits(self) -> PendingCommits:
+        return self.driver.commits
 
-    def iterate(self) -> None:
-        """Run iteration ``self.state.iteration``; commit it once its results are vouched for."""
+    @property
+    def rewinds(self) -> int:
+        """Times a banned worker's results made the loop go back."""
+        return self.driver.rewinds
+
+    def finished(self) -> bool:
+        return self.iterations is not None and self.state.iteration >= self.iterations
+
+    def step(self) -> Stepped:
+        """Compute iteration ``self.state.iteration`` (the driver commits it once vouched for)."""
         t = self.state.iteration
         started = time.monotonic()
         self._episodes = self._env_steps = self._jobs = 0
@@ -218,7 +215,7 @@ class Poet:
         if t > 0 and t % self.config.mutate_interval == 0:
             self._mutate_envs(t, record)
         active = self.state.active
-        scores = self._es_steps(t, active, record)
+        self._es_steps(t, active, record)
         if self.config.transfer == "on" and len(active) > 1 and t % self.config.transfer_interval == 0:
             self._transfers(t, active, record)
         # Copies: the pairs go on changing while the record waits for its commit.
@@ -231,13 +228,11 @@ class Poet:
         record.log = IterationLog(
             time.time(), seconds, self._episodes, self._env_steps, self.service.worker_count
         )
-        self.commits.add(record, self.service.result_mark, self._jobs)
+        return Stepped(record, self._jobs)
+
+    def _report(self, record: IterationRecord, uncommitted: int) -> None:
         if self.on_iteration is not None:
-            archived = sum(1 for pair in self.state.pairs if pair.archived_iteration is not None)
-            summary = IterationSummary(
-                t, scores, archived, seconds, self._episodes, self._env_steps, len(self.commits)
-            )
-            self.on_iteration(summary)
+            self.on_iteration(IterationSummary.of(record, self.state, uncommitted))
 
     @staticmethod
     def _changed(extra: list[Pair], active: list[Pair]) -> list[Pair]:
@@ -254,7 +249,7 @@ class Poet:
 
     # ------------------------------------------------------------ ES steps
 
-    def _es_steps(self, t: int, active: list[Pair], record: IterationRecord) -> dict[int, tuple[float, bool]]:
+    def _es_steps(self, t: int, active: list[Pair], record: IterationRecord) -> None:
         plan = JobPlan(self.service, self.config.pairs_per_job)
         with self.phases.phase(PLANNING):
             requests = [
@@ -273,13 +268,10 @@ class Poet:
         self._run(plan)
         if t % self.config.snapshot_interval == 0:  # the agents whose scores are recorded at t
             record.snapshots = [replace(pair, theta=pair.theta.copy()) for pair in active]
-        scores = {}
         for pair, request in zip(active, requests):
             with self.phases.phase(ES_UPDATES):
                 outcome, (pair.theta, pair.optimizer) = step_outcome(plan, request, self.table, self.es)
-            scores[pair.env_id] = (outcome.reward, outcome.solved)
             record.scores.append(Score(t, pair.env_id, outcome.reward, outcome.steps, outcome.reached_end))
-        return scores
 
     # ------------------------------------------------------------ EVALUATE_CANDIDATES
 

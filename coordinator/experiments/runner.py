@@ -22,13 +22,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from coordinator.algorithm.commits import PendingCommits
+from coordinator.algorithm.driver import Driver, Stepped
 from coordinator.algorithm.es import fresh_state
 from coordinator.algorithm.es_step import StepRequest, request_step, step_outcome
 from coordinator.algorithm.job_plan import Evaluation, JobPlan
 from coordinator.algorithm.poet import SEED_RANGE
 from coordinator.experiments.store import ControlRun, Definition, ExperimentStore, PathEnv, RoundRecord
-from coordinator.service import ResultsRevoked, RolloutService
+from coordinator.service import Rollouts
 from protocol.controller import initial_parameters
 from protocol.noise_table import NoiseTable
 from protocol.stable_random import StableRandom
@@ -94,7 +94,7 @@ class ControlExperiment:
         definition: Definition,
         rule: Rule,
         store: ExperimentStore,
-        service: RolloutService,
+        service: Rollouts,
         table: NoiseTable,
         on_round: Callable[[RoundSummary], None] | None = None,
     ) -> None:
@@ -106,12 +106,16 @@ class ControlExperiment:
         self.service = service
         self.table = table
         self.on_round = on_round
-        self.commits = PendingCommits(store, service)
-        self.rewinds = 0
-        self._load()
+        self.driver = Driver(self, store, service, self._report)
+        self._took = (0.0, 0)  # the last round's seconds and episodes, for its summary
+        self.reload()
 
-    def _load(self) -> None:
+    def reload(self) -> None:
         self.runs = self.store.load_runs(self.definition)
+
+    @property
+    def rewinds(self) -> int:
+        return self.driver.rewinds
 
     def _request(self, plan: JobPlan, rng: StableRandom, run: ControlRun, last: bool) -> StepRequest | int:
         """A run's ES step on ``plan``, or in the last round its agent's evaluation alone."""
@@ -134,23 +138,12 @@ class ControlExperiment:
 
     def run(self) -> None:
         """Rounds until every run is finished, all committed."""
-        if self.commits.undo_banned() is not None:
-            self._load()
-            log.warning("results of banned workers were in the experiment: their rounds are recomputed")
-        while True:
-            try:
-                while self.unfinished:
-                    self.round()
-                self.commits.flush()
-                return
-            except ResultsRevoked as revoked:
-                dropped, _ = self.commits.undo(revoked.workers)
-                self.rewinds += 1
-                self._load()
-                self.service.rewound(revoked.workers)
-                log.warning("a banned worker's results were in use: %d computed rounds dropped", dropped)
+        self.driver.run()
 
-    def round(self) -> None:
+    def finished(self) -> bool:
+        return not self.unfinished
+
+    def step(self) -> Stepped:
         """One ES step of every unfinished run (they have all taken the same number), each scoring
         the agent it starts from; once the budget's steps are all taken, one last round scores
         the agent they made.  So a run of budget B scores B + 1 agents, the last after B steps,
@@ -179,7 +172,10 @@ class ControlExperiment:
             run.finished = run.finished or last
             run.rng_state = rng.get_state()
             record.add(run, score, self.definition.kind)
-        self.commits.add(record, self.service.result_mark, plan.job_count)
+        self._took = (time.monotonic() - started, plan.episodes)
+        return Stepped(record, plan.job_count)
+
+    def _report(self, record: RoundRecord, uncommitted: int) -> None:
         if self.on_round is not None:
-            seconds = time.monotonic() - started
-            self.on_round(RoundSummary(step, self.runs, seconds, plan.episodes, len(self.commits)))
+            seconds, episodes = self._took
+            self.on_round(RoundSummary(record.step, self.runs, seconds, episodes, uncommitted))

@@ -1,5 +1,6 @@
 """The rollout service: the Zenoh router, its workers, their jobs and the checks on them.
 
+- ``rollouts``: ``Rollouts``, what the algorithm sees of any rollout service, and ``ResultsRevoked``.
 - ``rollout_service``: ``RolloutService``, the dispatcher that owns everything below.
 - ``router``: the router's authentication, access control and limits.
 - ``workers``: who may work (hellos, liveliness tokens, session keys, bans).
@@ -13,10 +14,10 @@ from coordinator.service.rollout_service import (
     DEFAULT_LEASE_S,
     MIN_LEASE_S,
     POLL_HOLD_S,
-    ResultsRevoked,
     RolloutService,
     ServiceError,
 )
+from coordinator.service.rollouts import ResultsRevoked, Rollouts
 from coordinator.service.verification import DEFAULT_VERIFY_FRACTION
 from coordinator.service.workers import DEFAULT_MAX_WORKERS, Ban
 
@@ -29,5 +30,6 @@ __all__ = [
     "Ban",
     "ResultsRevoked",
     "RolloutService",
+    "Rollouts",
     "ServiceError",
 ]

@@ -49,6 +49,7 @@ import zenoh
 from coordinator.service import replies
 from coordinator.service.intake import Intake, TokenChange
 from coordinator.service.params import ParamsStore
+from coordinator.service.rollouts import ResultsRevoked
 from coordinator.service.router import open_router
 from coordinator.service.scheduler import Scheduler, Ticket
 from coordinator.service.tally import Tally
@@ -96,25 +97,11 @@ WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
 HELLO_BATCH = 32  # hellos the dispatcher admits between its other events
 WAIT_CALLBACK_S = 5.0  # how often a caller blocked in run() has ``while_waiting`` called
-_REVOKED = "a banned worker's results were in use"
 LONE_GRACE_S = 10.0  # how long a lone worker waits for company before its results count unverified
 
 
 class ServiceError(RuntimeError):
     """The service cannot start (for example, its listen endpoint is taken or malformed)."""
-
-
-class ResultsRevoked(RuntimeError):
-    """Workers were banned (``workers``): none of their results may stay in the run.
-
-    The algorithm must drop what it computed since its last commit, and every commit
-    that used their results, and go on from there (then call ``rewound``); the
-    recomputation gets honest results.
-    """
-
-    def __init__(self, workers: frozenset[str] = frozenset()) -> None:
-        super().__init__(_REVOKED + (f": {', '.join(sorted(workers))}" if workers else ""))
-        self.workers = workers
 
 
 @dataclass(frozen=True)
@@ -413,6 +400,10 @@ class RolloutService:
     def remote_workers(self) -> int:
         """Admitted workers that are not this coordinator's own (their results get verified)."""
         return self.registry.untrusted
+
+    @property
+    def verify_fraction(self) -> float:
+        return self.verifier.fraction
 
     @property
     def counters(self) -> Counter[str]:
