@@ -21,7 +21,7 @@ from benchmarks.loopback import free_endpoint
 from benchmarks.standin_worker import STANDIN_FINGERPRINT, fake_rewards
 from coordinator.algorithm.poet import IterationSummary, Poet
 from coordinator.config import build_config
-from coordinator.service import RolloutService, rollout_service
+from coordinator.service import RolloutService, vouching
 from coordinator.storage import RunStore
 from protocol.credentials import new_secret
 from protocol.messages import Job
@@ -143,7 +143,7 @@ def test_lies_committed_while_the_liar_was_alone_are_undone_once_it_is_caught(
     """Alone, its results cannot be compared and are committed as unverifiable; once honest workers
     join, it is caught, and the run goes back to before its first result (issue 26): not one of
     its results stays, and the run ends as the honest run."""
-    monkeypatch.setattr(rollout_service, "LONE_GRACE_S", 0.2)
+    monkeypatch.setattr(vouching, "LONE_GRACE_S", 0.2)
     honest = {"h1": fake_rewards, "h2": fake_rewards}
     with _run(tmp_path, table, "lone", 0.5, {"liar": biased}, later=honest) as (digest, service, poet):
         assert list(service.registry.banned) == ["liar"] and poet.rewinds >= 1

@@ -1,7 +1,10 @@
 """The rollout service: the Zenoh router, its workers, their jobs and the checks on them.
 
 - ``rollouts``: ``Rollouts``, what the algorithm sees of any rollout service, and ``ResultsRevoked``.
-- ``rollout_service``: ``RolloutService``, the dispatcher that owns everything below.
+- ``rollout_service``: ``RolloutService``, the dispatcher that owns everything below, and the jobs.
+- ``intake``: what Zenoh's callbacks check and keep in bounded inboxes; ``replies``: answering a query.
+- ``admission``: hellos held for their tokens, workers coming and going.
+- ``vouching``: which results may be committed, and which a ban revokes.
 - ``router``: the router's authentication, access control and limits.
 - ``workers``: who may work (hellos, liveliness tokens, session keys, bans).
 - ``scheduler``: pending jobs, leases, results (no network, no threads).

@@ -8,9 +8,11 @@ local workers.  It serves four queryables under the run's namespace
 batch out) and ``params``.  ``info`` and ``params`` are answered in Zenoh's callback
 (a lookup each); hellos, work and liveliness changes are checked there and kept in
 bounded inboxes (``intake``) that one dispatcher thread takes in batches between its
-own events.  It owns all state (the ``Scheduler``, the ``WorkerRegistry``, the
-``Verifier``, the held polls), so there are no locks around it, and no flood of
-queries can stall Zenoh's threads, grow memory without bound, or starve dispatch.
+own typed events.  It owns all state, in three parts: who may work (``admission``),
+which results may be committed (``vouching``, over ``verification``), and the jobs
+(the ``Scheduler``, the held polls: this module), so there are no locks around it, and
+no flood of queries can stall Zenoh's threads, grow memory without bound, or starve
+dispatch.
 
 Nothing from the network is trusted before it is checked, in this order: its size,
 then who sent it (an admitted worker of this epoch with its session key and live
@@ -47,16 +49,17 @@ import numpy as np
 import zenoh
 
 from coordinator.service import replies
-from coordinator.service.intake import Intake, TokenChange
+from coordinator.service.admission import Admission
+from coordinator.service.intake import Intake
 from coordinator.service.params import ParamsStore
 from coordinator.service.rollouts import ResultsRevoked
 from coordinator.service.router import open_router
-from coordinator.service.scheduler import Scheduler, Ticket
+from coordinator.service.scheduler import Outcome, Scheduler, Ticket
 from coordinator.service.tally import Tally
 from coordinator.service.verification import DEFAULT_VERIFY_FRACTION, Verdict, Verifier
+from coordinator.service.vouching import Vouching, VouchWaiter, ban_reason
 from coordinator.service.workers import (
     DEFAULT_MAX_WORKERS,
-    HELLO_TOKEN_WAIT_S,
     Ban,
     Refusal,
     RunMatch,
@@ -67,8 +70,6 @@ from protocol import keys
 from protocol.credentials import same_text
 from protocol.messages import (
     MAX_MESSAGE_BYTES,
-    Hello,
-    HelloReply,
     Job,
     JobBatch,
     JobResult,
@@ -97,7 +98,6 @@ WAITING_NOTICE_S = 10.0
 EXPIRY_PERIOD_S = 0.1
 HELLO_BATCH = 32  # hellos the dispatcher admits between its other events
 WAIT_CALLBACK_S = 5.0  # how often a caller blocked in run() has ``while_waiting`` called
-LONE_GRACE_S = 10.0  # how long a lone worker waits for company before its results count unverified
 
 
 class ServiceError(RuntimeError):
@@ -136,19 +136,39 @@ class _HeldPoll:
     deadline: float
 
 
-@dataclass
-class _HeldHello:
-    query: zenoh.Query
-    hello: Hello
-    deadline: float
+# The dispatcher's events: each put on its queue by another thread (or by itself), each handled
+# by the method of the same name in ``RolloutService._handlers``.
 
 
 @dataclass(eq=False)  # compared by identity
 class _Submission:
+    """The algorithm's jobs, until all have results (or they are revoked)."""
+
     jobs: Sequence[Job]
     done: threading.Event = field(default_factory=threading.Event)
     ticket: Ticket | None = None
     revoked: frozenset[str] | None = None  # the banned workers, if its results were revoked
+
+
+@dataclass(frozen=True)
+class _Withdraw:
+    """An interrupted submission's caller gave up on it."""
+
+    submission: _Submission
+
+
+@dataclass(frozen=True)
+class _Force:
+    """Have the results up to ``mark`` checked at once."""
+
+    mark: int
+
+
+@dataclass(frozen=True)
+class _Rewound:
+    """The algorithm went back from these banned workers' results."""
+
+    workers: frozenset[str]
 
 
 @dataclass(eq=False)
@@ -163,15 +183,18 @@ class _FingerprintRequest:
     done: threading.Event = field(default_factory=threading.Event)
 
 
-@dataclass(eq=False)
-class _VouchWaiter:
-    mark: int
-    done: threading.Event = field(default_factory=threading.Event)
-    revoked: frozenset[str] | None = None
+@dataclass(frozen=True)
+class _IntakeReady:
+    """The Zenoh callbacks kept something (``intake``)."""
+
+
+@dataclass(frozen=True)
+class _Stop:
+    pass
 
 
 class RolloutService:
-    """A Zenoh router serving rollout jobs to any number of workers."""
+    """A Zenoh router serving rollout jobs to any number of workers (``Rollouts``)."""
 
     def __init__(
         self,
@@ -202,28 +225,31 @@ class RolloutService:
         self.registry = WorkerRegistry(match, self.local_key, max_workers, bans, fingerprint)
         self.verifier = Verifier(verify_fraction, _Checks(self.scheduler, self.params, self.registry))
         self.tally = Tally(log)
+        self.vouching = Vouching(self.verifier, self.registry, self.tally, clock)
         self.new_bans: queue.SimpleQueue[Ban] = queue.SimpleQueue()  # for the owner to persist
         self.while_waiting: Callable[[], None] | None = None  # called now and then from a blocked run()
         self._clock = clock
         self._events: queue.Queue = queue.Queue()
-        self.intake = Intake(
-            self.tally, self.epoch, options.secret, lambda: self._events.put(("intake", None))
+        self.intake = Intake(self.tally, self.epoch, options.secret, lambda: self._events.put(_IntakeReady()))
+        self.admission = Admission(
+            self.registry, self.intake, self.tally, self.namespace, options.secret, self._worker_changed
         )
         self._info = RunInfo(table.seed, table.size, table.checksum, self.epoch)
         # One held poll per worker, oldest first (so in deadline order): a worker's own poll, and the
-        # ones that expire, are found without looking at the others; held hellos likewise.
+        # ones that expire, are found without looking at the others.
         self._held: dict[str, _HeldPoll] = {}
-        self._hellos: dict[str, _HeldHello] = {}
         self._submissions: list[_Submission] = []
-        self._waiters: list[_VouchWaiter] = []
-        self._reported_checks: set[int] = set()
         self._wire_ids: dict[str, dict[int, int]] = {}  # worker -> the ids its current batch wears
-        self._seq = 0  # accepted results so far
-        self._vouched = 0  # every result up to this sequence number is vouched for
-        self._revoked: set[str] = set()  # banned workers the algorithm has not gone back from yet
-        self._contributors: set[str] = set()  # remote workers with results accepted since the last take
-        self.revocations = 0  # times a ban voided the algorithm's results since its last commit
-        self._vouch_lock = threading.Lock()
+        self._handlers: dict[type, Callable] = {
+            _IntakeReady: self._on_intake,
+            _Submission: self._on_submit,
+            _Withdraw: self._on_withdraw,
+            VouchWaiter: self.vouching.wait,
+            _Force: lambda event: self.vouching.force(event.mark),
+            _Rewound: lambda event: self.vouching.rewound(event.workers),
+            _CountersRequest: self._on_counters,
+            _FingerprintRequest: self._on_fingerprint,
+        }
         self._runtime_dir: Path | None = None
         self._session: zenoh.Session | None = None
         self._entities: list = []
@@ -232,7 +258,6 @@ class RolloutService:
         self._joined = threading.Condition()  # notified whenever a worker is admitted
         self._last_notice = 0.0
         self._last_expiry = 0.0
-        self._last_crowd = -LONE_GRACE_S  # when two or more workers were last connected
 
     # ------------------------------------------------------------ lifecycle
 
@@ -269,7 +294,7 @@ class RolloutService:
     def close(self) -> None:
         """Stop serving; pending ``run`` calls raise ServiceError."""
         self._stopping.set()
-        self._events.put(("stop", None))
+        self._events.put(_Stop())
         if self._thread is not None:
             self._thread.join(timeout=5)
         for entity in self._entities:
@@ -312,8 +337,8 @@ class RolloutService:
         if not jobs:
             return []
         submission = _Submission(jobs)
-        self._events.put(("submit", submission))
-        self._wait(submission.done, lambda: self._events.put(("withdraw", submission)))
+        self._events.put(submission)
+        self._wait(submission.done, lambda: self._events.put(_Withdraw(submission)))
         if submission.revoked is not None:
             raise ResultsRevoked(submission.revoked)
         ticket = submission.ticket
@@ -326,21 +351,21 @@ class RolloutService:
     @property
     def result_mark(self) -> int:
         """The sequence number of the latest accepted result: what the caller has received so far."""
-        return self._seq
+        return self.vouching.seq
 
     def vouched_through(self, mark: int) -> bool:
         """Whether every result up to ``mark`` is vouched for; ResultsRevoked if some never will be."""
-        with self._vouch_lock:
-            if self._revoked:
-                raise ResultsRevoked(frozenset(self._revoked))
-            return mark <= self._vouched
+        return self.vouching.vouched_through(mark)
 
     def take_contributors(self) -> frozenset[str]:
         """The remote workers whose results were accepted since the last call: at the end of an
         iteration, those it used (what a ban must undo, ``coordinator.storage.history``)."""
-        with self._vouch_lock:
-            taken, self._contributors = frozenset(self._contributors), set()
-        return taken
+        return self.vouching.take_contributors()
+
+    @property
+    def revocations(self) -> int:
+        """Times a ban voided results the algorithm had (each made it go back once)."""
+        return self.vouching.revocations
 
     @property
     def fingerprint(self) -> str | None:
@@ -350,17 +375,17 @@ class RolloutService:
     def settle_fingerprint(self, fingerprint: str) -> None:
         """Make ``fingerprint`` the run's, unless one is settled already; returns once it is applied."""
         request = _FingerprintRequest(fingerprint)
-        self._events.put(("fingerprint", request))
+        self._events.put(request)
         self._wait(request.done, lambda: None)
 
     def request_vouch(self, mark: int) -> None:
         """Have every result up to ``mark`` verified soon (checks at once), without waiting."""
-        self._events.put(("force", mark))
+        self._events.put(_Force(mark))
 
     def wait_vouched(self, mark: int) -> None:
         """Block until every result up to ``mark`` is vouched for (forcing checks)."""
-        waiter = _VouchWaiter(mark)
-        self._events.put(("vouch", waiter))
+        waiter = VouchWaiter(mark)
+        self._events.put(waiter)
         self._wait(waiter.done, lambda: None)
         if waiter.revoked is not None:
             raise ResultsRevoked(waiter.revoked)
@@ -370,7 +395,7 @@ class RolloutService:
     def rewound(self, workers: frozenset[str]) -> None:
         """The algorithm dropped everything ``workers``' results reached (those of a ResultsRevoked):
         new results count again, unless more workers were banned meanwhile."""
-        self._events.put(("rewound", workers))
+        self._events.put(_Rewound(workers))
 
     def _wait(self, done: threading.Event, on_interrupt: Callable[[], None]) -> None:
         """Block until ``done``, calling ``while_waiting`` every ``WAIT_CALLBACK_S`` (a live status)."""
@@ -412,7 +437,7 @@ class RolloutService:
         if self._thread is None or not self._thread.is_alive():
             return self._count_all()
         request = _CountersRequest()
-        self._events.put(("counters", request))
+        self._events.put(request)
         self._wait(request.done, lambda: None)
         return request.counts if request.done.is_set() else self._count_all()
 
@@ -423,57 +448,43 @@ class RolloutService:
     # ------------------------------------------------------------ dispatcher thread
 
     def _dispatch(self) -> None:
-        handlers = {
-            "intake": self._on_intake,
-            "submit": self._on_submit,
-            "withdraw": self._on_withdraw,
-            "vouch": self._on_vouch,
-            "force": self._on_force,
-            "rewound": self._on_rewound,
-            "counters": self._on_counters,
-            "fingerprint": self._on_fingerprint,
-        }
         while True:
             try:
-                kind, item = self._events.get(timeout=0.1)
+                event = self._events.get(timeout=0.1)
             except queue.Empty:
-                kind, item = "tick", None
-            if kind == "stop":
+                event = None
+            if isinstance(event, _Stop):
                 break
             try:
-                if kind != "tick":
-                    handlers[kind](item)
+                if event is not None:
+                    self._handlers[type(event)](event)
                 self._housekeeping()
             except Exception:  # the dispatcher must survive anything; log and go on
                 self.tally.count("dispatcher_errors", level=logging.ERROR)
-                log.exception("error while handling %s", kind)
+                log.exception("error while handling %s", type(event).__name__)
         for poll in self._held.values():
             self._reply(poll.query, JobBatch(self.epoch))
-        for query in [held.query for held in self._hellos.values()] + self.intake.drain():
+        for query in self.admission.close() + self.intake.drain():
             self._reply_error(query, "the coordinator is shutting down")
-        self._held, self._hellos = {}, {}
+        self._held = {}
         for submission in self._submissions:
             submission.done.set()
-        for waiter in self._waiters:
-            waiter.done.set()
+        self.vouching.release_all()
         while not self._events.empty():  # a counters request that came too late is answered too
-            kind, item = self._events.get()
-            if kind == "counters":
-                self._on_counters(item)
+            event = self._events.get()
+            if isinstance(event, _CountersRequest):
+                self._on_counters(event)
 
     def _housekeeping(self) -> None:
         now = self._clock()
-        if self.worker_count >= 2:
-            self._last_crowd = now
-        if now - self._last_expiry >= EXPIRY_PERIOD_S:
+        periodic = now - self._last_expiry >= EXPIRY_PERIOD_S
+        if periodic:
             self._last_expiry = now
             expired = self.scheduler.expire(now)
             if expired:
                 self.tally.count("leases_expired", f"{len(expired)} jobs re-queued", n=len(expired))
-            self._expire_hellos(now)
-            if self._waiters:  # workers come and go: checks nobody can run must not block a commit
-                self._on_force(min(waiter.mark for waiter in self._waiters))
-                self._report_waiting_checks()
+            self.admission.expire(now)
+        self.vouching.tick(now, periodic)  # workers come and go: checks nobody can run must not block
         while self._held:
             poll = next(iter(self._held.values()))
             if poll.deadline > now:
@@ -482,7 +493,6 @@ class RolloutService:
             self._reply(poll.query, JobBatch(self.epoch))
         self._serve_held(now)
         self._finish_submissions()  # which refreshes the vouched mark the waiters need
-        self._release_waiters()
         if (
             self.scheduler.pending
             and not self.registry.workers
@@ -510,7 +520,7 @@ class RolloutService:
             del self._held[worker_id]
 
     def _finish_submissions(self) -> None:
-        self._refresh_vouched()  # before a submission is done: its caller asks right after
+        self.vouching.refresh()  # before a submission is done: its caller asks right after
         open_ = []
         for submission in self._submissions:
             if submission.ticket is not None and submission.ticket.done:
@@ -520,67 +530,21 @@ class RolloutService:
         self._submissions = open_
 
     def _on_submit(self, submission: _Submission) -> None:
-        if self._revoked:  # the algorithm has not gone back yet: these jobs belong to a dropped past
-            submission.revoked = frozenset(self._revoked)
+        revoked = self.vouching.revoked
+        if revoked is not None:  # the algorithm has not gone back yet: these jobs belong to a dropped past
+            submission.revoked = revoked
             submission.done.set()
             return
         submission.ticket = self.scheduler.submit(submission.jobs)
         self._submissions.append(submission)
 
-    def _on_withdraw(self, submission: _Submission) -> None:
+    def _on_withdraw(self, event: _Withdraw) -> None:
         """Drop an interrupted submission's unfinished jobs (workers' late results are unknown)."""
+        submission = event.submission
         if submission in self._submissions:
             self._submissions.remove(submission)
             if submission.ticket is not None and not submission.ticket.done:
                 self.scheduler.cancel(submission.ticket)
-
-    # ------------------------------------------------------------ verification
-
-    def _refresh_vouched(self) -> None:
-        with self._vouch_lock:
-            if not self._revoked:
-                self._vouched = self.verifier.vouched_mark(self._seq)
-
-    def _release_waiters(self) -> None:
-        waiting = []
-        for waiter in self._waiters:
-            if waiter.mark <= self._vouched or self._revoked:
-                waiter.revoked = frozenset(self._revoked) if self._revoked else None
-                waiter.done.set()
-            else:
-                waiting.append(waiter)
-        self._waiters = waiting
-
-    def _on_vouch(self, waiter: _VouchWaiter) -> None:
-        self._waiters.append(waiter)
-        self._on_force(waiter.mark)
-
-    def _may_run(self, exclude: frozenset[str]) -> bool:
-        """Whether a worker outside ``exclude`` is connected, or was within the last moments:
-        a link that blinks must not make the others' results count as unverifiable."""
-        return self.registry.connected_other_than(exclude) or self._clock() - self._last_crowd < LONE_GRACE_S
-
-    def _on_force(self, mark: int) -> None:
-        for worker_id in self.verifier.force(mark, self._may_run):
-            self.tally.count(
-                "results_unverifiable",
-                f"only {worker_id} is connected: its results cannot be compared with another "
-                "worker's, so a worker that lies consistently goes unnoticed; verification "
-                "resumes when a second worker joins",
-            )
-
-    def _report_waiting_checks(self) -> None:
-        """Count (once each) the checks a commit waits on that no connected worker may run."""
-        self._reported_checks &= set(self.verifier.cases)
-        for case in self.verifier.waiting(self.registry.connected_other_than):
-            if case.check_id not in self._reported_checks:
-                self._reported_checks.add(case.check_id)
-                who = ", ".join(sorted(case.exclude))
-                self.tally.count(
-                    "checks_waiting",
-                    f"a check needs a worker other than {who}; start one more worker (a local one "
-                    "settles a dispute at once)",
-                )
 
     def _on_counters(self, request: _CountersRequest) -> None:
         request.counts = self._count_all()
@@ -591,19 +555,31 @@ class RolloutService:
             self.registry.fingerprint = request.fingerprint
         request.done.set()
 
-    def _on_rewound(self, workers: frozenset[str]) -> None:
-        with self._vouch_lock:
-            self._revoked -= workers
-            if self._revoked:  # banned meanwhile: the algorithm goes back once more
-                self.revocations += 1
+    def _on_intake(self, _: _IntakeReady) -> None:
+        """What the callbacks kept (``intake``): token changes, then work, then a batch of hellos."""
+        taken = self.intake.take(HELLO_BATCH)
+        for worker_id, change in taken.tokens.items():
+            self.admission.token_change(worker_id, change)
+        for query, request in taken.work:
+            self._on_work(query, request)
+        for query, hello in taken.hellos:
+            self.admission.hello(query, hello, self._clock())
+        if taken.more:  # the rest after the events queued meanwhile: admission never starves dispatch
+            self._events.put(_IntakeReady())
+
+    def _worker_changed(self, worker_id: str) -> None:
+        """A worker was admitted (again), left or was banned: what it held goes back."""
+        self.scheduler.worker_lost(worker_id)
+        self._held.pop(worker_id, None)
+        self._wire_ids.pop(worker_id, None)
+        with self._joined:
+            self._joined.notify_all()
+
+    # ------------------------------------------------------------ verdicts
 
     def _judge(self, verdict: Verdict) -> None:
-        """Ban the workers whose result differed (the reason they are told names no other worker)."""
-        job = verdict.job
-        reason = (
-            f"its result for a {job.kind} job on {job.env.encoding.to_dict()} seed {job.env.seed} "
-            "differs from other workers'"
-        )
+        """Ban the workers whose result differed, and revoke everything of theirs the algorithm has."""
+        reason = ban_reason(verdict)
         for liar in verdict.liars:
             if liar.worker_id in self.registry.banned:  # another of its cases decided after its ban
                 continue
@@ -611,117 +587,21 @@ class RolloutService:
             host = record.host if record is not None else "unknown"
             agreeing = ", ".join(verdict.agreeing) or "no two workers agreed"
             log.error("banned worker %s (host %s): %s (agreeing: %s)", liar.worker_id, host, reason, agreeing)
-            self._ban(liar.worker_id, host, reason)
-
-    def _ban(self, worker_id: str, host: str, reason: str) -> None:
-        self.new_bans.put(self.registry.ban(worker_id, host, reason))
-        self._worker_gone(worker_id)
-        self._refresh_sessions()
-        self.verifier.discard(worker_id)
-        self._revoke(worker_id)
-
-    def _revoke(self, worker_id: str) -> None:
-        """A worker is banned: whatever of its results the algorithm used, committed or not, is void."""
-        with self._vouch_lock:
-            self.revocations += not self._revoked
-            self._revoked.add(worker_id)
-            revoked = frozenset(self._revoked)
-        log.warning("worker %s is banned: the run goes back to before its first result", worker_id)
-        for submission in self._submissions:
-            if submission.ticket is not None:
-                self.scheduler.cancel(submission.ticket)
-            submission.revoked = revoked
-            submission.done.set()
-        self._submissions = []
+            self.new_bans.put(self.admission.ban(liar.worker_id, host, reason))
+            revoked = self.vouching.revoke(liar.worker_id)
+            log.warning("worker %s is banned: the run goes back to before its first result", liar.worker_id)
+            for submission in self._submissions:
+                if submission.ticket is not None:
+                    self.scheduler.cancel(submission.ticket)
+                submission.revoked = revoked
+                submission.done.set()
+            self._submissions = []
 
     # ------------------------------------------------------------ queries
 
     def _serve_info(self, query: zenoh.Query) -> None:
         """Answered in Zenoh's callback: the same message for everyone."""
         replies.send(query, self._info, self.tally)
-
-    def _on_intake(self, _: object) -> None:
-        """What the callbacks kept (``intake``): token changes, then work, then a batch of hellos."""
-        taken = self.intake.take(HELLO_BATCH)
-        for worker_id, change in taken.tokens.items():
-            self._on_token_change(worker_id, change)
-        for query, request in taken.work:
-            self._on_work(query, request)
-        for query, hello in taken.hellos:
-            self._on_hello(query, hello)
-        if taken.more:  # the rest after the events queued meanwhile: admission never starves dispatch
-            self._events.put(("intake", None))
-
-    # ------------------------------------------------------------ hello
-
-    def _on_hello(self, query: zenoh.Query, hello: Hello) -> None:
-        """Admit a hello whose token is live; hold one whose token was not seen yet (or refuse it)."""
-        refusal = self.registry.refusal(hello)
-        if refusal is not None:
-            self._refuse_hello(query, hello, refusal)
-        elif hello.worker_id in self.intake.tokens:
-            self._admit(query, hello)
-        else:
-            older = self._hellos.pop(hello.worker_id, None)
-            if older is not None:
-                older.query.drop()
-            if len(self._hellos) >= self.registry.max_workers:
-                self._refuse_hello(query, hello, Refusal("hellos_waiting", "too many hellos wait at once"))
-            else:
-                self._hellos[hello.worker_id] = _HeldHello(query, hello, self._clock() + HELLO_TOKEN_WAIT_S)
-
-    def _on_token_change(self, worker_id: str, change: TokenChange) -> None:
-        """A token went away (its worker, if admitted, is gone) or is live (its held hello is answered)."""
-        if change.deleted:
-            self._token_gone(worker_id)
-        if not change.live:
-            return
-        held = self._hellos.pop(worker_id, None)
-        if held is None:
-            return
-        refusal = self.registry.refusal(held.hello)  # the run may have changed meanwhile
-        if refusal is None:
-            self._admit(held.query, held.hello)
-        else:
-            self._refuse_hello(held.query, held.hello, refusal)
-
-    def _token_gone(self, worker_id: str) -> None:
-        held = self._hellos.pop(worker_id, None)
-        if held is not None:
-            held.query.drop()
-        if self.registry.remove(worker_id) is not None:
-            lost = self._worker_gone(worker_id)
-            self._refresh_sessions()
-            self.tally.count("workers_left", f"{worker_id}, {len(lost)} jobs re-queued", level=logging.INFO)
-
-    def _admit(self, query: zenoh.Query, hello: Hello) -> None:
-        record = self.registry.admit(hello)
-        self._worker_gone(record.worker_id)  # a renewed hello: its old jobs go back
-        self._refresh_sessions()
-        self.tally.count("workers_joined", f"{record.worker_id} on {record.host}", level=logging.INFO)
-        with self._joined:
-            self._joined.notify_all()
-        self._reply_hello(query, hello, HelloReply(True, "", self.epoch, final=False, session=record.session))
-
-    def _refuse_hello(self, query: zenoh.Query, hello: Hello, refusal: Refusal) -> None:
-        self.tally.count(f"hello_refused_{refusal.code}", f"{hello.worker_id}: {refusal.reason}")
-        self._reply_hello(query, hello, HelloReply(False, refusal.reason, self.epoch, final=refusal.final))
-
-    def _reply_hello(self, query: zenoh.Query, hello: Hello, reply: HelloReply) -> None:
-        replies.send_hello_reply(query, hello, reply, self.options.secret, self.tally)
-
-    def _expire_hellos(self, now: float) -> None:
-        """Refuse the hellos whose token did not come in time (held in arrival, so deadline, order)."""
-        while self._hellos:
-            held = next(iter(self._hellos.values()))
-            if held.deadline > now:
-                break
-            del self._hellos[held.hello.worker_id]
-            key = keys.worker_token_key(self.namespace, held.hello.worker_id)
-            reason = f"no liveliness token {key} was seen: declare it before saying hello"
-            self._refuse_hello(held.query, held.hello, Refusal("no_token", reason))
-
-    # ------------------------------------------------------------ work
 
     def _on_work(self, query: zenoh.Query, request: WorkRequest) -> None:
         """Sender (checked again: it may have left since), size against what it holds; only then its
@@ -794,19 +674,14 @@ class RolloutService:
         job_id, job = result.job_id, self.scheduler.job(result.job_id)
         check = self.scheduler.is_check(job_id)
         outcome = self.scheduler.complete(result, worker.worker_id)
-        if outcome in ("accepted", "check"):
-            self._seq += 1
-        if outcome == "accepted":
-            self.verifier.recorded(self._seq, job, result, worker.worker_id, worker.trusted)
-            if not worker.trusted:
-                with self._vouch_lock:
-                    self._contributors.add(worker.worker_id)
-        elif outcome == "check":
-            verdict = self.verifier.checked(job_id, self._seq, result, worker.worker_id, worker.trusted)
+        if outcome is Outcome.ACCEPTED:
+            self.vouching.accepted(job, result, worker)
+        elif outcome is Outcome.CHECK:
+            verdict = self.vouching.checked(job_id, result, worker)
             if verdict is not None:
                 self._judge(verdict)
         else:  # a duplicate or unknown result is normal after a re-issue or a withdrawn plan
-            level = logging.INFO if outcome in ("duplicate", "unknown") else logging.WARNING
+            level = logging.INFO if outcome in (Outcome.DUPLICATE, Outcome.UNKNOWN) else logging.WARNING
             self.tally.count(f"results_dropped_{outcome}", f"from {worker.worker_id}", level=level)
             if check and not self.scheduler.is_check(job_id):  # three invalid results retired it
                 self.verifier.check_lost(job_id)
@@ -819,18 +694,6 @@ class RolloutService:
                 self.verifier.check_lost(job_id)
         else:
             self.tally.count("failures_dropped_not_lease_holder", f"from {worker.worker_id}")
-
-    def _worker_gone(self, worker_id: str) -> list[int]:
-        """Re-queue what a worker held and forget its polls and wire ids."""
-        lost = self.scheduler.worker_lost(worker_id)
-        self._held.pop(worker_id, None)
-        self._wire_ids.pop(worker_id, None)
-        return lost
-
-    def _refresh_sessions(self) -> None:
-        """Publish the session keys to the callbacks (a new dict: no lock needed to read it)."""
-        sessions = {worker_id: record.session for worker_id, record in self.registry.workers.items()}
-        self.intake.sessions = sessions
 
     def _serve_params(self, query: zenoh.Query) -> None:
         """Answered in Zenoh's callback: a session-key check and a dictionary lookup, nothing more."""

@@ -21,12 +21,24 @@ import heapq
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 
 from protocol.messages import Job, JobResult
 
 MAX_FAILURES = 3
 TAIL_FACTOR = 2  # factoring: a request takes at most 1/(2 x workers) of the unassigned rollouts
 MIN_SHARE_ROLLOUTS = 64  # ... but never fewer than a full lockstep batch (rollout.LOCKSTEP_WIDTH)
+
+
+class Outcome(StrEnum):
+    """What became of a result (``Scheduler.complete``), counted as ``results_<value>``."""
+
+    ACCEPTED = "accepted"  # a ticket's job, from its lease holder (or the one whose lease ran out)
+    CHECK = "check"  # the same for a check: the caller hands it to verification
+    NOT_LEASE_HOLDER = "not_lease_holder"  # the job is live, leased to another worker or to none
+    DUPLICATE = "duplicate"  # the job was issued and is finished (or cancelled)
+    UNKNOWN = "unknown"  # no such job was issued
+    INVALID = "invalid"  # it does not fit the job: a failure of its lease holder
 
 
 @dataclass
@@ -211,35 +223,26 @@ class Scheduler:
         """A live job (pending or leased), or None."""
         return self._jobs.get(job_id)
 
-    def complete(self, result: JobResult, worker_id: str) -> str:
-        """Record a result; returns what happened to it (also counted in ``counters``).
-
-        ``accepted``: the result of a ticket's job, from the worker holding its lease
-        (or holding it until it ran out: the job goes back no more).  ``check``: the
-        same for a check (the caller hands it to verification).  ``not_lease_holder``:
-        the job is live, but leased to another worker or to none.  ``duplicate``: the
-        job was issued and is no longer live (it has its result, or it was cancelled).
-        ``unknown``: no such job was issued.  ``invalid``: the lease holder's result does
-        not fit the job, which counts as a failure of it.
-        """
+    def complete(self, result: JobResult, worker_id: str) -> Outcome:
+        """Record a result; returns what happened to it (also counted in ``counters``)."""
         job, lease = self._jobs.get(result.job_id), self._leases.get(result.job_id)
         holder = lease is not None and lease.worker_id == worker_id
         if job is None:
-            outcome = "duplicate" if 0 <= result.job_id < self._next_id else "unknown"
+            outcome = Outcome.DUPLICATE if 0 <= result.job_id < self._next_id else Outcome.UNKNOWN
         elif not holder and result.job_id not in self._expired_from.get(worker_id, ()):
-            outcome = "not_lease_holder"
+            outcome = Outcome.NOT_LEASE_HOLDER
         elif len(result.rewards) != job.rollouts:
-            outcome = "invalid"
+            outcome = Outcome.INVALID
             reason = f"{len(result.rewards)} rollouts in the result, {job.rollouts} in the job"
             if holder:
                 self.fail(result.job_id, worker_id, reason)
         else:
-            outcome = "check" if result.job_id in self._checks else "accepted"
+            outcome = Outcome.CHECK if result.job_id in self._checks else Outcome.ACCEPTED
             if lease is None:
                 self._unqueue(result.job_id)
             else:
                 self._drop_lease(result.job_id)
-            if outcome == "accepted":
+            if outcome is Outcome.ACCEPTED:
                 ticket = self._ticket_of[result.job_id]
                 ticket.results[result.job_id] = result
             self._forget(result.job_id)
