@@ -142,7 +142,7 @@ def active_pairs(config, iteration: int, count: int = PAIRS) -> RunState:
     for env_id in range(count):
         theta = initial_parameters(rng.integers(0, SEED_RANGE))
         pair = Pair(
-            env_id, encoding, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es_config())
+            env_id, encoding, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es)
         )
         pairs.append(replace(pair, parent_id=env_id - 1 if env_id else None))
         encoding = environments.mutate(encoding, rng, allowed, config.mutated_types)

@@ -18,13 +18,15 @@ import argparse
 import logging
 import os
 import sys
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 
 from coordinator import arguments
 from coordinator.algorithm.poet import Poet
 from coordinator.config import (
+    FIELD_NAMES,
     PRESETS,
+    SETTINGS,
     ConfigError,
     PoetConfig,
     build_config,
@@ -64,38 +66,6 @@ EXPERIMENT_ONLY = (
     "budget",
     "unsolved_target",
 )
-
-_HELP = {
-    "seed": "the run's random seed",
-    "population": "ES population per step (mirrored: half as many noise vectors)",
-    "max_steps": "episode step limit",
-    "capacity": "maximum number of active environments",
-    "max_children": "children made per reproduction",
-    "max_admitted": "children admitted per reproduction",
-    "repro_threshold": "score an agent needs for its environment to reproduce",
-    "mc_lower": "minimal criterion: lowest admissible score on a child",
-    "mc_upper": "minimal criterion: highest admissible score on a child",
-    "mutate_interval": "iterations between reproductions (N_mutate)",
-    "transfer_interval": "iterations between transfer rounds (N_transfer)",
-    "novelty_k": "nearest neighbours in the novelty score",
-    "obstacles": "obstacle types that may appear: any of roughness,stump,gap,stairs",
-    "mutated_types": "obstacle types a child mutates: 'some' (each with probability 1/2, the paper) "
-    "or 'all' (the authors' code)",
-    "transfer": "'on' (POET) or 'off' (the paper's POET without transfer: no transfer round, and a "
-    "child keeps its parent's agent)",
-    "learning_rate": "ES (Adam) initial learning rate",
-    "learning_rate_decay": "learning-rate decay per step",
-    "learning_rate_floor": "lowest learning rate",
-    "sigma": "ES initial noise standard deviation",
-    "sigma_decay": "noise decay per step",
-    "sigma_floor": "lowest noise standard deviation",
-    "l2_coeff": "L2 weight decay",
-    "noise_seed": "seed of the shared noise table",
-    "noise_size": "values in the shared noise table",
-    "pairs_per_job": "mirrored pairs per job sent to a worker",
-    "snapshot_interval": "iterations between parameter snapshots",
-}
-
 
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
@@ -186,9 +156,9 @@ def parser() -> argparse.ArgumentParser:
     )
     add_experiment_arguments(p)
     group = p.add_argument_group("POET and ES settings (defaults: the preset's)")
-    for f in fields(PoetConfig):
-        kind = {"int": int, "float": float}.get(str(f.type), str)
-        group.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=kind, help=_HELP[f.name])
+    for setting in SETTINGS:
+        kind = str if setting.kind is bool else setting.kind  # a switch is given as on or off
+        group.add_argument(setting.flag, dest=setting.name, type=kind, help=setting.help)
     return p
 
 
@@ -218,7 +188,7 @@ def _stored_run(path: Path) -> StoredRun | None:
 
 
 def _config(args: argparse.Namespace, stored: PoetConfig | None, predates: list[str]) -> PoetConfig:
-    flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
+    flags = {name: getattr(args, name) for name in FIELD_NAMES}
     toml = load_toml(args.config) if args.config else {}
     explicit = args.preset is not None or bool(toml) or any(v is not None for v in flags.values())
     if predates:

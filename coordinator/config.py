@@ -11,27 +11,27 @@ fields below, with ``-`` or ``_``) and command-line flags.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import tomllib
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 from coordinator.algorithm.environments import MUTATED_TYPES, parse_obstacles
-from coordinator.algorithm.es import ESConfig
+from coordinator.algorithm.es import ESConfig, ESSettingError
+from protocol.controller import PARAMETER_COUNT
+from protocol.encoding import DEFAULT_MAX_STEPS
+from protocol.errors import PoetError
 from protocol.messages import MAX_STEPS_LIMIT
 from protocol.noise_table import DEFAULT_SIZE, MAX_SIZE
 
-TRANSFER_MODES = ("on", "off")
 # The range of every whole-number setting: within what the arrays, the workers' jobs and
-# SQLite's integers hold.
+# SQLite's integers hold (the ES population's is ESConfig's own).
 MAX_COUNT = 2**31 - 1
 WHOLE_RANGES = {
     "seed": (0, 2**64 - 1),
     "noise_seed": (0, 2**64 - 1),  # the noise table's seeds
-    "population": (2, 2**20),  # perturbations per ES step (the paper's: 512)
     "max_steps": (1, MAX_STEPS_LIMIT),  # the most a worker accepts in a job
     "capacity": (1, MAX_COUNT),
     "max_children": (0, MAX_COUNT),
@@ -41,60 +41,88 @@ WHOLE_RANGES = {
     "novelty_k": (1, MAX_COUNT),
     "pairs_per_job": (1, MAX_COUNT),
     "snapshot_interval": (1, MAX_COUNT),
+    "noise_size": (2 * PARAMETER_COUNT, MAX_SIZE),  # one perturbation must fit, at any offset
 }
 
 
-class ConfigError(ValueError):
+class ConfigError(PoetError, ValueError):
     """A configuration value or file that is not valid; the message names it."""
+
+
+def _setting(default: Any, help: str) -> Any:
+    """A setting of the run: its flag is ``--name-with-dashes``, its help is kept with it."""
+    return field(default=default, metadata={"help": help})
 
 
 @dataclass(frozen=True)
 class PoetConfig:
-    """Everything that defines a run; two runs with equal configs compute the same."""
+    """Everything that defines a run; two runs with equal configs compute the same.
 
-    seed: int = 0
-    population: int = ESConfig.population
-    max_steps: int = 2000
-    capacity: int = 20
-    max_children: int = 512
-    max_admitted: int = 1
-    repro_threshold: float = 200.0
-    mc_lower: float = 50.0
-    mc_upper: float = 300.0
-    mutate_interval: int = 200
-    transfer_interval: int = 25
-    novelty_k: int = 5
+    ``es`` holds the ES settings (``ESConfig``, its defaults the paper's); the others are
+    POET's.  Every setting's flag, help and paper value come from here (``SETTINGS``).
+    """
+
+    seed: int = _setting(0, "the run's seed: same config and seed, same run")
+    max_steps: int = _setting(DEFAULT_MAX_STEPS, "episode step limit (the most a worker runs)")
+    capacity: int = _setting(20, "maximum number of active environments")
+    max_children: int = _setting(512, "children made per reproduction")
+    max_admitted: int = _setting(1, "children admitted per reproduction")
+    repro_threshold: float = _setting(200.0, "score an agent needs for its environment to reproduce")
+    mc_lower: float = _setting(50.0, "minimal criterion: lowest admissible score on a child")
+    mc_upper: float = _setting(300.0, "minimal criterion: highest admissible score on a child")
+    mutate_interval: int = _setting(200, "iterations between reproductions (N_mutate)")
+    transfer_interval: int = _setting(25, "iterations between transfer rounds (N_transfer)")
+    novelty_k: int = _setting(5, "nearest neighbours in the novelty score")
     # The paper's multi-obstacle experiments (§4.3, Table 2, Figure 5): no stairs.
-    obstacles: str = "roughness,stump,gap"
-    mutated_types: str = "some"
-    # "off": the paper's "POET without transfer" control (no transfer round; a child keeps its
-    # parent's agent).  Runs stored before this setting read as "on", which is how they ran.
-    transfer: str = "on"
-    # The ES settings' defaults are ESConfig's (the paper's), stated once there.
-    learning_rate: float = ESConfig.learning_rate
-    learning_rate_decay: float = ESConfig.learning_rate_decay
-    learning_rate_floor: float = ESConfig.learning_rate_floor
-    sigma: float = ESConfig.sigma
-    sigma_decay: float = ESConfig.sigma_decay
-    sigma_floor: float = ESConfig.sigma_floor
-    l2_coeff: float = ESConfig.l2_coeff
-    noise_seed: int = 0
-    noise_size: int = DEFAULT_SIZE
-    pairs_per_job: int = 4
-    snapshot_interval: int = 25
+    obstacles: str = _setting(
+        "roughness,stump,gap",
+        "obstacle types that may appear, any of roughness,stump,gap,stairs (the paper's multi-obstacle "
+        "experiments: gaps, roughness and stumps)",
+    )
+    mutated_types: str = _setting(
+        "some",
+        "obstacle types a child mutates: some (each allowed type with probability 1/2, at least one: the "
+        "paper) or all (every allowed type every time: the authors' code)",
+    )
+    # Runs stored before this setting read as on, which is how they ran.
+    transfer: bool = _setting(
+        True,
+        "on (POET) or off (the paper's POET without transfer: no transfer round, and a child keeps its "
+        "parent's agent)",
+    )
+    es: ESConfig = field(default_factory=ESConfig)
+    noise_seed: int = _setting(0, "seed of the shared noise table")
+    noise_size: int = _setting(DEFAULT_SIZE, "values in the shared noise table")
+    pairs_per_job: int = _setting(
+        4, "mirrored pairs per job sent to a worker (transport only: results do not depend on it)"
+    )
+    snapshot_interval: int = _setting(25, "iterations between parameter snapshots")
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            expected = int if f.type in ("int", int) else float if f.type in ("float", float) else str
-            if expected is float and isinstance(value, int) and not isinstance(value, bool):
-                object.__setattr__(self, f.name, float(value))
-                value = float(value)
-            if isinstance(value, bool) or not isinstance(value, expected):
-                raise ConfigError(f"{_flag(f.name)}: expected {expected.__name__}, got {value!r}")
-            if expected is float and not math.isfinite(value):
-                raise ConfigError(f"{_flag(f.name)}: must be finite, got {value!r}")
+        for setting in SETTINGS:
+            if not setting.es:
+                object.__setattr__(self, setting.name, setting.checked(getattr(self, setting.name)))
+        if not isinstance(self.es, ESConfig):
+            raise ConfigError(f"es: expected ESConfig, got {self.es!r}")
         self._check_ranges()
+
+    @classmethod
+    def of(cls, **values: Any) -> PoetConfig:
+        """A config from flat settings, by their flags' names (``population=8``); others as default."""
+        es = {name: values.pop(name) for name in ES_NAMES if name in values}
+        checked = {name: SETTING_BY_NAME[name].checked(value) for name, value in es.items()}
+        try:
+            return cls(**values, es=ESConfig(**checked))
+        except ESSettingError as error:
+            whole = isinstance(error.value, int) and not isinstance(error.value, bool)
+            shown = f"{error.value:,}" if whole else repr(error.value)
+            raise ConfigError(f"{_flag(error.name)}: must be {error.requirement}, got {shown}") from None
+        except TypeError as error:
+            raise ConfigError(f"configuration: {error}") from None
+
+    def values(self) -> dict[str, Any]:
+        """Every setting by name, flat (the ES settings among them): what TOML files and flags say."""
+        return {setting.name: setting.value_of(self) for setting in SETTINGS}
 
     def _check_ranges(self) -> None:
         for name, (low, high) in WHOLE_RANGES.items():
@@ -102,64 +130,92 @@ class PoetConfig:
                 raise ConfigError(
                     f"{_flag(name)}: must be in [{low:,}, {high:,}], got {getattr(self, name):,}"
                 )
-        for name in ("learning_rate", "sigma"):
-            if getattr(self, name) <= 0:
-                raise ConfigError(f"{_flag(name)}: must be > 0, got {getattr(self, name)!r}")
-        if self.population % 2:
-            raise ConfigError(f"--population: must be even (mirrored pairs), got {self.population}")
         if self.mc_lower > self.mc_upper:
             raise ConfigError(f"--mc-lower {self.mc_lower} is above --mc-upper {self.mc_upper}")
-        for name in ("learning_rate_decay", "sigma_decay"):
-            if not 0 < getattr(self, name) <= 1:
-                raise ConfigError(f"{_flag(name)}: must be in (0, 1], got {getattr(self, name)!r}")
-        if not 2 * 2804 <= self.noise_size <= MAX_SIZE:
-            raise ConfigError(f"--noise-size: must be in [{2 * 2804}, 2**31], got {self.noise_size}")
         if self.mutated_types not in MUTATED_TYPES:
             raise ConfigError(
                 f"--mutated-types: must be one of {', '.join(MUTATED_TYPES)}, got {self.mutated_types!r}"
-            )
-        if self.transfer not in TRANSFER_MODES:
-            raise ConfigError(
-                f"--transfer: must be one of {', '.join(TRANSFER_MODES)}, got {self.transfer!r}"
             )
         try:
             # Canonical order, so that "gap,stump" and "stump,gap" are the same run.
             object.__setattr__(self, "obstacles", str(parse_obstacles(self.obstacles)))
         except ValueError as error:
             raise ConfigError(f"--obstacles: {error}") from None
-        try:
-            self.es_config()
-        except ValueError as error:
-            raise ConfigError(f"ES settings: {error}") from None
-
-    def es_config(self) -> ESConfig:
-        """The ES settings of the run."""
-        return ESConfig(
-            population=self.population,
-            learning_rate=self.learning_rate,
-            learning_rate_decay=self.learning_rate_decay,
-            learning_rate_floor=self.learning_rate_floor,
-            sigma=self.sigma,
-            sigma_decay=self.sigma_decay,
-            sigma_floor=self.sigma_floor,
-            l2_coeff=self.l2_coeff,
-        )
 
     def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
+        """Stored with a run: flat, the switches as 'on'/'off', as a config file would say them."""
+        return json.dumps({s.name: s.text(s.value_of(self)) for s in SETTINGS}, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> PoetConfig:
         """A stored config; settings it predates (``settings_added_since``) take their defaults."""
-        return cls(**json.loads(text))
+        return cls.of(**json.loads(text))
 
     def differences(self, other: PoetConfig) -> list[str]:
-        """Human-readable fields that differ between two configs."""
-        return [
-            f"{_flag(f.name)}: {getattr(self, f.name)!r} -> {getattr(other, f.name)!r}"
-            for f in fields(self)
-            if getattr(self, f.name) != getattr(other, f.name)
-        ]
+        """Human-readable settings that differ between two configs."""
+        changed = [s for s in SETTINGS if s.value_of(self) != s.value_of(other)]
+        return [f"{s.flag}: {s.text(s.value_of(self))!r} -> {s.text(s.value_of(other))!r}" for s in changed]
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One setting of a run: a field of ``PoetConfig`` or of its ``ESConfig``, with its flag's help."""
+
+    name: str
+    kind: type
+    default: Any  # the paper's (PoetConfig's own default)
+    help: str
+    es: bool  # a field of ``ESConfig``
+
+    @property
+    def flag(self) -> str:
+        return _flag(self.name)
+
+    def value_of(self, config: PoetConfig) -> Any:
+        return getattr(config.es if self.es else config, self.name)
+
+    def text(self, value: Any) -> Any:
+        """How a value is written in a file or on the command line ('on'/'off' for a switch)."""
+        return ("on" if value else "off") if self.kind is bool else value
+
+    def checked(self, value: Any) -> Any:
+        """``value`` as this setting's type (a whole number for a float, 'on'/'off' for a switch);
+        ConfigError naming the flag otherwise."""
+        if self.kind is bool:
+            if isinstance(value, bool):
+                return value
+            if value in ("on", "off"):
+                return value == "on"
+            raise ConfigError(f"{self.flag}: must be one of on, off, got {value!r}")
+        if self.kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if isinstance(value, bool) or not isinstance(value, self.kind):
+            raise ConfigError(f"{self.flag}: expected {self.kind.__name__}, got {value!r}")
+        if self.kind is float and not math.isfinite(value):
+            raise ConfigError(f"{self.flag}: must be finite, got {value!r}")
+        return value
+
+
+def _settings() -> tuple[Setting, ...]:
+    """PoetConfig's settings in order, ESConfig's where its ``es`` field stands."""
+    types = {"int": int, "float": float, "str": str, "bool": bool}
+    found = []
+    for f in fields(PoetConfig):
+        if f.name == "es":
+            found += [
+                Setting(e.name, types[str(e.type)], e.default, e.metadata["help"], True)
+                for e in fields(ESConfig)
+                if "help" in e.metadata
+            ]
+        else:
+            found.append(Setting(f.name, types[str(f.type)], f.default, f.metadata["help"], False))
+    return tuple(found)
+
+
+SETTINGS = _settings()
+SETTING_BY_NAME = {setting.name: setting for setting in SETTINGS}
+ES_NAMES = tuple(setting.name for setting in SETTINGS if setting.es)
+FIELD_NAMES = tuple(SETTING_BY_NAME)
 
 
 # Settings added since runs were first stored, each with what a run stored before it did.
@@ -200,8 +256,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
 }
 
-FIELD_NAMES = tuple(f.name for f in fields(PoetConfig))
-
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
@@ -236,11 +290,8 @@ def build_config(
     if preset is not None and preset not in PRESETS:
         raise ConfigError(f"--preset: {preset!r} is not one of {', '.join(PRESETS)}")
     if preset is None and base is not None:
-        start = dataclasses.asdict(base)
+        start = base.values()
     else:
         start = PRESETS[preset or "default"]
     values = {**start, **toml, **{k: v for k, v in flags.items() if v is not None}}
-    try:
-        return PoetConfig(**values)
-    except TypeError as error:
-        raise ConfigError(f"configuration: {error}") from None
+    return PoetConfig.of(**values)

@@ -24,15 +24,15 @@ from coordinator.config import ConfigError, PoetConfig
 from coordinator.metrics import MetricsError
 from coordinator.metrics import check_options as check_metrics_options
 from coordinator.security import SecretSource, worker_command
-from coordinator.service import MIN_LEASE_S, Ban, RolloutService, ServiceError
-from coordinator.service.local_workers import FingerprintError, LocalWorkers, host_fingerprint
+from coordinator.service import MIN_LEASE_S, Ban, RolloutService
+from coordinator.service.local_workers import LocalWorkers, host_fingerprint
 from coordinator.service.router import router_config
-from coordinator.storage import StoreError, WriterLock, check_writable
+from coordinator.storage import WriterLock, check_writable
 from coordinator.storage.database import Database
-from protocol.credentials import SecretError
+from protocol.errors import PoetError
 from protocol.keys import check_namespace
-from protocol.noise_table import NoiseTable, NoiseTableError
-from protocol.transport import EndpointError, SessionOptions, TlsFiles, TransportError, check_endpoint
+from protocol.noise_table import NoiseTable
+from protocol.transport import SessionOptions, TlsFiles, check_endpoint
 
 log = logging.getLogger("poet.coordinator")
 
@@ -146,7 +146,7 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
             secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
             options = _session_options(args, secret)
             given = given_fingerprint(args, launch.fingerprint)
-        except (ConfigError, StoreError, EndpointError, SecretError, TransportError, ValueError) as error:
+        except (PoetError, MetricsError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 2
         try:
@@ -162,14 +162,14 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
                 bans=launch.bans,
                 fingerprint=given,
             ).start()
-        except (ServiceError, NoiseTableError, OSError) as error:
+        except (PoetError, OSError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 1
         try:
             settle_fingerprint(args, service)
             secret.keep()
             return launch.run(args, config, service, secret, lock)
-        except (SecretError, StoreError, OSError, MetricsError, FingerprintError) as error:
+        except (PoetError, OSError, MetricsError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 1
         finally:

@@ -15,6 +15,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from protocol.errors import PoetError
 from protocol.stable_random import StableRandom
 
 OBSERVATION_SIZE = 24
@@ -47,7 +48,7 @@ LAYERS = _layer_slices()
 PARAMETER_COUNT = LAYERS[-1].biases.stop
 
 
-class ParameterError(ValueError):
+class ParameterError(PoetError, ValueError):
     """Controller parameters of the wrong shape or with non-finite values."""
 
 

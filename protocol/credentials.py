@@ -23,6 +23,8 @@ import stat
 from hashlib import sha256
 from pathlib import Path
 
+from protocol.errors import PoetError
+
 WORKER_USER = "poet-worker"
 COORDINATOR_USER = "poet-coordinator"
 SECRET_ENV_VAR = "POET_SECRET"
@@ -35,7 +37,7 @@ MAX_SECRET_CHARS = 256
 _SECRET_TEXT = re.compile(r"^[A-Za-z0-9_+/=.\-]+$")
 
 
-class SecretError(ValueError):
+class SecretError(PoetError, ValueError):
     """A secret that is missing, unreadable or malformed; the text names the source."""
 
 

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from protocol.errors import PoetError
+
 Interval = tuple[float, float]
 
 INTERVAL_GENES = ("stump_height", "gap_width", "step_height")
@@ -42,6 +44,8 @@ MAXIMA: dict[str, float] = {
     "step_number": 9,
 }
 DEFAULT_STEP_NUMBER = INITIAL_VALUES["step_number"]
+# An episode's step limit, as BipedalWalkerHardcore's (and the paper's): what a run uses by default.
+DEFAULT_MAX_STEPS = 2000
 # The paper's success: an environment is solved when its agent reaches the far end
 # with a score of at least this.
 SOLVED_SCORE = 230.0
@@ -78,7 +82,7 @@ GENE_VECTOR_MAXIMA = np.array(
 )
 
 
-class EncodingError(ValueError):
+class EncodingError(PoetError, ValueError):
     """An environment encoding that is malformed; the message names the field."""
 
 

@@ -7,17 +7,23 @@ from __future__ import annotations
 
 import re
 
+from protocol.errors import PoetError
+
 DEFAULT_NAMESPACE = "poet/default"
 _SEGMENT = re.compile(r"^[A-Za-z0-9_.\-]+$")
+
+
+class NamespaceError(PoetError, ValueError):
+    """A namespace that is not '/'-separated segments of letters, digits, '_', '-' and '.'."""
 
 
 def check_namespace(namespace: str) -> str:
     """A namespace: '/'-separated segments of letters, digits, '_', '-' and '.'."""
     if not isinstance(namespace, str) or not namespace:
-        raise ValueError(f"namespace: expected a non-empty string, got {namespace!r}")
+        raise NamespaceError(f"namespace: expected a non-empty string, got {namespace!r}")
     bad = [segment for segment in namespace.split("/") if not _SEGMENT.match(segment)]
     if bad:
-        raise ValueError(
+        raise NamespaceError(
             f"namespace {namespace!r}: segment {bad[0]!r} may only hold letters, digits, '_', '-' and '.'"
         )
     return namespace

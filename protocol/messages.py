@@ -40,6 +40,7 @@ import numpy as np
 
 from protocol.controller import PARAMETER_COUNT, ParameterError, check_parameters
 from protocol.encoding import EncodingError, EnvEncoding
+from protocol.errors import PoetError
 from protocol.noise_table import MAX_SIZE as NOISE_MAX_SIZE
 
 PROTOCOL_VERSION = 3  # 3: a refusal is an error reply of ERROR_ENCODING (Zenoh's timeout is none)
@@ -58,7 +59,7 @@ KINDS = ("mirrored", "eval")
 _PARAMS_BYTES = PARAMETER_COUNT * 8
 
 
-class ProtocolError(ValueError):
+class ProtocolError(PoetError, ValueError):
     """A message that is not valid; the text names the bad field."""
 
 

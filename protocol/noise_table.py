@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from protocol.controller import PARAMETER_COUNT
+from protocol.errors import PoetError
 from protocol.stable_random import StableRandom
 
 CHUNK = 2**20
@@ -60,11 +61,11 @@ _DTYPE = np.dtype("<f4")
 _MAX_SEED = 2**64 - 1
 
 
-class NoiseTableError(ValueError):
+class NoiseTableError(PoetError, ValueError):
     """A noise table that is invalid or is not the one expected."""
 
 
-class OffsetError(ValueError):
+class OffsetError(PoetError, ValueError):
     """A perturbation offset that is not an integer or falls outside the table."""
 
 

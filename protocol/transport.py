@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from protocol.credentials import COORDINATOR_USER, WORKER_USER
+from protocol.errors import PoetError
 
 LINK_LEASE_MS = 3000
 # Short: open() blocks in native code, deaf to SIGTERM, for up to this long.
@@ -31,11 +32,11 @@ _ENDPOINT = re.compile(r"^(tcp|udp|quic|tls)/(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.\-]
 _UNIX_ENDPOINT = re.compile(r"^unixsock-stream/(/[A-Za-z0-9_.\-/]+)$")
 
 
-class EndpointError(ValueError):
+class EndpointError(PoetError, ValueError):
     """A Zenoh endpoint that is not of the form ``tcp/host:port``."""
 
 
-class TransportError(ValueError):
+class TransportError(PoetError, ValueError):
     """Session settings that cannot work (missing TLS files, a conflicting Zenoh file)."""
 
 

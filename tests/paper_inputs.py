@@ -66,7 +66,7 @@ def _control_run(kind: str, index: int, row: ControlRunRow) -> ControlRun:
         index=index,
         seed=100 + index,
         theta=initial_parameters(index),
-        optimizer=fresh_state(PoetConfig().es_config()),
+        optimizer=fresh_state(PoetConfig().es),
         rng_state=StableRandom(index).get_state(),
         path=path,
         es_steps=1000,

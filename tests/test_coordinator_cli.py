@@ -14,7 +14,8 @@ import pytest
 from peers import Peer
 
 from benchmarks.loopback import free_endpoint
-from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
+from coordinator import cli as coordinator_cli
+from coordinator.config import SETTINGS, ConfigError, PoetConfig, build_config, load_toml
 from coordinator.security import SecretSource, worker_command
 from coordinator.status import format_status, status
 from coordinator.storage import RunStore
@@ -38,10 +39,10 @@ def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
 def test_paper_preset_is_the_paper() -> None:
     paper = build_config("paper", {}, {})
     assert paper == PoetConfig()
-    assert (paper.population, paper.capacity, paper.max_children, paper.max_admitted) == (512, 20, 512, 1)
+    assert (paper.es.population, paper.capacity, paper.max_children, paper.max_admitted) == (512, 20, 512, 1)
     assert (paper.repro_threshold, paper.mc_lower, paper.mc_upper) == (200, 50, 300)
     assert (paper.mutate_interval, paper.transfer_interval, paper.novelty_k) == (200, 25, 5)
-    assert (paper.learning_rate, paper.sigma, paper.l2_coeff) == (0.01, 0.1, 0.01)
+    assert (paper.es.learning_rate, paper.es.sigma, paper.es.l2_coeff) == (0.01, 0.1, 0.01)
     # The paper's multi-obstacle experiments: gaps, roughness and stumps, no stairs.
     assert (paper.obstacles, paper.mutated_types) == ("roughness,stump,gap", "some")
 
@@ -56,7 +57,7 @@ def test_flags_override_toml_override_preset(tmp_path: Path) -> None:
     toml = tmp_path / "run.toml"
     toml.write_text('preset = "paper"\npopulation = 64\nmc-lower = 25\n')
     config = build_config(None, load_toml(toml), {"population": 32, "capacity": None})
-    assert (config.population, config.mc_lower, config.capacity) == (32, 25.0, 20)
+    assert (config.es.population, config.mc_lower, config.capacity) == (32, 25.0, 20)
 
 
 @pytest.mark.parametrize(
@@ -147,15 +148,15 @@ def test_bad_arguments_exit_2_without_a_database(tmp_path: Path, args: list[str]
 def test_resumed_settings_layer_on_the_stored_config_not_on_a_preset() -> None:
     stored = build_config("paper", {}, {})
     resumed = build_config(None, {}, {"transfer_interval": 10}, base=stored)
-    assert resumed.population == 512 and resumed.transfer_interval == 10
-    assert build_config("default", {}, {}, base=stored).population == 96
+    assert resumed.es.population == 512 and resumed.transfer_interval == 10
+    assert build_config("default", {}, {}, base=stored).es.population == 96
 
 
 def test_obstacle_order_is_canonical_and_es_settings_are_checked_up_front() -> None:
     assert build_config("default", {}, {"obstacles": "gap, stump"}).obstacles == "stump,gap"
     with pytest.raises(ConfigError, match="--obstacles"):
         build_config("default", {}, {"obstacles": "stump,,gap"})
-    with pytest.raises(ConfigError, match="ES settings"):
+    with pytest.raises(ConfigError, match="--sigma-floor: must be a finite number > 0, got 0.0"):
         build_config("default", {}, {"sigma_floor": 0.0})
     with pytest.raises(ConfigError, match="--noise-size"):
         build_config("default", {}, {"noise_size": 2**33})
@@ -164,7 +165,7 @@ def test_obstacle_order_is_canonical_and_es_settings_are_checked_up_front() -> N
 def test_preset_in_toml_and_on_the_command_line(tmp_path: Path) -> None:
     toml = tmp_path / "run.toml"
     toml.write_text('preset = "default"\n')
-    assert build_config("paper", load_toml(toml), {}).population == 512
+    assert build_config("paper", load_toml(toml), {}).es.population == 512
 
 
 @pytest.mark.parametrize(
@@ -271,7 +272,7 @@ def test_a_run_stored_before_transfer_existed_resumes_as_on_unchanged(tmp_path: 
     old_json = json.dumps(stored)
     store.db["meta"].upsert({"key": "config", "value": old_json}, pk="key")
     store.close()
-    assert PoetConfig.from_json(old_json).transfer == "on"
+    assert PoetConfig.from_json(old_json).transfer is True
     resumed = _run(*common, cwd=tmp_path)
     assert resumed.returncode == 0 and "Traceback" not in resumed.stderr, resumed.stderr
     store = RunStore.open(tmp_path / "run.sqlite", readonly=True)
@@ -282,7 +283,7 @@ def test_a_run_stored_before_transfer_existed_resumes_as_on_unchanged(tmp_path: 
 
 
 def test_transfer_takes_on_or_off() -> None:
-    assert build_config(None, {}, {"transfer": "off"}).transfer == "off"
+    assert build_config(None, {}, {"transfer": "off"}).transfer is False
     with pytest.raises(ConfigError, match="--transfer: must be one of on, off, got 'sometimes'"):
         build_config(None, {}, {"transfer": "sometimes"})
 
@@ -332,3 +333,19 @@ def test_a_malformed_fingerprint_is_refused(tmp_path: Path, value: str) -> None:
     done = _run("--db", "run.sqlite", "--fingerprint", value, cwd=tmp_path)
     assert done.returncode == 2 and "--fingerprint" in done.stderr and "32 lowercase hex" in done.stderr
     assert not (tmp_path / "run.sqlite").exists()
+
+
+def test_every_setting_is_a_flag_with_its_help_and_readme_shows_them_all() -> None:
+    """One home for a setting's help (coordinator/config.py): the parser's flags and README's table
+    are made from it (a README edited by hand, or a setting added, fails here)."""
+    actions = {action.dest: action for action in coordinator_cli.parser()._actions}
+    for setting in SETTINGS:
+        assert (
+            actions[setting.name].help == setting.help
+            and setting.flag in actions[setting.name].option_strings
+        )
+    root = Path(__file__).resolve().parent.parent
+    check = subprocess.run(
+        [sys.executable, str(root / "tools" / "readme_tables.py"), "--check"], capture_output=True, text=True
+    )
+    assert check.returncode == 0, check.stderr

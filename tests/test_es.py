@@ -435,8 +435,9 @@ def test_config_defaults_are_the_papers() -> None:
 @pytest.mark.parametrize(
     ("changes", "message"),
     [
-        ({"population": 511}, "even integer"),
-        ({"population": 0}, "even integer"),
+        ({"population": 511}, r"population must be even \(mirrored pairs\), got 511"),
+        ({"population": 0}, r"population must be in \[2, 1,048,576\], got 0"),
+        ({"population": 2**21}, r"population must be in \[2, 1,048,576\]"),
         ({"learning_rate": -0.01}, "learning_rate must be a finite number > 0"),
         ({"sigma_decay": 1.5}, r"sigma_decay must be a finite number in \(0, 1\]"),
         ({"beta2": 1.0}, r"beta2 must be a finite number in \[0, 1\)"),

@@ -264,7 +264,7 @@ def _staged_run(path: Path) -> RunStore:
     round: env 2 got env 1's agent from before it).  Rejected attempts are decoys.  Env 2 is
     solved at 6 and 7 (240 and 250, with the end), scores 229 at 5 with the end (not solved).
     """
-    store = RunStore.create(path, PoetConfig(population=8))
+    store = RunStore.create(path, PoetConfig.of(population=8))
     envs = [(0, None, 0), (1, 0, 2), (2, 1, 4), (3, 2, 6)]
     store.db["environments"].insert_all(
         {
@@ -422,7 +422,7 @@ def run_experiment(
     runs: int = 2,
     target: EnvSpec = ROUGH_GAPS,
 ) -> tuple[ControlExperiment, dict[str, list[tuple]]]:
-    config = PoetConfig(population=8, max_steps=50, noise_size=2**18)
+    config = PoetConfig.of(population=8, max_steps=50, noise_size=2**18)
     definition = Definition(kind, target, None, None, None, 4 if kind == "es-alone" else 50, runs, config)
     rule = rule_for(definition)
     store = ExperimentStore.create(path, definition, new_runs(definition, rule), WriterLock.acquire(path))

@@ -20,7 +20,7 @@ from coordinator.storage import RunStore
 from coordinator.storage import history as history_module
 from protocol.encoding import EnvEncoding
 
-CONFIG = PoetConfig(population=8, noise_size=2**18)
+CONFIG = PoetConfig.of(population=8, noise_size=2**18)
 ITERATIONS = 6
 
 

@@ -31,7 +31,7 @@ from coordinator.algorithm.state import IterationLog, IterationRecord, Score
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore
 
-CONFIG = PoetConfig(population=8, noise_size=2**18)
+CONFIG = PoetConfig.of(population=8, noise_size=2**18)
 SQLITE_INTEGER_MAX = 2**63 - 1
 TOO_BIG = str(SQLITE_INTEGER_MAX + 1)
 

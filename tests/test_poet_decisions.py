@@ -200,7 +200,7 @@ def iterate(
     table: NoiseTable, stage: Stage, pairs: list[Pair], iteration: int, **settings: object
 ) -> Outcome:
     """Run iteration ``iteration`` of the real loop on the staged pairs."""
-    config = PoetConfig(**{**BASE_SETTINGS, **settings})
+    config = PoetConfig.of(**{**BASE_SETTINGS, **settings})
     next_env_id = max(p.env_id for p in pairs) + 1
     state = RunState(iteration, StableRandom(config.seed).get_state(), next_env_id, pairs)
     store = StagedStore(state)
@@ -664,7 +664,7 @@ def test_staged_rewards_tell_agents_apart() -> None:
 
 def test_the_initial_state_is_one_flat_pair_drawn_from_the_seed() -> None:
     # Seed 2: both draws differ from draws over [1, 2**31), so the range's low end is checked too.
-    config = PoetConfig(**{**BASE_SETTINGS, "seed": 2})
+    config = PoetConfig.of(**{**BASE_SETTINGS, "seed": 2})
     state = initial_state(config)
     rng = StableRandom(config.seed)
     theta_seed, env_seed = rng.integers(0, 2**31), rng.integers(0, 2**31)
@@ -704,7 +704,7 @@ def test_an_iteration_reports_its_scores_solved_flags_counts_and_next_state(tabl
         {("a", "flat", OWN): SOLVED_SCORE, ("b", "stump", OWN): SOLVED_SCORE + 50.0},
     )
     pairs = [pair(0, FLAT, "a"), pair(1, STUMP, "b"), pair(2, GAP, "c", archived=1)]
-    config = PoetConfig(**BASE_SETTINGS)
+    config = PoetConfig.of(**BASE_SETTINGS)
     store = StagedStore(RunState(3, StableRandom(config.seed).get_state(), 3, pairs))
     service = ReachingService(stage, reaching={"a"})
     summaries: list[IterationSummary] = []
@@ -740,7 +740,7 @@ class CopyingStore(StagedStore):
 
 def test_revoked_results_rewind_to_the_last_commit_and_are_recomputed(table: NoiseTable) -> None:
     stage = Stage({FLAT: "flat"}, {("a", "flat", OWN): 100.0})
-    config = PoetConfig(**BASE_SETTINGS)
+    config = PoetConfig.of(**BASE_SETTINGS)
     store = CopyingStore(RunState(3, StableRandom(config.seed).get_state(), 1, [pair(0, FLAT, "a")]))
     service = RevokingOnceService(stage.rewards)
     poet = Poet(config, store, service, table)  # type: ignore[arg-type]

@@ -170,7 +170,7 @@ def test_a_run_without_transfer_never_records_one(transfer_off_run: Path) -> Non
     parent's test score), but no transfer of any kind is ever attempted."""
     store = RunStore.open(transfer_off_run, readonly=True)
     try:
-        assert store.config.transfer == "off"
+        assert store.config.transfer is False
         assert list(store.db.query("SELECT * FROM transfers")) == []
         admitted = list(store.db.query("SELECT * FROM children WHERE fate = 'admitted'"))
         assert admitted, "no child admitted: the run does not show the rule"

@@ -25,7 +25,7 @@ from coordinator.storage import store as store_module
 from coordinator.storage.files import FULL_RETRY_S
 from coordinator.storage.integrity import CHECKSUMMED
 
-CONFIG = PoetConfig(population=8, noise_size=2**18)
+CONFIG = PoetConfig.of(population=8, noise_size=2**18)
 
 
 def _record(state, iteration: int) -> IterationRecord:

@@ -19,7 +19,7 @@ from coordinator.status import coordinator_state
 from coordinator.storage import RunStore, StoreError
 from protocol.encoding import EnvEncoding
 
-CONFIG = PoetConfig(population=8, noise_size=2**18)
+CONFIG = PoetConfig.of(population=8, noise_size=2**18)
 
 
 def _record(store_state, iteration: int, score: float = 1.0) -> IterationRecord:

@@ -46,6 +46,7 @@ import zenoh
 
 from protocol import keys
 from protocol.credentials import reply_proof, same_text
+from protocol.errors import PoetError
 from protocol.messages import (
     ERROR_ENCODING,
     NONCE_HEX,
@@ -100,11 +101,11 @@ class StopRequested(BaseException):
     """SIGTERM; a BaseException so that no ``except Exception`` swallows it."""
 
 
-class Refused(Exception):
+class Refused(PoetError):
     """The coordinator refused this worker at hello; the text says what differs."""
 
 
-class Transient(Exception):
+class Transient(PoetError):
     """A problem that may go away: retried after a pause."""
 
 

@@ -31,8 +31,7 @@ from gymnasium.envs.box2d import bipedal_walker
 from analysis.evaluation.suites import SuiteTest, suite
 from analysis.report.summary import genes_text
 from analysis.run import Agent, write_atomically
-from protocol.encoding import SOLVED_SCORE
-from worker.environment.env import DEFAULT_MAX_STEPS
+from protocol.encoding import DEFAULT_MAX_STEPS, SOLVED_SCORE
 from worker.rollouts.policy import BatchedPolicy
 from worker.rollouts.rollout import rollout_rows
 

@@ -28,21 +28,30 @@ import math
 import struct
 import zlib
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import NamedTuple
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
 
 import numpy as np
 
 from protocol.controller import PARAMETER_COUNT, check_parameters
+from protocol.errors import PoetError
 from protocol.noise_table import NoiseTable, check_offsets
 
 
-class ReturnsError(ValueError):
+class ReturnsError(PoetError, ValueError):
     """Rollout returns of the wrong shape or type, or with non-finite values."""
 
 
-class OptimizerStateError(ValueError):
+class OptimizerStateError(PoetError, ValueError):
     """An optimizer state that is invalid, or bytes that do not decode to one."""
+
+
+class ESSettingError(PoetError, ValueError):
+    """An ES setting out of its range: ``name`` says which, ``requirement`` what it must be."""
+
+    def __init__(self, name: str, requirement: str, value: object) -> None:
+        super().__init__(f"ES setting {name} must be {requirement}, got {value!r}")
+        self.name, self.requirement, self.value = name, requirement, value
 
 
 def _is_integer(value: object) -> bool:
@@ -53,6 +62,7 @@ def _is_number(value: object) -> bool:
     return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
 
 
+MAX_POPULATION = 2**20  # perturbations a step's arrays and jobs are sized for
 _POSITIVE = ("> 0", lambda x: x > 0)
 _DECAY = ("in (0, 1]", lambda x: 0 < x <= 1)
 _BETA = ("in [0, 1)", lambda x: 0 <= x < 1)
@@ -70,31 +80,36 @@ _SETTING_RULES: dict[str, tuple[str, Callable[[float], bool]]] = {
 }
 
 
+def _setting(default: float, help: str) -> Any:
+    """A setting a user may change (a flag of ``poet-coordinator``): its help is kept with it."""
+    return field(default=default, metadata={"help": help})
+
+
 @dataclass(frozen=True)
 class ESConfig:
     """ES and Adam hyper-parameters; the defaults are the paper's (§4.1) and the reference's."""
 
-    population: int = 512
-    learning_rate: float = 0.01
-    learning_rate_decay: float = 0.9999
-    learning_rate_floor: float = 0.001
-    sigma: float = 0.1
-    sigma_decay: float = 0.999
-    sigma_floor: float = 0.01
-    l2_coeff: float = 0.01
+    population: int = _setting(512, "ES population per step (mirrored: half as many noise vectors; even)")
+    learning_rate: float = _setting(0.01, "ES (Adam) initial learning rate")
+    learning_rate_decay: float = _setting(0.9999, "learning-rate decay per step")
+    learning_rate_floor: float = _setting(0.001, "lowest learning rate")
+    sigma: float = _setting(0.1, "ES initial noise standard deviation")
+    sigma_decay: float = _setting(0.999, "noise decay per step")
+    sigma_floor: float = _setting(0.01, "lowest noise standard deviation")
+    l2_coeff: float = _setting(0.01, "L2 weight decay")
     beta1: float = 0.9
     beta2: float = 0.999
     epsilon: float = 1e-8
 
     def __post_init__(self) -> None:
-        if not _is_integer(self.population) or self.population < 2 or self.population % 2:
-            raise ValueError(
-                f"ES population must be an even integer >= 2 (mirrored pairs), got {self.population!r}"
-            )
+        if not _is_integer(self.population) or self.population % 2:
+            raise ESSettingError("population", "even (mirrored pairs)", self.population)
+        if not 2 <= self.population <= MAX_POPULATION:
+            raise ESSettingError("population", f"in [2, {MAX_POPULATION:,}]", self.population)
         for name, (description, holds) in _SETTING_RULES.items():
             value = getattr(self, name)
             if not (_is_number(value) and holds(value)):
-                raise ValueError(f"ES setting {name} must be a finite number {description}, got {value!r}")
+                raise ESSettingError(name, f"a finite number {description}", value)
 
     @property
     def pairs(self) -> int:

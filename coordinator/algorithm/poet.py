@@ -75,7 +75,7 @@ def initial_state(config: PoetConfig) -> RunState:
     """A single flat environment with a randomly initialized agent (the main loop's start)."""
     rng = StableRandom(config.seed)
     theta = initial_parameters(rng.integers(0, SEED_RANGE))
-    pair = Pair(0, FLAT, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es_config()))
+    pair = Pair(0, FLAT, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es))
     return RunState(0, rng.get_state(), 1, [pair])
 
 
@@ -167,7 +167,7 @@ class Poet:
     ) -> None:
         self.config = config
         self.phases = NO_PHASES if phases is None else phases  # timing hooks (coordinator.algorithm.phases)
-        self.es = config.es_config()
+        self.es = config.es
         self.store = store
         self.service = service
         self.table = table
@@ -216,7 +216,7 @@ class Poet:
             self._mutate_envs(t, record)
         active = self.state.active
         self._es_steps(t, active, record)
-        if self.config.transfer == "on" and len(active) > 1 and t % self.config.transfer_interval == 0:
+        if self.config.transfer and len(active) > 1 and t % self.config.transfer_interval == 0:
             self._transfers(t, active, record)
         # Copies: the pairs go on changing while the record waits for its commit.
         changed = self._changed(record.changed_pairs, active)
@@ -447,7 +447,7 @@ class Poet:
     ) -> list[tuple[int, str]]:
         """In novelty order, the transfer test (EVALUATE_CANDIDATES) until enough are admitted.
 
-        With ``transfer`` "off" there is no test: a child's score is its parent agent's, which
+        Without ``transfer`` there is no test: a child's score is its parent agent's, which
         the screen found within the MC, so the most novel ``max_admitted`` are admitted."""
         lower, upper = self.config.mc_lower, self.config.mc_upper
         scores: list[float] = []
@@ -455,7 +455,7 @@ class Poet:
             i := environments.next_to_transfer(ranked, scores, self.config.max_admitted, lower, upper)
         ) is not None:
             child = children[i]
-            if self.config.transfer == "off":
+            if not self.config.transfer:
                 child.best = self._parent_candidate(child, active)
                 scores.append(child.best.score)
                 continue

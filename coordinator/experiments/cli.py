@@ -18,9 +18,9 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-from dataclasses import fields, replace
+from dataclasses import replace
 
-from coordinator.config import MAX_COUNT, ConfigError, PoetConfig, build_config, load_toml
+from coordinator.config import FIELD_NAMES, MAX_COUNT, ConfigError, PoetConfig, build_config, load_toml
 from coordinator.experiments import direct_path, es_alone
 from coordinator.experiments.lineage import LineageBudget
 from coordinator.experiments.progress import RoundLines
@@ -96,7 +96,7 @@ def rule_for(definition: Definition) -> Rule:
     if definition.kind == es_alone.KIND:
         return es_alone.EsAlone(definition.target)
     config = definition.config
-    return direct_path.DirectPath(definition.target, config.repro_threshold, config.es_config())
+    return direct_path.DirectPath(definition.target, config.repro_threshold, config.es)
 
 
 class ExperimentLaunch:
@@ -125,7 +125,7 @@ class ExperimentLaunch:
     def _requested(self, args: argparse.Namespace) -> Definition:
         """The experiment the command asks for (what it does not say: as stored, else the defaults)."""
         stored = self.stored
-        flags = {f.name: getattr(args, f.name) for f in fields(PoetConfig)}
+        flags = {name: getattr(args, name) for name in FIELD_NAMES}
         toml = load_toml(args.config) if args.config else {}
         budget = args.es_steps if args.experiment == es_alone.KIND else args.budget
         if args.target is None and args.target_encoding is None:

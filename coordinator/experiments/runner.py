@@ -61,7 +61,7 @@ def new_runs(definition: Definition, rule: Rule) -> list[ControlRun]:
         rng = StableRandom(seed)
         theta = initial_parameters(rng.integers(0, SEED_RANGE))
         first = rule.first_env(rng)
-        es = definition.config.es_config()
+        es = definition.config.es
         run = ControlRun(
             index=index,
             seed=seed,
@@ -100,7 +100,7 @@ class ControlExperiment:
     ) -> None:
         self.definition = definition
         self.config = definition.config
-        self.es = self.config.es_config()
+        self.es = self.config.es
         self.rule = rule
         self.store = store
         self.service = service

@@ -40,9 +40,9 @@ class Admission:
         tally: Tally,
         namespace: str,
         secret: str | None,
-        on_change: Callable[[str], None],
+        on_change: Callable[[str], int],
     ) -> None:
-        """``on_change(worker_id)``: a worker was admitted (again) or left: its jobs go back."""
+        """``on_change(worker_id)``: a worker was admitted (again) or left: its jobs go back (how many)."""
         self.registry, self.intake, self.tally = registry, intake, tally
         self.namespace, self.secret = namespace, secret
         self.on_change = on_change
@@ -119,9 +119,9 @@ class Admission:
         if held is not None:
             held.query.drop()
         if self.registry.remove(worker_id) is not None:
-            self.on_change(worker_id)
+            lost = self.on_change(worker_id)
             self.publish()
-            self.tally.count("workers_left", worker_id, level=logging.INFO)
+            self.tally.count("workers_left", f"{worker_id}, {lost} jobs re-queued", level=logging.INFO)
 
     def _refuse(self, query: zenoh.Query, hello: Hello, refusal: Refusal) -> None:
         self.tally.count(f"hello_refused_{refusal.code}", f"{hello.worker_id}: {refusal.reason}")

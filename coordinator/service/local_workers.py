@@ -21,6 +21,7 @@ import threading
 from collections.abc import Sequence
 
 from protocol.credentials import LOCAL_KEY_ENV_VAR, SECRET_ENV_VAR, SECRET_FILE_ENV_VAR
+from protocol.errors import PoetError
 from protocol.processes import die_with_parent
 
 log = logging.getLogger("poet.local_workers")
@@ -29,7 +30,7 @@ STOP_TIMEOUT_S = 5.0
 FINGERPRINT_TIMEOUT_S = 120.0
 
 
-class FingerprintError(RuntimeError):
+class FingerprintError(PoetError, RuntimeError):
     """This machine's rollout fingerprint could not be computed (the worker program failed)."""
 
 

@@ -68,6 +68,7 @@ from coordinator.service.workers import (
 )
 from protocol import keys
 from protocol.credentials import same_text
+from protocol.errors import PoetError
 from protocol.messages import (
     MAX_MESSAGE_BYTES,
     Job,
@@ -100,7 +101,7 @@ HELLO_BATCH = 32  # hellos the dispatcher admits between its other events
 WAIT_CALLBACK_S = 5.0  # how often a caller blocked in run() has ``while_waiting`` called
 
 
-class ServiceError(RuntimeError):
+class ServiceError(PoetError, RuntimeError):
     """The service cannot start (for example, its listen endpoint is taken or malformed)."""
 
 
@@ -567,13 +568,14 @@ class RolloutService:
         if taken.more:  # the rest after the events queued meanwhile: admission never starves dispatch
             self._events.put(_IntakeReady())
 
-    def _worker_changed(self, worker_id: str) -> None:
-        """A worker was admitted (again), left or was banned: what it held goes back."""
-        self.scheduler.worker_lost(worker_id)
+    def _worker_changed(self, worker_id: str) -> int:
+        """A worker was admitted (again), left or was banned: what it held goes back (how many jobs)."""
+        lost = self.scheduler.worker_lost(worker_id)
         self._held.pop(worker_id, None)
         self._wire_ids.pop(worker_id, None)
         with self._joined:
             self._joined.notify_all()
+        return len(lost)
 
     # ------------------------------------------------------------ verdicts
 

@@ -13,12 +13,13 @@ from typing import Protocol
 
 import numpy as np
 
+from protocol.errors import PoetError
 from protocol.messages import Job, JobResult
 
 _REVOKED = "a banned worker's results were in use"
 
 
-class ResultsRevoked(RuntimeError):
+class ResultsRevoked(PoetError, RuntimeError):
     """Workers were banned (``workers``): none of their results may stay in the run.
 
     The caller must drop what it computed since its last commit, and every commit that

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from protocol.errors import PoetError
 
-class StoreError(RuntimeError):
+
+class StoreError(PoetError, RuntimeError):
     """A database that cannot be used for this run; the message says why."""
 
 

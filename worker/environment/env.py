@@ -16,13 +16,11 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from protocol.encoding import EnvEncoding
+from protocol.encoding import DEFAULT_MAX_STEPS, EnvEncoding
 from worker.environment.episode import Episode
 from worker.physics.course import Course, TerrainShape, build_course
 from worker.physics.lidar import CourseWindows, Lidar
 from worker.physics.walker_world import FPS
-
-DEFAULT_MAX_STEPS = 2000
 
 _OBS_HIGH = np.array(
     [math.pi, 5.0, 5.0, 5.0, math.pi, 5.0, math.pi, 5.0, 5.0, math.pi, 5.0, math.pi, 5.0, 5.0] + [1.0] * 10,

@@ -27,9 +27,8 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from protocol.encoding import SOLVED_SCORE, EnvEncoding
+from protocol.encoding import DEFAULT_MAX_STEPS, SOLVED_SCORE, EnvEncoding
 from worker.environment.env import (
-    DEFAULT_MAX_STEPS,
     action_space,
     check_max_steps,
     check_seed,

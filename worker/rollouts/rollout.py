@@ -16,8 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.controller import initial_parameters
-from protocol.encoding import EnvEncoding
-from worker.environment.env import DEFAULT_MAX_STEPS, check_max_steps, check_seed
+from protocol.encoding import DEFAULT_MAX_STEPS, EnvEncoding
+from worker.environment.env import check_max_steps, check_seed
 from worker.environment.walker_rows import EnvId
 from worker.rollouts.lockstep import Lockstep
 from worker.rollouts.policy import BatchedPolicy
