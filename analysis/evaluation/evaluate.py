@@ -31,7 +31,7 @@ from gymnasium.envs.box2d import bipedal_walker
 from analysis.evaluation.suites import SuiteTest, suite
 from analysis.report.summary import genes_text
 from analysis.run import Agent, write_atomically
-from protocol.encoding import SOLVED_SCORE
+from protocol.encoding import is_solved
 from worker.environment.env import DEFAULT_MAX_STEPS
 from worker.rollouts.policy import BatchedPolicy
 from worker.rollouts.rollout import rollout_rows
@@ -58,7 +58,7 @@ class EpisodeResult:
 
     @property
     def solved(self) -> bool:
-        return self.reached_end and self.score >= SOLVED_SCORE
+        return is_solved(self.score, self.reached_end)
 
 
 @dataclass(frozen=True)

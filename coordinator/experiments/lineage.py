@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from coordinator.storage import RunStore
-from protocol.encoding import SOLVED_SCORE
+from protocol.encoding import is_solved
 
 
 @dataclass(frozen=True)
@@ -86,7 +86,7 @@ def solving_score(store: RunStore, env_id: int) -> tuple[int, float, bool]:
     )
     if not rows:
         raise ValueError(f"env {env_id} has no recorded score")
-    solved = [row for row in rows if row["reached_end"] and row["score"] >= SOLVED_SCORE]
+    solved = [row for row in rows if is_solved(row["score"], row["reached_end"])]
     row = solved[0] if solved else rows[-1]
     return row["iteration"], row["score"], bool(solved)
 
