@@ -3,6 +3,7 @@
 - ``database``: ``Database``, how every database of ours is written (transactions, a full
   disk, checkpoints) and opened read-only; runs and experiments build on it.
 - ``store``: ``RunStore``, reading and writing one run (one transaction per iteration).
+- ``reader``: ``RunReader``, the one reader of a run: typed records from one snapshot.
 - ``schema``: the tables, the schema version, and upgrades of older databases.
 - ``integrity``: SQLite's structural check and the checksum beside every blob.
 - ``files``: whether the files can be written, the writer lock, and a full disk.
