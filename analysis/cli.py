@@ -25,10 +25,11 @@ import os
 import sys
 from pathlib import Path
 
-from analysis.run import Agent, AnalysisError, active_agents, agent_from_run, check_output, read_run
+from analysis.run import AnalysisError, check_output
 from coordinator import arguments
 from coordinator.metrics import MetricsError
 from coordinator.storage import StoreError
+from coordinator.storage.reader import Agent, RunReader
 
 DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
 DEFAULT_SEEDS = 5  # poet eval: episodes per test
@@ -345,8 +346,8 @@ def _agent(args: argparse.Namespace) -> Agent:
     _check_agent_source(args)
     if args.agent is not None:
         return load_agent(args.agent)
-    with read_run(args.db) as store:
-        return agent_from_run(store, args.env, args.iteration)
+    with RunReader.open(args.db) as run:
+        return run.agent(args.env, args.iteration)
 
 
 def _render(args: argparse.Namespace) -> str:
@@ -373,8 +374,8 @@ def _render_active(args: argparse.Namespace) -> str:
 
     if args.db is None or args.env is not None or args.agent is not None:
         raise AnalysisError("--active: give --db (and optionally --iteration), not --env or --agent")
-    with read_run(args.db) as store:
-        agents = active_agents(store, args.iteration)
+    with RunReader.open(args.db) as run:
+        agents = run.active_agents(args.iteration)
     walks = render_grid(agents, args.out, max_steps=args.max_steps, every=args.every, fps=args.fps)
     outcomes = "; ".join(
         f"env {w.agent.env_id}: {w.steps} steps, score {w.score:.2f}, reached end: {w.reached_end}"
@@ -409,8 +410,8 @@ def _export_metrics(args: argparse.Namespace) -> str:
     from coordinator.metrics import METRICS_CSV, SCORES_CSV, check_options, export_metrics
 
     check_options(args.out, args.tensorboard)
-    with read_run(args.db) as store:
-        count = export_metrics(store, args.out, args.tensorboard)
+    with RunReader.open(args.db) as run:
+        count = export_metrics(run, args.out, args.tensorboard)
     events = " and TensorBoard event files" if args.tensorboard else ""
     return f"wrote {args.out}: {count} iterations in {METRICS_CSV}, {SCORES_CSV}{events}"
 

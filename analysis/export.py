@@ -39,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from analysis.run import Agent, AnalysisError, agent_from_run, check_output, read_run, write_atomically
+from analysis.run import AnalysisError, check_output, write_atomically
+from coordinator.storage.reader import Agent, RunReader
 from protocol.controller import check_parameters
 from protocol.encoding import EnvEncoding
 
@@ -125,7 +126,7 @@ def _agent(data: np.lib.npyio.NpzFile) -> Agent:
 def export(db: Path, env_id: int, iteration: int | None, out: Path) -> Agent:
     """Export the agent of ``env_id`` (latest, or its snapshot at ``iteration``) to ``out``."""
     check_output(out, (".npz",), "an agent")
-    with read_run(db) as store:
-        agent = agent_from_run(store, env_id, iteration)
+    with RunReader.open(db) as run:
+        agent = run.agent(env_id, iteration)
     save_agent(agent, out)
     return agent

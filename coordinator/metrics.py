@@ -29,12 +29,13 @@ import importlib.util
 import logging
 import math
 from collections.abc import Iterable
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from coordinator.algorithm.environments import CHILD_FATES
 from coordinator.storage import RunStore
-from protocol.encoding import SOLVED_SCORE
+from coordinator.storage.reader import LoggedIteration, RunReader, TransferCounts
 
 log = logging.getLogger("poet.metrics")
 
@@ -96,92 +97,42 @@ def check_options(folder: Path | None, tensorboard: bool) -> None:
 # ------------------------------------------------------------------ reading
 
 
-def _grouped(store: RunStore, sql: str, first: int, last: int) -> dict[int, list[tuple]]:
-    """Rows of ``sql`` (iteration first, bound to BETWEEN ? AND ?) by iteration."""
-    rows: dict[int, list[tuple]] = {}
-    for row in store.db.execute(sql, [first, last]):
-        rows.setdefault(row[0], []).append(tuple(row[1:]))
-    return rows
-
-
-def score_rows(store: RunStore, first: int, last: int) -> list[dict[str, Any]]:
+def score_rows(run: RunReader, first: int, last: int) -> list[dict[str, Any]]:
     """``scores.csv``'s rows of iterations ``first`` to ``last``, by iteration and env id."""
-    sql = (
-        "SELECT iteration, env_id, score, steps, reached_end FROM scores "
-        "WHERE iteration BETWEEN ? AND ? ORDER BY iteration, env_id"
-    )
     return [
-        {
-            "iteration": iteration,
-            "env_id": env_id,
-            "score": score,
-            "steps": steps,
-            "reached_end": reached_end,
-            "solved": int(bool(reached_end) and score >= SOLVED_SCORE),
-        }
-        for iteration, env_id, score, steps, reached_end in store.db.execute(sql, [first, last])
+        {**asdict(score), "reached_end": int(score.reached_end), "solved": int(score.solved)}
+        for score in run.scores(first=first, last=last)
     ]
 
 
-def metric_rows(store: RunStore, first: int, last: int, scores: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def metric_rows(run: RunReader, first: int, last: int, scores: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """``metrics.csv``'s rows of iterations ``first`` to ``last`` (``scores``: their ``score_rows``)."""
     by_iteration: dict[int, list[dict[str, Any]]] = {}
     for row in scores:
         by_iteration.setdefault(row["iteration"], []).append(row)
-    between = "iteration BETWEEN ? AND ?"
-    logs = _grouped(
-        store,
-        "SELECT iteration, finished_at, seconds, episodes, env_steps, workers FROM iteration_log "
-        f"WHERE {between}",
-        first,
-        last,
-    )
-    fates = _grouped(
-        store,
-        f"SELECT iteration, fate, COUNT(*) FROM children WHERE {between} GROUP BY iteration, fate",
-        first,
-        last,
-    )
-    kinds = _grouped(
-        store,
-        "SELECT iteration, kind, COUNT(*), SUM(accepted) FROM transfers "
-        f"WHERE target_id IS NOT NULL AND {between} GROUP BY iteration, kind",
-        first,
-        last,
-    )
-    targets = _grouped(
-        store,
-        "SELECT iteration, COUNT(*), SUM(ok) FROM (SELECT iteration, MAX(accepted) AS ok FROM transfers "
-        f"WHERE target_id IS NOT NULL AND {between} GROUP BY iteration, target_id) GROUP BY iteration",
-        first,
-        last,
-    )
-    child_tests = _grouped(
-        store,
-        f"SELECT iteration, COUNT(DISTINCT child) FROM transfers WHERE target_id IS NULL AND {between} "
-        "GROUP BY iteration",
-        first,
-        last,
-    )
-    lifetimes = list(store.db.execute("SELECT created_iteration, archived_iteration FROM environments"))
+    logs = {log.iteration: log for log in run.iteration_log(first, last)}
+    fates = run.fates(first, last)
+    transfers = run.transfer_counts(first, last)
+    lifetimes = [(env.created_iteration, env.archived_iteration) for env in run.environments()]
     rows = []
     for t in range(first, last + 1):
         row: dict[str, Any] = {"iteration": t}
         row.update(_throughput(logs.get(t)))
         row.update(_pairs(by_iteration.get(t, []), lifetimes, t))
-        counts = dict(fates.get(t, []))
+        counts = fates.get(t, {})
         row.update({f"children_{fate}": counts.get(fate, 0) for fate in CHILD_FATES})
-        row.update(_transfers(kinds.get(t, []), targets.get(t), child_tests.get(t)))
+        row.update(_transfers(transfers.get(t, TransferCounts())))
         rows.append(row)
     return rows
 
 
-def _throughput(logged: list[tuple] | None) -> dict[str, Any]:
-    if not logged:
+def _throughput(log: LoggedIteration | None) -> dict[str, Any]:
+    if log is None:
         return dict.fromkeys(_THROUGHPUT)
-    finished_at, seconds, episodes, env_steps, workers = logged[0]
-    rates = (episodes / seconds, env_steps / seconds) if seconds > 0 else (None, None)
-    return dict(zip(_THROUGHPUT, (finished_at, seconds, episodes, env_steps, *rates, workers)))
+    seconds = log.seconds
+    rates = (log.episodes / seconds, log.env_steps / seconds) if seconds > 0 else (None, None)
+    values = (log.finished_at, seconds, log.episodes, log.env_steps, *rates, log.workers)
+    return dict(zip(_THROUGHPUT, values))
 
 
 def _pairs(scores: list[dict[str, Any]], lifetimes: list[tuple], t: int) -> dict[str, Any]:
@@ -197,19 +148,15 @@ def _pairs(scores: list[dict[str, Any]], lifetimes: list[tuple], t: int) -> dict
     }
 
 
-def _transfers(
-    kinds: list[tuple], targets: list[tuple] | None, child_tests: list[tuple] | None
-) -> dict[str, Any]:
-    by_kind = {kind: (candidates, accepted or 0) for kind, candidates, accepted in kinds}
-    tried, replaced = targets[0] if targets else (0, 0)
+def _transfers(counted: TransferCounts) -> dict[str, Any]:
     return {
-        "transfer_targets": tried,
-        "transfer_replacements": replaced or 0,
-        "transfer_direct": by_kind.get("direct", (0, 0))[0],
-        "transfer_proposal": by_kind.get("proposal", (0, 0))[0],
-        "transfer_accepted_direct": by_kind.get("direct", (0, 0))[1],
-        "transfer_accepted_proposal": by_kind.get("proposal", (0, 0))[1],
-        "child_transfer_tests": child_tests[0][0] if child_tests else 0,
+        "transfer_targets": counted.replacement_attempts,
+        "transfer_replacements": counted.replacements,
+        "transfer_direct": counted.candidates_by_kind.get("direct", 0),
+        "transfer_proposal": counted.candidates_by_kind.get("proposal", 0),
+        "transfer_accepted_direct": counted.accepted_by_kind.get("direct", 0),
+        "transfer_accepted_proposal": counted.accepted_by_kind.get("proposal", 0),
+        "child_transfer_tests": counted.child_tests,
     }
 
 
@@ -244,14 +191,14 @@ class MetricsLog:
         self.written = -1  # the last iteration written
         self._events = _event_writer(folder) if tensorboard else None
 
-    def update(self, store: RunStore) -> int:
+    def update(self, run: RunReader) -> int:
         """Write the iterations committed since the last call; returns how many."""
-        last = store.last_iteration()
+        last = run.last_iteration()
         if last is None or last <= self.written:
             return 0
         first = self.written + 1
-        scores = score_rows(store, first, last)
-        metrics = metric_rows(store, first, last, scores)
+        scores = score_rows(run, first, last)
+        metrics = metric_rows(run, first, last, scores)
         self._append(SCORES_CSV, SCORES_COLUMNS, scores)
         self._append(METRICS_CSV, METRICS_COLUMNS, metrics)
         if self._events is not None:
@@ -287,11 +234,11 @@ def _event_writer(folder: Path) -> Any:
     return SummaryWriter(logdir=str(folder), flush_secs=3600)  # flushed by ``update`` itself
 
 
-def export_metrics(store: RunStore, folder: Path, tensorboard: bool = False) -> int:
-    """Write every committed iteration of ``store`` into ``folder`` afresh; returns how many."""
+def export_metrics(run: RunReader, folder: Path, tensorboard: bool = False) -> int:
+    """Write every committed iteration of ``run`` into ``folder`` afresh; returns how many."""
     metrics = MetricsLog(folder, tensorboard)
     try:
-        return metrics.update(store)
+        return metrics.update(run)
     finally:
         metrics.close()
 
@@ -305,7 +252,7 @@ class LiveMetrics:
 
     def __init__(self, folder: Path, tensorboard: bool, store: RunStore) -> None:
         self.metrics = MetricsLog(folder, tensorboard)
-        self.store = store
+        self.run = RunReader(store)  # the coordinator's own store: it sees each commit at once
         self.failed = False
         self.update()
 
@@ -313,7 +260,7 @@ class LiveMetrics:
         if self.failed:
             return
         try:
-            self.metrics.update(self.store)
+            self.metrics.update(self.run)
         except OSError as error:
             self.failed = True
             log.warning(

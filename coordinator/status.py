@@ -8,135 +8,60 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from coordinator.storage import RunStore, WriterLock
-from protocol.encoding import SOLVED_SCORE
-
-
-def _latest_scores(store: RunStore) -> dict[int, dict[str, Any]]:
-    rows = store.db.query(
-        "SELECT s.* FROM scores s JOIN (SELECT env_id, MAX(iteration) AS last FROM scores GROUP BY env_id) m "
-        "ON s.env_id = m.env_id AND s.iteration = m.last"
-    )
-    return {row["env_id"]: row for row in rows}
-
-
-def _environments(store: RunStore) -> list[dict[str, Any]]:
-    scores = _latest_scores(store)
-    environments = []
-    for env in store.db.query("SELECT * FROM environments ORDER BY env_id"):
-        score = scores.get(env["env_id"])
-        environments.append(
-            {
-                "env_id": env["env_id"],
-                "status": "active" if env["archived_iteration"] is None else "archived",
-                "encoding": json.loads(env["encoding"]),
-                "seed": env["seed"],
-                "parent_id": env["parent_id"],
-                "created_iteration": env["created_iteration"],
-                "archived_iteration": env["archived_iteration"],
-                "novelty": env["novelty"],
-                "score": None if score is None else score["score"],
-                "score_iteration": None if score is None else score["iteration"],
-                "reached_end": bool(score and score["reached_end"]),
-                "solved": bool(score and score["reached_end"] and score["score"] >= SOLVED_SCORE),
-            }
-        )
-    return environments
-
+from coordinator.storage.reader import Environment, RunReader, Score
 
 TRANSFER_KINDS = ("direct", "proposal")
 
 
-@dataclass
-class Replacements:
-    """The paper's counts of transfer (§4.3): a *replacement attempt* is one environment taking, in
-    one transfer round, the incoming transfer attempts from all the other active environments (each
-    agent and its proposal: the candidates); it is *successful* when the best of them beats the
-    environment's own agent, by a *direct* or a *proposal transfer*.  Child tests are not counted."""
-
-    attempts: int = 0
-    successful: int = 0
-    successful_by_kind: dict[str, int] = field(default_factory=dict)
-    candidates_by_kind: dict[str, int] = field(default_factory=dict)  # candidates evaluated
-
-    @property
-    def candidates(self) -> int:
-        return sum(self.candidates_by_kind.values())
-
-
-def replacements(store: RunStore) -> Replacements:
-    """A run's ``Replacements``, counted in SQL (a paper-sized run records about a million candidates)."""
-    counted = Replacements()
-    counted.attempts, counted.successful = store.db.execute(
-        "SELECT COUNT(*), COALESCE(SUM(ok), 0) FROM (SELECT MAX(accepted) AS ok FROM transfers "
-        "WHERE target_id IS NOT NULL GROUP BY iteration, target_id)"
-    ).fetchone()
-    for kind, candidates, accepted in store.db.execute(
-        "SELECT kind, COUNT(*), SUM(accepted) FROM transfers WHERE target_id IS NOT NULL GROUP BY kind"
-    ):
-        counted.candidates_by_kind[kind] = candidates
-        counted.successful_by_kind[kind] = accepted or 0
-    return counted
-
-
-def _transfer_stats(store: RunStore) -> dict[str, Any]:
-    counted = replacements(store)
+def _environment(env: Environment, score: Score | None) -> dict[str, Any]:
     return {
-        "replacement_attempts": counted.attempts,
-        "successful_replacements": counted.successful,
-        **{f"{kind}_transfers": counted.successful_by_kind.get(kind, 0) for kind in TRANSFER_KINDS},
+        "env_id": env.env_id,
+        "status": "active" if env.active else "archived",
+        "encoding": dict(sorted(env.encoding.to_dict().items())),  # as stored
+        "seed": env.seed,
+        "parent_id": env.parent_id,
+        "created_iteration": env.created_iteration,
+        "archived_iteration": env.archived_iteration,
+        "novelty": env.novelty,
+        "score": None if score is None else score.score,
+        "score_iteration": None if score is None else score.iteration,
+        "reached_end": score is not None and score.reached_end,
+        "solved": score is not None and score.solved,
+    }
+
+
+def _transfers(run: RunReader) -> dict[str, Any]:
+    counted = run.transfer_totals()
+    return {
+        "replacement_attempts": counted.replacement_attempts,
+        "successful_replacements": counted.replacements,
+        **{f"{kind}_transfers": counted.accepted_by_kind.get(kind, 0) for kind in TRANSFER_KINDS},
         "candidates_evaluated": counted.candidates,
     }
 
 
-def _children_stats(store: RunStore) -> dict[str, int]:
-    rows = store.db.query("SELECT fate, COUNT(*) AS n FROM children GROUP BY fate")
-    return {row["fate"]: row["n"] for row in rows}
-
-
-def coordinator_state(store: RunStore) -> dict[str, Any]:
-    """Whether a coordinator runs the run (it holds the run's lock), and its latest live update.
-
-    The update (written per iteration, and every few seconds while one takes long) is shown
-    only while the lock is held: a stopped or killed coordinator's last one says nothing now.
-    """
-    running = WriterLock.held(store.path)
-    rows = list(store.db.query("SELECT * FROM live WHERE id = 0")) if running is not False else []
-    if not rows:
-        return {"running": running, "live": None}
-    row = rows[0]
-    live = {
-        "workers": row["workers"],
-        "listen": row["listen"],
-        "security": row.get("security") or "unknown",
-        "counters": json.loads(row.get("counters") or "{}"),
-        "updated_at": row["updated_at"],
-    }
-    return {"running": running, "live": live}
-
-
 def status(path: Path) -> dict[str, Any]:
-    """Everything ``poet status`` shows, as a JSON-ready dict."""
-    store = RunStore.open(path, readonly=True)
-    try:
+    """Everything ``poet status`` shows, as a JSON-ready dict, read from one snapshot."""
+    with RunReader.open(path) as run:
+        scores = run.latest_scores()
+        state = run.coordinator_state()
         return {
             "db": str(path),
-            "iteration": store.last_iteration(),
-            "config": json.loads(store.config.to_json()),
-            "environments": _environments(store),
-            "transfers": _transfer_stats(store),
-            "children": _children_stats(store),
-            **coordinator_state(store),
-            "rollout_fingerprint": store.rollout_fingerprint(),
-            "bans": store.bans(),
-            "state_digest": store.state_digest(),
+            "iteration": run.last_iteration(),
+            "config": json.loads(run.config.to_json()),
+            "environments": [_environment(env, scores.get(env.env_id)) for env in run.environments()],
+            "transfers": _transfers(run),
+            "children": run.fate_totals(),
+            "running": state.running,
+            "live": None if state.live is None else asdict(state.live),
+            "rollout_fingerprint": run.rollout_fingerprint(),
+            "bans": [asdict(ban) for ban in run.bans()],
+            "state_digest": run.state_digest(),
         }
-    finally:
-        store.close()
 
 
 def genes(encoding: dict[str, Any]) -> str:

@@ -11,11 +11,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from analysis.report.summary import EnvSummary, RunSummary, TransferStats
+from analysis.report.summary import EnvSummary, RunSummary
 from coordinator.algorithm.es import fresh_state
 from coordinator.config import PoetConfig
 from coordinator.experiments.store import PATH_KIND, ControlRun, Definition, ExperimentStore, PathEnv
 from coordinator.storage import WriterLock
+from coordinator.storage.reader import TransferCounts
 from protocol.controller import initial_parameters
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec
@@ -99,4 +100,4 @@ def env(env_id: int, encoding: EnvEncoding, solved: bool) -> EnvSummary:
 def summary(name: str, envs: list[EnvSummary], transfer: str | None = "on") -> RunSummary:
     """A finished run of ``envs``; ``transfer`` None is a config from before the setting."""
     config = {} if transfer is None else {"transfer": transfer}
-    return RunSummary(Path(name), 9, config, None, envs, [], TransferStats(), {}, [])
+    return RunSummary(Path(name), 9, config, None, envs, [], TransferCounts(), {}, [])

@@ -41,12 +41,12 @@ from analysis.export import load_agent, loader_snippet
 from analysis.report import plots
 from analysis.report import run_report as report_module
 from analysis.report.summary import EnvSummary, summarize
-from analysis.run import read_run
 from analysis.video import render as render_module
 from analysis.video.render import expected_frames
 from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore
+from coordinator.storage.reader import RunReader
 from protocol.encoding import EnvEncoding
 from worker.physics.course import build_course
 from worker.rollouts.policy import BatchedPolicy
@@ -149,8 +149,8 @@ def assert_real_png(path: Path) -> None:
 
 
 def _query(db: Path, sql: str, *params: object) -> list[tuple]:
-    with read_run(db) as store:
-        return [tuple(row) for row in store.db.execute(sql, params).fetchall()]
+    with RunReader.open(db) as run:
+        return [tuple(row) for row in run.store.db.execute(sql, params).fetchall()]
 
 
 def _last_snapshot(db: Path) -> tuple[int, int, float, int]:
@@ -233,8 +233,8 @@ def test_report_counts_match_the_database(run: Run) -> None:
     rounds: dict[tuple[int, int], int] = {}
     for iteration, target, _, accepted in rows:
         rounds[iteration, target] = max(rounds.get((iteration, target), 0), accepted)
-    with read_run(run.db) as store:
-        summary = summarize(store)
+    with RunReader.open(run.db) as reader:
+        summary = summarize(reader)
     stats = summary.transfers
     assert stats.replacement_attempts == len(rounds) > 0
     assert stats.replacements == sum(rounds.values()) > 0

@@ -18,10 +18,10 @@ import pytest
 from poet_command import csv_rows, poet
 from small_run import ITERATIONS, coordinator, finish, finish_failing
 
-from analysis.run import read_run
 from coordinator import metrics as metrics_module
 from coordinator.algorithm.environments import CHILD_FATES
 from coordinator.metrics import EVENT_FILES, METRICS_COLUMNS, MetricsError, check_options
+from coordinator.storage.reader import RunReader
 from protocol.encoding import SOLVED_SCORE
 
 FIRST_LEG = 4  # iterations of the first leg; the second resumes to ITERATIONS
@@ -52,8 +52,8 @@ def run(tmp_path_factory: pytest.TempPathFactory) -> Run:
 
 
 def _rows(db: Path, sql: str) -> list[tuple]:
-    with read_run(db) as store:
-        return [tuple(row) for row in store.db.execute(sql)]
+    with RunReader.open(db) as run:
+        return [tuple(row) for row in run.store.db.execute(sql)]
 
 
 def _expected(db: Path, t: int) -> dict[str, object]:

@@ -36,10 +36,10 @@ from analysis.paper.experiment_db import read_experiment
 from analysis.paper.report import page, reported_run
 from analysis.paper.statistics import mann_whitney, one_sample_t, spread
 from analysis.report.summary import summarize
-from analysis.run import read_run
 from coordinator.algorithm.environments import difficulty_class, normalized_distance
 from coordinator.experiments.store import is_experiment_database
 from coordinator.storage import StoreError, is_run_database
+from coordinator.storage.reader import RunReader
 from protocol.encoding import EnvEncoding
 
 SQRT5 = math.sqrt(5.0)
@@ -466,8 +466,8 @@ def test_poet_report_over_two_runs_and_two_experiments(full_run: tuple[Path, str
     )
     assert code == 0 and printed == f"wrote {out / 'index.html'}\n", err
     text = (out / "index.html").read_text(encoding="utf-8")
-    with read_run(db) as store:
-        run = summarize(store)
+    with RunReader.open(db) as reader:
+        run = summarize(reader)
     # The small run solves nothing challenging: no coverage.  Its copy solved A (env 0) and what the
     # run solved; its coverage is every sample's distance to A, the only covering env.
     assert not covering(run.environments)

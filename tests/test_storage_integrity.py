@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from analysis.cli import main as poet_main
-from analysis.run import agent_from_run
 from coordinator import cli as coordinator_cli
 from coordinator.algorithm.poet import initial_state
 from coordinator.algorithm.state import IterationRecord, Score
@@ -24,6 +23,7 @@ from coordinator.storage import SCHEMA_VERSION, DamagedDatabase, RunStore, Store
 from coordinator.storage import store as store_module
 from coordinator.storage.files import FULL_RETRY_S
 from coordinator.storage.integrity import CHECKSUMMED
+from coordinator.storage.reader import RunReader
 
 CONFIG = PoetConfig(population=8, noise_size=2**18)
 
@@ -119,7 +119,7 @@ def test_zeroed_bytes_inside_a_theta_are_refused_and_nothing_is_written(tmp_path
         with pytest.raises(DamagedDatabase, match="pairs.theta"):
             reader.load_state()
         with pytest.raises(DamagedDatabase, match="pairs.theta"):
-            agent_from_run(reader, 0)
+            RunReader(reader).agent(0)
     finally:
         reader.close()
 
@@ -133,8 +133,8 @@ def test_a_damaged_snapshot_is_refused_when_read(tmp_path: Path) -> None:
     reader = RunStore.open(path, readonly=True)
     try:
         with pytest.raises(DamagedDatabase, match=r"snapshots\.theta of the row with env_id 0, iteration 0"):
-            agent_from_run(reader, 0, iteration=0)
-        assert agent_from_run(reader, 0, iteration=1).iteration == 1  # the others are whole
+            RunReader(reader).agent(0, iteration=0)
+        assert RunReader(reader).agent(0, iteration=1).iteration == 1  # the others are whole
     finally:
         reader.close()
     with pytest.raises(DamagedDatabase, match="snapshots.theta"):

@@ -15,7 +15,6 @@ from coordinator.algorithm.es import ESConfig, fresh_state
 from coordinator.algorithm.poet import initial_state
 from coordinator.algorithm.state import CandidateKind, IterationLog, IterationRecord, Score, TransferCandidate
 from coordinator.config import PoetConfig
-from coordinator.status import coordinator_state
 from coordinator.storage import RunStore, StoreError
 from protocol.encoding import EnvEncoding
 
@@ -147,19 +146,3 @@ def test_a_second_writer_is_refused_while_readers_are_welcome(store: RunStore) -
     reader.close()
     store.close()
     RunStore.open(store.path).close()  # the lock went with the first writer
-
-
-def test_a_coordinator_runs_a_run_exactly_while_it_holds_the_runs_lock(tmp_path: Path) -> None:
-    """Not by the age of its last live update: a flooded coordinator that writes none for minutes
-    runs, and one that stopped a moment ago (its update still fresh) does not."""
-    path = tmp_path / "run.sqlite"
-    writer = RunStore.create(path, CONFIG)  # holds the run's lock
-    writer.set_live(3, "tcp/127.0.0.1:7447", "secret", {})
-    with writer.db.conn:
-        writer.db.execute("UPDATE live SET updated_at = 0")  # written long ago
-    reader = RunStore.open(path, readonly=True)
-    state = coordinator_state(reader)
-    assert state["running"] is True and state["live"]["workers"] == 3
-    writer.close()  # a stop without clear_live: the fresh-looking row stays
-    assert coordinator_state(reader) == {"running": False, "live": None}
-    reader.close()

@@ -30,7 +30,8 @@ from gymnasium.envs.box2d import bipedal_walker
 
 from analysis.evaluation.suites import SuiteTest, suite
 from analysis.report.summary import genes_text
-from analysis.run import Agent, write_atomically
+from analysis.run import write_atomically
+from coordinator.storage.reader import Agent
 from protocol.encoding import is_solved
 from worker.environment.env import DEFAULT_MAX_STEPS
 from worker.rollouts.policy import BatchedPolicy

@@ -38,8 +38,8 @@ from analysis.report import plots
 from analysis.report.html_parts import document, escape, img, note, section, table
 from analysis.report.run_report import output_folder, write_page, writing_into
 from analysis.report.summary import RunSummary, difficulty_counts, genes_text, summarize
-from analysis.run import read_run
 from coordinator.algorithm.environments import DIFFICULTY_CLASSES, difficulty_class
+from coordinator.storage.reader import RunReader
 from protocol.encoding import SOLVED_SCORE
 
 TITLE = "POET experiments report"
@@ -79,8 +79,8 @@ def reported_run(summary: RunSummary) -> ReportedRun:
 def load_runs(paths: Sequence[Path]) -> list[ReportedRun]:
     runs = []
     for path in paths:
-        with read_run(path) as store:
-            runs.append(reported_run(summarize(store)))
+        with RunReader.open(path) as run:
+            runs.append(reported_run(summarize(run)))
     return runs
 
 

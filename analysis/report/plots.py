@@ -20,7 +20,9 @@ from matplotlib.lines import Line2D
 from matplotlib.patches import Polygon
 from matplotlib.ticker import MaxNLocator
 
-from analysis.report.summary import EnvSummary, PairTransfer
+from analysis.report.summary import EnvSummary
+from coordinator.algorithm.state import TransferCandidate
+from coordinator.storage.reader import LoggedIteration
 from protocol.encoding import MAXIMA, SOLVED_SCORE, EnvEncoding
 from worker.environment.render import FLAG, GROUND, OBSTACLE, OBSTACLE_EDGE, SKY
 from worker.physics.course import FINISH_X, TERRAIN_STEP, Course, build_course
@@ -125,7 +127,7 @@ def tree_rows(envs: Sequence[EnvSummary]) -> dict[int, int]:
 
 
 def environment_tree(
-    envs: Sequence[EnvSummary], transfers: Sequence[PairTransfer], last_iteration: int, path: Path
+    envs: Sequence[EnvSummary], transfers: Sequence[TransferCandidate], last_iteration: int, path: Path
 ) -> str:
     """Lifelines of the environments, parent -> child edges and accepted transfers as arrows."""
     rows = tree_rows(envs)
@@ -473,18 +475,18 @@ def course_picture(env: EnvSummary, path: Path) -> str:
 # ------------------------------------------------------------------ throughput
 
 
-def throughput(log: Sequence[dict], path: Path) -> str:
+def throughput(log: Sequence[LoggedIteration], path: Path) -> str:
     """Environment steps per second and connected worker processes, per iteration."""
     figure = Figure(figsize=(9, 3.2), layout="constrained")
     ax = figure.add_subplot()
-    iterations = [row["iteration"] for row in log]
-    rates = [row["env_steps"] / row["seconds"] if row["seconds"] > 0 else 0.0 for row in log]
+    iterations = [row.iteration for row in log]
+    rates = [row.env_steps / row.seconds if row.seconds > 0 else 0.0 for row in log]
     ax.plot(iterations, rates, ".-", color="tab:green", label="environment steps / s")
     ax.set_xlabel("iteration")
     ax.set_ylabel("environment steps / s")
     ax.grid(alpha=0.3)
     processes = ax.twinx()
-    processes.step(iterations, [row["processes"] for row in log], where="mid", color="0.4", label="processes")
+    processes.step(iterations, [row.processes for row in log], where="mid", color="0.4", label="processes")
     processes.set_ylabel("worker processes")
     processes.set_ylim(bottom=0)
     processes.yaxis.set_major_locator(MaxNLocator(integer=True))

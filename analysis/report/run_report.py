@@ -4,7 +4,7 @@ The page (``index.html``) and its images sit in one folder and link each other b
 relative names, with the style inline and no scripts, so the folder opens in any
 browser from disk, can be copied or archived whole, and needs no server.  All text
 taken from the database is HTML-escaped.  The data is read in one read-only
-snapshot (see ``analysis.run``), so a report of a running run is a consistent
+snapshot (``coordinator.storage.reader``), so a report of a running run is a consistent
 picture of its last committed iteration and never holds up the coordinator.
 
 Sections: run summary; score curves of every pair over the reproduction threshold
@@ -34,9 +34,10 @@ from analysis.evaluation.evaluate import Evaluation, SuiteTestSummary, evaluate,
 from analysis.report import plots
 from analysis.report.html_parts import Markup, document, escape, img, note, section, table
 from analysis.report.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
-from analysis.run import Agent, AnalysisError, agent_from_run, read_run
+from analysis.run import AnalysisError
 from analysis.video.render import Walk, render
 from coordinator.algorithm.environments import DIFFICULTY_CLASSES
+from coordinator.storage.reader import Agent, RunReader
 from protocol.encoding import SOLVED_SCORE
 
 WALK_EVERY = 4  # a walk's frames: one every 4 steps (12.5 a second of the walker's 50)
@@ -286,9 +287,9 @@ def _config(run: RunSummary, out: Path) -> str:
     config = table(("setting", "value"), sorted((key, str(value)) for key, value in run.config.items()))
     if not run.log:
         return section("Config and throughput", config, note("No iteration timed yet."))
-    seconds = sum(row["seconds"] for row in run.log)
-    episodes = sum(row["episodes"] for row in run.log)
-    steps = sum(row["env_steps"] for row in run.log)
+    seconds = sum(row.seconds for row in run.log)
+    episodes = sum(row.episodes for row in run.log)
+    steps = sum(row.env_steps for row in run.log)
     rows = [
         ("iterations timed", len(run.log)),
         ("seconds in iterations", seconds),
@@ -296,7 +297,7 @@ def _config(run: RunSummary, out: Path) -> str:
         ("environment steps", steps),
         ("episodes / s", episodes / seconds if seconds else 0.0),
         ("environment steps / s", steps / seconds if seconds else 0.0),
-        ("worker processes (last iteration)", run.log[-1]["processes"]),
+        ("worker processes (last iteration)", run.log[-1].processes),
     ]
     name = plots.throughput(run.log, out / "throughput.png")
     return section(
@@ -391,10 +392,10 @@ def write_report(db: Path, out: Path, eval_suite: str | None, eval_seeds: int, m
 
     ``eval_suite`` None evaluates nothing; ``max_solved`` caps the solved pairs shown walking and evaluated.
     """
-    with read_run(db) as store:
-        run = summarize(store)
+    with RunReader.open(db) as reader:
+        run = summarize(reader)
         chosen = most_difficult_solved(run, max_solved)
-        agents = [agent_from_run(store, env.env_id) for env in chosen]
+        agents = [reader.agent(env.env_id) for env in chosen]
     output_folder(out)
     solved = solved_agents(agents, chosen, out, eval_suite, eval_seeds)
     eval_csv = None

@@ -1,8 +1,7 @@
-"""What a report shows, read from a run's database in one consistent snapshot.
+"""What a report shows, read from a run's database (``RunReader``) in one consistent snapshot.
 
-Large tables (transfers, children) are aggregated in SQL rather than loaded: a
-paper-sized run records close to a million transfer attempts, of which the report
-needs counts and the few thousand accepted ones.
+Of the large transfer table the report needs counts (``TransferCounts``) and the few
+thousand accepted candidates, not the million or so a paper-sized run records.
 """
 
 from __future__ import annotations
@@ -13,9 +12,9 @@ from pathlib import Path
 from typing import Any
 
 from coordinator.algorithm.environments import DIFFICULTY_CLASSES, difficulty, difficulty_class
-from coordinator.status import coordinator_state, replacements
-from coordinator.storage import RunStore
-from protocol.encoding import SOLVED_SCORE, EnvEncoding
+from coordinator.algorithm.state import TransferCandidate
+from coordinator.storage.reader import LoggedIteration, RunReader, TransferCounts
+from protocol.encoding import EnvEncoding
 
 
 @dataclass
@@ -53,29 +52,6 @@ class EnvSummary:
         return max(score for _, score in self.scores) if self.scores else None
 
 
-@dataclass(frozen=True)
-class PairTransfer:
-    """An accepted transfer onto an active pair."""
-
-    iteration: int
-    source_id: int
-    target_id: int
-    kind: str
-
-
-@dataclass
-class TransferStats:
-    """§4.3's counts: replacement attempts (one per target per transfer round) and their outcomes."""
-
-    replacement_attempts: int = 0
-    replacements: int = 0
-    accepted_by_kind: dict[str, int] = field(default_factory=dict)
-    candidates_by_kind: dict[str, int] = field(default_factory=dict)
-    child_tests: int = 0
-    children_given_an_agent: int = 0
-    children_agent_from_other_env: int = 0
-
-
 @dataclass
 class RunSummary:
     """Everything the report page shows."""
@@ -83,96 +59,52 @@ class RunSummary:
     db: Path
     iteration: int | None
     config: dict[str, Any]
-    live_updated_at: float | None
+    live_updated_at: float | None  # None: no coordinator runs the run now
     environments: list[EnvSummary]
-    accepted_transfers: list[PairTransfer]
-    transfers: TransferStats
+    accepted_transfers: list[TransferCandidate]  # onto active pairs
+    transfers: TransferCounts
     fates: dict[str, int]
-    log: list[dict[str, Any]]
+    log: list[LoggedIteration]
 
     @property
     def solved(self) -> list[EnvSummary]:
         return [env for env in self.environments if env.solved]
 
 
-def _environments(store: RunStore) -> list[EnvSummary]:
+def _environments(run: RunReader) -> list[EnvSummary]:
     envs = {
-        row["env_id"]: EnvSummary(
-            env_id=row["env_id"],
-            encoding=EnvEncoding.from_dict(json.loads(row["encoding"])),
-            seed=row["seed"],
-            parent_id=row["parent_id"],
-            created=row["created_iteration"],
-            archived=row["archived_iteration"],
-            novelty=row["novelty"],
+        env.env_id: EnvSummary(
+            env.env_id,
+            env.encoding,
+            env.seed,
+            env.parent_id,
+            env.created_iteration,
+            env.archived_iteration,
+            env.novelty,
         )
-        for row in store.db.query("SELECT * FROM environments ORDER BY env_id")
+        for env in run.environments()
     }
-    for row in store.db.execute(
-        "SELECT env_id, iteration, score, reached_end FROM scores ORDER BY env_id, iteration"
-    ):
-        env_id, iteration, score, reached_end = row
-        env = envs[env_id]
-        env.scores.append((iteration, score))
-        if env.first_solved is None and reached_end and score >= SOLVED_SCORE:
-            env.first_solved = iteration
+    for score in run.scores():
+        env = envs[score.env_id]
+        env.scores.append((score.iteration, score.score))
+        if env.first_solved is None and score.solved:
+            env.first_solved = score.iteration
     return list(envs.values())
 
 
-def _one(store: RunStore, sql: str) -> tuple:
-    return tuple(store.db.execute(sql).fetchone())
-
-
-def _transfer_stats(store: RunStore) -> TransferStats:
-    stats = TransferStats()
-    counted = replacements(store)  # the counts poet status shows too
-    stats.replacement_attempts, stats.replacements = counted.attempts, counted.successful
-    stats.candidates_by_kind = counted.candidates_by_kind
-    stats.accepted_by_kind = counted.successful_by_kind
-    stats.child_tests, stats.children_given_an_agent = _one(
-        store,
-        "SELECT COUNT(*), COALESCE(SUM(ok), 0) FROM (SELECT MAX(accepted) AS ok FROM transfers "
-        "WHERE target_id IS NULL GROUP BY iteration, child)",
-    )
-    (stats.children_agent_from_other_env,) = _one(
-        store,
-        "SELECT COUNT(*) FROM transfers t JOIN children c ON t.iteration = c.iteration AND t.child = c.child "
-        "WHERE t.target_id IS NULL AND t.accepted = 1 AND t.source_id != c.parent_id",
-    )
-    return stats
-
-
-def _accepted_transfers(store: RunStore) -> list[PairTransfer]:
-    return [
-        PairTransfer(*row)
-        for row in store.db.execute(
-            "SELECT iteration, source_id, target_id, kind FROM transfers "
-            "WHERE target_id IS NOT NULL AND accepted = 1 ORDER BY iteration, attempt"
-        )
-    ]
-
-
-def _live_updated_at(store: RunStore) -> float | None:
-    """When a running coordinator last said how it runs (None: none runs the run now)."""
-    live = coordinator_state(store)["live"]
-    return None if live is None else live["updated_at"]
-
-
-def summarize(store: RunStore) -> RunSummary:
-    """The report's data; call inside ``read_run`` so every query sees the same iteration."""
+def summarize(run: RunReader) -> RunSummary:
+    """The report's data; read inside ``RunReader.open`` so every part sees the same iteration."""
+    live = run.coordinator_state().live
     return RunSummary(
-        db=store.path,
-        iteration=store.last_iteration(),
-        config=json.loads(store.config.to_json()),
-        live_updated_at=_live_updated_at(store),
-        environments=_environments(store),
-        accepted_transfers=_accepted_transfers(store),
-        transfers=_transfer_stats(store),
-        fates={
-            row["fate"]: row["n"]
-            for row in store.db.query("SELECT fate, COUNT(*) AS n FROM children GROUP BY fate")
-        },
-        log=list(store.db.query("SELECT * FROM iteration_log ORDER BY iteration")),
+        db=run.path,
+        iteration=run.last_iteration(),
+        config=json.loads(run.config.to_json()),
+        live_updated_at=None if live is None else live.updated_at,
+        environments=_environments(run),
+        accepted_transfers=[c for c in run.candidates(accepted_only=True) if c.target_id is not None],
+        transfers=run.transfer_totals(),
+        fates=run.fate_totals(),
+        log=run.iteration_log(),
     )
 
 

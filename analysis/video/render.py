@@ -25,8 +25,8 @@ import numpy as np
 from PIL import Image, ImageDraw
 
 import worker  # noqa: F401  (registers poet/ObstacleCourse-v0)
-from analysis.run import Agent
 from analysis.video.encode import write_video
+from coordinator.storage.reader import Agent
 from worker.physics.walker_world import FPS, VIEWPORT_H, VIEWPORT_W
 from worker.rollouts.policy import BatchedPolicy
 
