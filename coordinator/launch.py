@@ -21,7 +21,6 @@ from pathlib import Path
 from typing import Protocol
 
 from coordinator.config import ConfigError, PoetConfig
-from coordinator.metrics import MetricsError
 from coordinator.metrics import check_options as check_metrics_options
 from coordinator.security import SecretSource, worker_command
 from coordinator.service import MIN_LEASE_S, Ban, RolloutService
@@ -146,7 +145,7 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
             secret = SecretSource.choose(args.db, args.secret_file, args.insecure)
             options = _session_options(args, secret)
             given = given_fingerprint(args, launch.fingerprint)
-        except (PoetError, MetricsError) as error:
+        except PoetError as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 2
         try:
@@ -169,7 +168,7 @@ def start(args: argparse.Namespace, launch: Launch) -> int:
             settle_fingerprint(args, service)
             secret.keep()
             return launch.run(args, config, service, secret, lock)
-        except (PoetError, OSError, MetricsError) as error:
+        except (PoetError, OSError) as error:
             print(f"poet-coordinator: {error}", file=sys.stderr)
             return 1
         finally:
