@@ -27,9 +27,8 @@ from pathlib import Path
 
 from analysis.run import AnalysisError, check_output
 from coordinator import arguments
-from coordinator.metrics import MetricsError
-from coordinator.storage import StoreError
 from coordinator.storage.reader import Agent, RunReader
+from protocol.errors import PoetError
 
 DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
 DEFAULT_SEEDS = 5  # poet eval: episodes per test
@@ -441,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     try:
         text = COMMANDS[args.command](args)
-    except (StoreError, AnalysisError, MetricsError) as error:
+    except PoetError as error:
         print(f"poet {args.command}: {error}", file=sys.stderr)
         return 2
     try:

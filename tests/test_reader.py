@@ -33,7 +33,7 @@ from coordinator.storage import RunStore
 from coordinator.storage.reader import Ban, Environment, LoggedIteration, NotInRun, RunReader, TransferCounts
 from protocol.encoding import SOLVED_SCORE, EnvEncoding, is_solved
 
-CONFIG = PoetConfig(population=8, noise_size=2**18, max_steps=77)
+CONFIG = PoetConfig.of(population=8, noise_size=2**18, max_steps=77)
 ROUGH = EnvEncoding(roughness=1.5)
 STUMPS = EnvEncoding(stump_height=(0.2, 0.6))
 
@@ -43,7 +43,7 @@ def _pair(
 ) -> Pair:
     theta = np.full(4, float(env_id))
     return Pair(
-        env_id, encoding, 100 + env_id, parent, created, theta, fresh_state(CONFIG.es_config()), novelty
+        env_id, encoding, 100 + env_id, parent, created, theta, fresh_state(CONFIG.es), novelty
     )
 
 
