@@ -20,6 +20,7 @@ from typing import Any
 
 from coordinator.algorithm.environments import MUTATED_TYPES, parse_obstacles
 from coordinator.algorithm.es import ESConfig, ESSettingError
+from coordinator.algorithm.extensions import FAMILIES, NOVELTY_MEASURES, TRANSFER_RULES
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import DEFAULT_MAX_STEPS
 from protocol.errors import PoetError
@@ -91,6 +92,12 @@ class PoetConfig:
         "parent's agent)",
     )
     es: ESConfig = field(default_factory=ESConfig)
+    # The points of extension (coordinator.algorithm.extensions), by their registered names.
+    terrain: str = _setting("table1", "the environment family: table1 (the paper's obstacle courses)")
+    novelty: str = _setting("params", "the novelty measure: params (distance of the encodings, the paper's)")
+    transfer_rule: str = _setting(
+        "original", "the transfer rule: original (POET's: the best candidate, if it beats the agent)"
+    )
     noise_seed: int = _setting(0, "seed of the shared noise table")
     noise_size: int = _setting(DEFAULT_SIZE, "values in the shared noise table")
     pairs_per_job: int = _setting(
@@ -136,6 +143,16 @@ class PoetConfig:
             raise ConfigError(
                 f"--mutated-types: must be one of {', '.join(MUTATED_TYPES)}, got {self.mutated_types!r}"
             )
+        for name, registered in (
+            ("terrain", FAMILIES),
+            ("novelty", NOVELTY_MEASURES),
+            ("transfer_rule", TRANSFER_RULES),
+        ):
+            if getattr(self, name) not in registered:
+                known = ", ".join(sorted(registered))
+                raise ConfigError(
+                    f"{_flag(name)}: {getattr(self, name)!r} is not one of {known} (registered)"
+                )
         try:
             # Canonical order, so that "gap,stump" and "stump,gap" are the same run.
             object.__setattr__(self, "obstacles", str(parse_obstacles(self.obstacles)))

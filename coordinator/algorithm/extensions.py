@@ -16,14 +16,12 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 from coordinator.algorithm import environments
-from coordinator.algorithm.state import CandidateKind
+from coordinator.algorithm.state import Candidate, CandidateKind
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.stable_random import StableRandom
 
 if TYPE_CHECKING:  # the config names the extensions; the extensions are made from it
     from coordinator.config import PoetConfig
-
-    from coordinator.algorithm.poet import Candidate
 
 
 class EnvironmentFamily(Protocol):
@@ -94,7 +92,9 @@ class BestCandidate:
 
 
 FAMILIES: dict[str, Callable[[PoetConfig], EnvironmentFamily]] = {
-    "table1": lambda config: Table1Courses(environments.parse_obstacles(config.obstacles), config.mutated_types),
+    "table1": lambda config: Table1Courses(
+        environments.parse_obstacles(config.obstacles), config.mutated_types
+    ),
 }
 NOVELTY_MEASURES: dict[str, Callable[[PoetConfig], NoveltyMeasure]] = {
     "params": lambda config: NearestEncodings(config.novelty_k),

@@ -46,9 +46,11 @@ from coordinator.algorithm.commits import PendingCommits, Store
 from coordinator.algorithm.driver import Driver, Stepped
 from coordinator.algorithm.es import OptimizerState, Proposer, fresh_state, propose, propose_plain
 from coordinator.algorithm.es_step import request_step, step_outcome
+from coordinator.algorithm.extensions import FAMILIES, NOVELTY_MEASURES, TRANSFER_RULES
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.algorithm.phases import ES_UPDATES, NO_PHASES, NOVELTY, PLANNING, WAITING, Phases, TimedStore
 from coordinator.algorithm.state import (
+    Candidate,
     CandidateKind,
     ChildOutcome,
     IterationLog,
@@ -61,7 +63,7 @@ from coordinator.algorithm.state import (
 from coordinator.config import PoetConfig
 from coordinator.service import Rollouts
 from protocol.controller import initial_parameters
-from protocol.encoding import FLAT, EnvEncoding
+from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec
 from protocol.noise_table import NoiseTable, draw_offsets
 from protocol.stable_random import StableRandom
@@ -72,35 +74,26 @@ SEED_RANGE = 2**31
 
 
 def initial_state(config: PoetConfig) -> RunState:
-    """A single flat environment with a randomly initialized agent (the main loop's start)."""
+    """A single environment (the family's first: flat ground) with a randomly initialized agent."""
     rng = StableRandom(config.seed)
     theta = initial_parameters(rng.integers(0, SEED_RANGE))
-    pair = Pair(0, FLAT, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es))
+    first = FAMILIES[config.terrain](config).initial()
+    pair = Pair(0, first, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es))
     return RunState(0, rng.get_state(), 1, [pair])
 
 
 @dataclass(frozen=True)
-class Candidate:
-    """One agent tried on a target environment (EVALUATE_CANDIDATES)."""
-
-    source_id: int
-    kind: CandidateKind
-    theta: np.ndarray
-    score: float
-
-
-@dataclass(frozen=True)
 class _Trial:
-    """A source's two candidates on a target while their rollouts are out: its direct evaluation,
-    and the ES rollouts its proposal is made from."""
+    """A source's candidates on a target while their rollouts are out: its direct evaluation, and
+    the ES rollouts its proposal is made from (each None when the kinds asked for leave it out)."""
 
     target: int  # index into the targets
     env: EnvSpec
     optimizer: OptimizerState
     source: Pair
-    direct: int
-    offsets: np.ndarray
-    mirrored: object
+    direct: int | None
+    offsets: np.ndarray | None
+    mirrored: object | None
 
 
 @dataclass(frozen=True)
@@ -171,7 +164,9 @@ class Poet:
         self.store = store
         self.service = service
         self.table = table
-        self.allowed = environments.parse_obstacles(config.obstacles)
+        self.family = FAMILIES[config.terrain](config)
+        self.novelty = NOVELTY_MEASURES[config.novelty](config)
+        self.transfer_rule = TRANSFER_RULES[config.transfer_rule](config)
         self.rng = StableRandom(0)
         self.reload()
         timed = store if phases is None else TimedStore(store, phases)
@@ -280,8 +275,10 @@ class Poet:
         targets: Sequence[tuple[EnvSpec, OptimizerState, int | None]],
         sources: Sequence[Pair],
         proposer: Proposer = propose,
+        kinds: Sequence[CandidateKind] = tuple(CandidateKind),
     ) -> list[list[Candidate]]:
-        """For each target (env, optimizer, own env id): every other source, direct and proposed.
+        """For each target (env, optimizer, own env id): every other source, as ``kinds`` say
+        (direct, proposed, or both).
 
         Two rounds: direct evaluations and the proposals' ES rollouts together, then
         the proposals' evaluations.  Candidates come in source order, direct first.
@@ -290,19 +287,26 @@ class Poet:
         """
         max_steps = self.config.max_steps
         plan = JobPlan(self.service, self.config.pairs_per_job)
+        direct, proposing = CandidateKind.DIRECT in kinds, CandidateKind.PROPOSAL in kinds
         trials = []
         with self.phases.phase(PLANNING):
             for index, (env, optimizer, own_id) in enumerate(targets):
                 for source in sources:
                     if source.env_id != own_id:
-                        direct = plan.evaluate(source.theta, env, max_steps)
-                        offsets = draw_offsets(self.rng, self.es.pairs, self.table.size)
-                        mirrored = plan.mirrored(source.theta, optimizer.sigma, offsets, env, max_steps)
-                        trials.append(_Trial(index, env, optimizer, source, direct, offsets, mirrored))
+                        evaluation = plan.evaluate(source.theta, env, max_steps) if direct else None
+                        offsets = (
+                            draw_offsets(self.rng, self.es.pairs, self.table.size) if proposing else None
+                        )
+                        mirrored = (
+                            plan.mirrored(source.theta, optimizer.sigma, offsets, env, max_steps)
+                            if proposing
+                            else None
+                        )
+                        trials.append(_Trial(index, env, optimizer, source, evaluation, offsets, mirrored))
         self._run(plan)
         proposals = JobPlan(self.service, self.config.pairs_per_job)
         proposed = []
-        for trial in trials:
+        for trial in trials if proposing else ():
             with self.phases.phase(ES_UPDATES):
                 returns = plan.returns(trial.mirrored)
                 theta = proposer(
@@ -312,15 +316,17 @@ class Poet:
                 proposed.append((theta, proposals.evaluate(theta, trial.env, max_steps)))
         self._run(proposals)
         results: list[list[Candidate]] = [[] for _ in targets]
-        for trial, (theta, handle) in zip(trials, proposed):
+        for i, trial in enumerate(trials):
             source_id = trial.source.env_id
-            direct = Candidate(
-                source_id, CandidateKind.DIRECT, trial.source.theta, plan.evaluation(trial.direct).reward
-            )
-            proposal = Candidate(
-                source_id, CandidateKind.PROPOSAL, theta, proposals.evaluation(handle).reward
-            )
-            results[trial.target] += [direct, proposal]
+            if direct:
+                score = plan.evaluation(trial.direct).reward
+                results[trial.target].append(
+                    Candidate(source_id, CandidateKind.DIRECT, trial.source.theta, score)
+                )
+            if proposing:
+                theta, handle = proposed[i]
+                score = proposals.evaluation(handle).reward
+                results[trial.target].append(Candidate(source_id, CandidateKind.PROPOSAL, theta, score))
         return results
 
     @staticmethod
@@ -337,19 +343,14 @@ class Poet:
         own_scores = {env_id: plan.evaluation(handle).reward for env_id, handle in own.items()}
         sources = [replace(pair, theta=pair.theta.copy()) for pair in active]  # every theta_{t+1}
         targets = [(env_spec(pair), pair.optimizer, pair.env_id) for pair in active]
-        for pair, candidates in zip(active, self._evaluate_candidates(targets, sources)):
-            best = self._best(candidates)
-            accepted = best.score > own_scores[pair.env_id]
+        rule = self.transfer_rule
+        for pair, candidates in zip(active, self._evaluate_candidates(targets, sources, kinds=rule.kinds)):
+            best = rule.choose(own_scores[pair.env_id], candidates)
             for candidate in candidates:
                 self._record_transfer(
-                    record,
-                    t,
-                    candidate,
-                    own_scores[pair.env_id],
-                    accepted and candidate is best,
-                    target_id=pair.env_id,
+                    record, t, candidate, own_scores[pair.env_id], candidate is best, target_id=pair.env_id
                 )
-            if accepted:
+            if best is not None:
                 pair.theta = best.theta.copy()
                 pair.optimizer = fresh_state(self.es)
                 log.info(
@@ -404,7 +405,7 @@ class Poet:
         by_id = {pair.env_id: pair for pair in active}
         children = self._make_children(parents, by_id)
         known = [pair.encoding for pair in self.state.pairs]
-        duplicates = environments.duplicate_flags([c.encoding for c in children], known)
+        duplicates = self.family.duplicates([c.encoding for c in children], known)
         plan = JobPlan(self.service, self.config.pairs_per_job)
         with self.phases.phase(PLANNING):
             handles = {
@@ -419,9 +420,7 @@ class Poet:
         screened = environments.screen_children(duplicates, [c.parent_score for c in children], lower, upper)
         survivors = [i for i, fate in enumerate(screened) if fate is None]
         with self.phases.phase(NOVELTY):
-            values = environments.novelties(
-                [children[i].encoding for i in survivors], known, self.config.novelty_k
-            )
+            values = self.novelty.novelties([children[i].encoding for i in survivors], known)
         for i, value in zip(survivors, values):
             children[i].novelty = value
         ranked = [survivors[j] for j in sorted(range(len(values)), key=lambda j: -values[j])]
@@ -507,9 +506,7 @@ class Poet:
         """``max_children`` mutants of uniformly chosen parents, each with a new seed."""
         children = []
         for parent in environments.choose_parents(parents, self.config.max_children, self.rng):
-            encoding = environments.mutate(
-                by_id[parent].encoding, self.rng, self.allowed, self.config.mutated_types
-            )
+            encoding = self.family.mutate(by_id[parent].encoding, self.rng)
             children.append(_Child(parent, encoding, self.rng.integers(0, SEED_RANGE), fresh_state(self.es)))
         return children
 

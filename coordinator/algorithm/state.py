@@ -23,6 +23,16 @@ class CandidateKind(StrEnum):
     PROPOSAL = "proposal"
 
 
+@dataclass(frozen=True)
+class Candidate:
+    """One agent tried on a target environment (EVALUATE_CANDIDATES), with its score there."""
+
+    source_id: int
+    kind: CandidateKind
+    theta: np.ndarray
+    score: float
+
+
 @dataclass
 class Pair:
     """An environment with its paired agent (active or archived)."""

@@ -199,7 +199,7 @@ class RolloutService:
 
     def __init__(
         self,
-        listen: str,
+        listen: str | None,
         table: NoiseTable,
         options: SessionOptions,
         namespace: str = keys.DEFAULT_NAMESPACE,
@@ -210,8 +210,9 @@ class RolloutService:
         fingerprint: str | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
-        """``fingerprint``: the rollout fingerprint every worker must show (None: the first of this
-        coordinator's own workers settles it, remote ones waiting until then)."""
+        """``listen``: the endpoint other machines' workers connect to (None: only this machine's, over
+        the unix socket); ``fingerprint``: the rollout fingerprint every worker must show (None: the
+        first of this coordinator's own workers settles it, remote ones waiting until then)."""
         self.listen = listen
         self.options = options
         self.namespace = keys.check_namespace(namespace)
@@ -267,8 +268,9 @@ class RolloutService:
         self._runtime_dir = Path(tempfile.mkdtemp(prefix="poet-coordinator-"))  # mode 0700
         self.local_endpoint = f"unixsock-stream/{self._runtime_dir / 'workers.sock'}"
         try:
+            endpoints = [self.local_endpoint] if self.listen is None else [self.listen, self.local_endpoint]
             self._session = open_router(
-                [self.listen, self.local_endpoint],
+                endpoints,
                 self.options,
                 self.namespace,
                 self._runtime_dir,
@@ -276,7 +278,7 @@ class RolloutService:
             )
         except (zenoh.ZError, TransportError, ValueError) as error:
             self._remove_runtime_dir()
-            raise ServiceError(_listen_problem(self.listen, error)) from None
+            raise ServiceError(_listen_problem(self.listen or self.local_endpoint, error)) from None
         ns = self.namespace
         declare = self._session.declare_queryable
         self._entities = [
@@ -503,7 +505,7 @@ class RolloutService:
             log.warning(
                 "waiting for workers: 0 connected, %d jobs pending, listening on %s (namespace %s)",
                 self.scheduler.pending,
-                self.listen,
+                self.listen or self.local_endpoint,
                 self.namespace,
             )
 
