@@ -22,6 +22,7 @@ from small_run import copy_run, finish, finish_failing, next_line
 from benchmarks.loopback import free_endpoint
 from coordinator.experiments.lineage import lineage_budget
 from coordinator.storage import RunStore
+from coordinator.storage.reader import RunReader
 
 RESULT_TABLES = {
     "control_runs": "run_index",
@@ -205,9 +206,8 @@ def test_direct_path_walks_towards_the_target_within_the_lineage_budget(
     full_run: tuple[Path, str], direct_path_run: tuple[Path, str]
 ) -> None:
     run_db, db = full_run[0], direct_path_run[0]
-    store = RunStore.open(run_db, readonly=True)
-    budget = lineage_budget(store, last_env(run_db)).es_steps
-    store.close()
+    with RunReader.open(run_db) as run:
+        budget = lineage_budget(run, last_env(run_db)).es_steps
     (row,) = rows(db, "experiment")
     assert row["kind"] == "direct-path" and row["budget_es_steps"] == budget
     scores = rows(db, "control_scores", "run_index, es_step")
@@ -290,7 +290,7 @@ def test_a_poet_run_given_as_the_experiments_database_is_refused_untouched(
             ["--experiment", "es-only", "--target", "{run}", "--target-env", "0"],
             "--experiment: must be one of",
         ),
-        (["--experiment", "es-alone", "--target", "{run}", "--target-env", "999"], "has no env 999"),
+        (["--experiment", "es-alone", "--target", "{run}", "--target-env", "999"], "no environment 999"),
         (["--experiment", "es-alone", "--target", "{run}", "--target-env", "0"], "POET never solved env 0"),
         (
             [

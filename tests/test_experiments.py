@@ -43,6 +43,7 @@ from coordinator.experiments.store import (
 from coordinator.experiments.target import read_run_target
 from coordinator.service import Ban
 from coordinator.storage import DamagedDatabase, RunStore, WriterLock, encoding_json
+from coordinator.storage.reader import RunReader
 from protocol.controller import PARAMETER_COUNT
 from protocol.encoding import FLAT, EnvEncoding
 from protocol.messages import EnvSpec, Job, JobResult
@@ -254,7 +255,7 @@ def test_es_alone_records_the_best_and_whether_the_target_was_solved() -> None:
 # ------------------------------------------------------------------ the lineage budget
 
 
-def _staged_run(path: Path) -> RunStore:
+def _staged_run(path: Path) -> Path:
     """A hand-built run (no rollout behind it), iterations 0-7.
 
     env 0 flat from 0; env 1 admitted at 2 (child 0: its test's accepted candidate is env 0's
@@ -295,7 +296,15 @@ def _staged_run(path: Path) -> RunStore:
     store.db["scores"].insert_all(scores)
     children = [(2, 0, 1), (4, 1, 2), (6, 0, 3)]
     store.db["children"].insert_all(
-        {"iteration": t, "child": child, "parent_id": None, "fate": "admitted", "env_id": env_id}
+        {
+            "iteration": t,
+            "child": child,
+            "parent_id": envs[env_id][1],
+            "encoding": encoding_json(FLAT),
+            "seed": env_id,
+            "fate": "admitted",
+            "env_id": env_id,
+        }
         for t, child, env_id in children
     )
     transfers = [
@@ -324,7 +333,8 @@ def _staged_run(path: Path) -> RunStore:
         }
         for attempt, (t, source, target, child, kind, accepted) in enumerate(transfers)
     )
-    return store
+    store.close()
+    return path
 
 
 def test_the_lineage_budget_of_a_staged_run(tmp_path: Path) -> None:
@@ -336,20 +346,17 @@ def test_the_lineage_budget_of_a_staged_run(tmp_path: Path) -> None:
     Env 3, never solved, counts to its latest iteration 7: its own step at 6 (1), then its
     parent 2's agent at 6: 0 + 1 + 4 + 1 + 2 as above.  9 in all.
     """
-    store = _staged_run(tmp_path / "run.sqlite")
-    try:
-        budget = lineage_budget(store, 2)
+    with RunReader.open(_staged_run(tmp_path / "run.sqlite")) as run:
+        budget = lineage_budget(run, 2)
         assert (budget.es_steps, budget.iteration, budget.solved) == (8, 6, True)
         assert [(link.env_id, link.how, link.own_steps, link.proposal) for link in budget.links] == [
             (2, "transfer", 0, True),
             (1, "admission", 4, True),
             (0, "initial", 2, False),
         ]
-        unsolved = lineage_budget(store, 3)
+        unsolved = lineage_budget(run, 3)
         assert (unsolved.es_steps, unsolved.iteration, unsolved.solved) == (9, 7, False)
         assert [link.source_id for link in unsolved.links] == [2, 1, 0, None]
-    finally:
-        store.close()
 
 
 def test_the_poet_score_a_control_faces_is_that_of_the_agent_that_first_solved_the_target(
@@ -357,7 +364,7 @@ def test_the_poet_score_a_control_faces_is_that_of_the_agent_that_first_solved_t
 ) -> None:
     """Env 2: first solved at 6 with 240 (250 later); env 3, never solved: its latest, 10."""
     db = tmp_path / "run.sqlite"
-    _staged_run(db).close()
+    _staged_run(db)
     solved, unsolved = read_run_target(db, 2, with_budget=True), read_run_target(db, 3, with_budget=False)
     assert (solved.poet_score, solved.budget.iteration) == (240.0, 6)
     assert (unsolved.poet_score, unsolved.budget) == (10.0, None)
@@ -369,9 +376,8 @@ def test_a_transfer_source_counts_as_it_was_before_its_own_rounds_transfers(tmp_
     at 5 (1): env 1's agent of that round, before the transfer onto env 1 at 5 from env 0 replaced
     it, so from env 1's admission (4, proposal 1) and env 0 (2).  9 in all; env 0's direct
     transfer onto env 1 at 5 is not in the line."""
-    store = _staged_run(tmp_path / "run.sqlite")
-    try:
-        budget = lineage_budget(store, 1)
+    with RunReader.open(_staged_run(tmp_path / "run.sqlite")) as run:
+        budget = lineage_budget(run, 1)
         assert (budget.es_steps, budget.iteration, budget.solved) == (9, 7, False)
         assert [(link.env_id, link.how, link.own_steps, link.proposal) for link in budget.links] == [
             (1, "transfer", 0, False),
@@ -379,8 +385,6 @@ def test_a_transfer_source_counts_as_it_was_before_its_own_rounds_transfers(tmp_
             (1, "admission", 4, True),
             (0, "initial", 2, False),
         ]
-    finally:
-        store.close()
 
 
 # ------------------------------------------------------------------ the rounds, in process

@@ -25,8 +25,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from coordinator.storage import RunStore
-from protocol.encoding import is_solved
+from coordinator.algorithm.state import CandidateKind, Score, TransferCandidate
+from coordinator.storage.reader import RunReader
 
 
 @dataclass(frozen=True)
@@ -56,18 +56,19 @@ class LineageBudget:
         return sum(link.own_steps + link.proposal for link in self.links)
 
 
-def lineage_budget(store: RunStore, env_id: int) -> LineageBudget:
+def lineage_budget(run: RunReader, env_id: int) -> LineageBudget:
     """The ES steps behind the agent that first solved env ``env_id`` in the run (module docstring)."""
-    iteration, _, solved = solving_score(store, env_id)
+    solving = solving_score(run, env_id)
+    walk = _Lineage(run)
     links = []
     # The agent env ``env`` held before its ES step of iteration ``t``, counting only the
     # transfers onto it accepted at iterations before ``before``.
-    env, t, before = env_id, iteration, iteration
+    env, t, before = env_id, solving.iteration, solving.iteration
     while True:
-        link = _link(store, env, t, before)
+        link = walk.link(env, t, before)
         links.append(link)
         if link.source_id is None:
-            return LineageBudget(env_id, iteration, solved, tuple(links))
+            return LineageBudget(env_id, solving.iteration, solving.solved, tuple(links))
         if link.how == "transfer":  # the source's agent after its ES step of r, before that round
             r = link.first_iteration - 1
             env, t, before = link.source_id, r + 1, r
@@ -76,58 +77,54 @@ def lineage_budget(store: RunStore, env_id: int) -> LineageBudget:
             env, t, before = link.source_id, a, a
 
 
-def solving_score(store: RunStore, env_id: int) -> tuple[int, float, bool]:
-    """The iteration and score of the agent that first solved env ``env_id`` (and True), else its
-    latest (and False): the agent whose lineage the budget counts, and the score controls face."""
-    rows = list(
-        store.db.query(
-            "SELECT iteration, score, reached_end FROM scores WHERE env_id = ? ORDER BY iteration", [env_id]
-        )
-    )
-    if not rows:
+def solving_score(run: RunReader, env_id: int) -> Score:
+    """The score of the agent that first solved env ``env_id``, else its latest: the agent whose
+    lineage the budget counts, and the score controls face (ValueError if it has none)."""
+    scores = run.scores(env_id)
+    if not scores:
         raise ValueError(f"env {env_id} has no recorded score")
-    solved = [row for row in rows if is_solved(row["score"], row["reached_end"])]
-    row = solved[0] if solved else rows[-1]
-    return row["iteration"], row["score"], bool(solved)
+    return next((score for score in scores if score.solved), scores[-1])
 
 
-def _own_steps(store: RunStore, env_id: int, first: int, until: int) -> int:
-    query = "SELECT COUNT(*) AS n FROM scores WHERE env_id = ? AND iteration >= ? AND iteration < ?"
-    return next(iter(store.db.query(query, [env_id, first, until])))["n"]
+class _Lineage:
+    """The run's records the walk back reads, each read once."""
 
+    def __init__(self, run: RunReader) -> None:
+        self.run = run
+        self.accepted = run.candidates(accepted_only=True)
+        self.scored: dict[int, list[int]] = {}  # the iterations each env was scored at
+        for score in run.scores():
+            self.scored.setdefault(score.env_id, []).append(score.iteration)
 
-def _link(store: RunStore, env_id: int, t: int, before: int) -> Link:
-    """The stretch of env ``env_id``'s agent at iteration ``t`` since it last came from elsewhere."""
-    env = store.db["environments"].get(env_id)
-    created = env["created_iteration"]
-    transfers = list(
-        store.db.query(
-            "SELECT iteration, source_id, kind FROM transfers WHERE target_id = ? AND accepted = 1 "
-            "AND iteration >= ? AND iteration < ? ORDER BY iteration DESC LIMIT 1",
-            [env_id, created, before],
+    def own_steps(self, env_id: int, first: int, until: int) -> int:
+        return sum(first <= t < until for t in self.scored.get(env_id, []))
+
+    def link(self, env_id: int, t: int, before: int) -> Link:
+        """The stretch of env ``env_id``'s agent at iteration ``t`` since it last came from elsewhere."""
+        env = self.run.environment(env_id)
+        created = env.created_iteration
+        onto = [c for c in self.accepted if c.target_id == env_id and created <= c.iteration < before]
+        if onto:
+            last = max(onto, key=lambda candidate: candidate.iteration)
+            r = last.iteration
+            own = self.own_steps(env_id, r + 1, t)
+            return Link(env_id, r + 1, t, own, last.source_id, "transfer", _proposal(last))
+        own = self.own_steps(env_id, created, t)
+        if env.parent_id is None:
+            return Link(env_id, created, t, own, None, "initial", False)
+        admitted = self.admission(env_id, created)
+        source, proposal = (admitted.source_id, _proposal(admitted)) if admitted else (env.parent_id, False)
+        return Link(env_id, created, t, own, source, "admission", proposal)
+
+    def admission(self, env_id: int, created: int) -> TransferCandidate | None:
+        """The accepted candidate of the test that admitted env ``env_id`` (None: no test, as with
+        ``--transfer off``: its parent's agent)."""
+        child = next((c.child for c in self.run.children(created, created) if c.env_id == env_id), None)
+        tested = (
+            c for c in self.accepted if c.iteration == created and c.child is not None and c.child == child
         )
-    )
-    if transfers:
-        r, source, kind = transfers[0]["iteration"], transfers[0]["source_id"], transfers[0]["kind"]
-        return Link(
-            env_id, r + 1, t, _own_steps(store, env_id, r + 1, t), source, "transfer", kind == "proposal"
-        )
-    own = _own_steps(store, env_id, created, t)
-    if env["parent_id"] is None:
-        return Link(env_id, created, t, own, None, "initial", False)
-    source, proposal = _admission_source(store, env_id, created, env["parent_id"])
-    return Link(env_id, created, t, own, source, "admission", proposal)
+        return next(tested, None)
 
 
-def _admission_source(store: RunStore, env_id: int, created: int, parent_id: int) -> tuple[int, bool]:
-    """Where an admitted child's agent came from: its test's accepted candidate, else its parent."""
-    rows = list(
-        store.db.query(
-            "SELECT t.source_id, t.kind FROM children c JOIN transfers t ON t.iteration = c.iteration "
-            "AND t.child = c.child AND t.accepted = 1 WHERE c.iteration = ? AND c.env_id = ?",
-            [created, env_id],
-        )
-    )
-    if rows:
-        return rows[0]["source_id"], rows[0]["kind"] == "proposal"
-    return parent_id, False
+def _proposal(candidate: TransferCandidate) -> bool:
+    return candidate.kind is CandidateKind.PROPOSAL

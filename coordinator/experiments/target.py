@@ -14,7 +14,7 @@ from pathlib import Path
 
 from coordinator.config import ConfigError, PoetConfig
 from coordinator.experiments.lineage import LineageBudget, lineage_budget, solving_score
-from coordinator.storage import RunStore
+from coordinator.storage.reader import NotInRun, RunReader
 from protocol.encoding import EncodingError, EnvEncoding
 from protocol.messages import EnvSpec
 
@@ -32,24 +32,21 @@ class RunTarget:
 
 def read_run_target(db: Path, env_id: int, with_budget: bool) -> RunTarget:
     """Env ``env_id`` of the run in ``db`` (read only); ConfigError if the run has no such env."""
-    store = RunStore.open(db, readonly=True)
-    try:
-        ids = [row["env_id"] for row in store.db.query("SELECT env_id FROM environments ORDER BY env_id")]
-        if env_id not in ids:
-            known = f"its envs are {ids[0]}-{ids[-1]}" if ids else "it has no environment yet"
-            raise ConfigError(f"--target-env {env_id}: {db} has no env {env_id} ({known})")
-        row = store.db["environments"].get(env_id)
-        env = EnvSpec(EnvEncoding.from_dict(json.loads(row["encoding"])), row["seed"])
-        scored = bool(store.db.execute("SELECT 1 FROM scores WHERE env_id = ? LIMIT 1", [env_id]).fetchone())
-        _, poet_score, solved = solving_score(store, env_id) if scored else (None, None, False)
-        budget = lineage_budget(store, env_id) if with_budget and scored else None
-        if with_budget and budget is None:
+    with RunReader.open(db) as run:
+        try:
+            env = run.environment(env_id)
+        except NotInRun as error:
+            raise ConfigError(f"--target-env {env_id}: {error}") from None
+        scored = bool(run.scores(env_id))
+        solving = solving_score(run, env_id) if scored else None
+        if with_budget and solving is None:
             raise ConfigError(
                 f"--target-env {env_id}: env {env_id} of {db} has no score yet: no budget to read"
             )
-        return RunTarget(env, poet_score, solved, store.config, budget)
-    finally:
-        store.close()
+        budget = lineage_budget(run, env_id) if with_budget else None
+        poet_score = solving.score if solving else None
+        solved = solving.solved if solving else False
+        return RunTarget(EnvSpec(env.encoding, env.seed), poet_score, solved, run.config, budget)
 
 
 def parse_target(encoding_json: str, seed: int | None) -> EnvSpec:
