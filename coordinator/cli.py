@@ -67,6 +67,7 @@ EXPERIMENT_ONLY = (
     "unsolved_target",
 )
 
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="poet-coordinator", description=__doc__.splitlines()[0], allow_abbrev=False

@@ -607,7 +607,10 @@ def test_a_version_1_experiment_is_upgraded_when_the_command_goes_on_with_it(
             "UPDATE control_scores SET env_index = 7 WHERE es_step = 1",
             "control_scores row (0, 1) is on env_index 7, which run 0 has no row of in path_envs",
         ),
-        ("UPDATE meta SET value = '3' WHERE key = 'schema_version'", "'3' was written by a newer release"),
+        (
+            "UPDATE meta SET value = '3' WHERE key = 'schema_version'",
+            "schema version 3 was written by a newer release",
+        ),
     ],
     ids=["a score on no environment", "a newer release's file"],
 )

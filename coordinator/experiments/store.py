@@ -49,11 +49,18 @@ from coordinator.algorithm.es import OptimizerState, OptimizerStateError
 from coordinator.config import PoetConfig
 from coordinator.experiments.closest import closest_reached
 from coordinator.storage import DamagedDatabase, StoreError, WriterLock, encoding_json
-from coordinator.storage.database import Database, marker, read_only_uri, require_file, unreadable
+from coordinator.storage.database import (
+    Database,
+    DatabaseKind,
+    marker,
+    read_only_uri,
+    read_schema_version,
+    require_file,
+    unreadable,
+)
 from coordinator.storage.history import HISTORY_TABLES, History, InPlace, create_history_tables
 from coordinator.storage.integrity import checked, checksum, quick_check
-from coordinator.storage.schema import MAGIC as RUN_MAGIC
-from coordinator.storage.schema import backup_copy, create_bans_table
+from coordinator.storage.schema import RUN_DATABASE, backup_copy, create_bans_table
 from protocol.encoding import EncodingError, EnvEncoding
 from protocol.messages import EnvSpec
 
@@ -64,6 +71,7 @@ SCHEMA_VERSION = 2  # 2: control_runs.closest_reached_encoding, closest_reached_
 # The columns each version added: an older file lacks them (and is upgraded, or read without them).
 ADDED_COLUMNS = {2: {"control_runs": ("closest_reached_encoding", "closest_reached_distance")}}
 KIND = "control experiment database"
+EXPERIMENT_DATABASE = DatabaseKind(MAGIC, KIND, SCHEMA_VERSION)
 ES_ALONE_KIND = "es-alone"
 PATH_KIND = "direct-path"  # the experiment whose runs store their environments (path_envs)
 KINDS = (ES_ALONE_KIND, PATH_KIND)
@@ -363,7 +371,7 @@ class ExperimentStore(Database):
         try:
             conn = sqlite3.connect(read_only_uri(path), uri=True)
             try:
-                version = _check_marker(conn, path)
+                version = read_schema_version(conn, path, EXPERIMENT_DATABASE, others=[RUN_DATABASE])
                 quick_check(conn, path)
                 _check_tables(conn, path, version)
             finally:
@@ -635,27 +643,6 @@ def _experiment_row(definition: Definition) -> dict[str, Any]:
 def is_experiment_database(path: Path) -> bool:
     """Whether ``path`` is marked as an experiment database (False for any other file, no error)."""
     return marker(Path(path)) == MAGIC
-
-
-def _check_marker(conn: sqlite3.Connection, path: Path) -> int:
-    """The schema version of ``path``; StoreError unless it is an experiment database this release
-    reads (this schema or an older one; a POET run is named as one)."""
-    tables = {row[0] for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
-    rows = dict(conn.execute("SELECT key, value FROM meta")) if "meta" in tables else {}
-    if rows.get("magic") == RUN_MAGIC:
-        raise StoreError(f"{path}: is a POET run database, not a {KIND}")
-    if rows.get("magic") != MAGIC:
-        raise StoreError(f"{path}: not a {KIND} (no marker)")
-    text = rows.get("schema_version")
-    version = int(text) if isinstance(text, str) and text.isdigit() else None
-    if version is None or not 1 <= version <= SCHEMA_VERSION:
-        newer = version is not None and version > SCHEMA_VERSION
-        raise StoreError(
-            f"{path}: {KIND} schema version {text!r}"
-            + (" was written by a newer release" if newer else "")
-            + f"; this release reads versions 1-{SCHEMA_VERSION}"
-        )
-    return version
 
 
 def _check_tables(conn: sqlite3.Connection, path: Path, version: int) -> None:

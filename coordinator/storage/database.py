@@ -13,7 +13,8 @@ import contextlib
 import logging
 import sqlite3
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,11 +53,15 @@ def unreadable(path: Path, error: sqlite3.DatabaseError, kind: str = "POET run d
     if is_sqlite and code in (sqlite3.SQLITE_CORRUPT, sqlite3.SQLITE_NOTADB):
         return DamagedDatabase(path, f"SQLite cannot read it ({error})")
     if is_sqlite and _no_tables(path):
-        return StoreError(
-            f"{path}: an SQLite file without a single table: a run killed before its first commit, whose "
-            f"{path.name}-wal was then lost; nothing of it was kept: remove {path} and start the run again"
-        )
+        return _lost_before_first_commit(path)
     return StoreError(f"{path}: not a {kind} ({error})")
+
+
+def _lost_before_first_commit(path: Path) -> StoreError:
+    return StoreError(
+        f"{path}: an SQLite file without a single table: a run killed before its first commit, whose "
+        f"{path.name}-wal was then lost; nothing of it was kept: remove {path} and start the run again"
+    )
 
 
 def _no_tables(path: Path) -> bool:
@@ -66,6 +71,43 @@ def _no_tables(path: Path) -> bool:
             return conn.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()[0] == 0
     except sqlite3.Error:
         return False
+
+
+@dataclass(frozen=True)
+class DatabaseKind:
+    """One of our kinds of database: the marker in its ``meta``, its name in messages, and the
+    schema version this release writes (older ones are the store's to upgrade)."""
+
+    magic: str
+    name: str
+    schema_version: int
+
+
+def read_schema_version(
+    conn: sqlite3.Connection, path: Path, kind: DatabaseKind, others: Iterable[DatabaseKind] = ()
+) -> int:
+    """The schema version of ``path``; StoreError unless it is a ``kind`` this release reads (a file
+    of one of ``others`` is named as that).  SQLite's own errors are the caller's to explain."""
+    tables = {name for (name,) in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    if not tables:
+        raise _lost_before_first_commit(path)
+    query = "SELECT key, value FROM meta WHERE key IN ('magic', 'schema_version')"
+    rows = dict(conn.execute(query)) if "meta" in tables else {}
+    if rows.get("magic") != kind.magic:
+        other = next((other.name for other in others if other.magic == rows.get("magic")), None)
+        raise StoreError(
+            f"{path}: is a {other}, not a {kind.name}" if other else f"{path}: not a {kind.name} (no marker)"
+        )
+    text = rows.get("schema_version")
+    version = int(text) if isinstance(text, str) and text.isdigit() else 0
+    if version < 1:
+        raise StoreError(f"{path}: not a {kind.name} (schema version {text!r})")
+    if version > kind.schema_version:
+        raise StoreError(
+            f"{path}: schema version {version} was written by a newer release; this one reads "
+            f"version {kind.schema_version} (and upgrades older ones): install the newer release"
+        )
+    return version
 
 
 def read_only_uri(path: Path) -> str:

@@ -15,40 +15,18 @@ from pathlib import Path
 
 import sqlite_utils
 
-from coordinator.storage.database import marker
-from coordinator.storage.errors import StoreError
+from coordinator.storage.database import DatabaseKind, marker
 from coordinator.storage.history import create_history_tables
 from coordinator.storage.integrity import CHECKSUMMED, checksum
 
 SCHEMA_VERSION = 2  # 2: a CRC32 column beside every blob
 MAGIC = "poet-zenoh run database"
+RUN_DATABASE = DatabaseKind(MAGIC, "POET run database", SCHEMA_VERSION)
 
 
 def is_run_database(path: Path) -> bool:
     """Whether ``path`` is marked as a POET run database (False for any other file, no error)."""
     return marker(Path(path)) == MAGIC
-
-
-def read_version(conn: sqlite3.Connection, path: Path) -> int:
-    """The schema version of a POET database (StoreError if the file is not one).
-
-    SQLite's own errors (a damaged or foreign file) are the caller's to explain.
-    """
-    rows = dict(conn.execute("SELECT key, value FROM meta WHERE key IN ('magic', 'schema_version')"))
-    if rows.get("magic") != MAGIC:
-        raise StoreError(f"{path}: not a POET run database (no POET marker)")
-    try:
-        version = int(rows.get("schema_version", ""))
-    except ValueError:
-        raise StoreError(
-            f"{path}: not a POET run database (schema version {rows.get('schema_version')!r})"
-        ) from None
-    if version > SCHEMA_VERSION:
-        raise StoreError(
-            f"{path}: schema version {version} was written by a newer release; this one reads "
-            f"version {SCHEMA_VERSION} (and upgrades older ones): install the newer release"
-        )
-    return version
 
 
 def create_tables(db: sqlite_utils.Database) -> None:

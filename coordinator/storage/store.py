@@ -41,12 +41,19 @@ from coordinator.algorithm.state import (
     TransferCandidate,
 )
 from coordinator.config import PoetConfig
-from coordinator.storage.database import FINGERPRINT_KEY, Database, read_only_uri, require_file, unreadable
+from coordinator.storage.database import (
+    FINGERPRINT_KEY,
+    Database,
+    read_only_uri,
+    read_schema_version,
+    require_file,
+    unreadable,
+)
 from coordinator.storage.errors import DamagedDatabase, StoreError
 from coordinator.storage.files import FileState, WriterLock, file_state
 from coordinator.storage.history import History, InPlace
 from coordinator.storage.integrity import CHECKSUMMED, checked, checksum, quick_check, verify_checksums
-from coordinator.storage.schema import MAGIC, SCHEMA_VERSION, create_tables, read_version, upgrade
+from coordinator.storage.schema import MAGIC, RUN_DATABASE, SCHEMA_VERSION, create_tables, upgrade
 from protocol.encoding import EnvEncoding
 
 log = logging.getLogger("poet.storage")
@@ -184,7 +191,7 @@ class RunStore(Database):
         try:
             conn = sqlite3.connect(read_only_uri(path), uri=True)
             try:
-                version = read_version(conn, path)
+                version = read_schema_version(conn, path, RUN_DATABASE)
                 if structure:
                     quick_check(conn, path)
                 return version
