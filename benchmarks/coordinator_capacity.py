@@ -1,6 +1,6 @@
 """Coordinator capacity: jobs/s it hands out and takes back from instant stand-in workers.
 
-Prints one JSON line.  Stand-in workers (``benchmarks.standin_worker``, the real
+Prints one JSON line.  Stand-in workers (``poet_zenoh.testing``, the real
 protocol with answers computed instantly) run in separate processes, several client
 sessions each, asking for ``--want`` jobs per request; the coordinator runs plans of
 tiny eval jobs back to back.  Target: >= 2,000 jobs/s (about 1,000 workers at
@@ -28,11 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import smoke
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
-from benchmarks.tls_files import make_certificates
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
+from poet_zenoh.testing import STANDIN_FINGERPRINT, free_endpoint, make_certificates, run_sessions
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT
 from protocol.messages import EnvSpec

@@ -23,25 +23,28 @@ import json
 import multiprocessing
 import os
 import queue
-import secrets
 import tempfile
 import time
 
 import numpy as np
-import zenoh
 
 from benchmarks import smoke
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, fake_rewards, run_sessions
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService
-from protocol import keys
+from poet_zenoh.testing import (
+    FLOOD_KINDS,
+    STANDIN_FINGERPRINT,
+    flood,
+    free_endpoint,
+    run_sessions,
+    slow_rewards,
+    time_to_admission,
+)
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT
-from protocol.messages import EnvSpec, Hello, HelloReply, ResultBatch, RunInfo, WorkRequest, decode, encode
+from protocol.messages import EnvSpec
 from protocol.noise_table import NoiseTable
-from protocol.processes import package_version
-from protocol.transport import SessionOptions, client_config
+from protocol.transport import SessionOptions
 
 KEYS = (
     "benchmark",
@@ -62,8 +65,6 @@ KEYS = (
 )
 SMOKE = {"rates": [300], "seconds": 1.0, "processes": 1, "sessions": 2, "rollout_ms": 2.0}
 PLAN_JOBS = 64
-KINDS = ("hello", "info", "work")
-BATCH = 100  # queries a flooder sends between looks at the clock
 # The service's counts of what a flood meets (``refused`` in the line: each of them, 0 if none).
 REFUSALS = (
     "hello_refused_busy",
@@ -72,86 +73,6 @@ REFUSALS = (
     "hellos_superseded",
     "work_refused_unknown_worker",
 )
-
-
-def slow_rewards(delay_s: float, job) -> np.ndarray:
-    """``fake_rewards`` after ``delay_s`` per rollout: a stand-in for a worker's compute."""
-    time.sleep(delay_s * job.rollouts)
-    return fake_rewards(job)
-
-
-def flood(
-    connect: str,
-    namespace: str,
-    options: SessionOptions,
-    rate: float,
-    kinds: tuple[str, ...],
-    stop,
-    sent_to,
-    niceness: int = 19,
-) -> None:
-    """Send ``rate`` queries a second (as many as it can, if fewer), the ``kinds`` in turn, never
-    waiting for a reply; puts how many it sent on ``sent_to`` once ``stop`` is set.  At the lowest
-    priority by default: an attacker's machine is not the coordinator's, but here they share cores."""
-    os.nice(niceness)
-    with zenoh.open(client_config(connect, options)) as session:
-        info = None
-        while info is None and not stop.is_set():
-            info = _first(session, keys.info_key(namespace), None, RunInfo)
-        targets = {kind: getattr(keys, f"{kind}_key")(namespace) for kind in KINDS}
-        started, sent = time.monotonic(), 0
-        while info is not None and not stop.is_set():
-            due = min(int((time.monotonic() - started) * rate), sent + BATCH)
-            for n in range(sent, due):
-                kind = kinds[n % len(kinds)]
-                payload, attachment = _flood_query(kind, info, n)
-                # a ring of one, dropped at once: replies are discarded (a callback costs a thread)
-                session.get(
-                    targets[kind],
-                    zenoh.handlers.RingChannel(1),
-                    payload=payload,
-                    attachment=attachment,
-                    timeout=5,
-                )
-            sent = max(sent, due)
-            time.sleep(0.001)
-    sent_to.put(sent)
-
-
-def _flood_query(kind: str, info: RunInfo, n: int) -> tuple[bytes | None, bytes | None]:
-    worker_id = f"flood-{os.getpid()}-{n}"
-    if kind == "hello":
-        hello = Hello(worker_id, package_version(), info.noise_checksum, STANDIN_FINGERPRINT, nonce="ab" * 16)
-        return encode(hello), None
-    if kind == "work":
-        return encode(ResultBatch(())), encode(WorkRequest(worker_id, info.epoch, 8, "00" * 16))
-    return None, None
-
-
-def time_to_admission(connect: str, namespace: str, options: SessionOptions, answer) -> None:
-    """A genuine worker's hello (its token first), retried as a worker retries, timed until accepted."""
-    worker_id = f"genuine-{secrets.token_hex(3)}"
-    with zenoh.open(client_config(connect, options)) as session:
-        token = session.liveliness().declare_token(keys.worker_token_key(namespace, worker_id))
-        started, delay = time.monotonic(), 0.25
-        while True:
-            info = _first(session, keys.info_key(namespace), None, RunInfo)
-            hello = info and Hello(worker_id, package_version(), info.noise_checksum, STANDIN_FINGERPRINT)
-            reply = _first(session, keys.hello_key(namespace), hello, HelloReply) if hello else None
-            if reply is not None and reply.accepted:
-                answer.put(time.monotonic() - started)
-                token.undeclare()
-                return
-            time.sleep(delay)  # worker.client's backoff
-            delay = min(2 * delay, 2.0)
-
-
-def _first(session: zenoh.Session, key: str, message, expected: type):
-    payload = None if message is None else encode(message)
-    for reply in session.get(key, payload=payload, timeout=5):
-        if reply.ok is not None:
-            return decode(reply.ok.payload.to_bytes(), expected)
-    return None
 
 
 def rss_mb() -> float:
@@ -218,8 +139,8 @@ def _get(answers, timeout: float):
 
 def _kinds(text: str) -> tuple[str, ...]:
     kinds = tuple(text.split(","))
-    if not kinds or not set(kinds) <= set(KINDS):
-        raise argparse.ArgumentTypeError(f"comma-separated, of {', '.join(KINDS)}; got {text!r}")
+    if not kinds or not set(kinds) <= set(FLOOD_KINDS):
+        raise argparse.ArgumentTypeError(f"comma-separated, of {', '.join(FLOOD_KINDS)}; got {text!r}")
     return kinds
 
 
@@ -227,7 +148,7 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rates", type=int, nargs="+", default=[1000, 10000], help="queries/s of each flood")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of each phase")
-    parser.add_argument("--kinds", type=_kinds, default=("hello",), help=f"of {', '.join(KINDS)}")
+    parser.add_argument("--kinds", type=_kinds, default=("hello",), help=f"of {', '.join(FLOOD_KINDS)}")
     parser.add_argument("--flooders", type=int, default=1, help="flooding processes (a session each)")
     parser.add_argument("--processes", type=int, default=2, help="stand-in worker processes")
     parser.add_argument("--sessions", type=int, default=4, help="stand-in workers per process")

@@ -4,7 +4,7 @@ Prints one JSON line.  The paper preset's POET loop runs for real (service, comm
 SQLite file; verification off unless ``--verify-fraction``, so that each iteration's
 commit is its own) with 20 active pairs (``--pairs``) from the first iteration
 (capacity 20, population 512, 512 children per reproduction) on instant stand-in
-workers in other processes (``benchmarks.standin_worker``), so everything the
+workers in other processes (``poet_zenoh.testing``), so everything the
 coordinator process spends is the coordinator's.  Per iteration it reports, by kind
 (``plain``: ES steps only; ``transfer``: also a transfer round and the parameter
 snapshots; ``reproduction``: also MUTATE_ENVS), the main thread's CPU time in each phase
@@ -47,14 +47,13 @@ import numpy as np
 
 import coordinator.algorithm.environments as environments
 from benchmarks import smoke
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from coordinator.algorithm.es import fresh_state
 from coordinator.algorithm.phases import PHASES, PhaseTimes
 from coordinator.algorithm.poet import SEED_RANGE, Poet
 from coordinator.config import build_config
 from coordinator.service import RolloutService
 from coordinator.storage import Pair, RunState, RunStore
+from poet_zenoh.testing import STANDIN_FINGERPRINT, free_endpoint, run_sessions
 from protocol.controller import initial_parameters
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT, EnvEncoding

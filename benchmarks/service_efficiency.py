@@ -45,11 +45,10 @@ import numpy as np
 
 from benchmarks import smoke
 from benchmarks.env_speed import HARDCORE_LIKE
-from benchmarks.loopback import free_endpoint
-from benchmarks.tls_files import make_certificates
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
 from coordinator.service.local_workers import LocalWorkers
+from poet_zenoh.testing import free_endpoint, make_certificates
 from protocol.controller import initial_parameters
 from protocol.credentials import SECRET_ENV_VAR, new_secret
 from protocol.messages import EnvSpec, Job, params_hash

@@ -1,7 +1,7 @@
 """Verification's cost: the extra rollouts its checks add to a POET run with remote workers.
 
 Prints one JSON line.  The default preset's POET loop runs for real (service, commits,
-verification) on instant stand-in workers (``benchmarks.standin_worker``), which are
+verification) on instant stand-in workers (``poet_zenoh.testing``), which are
 remote, untrusted workers to the coordinator; their answers are a deterministic
 function of each job, so the jobs' mix (ES steps, evaluations, reproductions and
 transfers) and the commit rule's forced checks are those of a real run, only
@@ -23,12 +23,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from benchmarks import smoke
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_standin
 from coordinator.algorithm.poet import Poet
 from coordinator.config import build_config
 from coordinator.service import DEFAULT_VERIFY_FRACTION, RolloutService
 from coordinator.storage import RunStore
+from poet_zenoh.testing import STANDIN_FINGERPRINT, free_endpoint, run_standin
 from protocol.credentials import new_secret
 from protocol.noise_table import NoiseTable
 from protocol.transport import SessionOptions

@@ -1,7 +1,7 @@
 """The coordinator with many workers: jobs/s, its CPU time per result and its memory.
 
 Prints one JSON line (and each worker count's figures on stderr as they come).  For each
-worker count it starts that many instant stand-in workers (``benchmarks.standin_worker``:
+worker count it starts that many instant stand-in workers (``poet_zenoh.testing``:
 Zenoh sessions speaking the real protocol with the run's secret), ``--per-process`` of
 them per process, waits until all are admitted (or ``ADMISSION_TIMEOUT_S``: both counts
 are reported), and then runs plans of ``--plan-jobs`` tiny eval jobs back to back for
@@ -30,10 +30,9 @@ from collections.abc import Sequence
 import numpy as np
 
 from benchmarks import smoke
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService
+from poet_zenoh.testing import STANDIN_FINGERPRINT, free_endpoint, run_sessions
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT
 from protocol.messages import EnvSpec

@@ -12,8 +12,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from benchmarks.standin_worker import fake_rewards
 from coordinator.service import ResultsRevoked
+from poet_zenoh.testing import fake_rewards
 from protocol.messages import Job, JobResult, params_hash
 
 # A job's episode rewards from the job and the parameter vector it names.

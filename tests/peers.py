@@ -3,7 +3,7 @@
 ``Peer`` is hand-driven: each step a real worker takes (info, liveliness token,
 hello, work, params) is one method, so a test can leave steps out, repeat them or
 forge them, as an attacker would.  ``StandinPool`` runs stand-in workers
-(``benchmarks.standin_worker``) in threads.
+(``poet_zenoh.testing``) in threads.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import zenoh
 
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, fake_rewards, run_standin
+from poet_zenoh.testing import STANDIN_FINGERPRINT, fake_rewards, run_standin
 from protocol import keys
 from protocol.messages import (
     Hello,

@@ -17,8 +17,8 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.loopback import free_endpoint
 from coordinator.status import status
+from poet_zenoh.testing import free_endpoint
 
 # Thresholds low enough that random agents reproduce, and an MC window that the
 # parents of this seed meet on some children and not on others (scores near -2.1).

@@ -44,9 +44,9 @@ from analysis.report.summary import EnvSummary, summarize
 from analysis.run import read_run
 from analysis.video import render as render_module
 from analysis.video.render import expected_frames
-from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore
+from poet_zenoh.testing import free_endpoint
 from protocol.encoding import EnvEncoding
 from worker.physics.course import build_course
 from worker.rollouts.policy import BatchedPolicy

@@ -11,13 +11,16 @@ the service knows nothing of POET, and the algorithm nothing of the experiments.
 from __future__ import annotations
 
 import ast
+import fnmatch
+import tomllib
 from pathlib import Path
 
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PROJECT = ("protocol", "worker", "coordinator", "analysis", "poet_zenoh", "benchmarks", "tests", "tools")
-CHECKED = ("protocol", "worker", "coordinator", "analysis", "poet_zenoh")
+CHECKED = ("protocol", "worker", "coordinator", "analysis", "poet_zenoh")  # the product: what is installed
+FROM_THE_CHECKOUT = ("benchmarks", "tools")  # run from a source checkout, never installed
 _WORKER_ROOMS = ("worker.physics", "worker.environment", "worker.rollouts")
 _READS_BOTH_SIDES = ("protocol", "worker", "coordinator", "analysis")  # the poet command
 
@@ -102,6 +105,31 @@ def test_folder_imports_only_what_it_may(folder: str) -> None:
         if not allowed(module, ALLOWED[folder])
     ]
     assert not wrong, "\n".join(wrong)
+
+
+def test_tests_import_neither_benchmarks_nor_tools() -> None:
+    """Tests import only what is installed: what they share with benchmarks is ``poet_zenoh.testing``."""
+    wrong = [
+        f"{source.relative_to(ROOT)} imports {module}"
+        for source in sorted((ROOT / "tests").rglob("*.py"))
+        for module in sorted(imported_modules(source))
+        if within(module, FROM_THE_CHECKOUT)
+    ]
+    assert not wrong, "\n".join(wrong)
+
+
+def test_only_the_product_is_installed() -> None:
+    """pyproject's package patterns, matched as setuptools matches them, take in the product's
+    packages (every folder of modules in them) and nothing of benchmarks, tests or tools."""
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    packages = {
+        ".".join(init.parent.relative_to(ROOT).parts)
+        for top in PROJECT
+        for init in (ROOT / top).rglob("__init__.py")
+    }
+    installed = {name for name in packages if any(fnmatch.fnmatch(name, p) for p in patterns["include"])}
+    assert {name.split(".")[0] for name in installed} == set(CHECKED)
+    assert installed == {name for name in packages if within(name, CHECKED)}
 
 
 @pytest.mark.parametrize("package", CHECKED)

@@ -13,11 +13,11 @@ from pathlib import Path
 import pytest
 from peers import Peer
 
-from benchmarks.loopback import free_endpoint
 from coordinator.config import ConfigError, PoetConfig, build_config, load_toml
 from coordinator.security import SecretSource, worker_command
 from coordinator.status import format_status, status
 from coordinator.storage import RunStore
+from poet_zenoh.testing import free_endpoint
 from protocol.processes import package_version
 from protocol.transport import SessionOptions, TlsFiles
 from worker.rollouts.rollout import rollout_fingerprint

@@ -20,10 +20,10 @@ import psutil
 import pytest
 import zenoh
 
-from benchmarks.loopback import free_endpoint
 from coordinator.algorithm.es import ESConfig, es_update, fresh_state
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService
+from poet_zenoh.testing import free_endpoint
 from protocol.controller import initial_parameters
 from protocol.credentials import SECRET_ENV_VAR, new_secret
 from protocol.encoding import EnvEncoding

@@ -19,9 +19,9 @@ import pytest
 from poet_command import poet
 from small_run import copy_run, finish, finish_failing, next_line
 
-from benchmarks.loopback import free_endpoint
 from coordinator.experiments.lineage import lineage_budget
 from coordinator.storage import RunStore
+from poet_zenoh.testing import free_endpoint
 
 RESULT_TABLES = {
     "control_runs": "run_index",

@@ -18,11 +18,16 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 
-from benchmarks.flood import flood, slow_rewards, time_to_admission
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService
+from poet_zenoh.testing import (
+    STANDIN_FINGERPRINT,
+    flood,
+    free_endpoint,
+    run_sessions,
+    slow_rewards,
+    time_to_admission,
+)
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT
 from protocol.messages import EnvSpec

@@ -32,10 +32,9 @@ import pytest
 from netns import Hosts, netns_problem
 from small_run import SMALL_RUN  # every part of POET within a few seconds
 
-from benchmarks.loopback import free_endpoint
-from benchmarks.tls_files import make_certificates
 from coordinator.status import status
 from coordinator.storage import RunStore
+from poet_zenoh.testing import free_endpoint, make_certificates
 from protocol.credentials import new_secret
 
 _PROBLEM = netns_problem()

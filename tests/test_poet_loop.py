@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 from instant_service import CaughtLateService, InstantService, job_rewards
 
-from benchmarks.standin_worker import fake_rewards
 from coordinator.algorithm.es import es_gradient, propose
 from coordinator.algorithm.poet import Poet
 from coordinator.config import build_config
 from coordinator.storage import RunStore
+from poet_zenoh.testing import fake_rewards
 from protocol.encoding import EnvEncoding
 from protocol.messages import EnvSpec, Job, params_hash
 from protocol.noise_table import NoiseTable

@@ -19,11 +19,9 @@ import pytest
 import zenoh
 from peers import Peer, StandinPool
 
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT
-from benchmarks.tls_files import make_certificates
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
+from poet_zenoh.testing import STANDIN_FINGERPRINT, free_endpoint, make_certificates
 from protocol import keys
 from protocol.credentials import new_secret, reply_proof
 from protocol.encoding import EnvEncoding

@@ -17,10 +17,9 @@ import numpy as np
 import pytest
 from peers import Peer, StandinPool
 
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, fake_rewards
 from coordinator.algorithm.job_plan import JobPlan
 from coordinator.service import RolloutService, ServiceError
+from poet_zenoh.testing import STANDIN_FINGERPRINT, fake_rewards, free_endpoint
 from protocol import keys
 from protocol.credentials import new_secret
 from protocol.encoding import EnvEncoding

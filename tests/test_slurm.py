@@ -18,7 +18,7 @@ from pathlib import Path
 import pytest
 from small_run import ITERATIONS, SMALL_RUN, digest
 
-from benchmarks.loopback import free_endpoint
+from poet_zenoh.testing import free_endpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 BATCH = ROOT / "deploy" / "slurm" / "poet.sbatch"

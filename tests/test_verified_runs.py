@@ -17,12 +17,11 @@ import numpy as np
 import pytest
 from peers import StandinPool
 
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, fake_rewards
 from coordinator.algorithm.poet import IterationSummary, Poet
 from coordinator.config import build_config
 from coordinator.service import RolloutService, rollout_service
 from coordinator.storage import RunStore
+from poet_zenoh.testing import STANDIN_FINGERPRINT, fake_rewards, free_endpoint
 from protocol.credentials import new_secret
 from protocol.messages import Job
 from protocol.noise_table import NoiseTable

@@ -28,8 +28,8 @@ import psutil
 import pytest
 import zenoh
 
-from benchmarks.loopback import free_endpoint
 from coordinator.service.router import open_router
+from poet_zenoh.testing import free_endpoint
 from protocol import keys
 from protocol.controller import initial_parameters
 from protocol.credentials import SECRET_ENV_VAR, new_secret, reply_proof
