@@ -1,34 +1,36 @@
 """Live progress of a run: a block kept below the log on a terminal, one line per iteration elsewhere.
 
-On a terminal the block (on stdout) and the log (on stderr) share one screen, and the
-block is redrawn by moving the cursor up over the rows it covers.  Anything written in
-between would be erased or left behind as a stale row, so while ``Progress.below_log``
-is in effect every record of the given logger goes through the block: the block is
-erased, the record written by the logger's own handler, the block drawn again below
-it.  Log lines thus scroll above the block and stay.  Rows are counted at the
-terminal's width, so a wrapped line is erased whole.  Output that bypasses logging
-(such as local worker processes writing to the same terminal) is not coordinated.
-When stdout is not a terminal, each iteration is one plain line and the log is left
-alone: no escape codes.
+On a terminal the block is rich's ``Live`` display on stdout, redrawn once per iteration
+(no refresh thread: between iterations it costs nothing).  The log shares the screen, so
+while ``Progress.below_log`` is in effect, each handler of the given logger that writes
+to the same terminal has its stream replaced by rich's ``FileProxy``: each record, as
+that handler formats it, is printed through the display's console, which moves the block
+out of the way, prints the record and draws the block again below it.  Log lines thus
+scroll above the block and stay.  Handlers that write elsewhere (a file, stderr
+redirected) are left alone, as is output that bypasses logging (such as local worker
+processes writing to the same terminal).  When stdout is not a terminal, or a dumb one
+(``TERM=dumb``), each iteration is one plain line and the log is left alone: no escape
+codes.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import os
 import sys
 import threading
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import TextIO
+from typing import IO, TextIO
+
+from rich.console import Console
+from rich.file_proxy import FileProxy
+from rich.live import Live
+from rich.text import Text
 
 from coordinator.algorithm.poet import IterationSummary
 from coordinator.service import RolloutService
-
-_UP = "\x1b[{}F"  # to the start of the line that many rows up
-_ERASE_BELOW = "\x1b[J"  # clear from the cursor to the end of the screen
 
 
 def duration(seconds: float) -> str:
@@ -38,29 +40,29 @@ def duration(seconds: float) -> str:
     return f"{hours}h{minutes:02d}m" if hours else f"{minutes}m{seconds:02d}s"
 
 
-def _rows(line: str, columns: int) -> int:
-    """Terminal rows ``line`` takes when printed with a newline (0 columns: width unknown)."""
-    return max(1, math.ceil(len(line) / columns)) if columns > 0 else 1
-
-
-def _columns(stream: TextIO) -> int:
-    """The terminal's width, 0 if it does not say (a pseudo-terminal nobody sized)."""
+def _same_terminal(stream: IO[str], terminal: IO[str]) -> bool:
+    """Whether ``stream`` writes to the terminal ``terminal`` writes to (stderr beside stdout)."""
     try:
-        return os.get_terminal_size(stream.fileno()).columns
-    except OSError:
-        return 0
+        return stream.isatty() and os.path.samestat(os.fstat(stream.fileno()), os.fstat(terminal.fileno()))
+    except (AttributeError, OSError, ValueError):  # no file descriptor: not a terminal
+        return False
 
 
-class _AboveBlock(logging.Handler):
-    """Writes each record through ``inner`` (format, filters, stream) with the block out of the way."""
+class _AboveBlock(FileProxy):
+    """A handler's stream while the block is shown: its lines printed above the block, one
+    writer at a time (records come from any thread, the block from the main one)."""
 
-    def __init__(self, inner: logging.Handler, progress: Progress) -> None:
-        super().__init__(inner.level)
-        self.inner = inner
-        self.progress = progress
+    def __init__(self, console: Console, stream: IO[str], lock: threading.RLock) -> None:
+        super().__init__(console, stream)
+        self._block_lock = lock
 
-    def emit(self, record: logging.LogRecord) -> None:
-        self.progress._above(lambda: self.inner.handle(record))
+    def write(self, text: str) -> int:
+        with self._block_lock:
+            return super().write(text)
+
+    def flush(self) -> None:
+        with self._block_lock:
+            super().flush()
 
 
 class Progress:
@@ -70,11 +72,14 @@ class Progress:
         self.service = service
         self.iterations = iterations
         self.stream = stream
-        self.live = stream.isatty()
         self._recent: deque[float] = deque(maxlen=20)
-        self._block: list[str] = []
-        self._rows = 0  # terminal rows the block covers now, above the cursor
-        self._lock = threading.RLock()  # records come from any thread
+        self._lock = threading.RLock()  # held while anything is written to the console
+        console = None
+        if stream.isatty():
+            console = Console(file=stream, force_terminal=True, markup=False, emoji=False, highlight=False)
+        self.live = console is not None and not console.is_dumb_terminal
+        self._console = console if self.live else None
+        self._display: Live | None = None  # the block on screen now, from the first step on
 
     def lines(self, summary: IterationSummary) -> list[str]:
         """The text for one iteration, first line being the log line's summary."""
@@ -102,59 +107,48 @@ class Progress:
         self.show(self.lines(summary))
 
     def show(self, lines: list[str]) -> None:
-        """Display one step's text: ``lines[0]`` heads it, the rest detail it (one line off a terminal)."""
+        """Display one step's text: ``lines[0]`` heads it, the rest detail it (one line off a terminal).
+
+        On a terminal the block stays until ``below_log`` ends; each call redraws it once.
+        """
         with self._lock:
-            if not self.live:
+            if self._console is None:
                 self.stream.write(" | ".join([lines[0], *(line.strip() for line in lines[1:])]) + "\n")
-            else:
-                self._erase()
-                self._block = lines
-                self._draw()
-            self.stream.flush()
+                self.stream.flush()
+                return
+            if self._display is None:  # a new one: it knows nothing of rows drawn before it
+                self._display = Live(
+                    console=self._console, auto_refresh=False, redirect_stdout=False, redirect_stderr=False
+                )
+                self._display.start()
+            self._display.update(Text("\n".join(lines)), refresh=True)
 
     @contextmanager
     def below_log(self, logger: logging.Logger) -> Iterator[None]:
-        """Keep the block below ``logger``'s records on a terminal (its handlers are wrapped meanwhile).
+        """Keep the block below ``logger``'s records on a terminal (its handlers' streams are
+        proxied meanwhile).
 
-        On exit the handlers are restored and the block stays on screen as last drawn;
-        whatever is written afterwards goes below it.
+        On exit (a Ctrl-C included) the streams are restored and the block stays on screen
+        as last drawn; whatever is written afterwards goes below it.
         """
-        if not self.live:
+        if self._console is None:
             yield
             return
-        handlers = list(logger.handlers)
-        wrapped = [_AboveBlock(handler, self) for handler in handlers]
-        self._swap(logger, handlers, wrapped)
+        handlers = [
+            handler
+            for handler in logger.handlers
+            if isinstance(handler, logging.StreamHandler) and _same_terminal(handler.stream, self.stream)
+        ]
+        streams = [handler.stream for handler in handlers]
+        for handler, stream in zip(handlers, streams):
+            handler.setStream(_AboveBlock(self._console, stream, self._lock))
         try:
             yield
         finally:
-            self._swap(logger, wrapped, handlers)
-            with self._lock:
-                self._block, self._rows = [], 0
-
-    @staticmethod
-    def _swap(logger: logging.Logger, old: list[logging.Handler], new: list[logging.Handler]) -> None:
-        for handler in old:
-            logger.removeHandler(handler)
-        for handler in new:
-            logger.addHandler(handler)
-
-    def _above(self, write: Callable[[], None]) -> None:
-        """Run ``write`` (output to the terminal) with the block erased, then redraw the block."""
-        with self._lock:
-            self._erase()
-            self.stream.flush()  # the erase reaches the screen before what ``write`` sends elsewhere
-            write()
-            self._draw()
-            self.stream.flush()
-
-    def _erase(self) -> None:
-        if self._rows:
-            self.stream.write(_UP.format(self._rows) + _ERASE_BELOW)
-            self._rows = 0
-
-    def _draw(self) -> None:
-        columns = _columns(self.stream)
-        for line in self._block:
-            self.stream.write(line + "\n")
-        self._rows = sum(_rows(line, columns) for line in self._block)
+            with self._lock:  # the block's last drawing, then a newline: later output goes below it
+                if self._display is not None:
+                    self._display.stop()
+                    self._display = None
+            # not under the lock: a handler holds its own lock while it waits for ours
+            for handler, stream in zip(handlers, streams):
+                handler.setStream(stream)

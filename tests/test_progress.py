@@ -16,6 +16,7 @@ import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import SimpleNamespace
+from unittest import mock
 
 import pyte
 import pytest
@@ -63,9 +64,13 @@ class Terminal:
 
 @contextmanager
 def terminal(columns: int = 160, rows: int = 30) -> Iterator[Terminal]:
+    """The terminal, with the environment saying its size (rich sizes its console by the standard
+    streams' terminal, which this is not, or by ``COLUMNS`` and ``LINES``) and a capable ``TERM``."""
     term = Terminal(columns, rows)
+    size = {"COLUMNS": str(columns), "LINES": str(rows), "TERM": "xterm"}
     try:
-        yield term
+        with mock.patch.dict(os.environ, size):
+            yield term
     finally:
         term.close()
 
@@ -117,7 +122,9 @@ def test_on_a_terminal_log_lines_stay_above_the_block_and_no_stale_line_remains(
     assert screen == on_screen(logged, final_block(6, 5))
 
 
-def test_a_block_wider_than_the_terminal_is_erased_whole() -> None:
+def test_a_block_wider_than_the_terminal_is_wrapped_and_erased_whole() -> None:
+    """Each wide line is wrapped onto rows (between words) and every row is erased with it: the
+    rows under the records hold the last block's words once each, and nothing of earlier ones."""
     columns = 60
     with terminal(columns=columns) as term:
         out, err = term.stream(), term.stream()
@@ -126,9 +133,11 @@ def test_a_block_wider_than_the_terminal_is_erased_whole() -> None:
         screen = term.lines()
     block = final_block(None, 4, envs=6)
     assert all(len(line) > columns for line in block)  # each wraps onto several rows
-    assert screen == on_screen(
-        logged, [line[i : i + columns] for line in block for i in range(0, len(line), columns)]
-    )
+    records = on_screen(logged, [])
+    assert screen[: len(records)] == records
+    rows = screen[len(records) :]
+    assert len(rows) > len(block)
+    assert " ".join(rows).split() == " ".join(block).split()
 
 
 def test_a_record_after_the_display_ends_goes_below_the_kept_block() -> None:
@@ -159,3 +168,84 @@ def test_off_a_terminal_each_iteration_is_one_plain_line_and_the_log_is_untouche
     assert text.splitlines()[1].startswith("iteration 1 | 2 active (1 solved), 0 archived | workers 3 |")
     assert text.splitlines()[1].endswith("scores  env 0:    10.0*  env 1:    11.0")
     assert len(text.splitlines()) == 2 and caplog.messages == ["admitted env 1"]
+
+
+def test_after_ctrl_c_the_block_stays_the_cursor_shows_and_later_records_go_below() -> None:
+    """What the coordinator does on Ctrl-C: the display ends by the exception, then it logs."""
+    with terminal() as term:
+        out, err = term.stream(), term.stream()
+        progress = Progress(SimpleNamespace(worker_count=2), 4, stream=out)
+        logger = logger_on(err, "test.progress.interrupt")
+        with pytest.raises(KeyboardInterrupt), progress.below_log(logger):
+            logger.info("started")
+            progress(summary(0))
+            progress(summary(1))
+            raise KeyboardInterrupt
+        logger.info("interrupted; the run keeps iterations up to 1")
+        screen = term.lines()
+        cursor_hidden = term.screen.cursor.hidden
+    assert screen == on_screen(["started"], final_block(4, 1)) + [
+        "INFO interrupted; the run keeps iterations up to 1"
+    ]
+    assert not cursor_hidden
+
+
+def test_records_from_other_threads_land_whole_above_the_block() -> None:
+    """Records come from the dispatcher's and Zenoh's threads while the main thread draws."""
+    with terminal() as term:
+        out, err = term.stream(), term.stream()
+        progress = Progress(SimpleNamespace(worker_count=2), None, stream=out)
+        logger = logger_on(err, "test.progress.threads")
+        texts = [f"from a thread: record {n}" for n in range(20)]
+        thread = threading.Thread(target=lambda: [logger.info(text) for text in texts])
+        with progress.below_log(logger):
+            thread.start()
+            for t in range(50):
+                progress(summary(t))
+            thread.join()
+            progress(summary(50))
+        screen = term.lines()
+    assert sorted(screen[:-2]) == sorted(f"INFO {text}" for text in texts)
+    assert screen[-2:] == on_screen([], final_block(None, 50))
+
+
+def test_the_display_draws_only_when_told_no_refresh_thread() -> None:
+    """It must not cost the coordinator CPU between iterations: no thread redraws it."""
+    with terminal() as term:
+        progress = Progress(SimpleNamespace(worker_count=2), None, stream=term.stream())
+        before = set(threading.enumerate())
+        with progress.below_log(logging.getLogger("test.progress.idle")):
+            progress(summary(0))
+            assert set(threading.enumerate()) == before
+        term.lines()
+
+
+def test_a_handler_writing_elsewhere_keeps_its_records_and_its_stream() -> None:
+    """A log file (or stderr redirected) gets every record as it did; none reaches the terminal."""
+    elsewhere = io.StringIO()
+    with terminal() as term:
+        out, err = term.stream(), term.stream()
+        progress = Progress(SimpleNamespace(worker_count=2), 2, stream=out)
+        logger = logger_on(err, "test.progress.elsewhere")
+        to_file = logging.StreamHandler(elsewhere)
+        to_file.setFormatter(logging.Formatter("file: %(message)s"))
+        logger.addHandler(to_file)
+        logged = drive(progress, logger, 3)
+        screen = term.lines()
+    assert to_file.stream is elsewhere
+    assert elsewhere.getvalue().splitlines() == [f"file: {text}" for text in logged]
+    assert screen == on_screen(logged, final_block(2, 2))
+
+
+def test_a_dumb_terminal_gets_plain_lines() -> None:
+    """``TERM=dumb`` (an editor's shell buffer) cannot move the cursor: one line per iteration."""
+    with terminal() as term, mock.patch.dict(os.environ, {"TERM": "dumb"}):
+        out, err = term.stream(), term.stream()
+        progress = Progress(SimpleNamespace(worker_count=2), None, stream=out)
+        logger = logger_on(err, "test.progress.dumb")
+        with progress.below_log(logger):
+            logger.info("admitted env 1")
+            progress(summary(0))
+        screen = term.lines()
+    assert screen[0] == "INFO admitted env 1"
+    assert screen[1].startswith("iteration 0 | 2 active (1 solved)") and len(screen) == 2
