@@ -706,7 +706,13 @@ def test_the_envelope_is_checked(data: bytes, expected: type | None, message: st
     assert str(error.value) == message
 
 
-@pytest.mark.parametrize("data", [b"", b"\xc1", b"\x92\x01", packed(WIRE["work"])[:-3]], ids=repr)
+# Plain ids: ``repr`` of bytes gives ids that pytest escapes again, so a run naming them (mutmut's)
+# cannot select them.
+@pytest.mark.parametrize(
+    "data",
+    [b"", b"\xc1", b"\x92\x01", packed(WIRE["work"])[:-3]],
+    ids=["empty", "never-used-byte", "array-short-of-an-item", "cut-short"],
+)
 def test_bytes_that_are_not_msgpack_are_refused(data: bytes) -> None:
     with pytest.raises(ProtocolError, match=r"^message: not valid msgpack \(\w+\)$"):
         decode(data)
