@@ -4,7 +4,7 @@ Prints one JSON line.  The paper preset's POET loop runs for real (service, comm
 SQLite file; verification off unless ``--verify-fraction``, so that each iteration's
 commit is its own) with 20 active pairs (``--pairs``) from the first iteration
 (capacity 20, population 512, 512 children per reproduction) on instant stand-in
-workers in other processes (``benchmarks.standin_worker``), so everything the
+workers in other processes (``poet_zenoh.testing``), so everything the
 coordinator process spends is the coordinator's.  Per iteration it reports, by kind
 (``plain``: ES steps only; ``transfer``: also a transfer round and the parameter
 snapshots; ``reproduction``: also MUTATE_ENVS), the main thread's CPU time in each phase
@@ -47,8 +47,6 @@ import numpy as np
 
 import coordinator.algorithm.environments as environments
 from benchmarks import smoke
-from benchmarks.loopback import free_endpoint
-from benchmarks.standin_worker import STANDIN_FINGERPRINT, run_sessions
 from coordinator.algorithm.es import fresh_state
 from coordinator.algorithm.phases import PHASES, PhaseTimes
 from coordinator.algorithm.poet import SEED_RANGE, Poet
@@ -56,6 +54,7 @@ from coordinator.algorithm.state import Pair, RunState
 from coordinator.config import build_config
 from coordinator.service import RolloutService
 from coordinator.storage import RunStore
+from poet_zenoh.testing import STANDIN_FINGERPRINT, free_endpoint, run_sessions
 from protocol.controller import initial_parameters
 from protocol.credentials import new_secret
 from protocol.encoding import FLAT, EnvEncoding
@@ -141,9 +140,7 @@ def active_pairs(config, iteration: int, count: int = PAIRS) -> RunState:
     encoding, pairs = FLAT, []
     for env_id in range(count):
         theta = initial_parameters(rng.integers(0, SEED_RANGE))
-        pair = Pair(
-            env_id, encoding, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es)
-        )
+        pair = Pair(env_id, encoding, rng.integers(0, SEED_RANGE), None, 0, theta, fresh_state(config.es))
         pairs.append(replace(pair, parent_id=env_id - 1 if env_id else None))
         encoding = environments.mutate(encoding, rng, allowed, config.mutated_types)
     return RunState(iteration, rng.get_state(), count, pairs)

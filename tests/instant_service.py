@@ -11,8 +11,8 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from benchmarks.standin_worker import fake_rewards
 from coordinator.service import ResultsRevoked
+from poet_zenoh.testing import fake_rewards
 from protocol.messages import Job, JobResult, params_hash
 
 # A job's episode rewards from the job and the parameter vector it names.

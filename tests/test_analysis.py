@@ -43,10 +43,10 @@ from analysis.report import run_report as report_module
 from analysis.report.summary import EnvSummary, summarize
 from analysis.video import render as render_module
 from analysis.video.render import expected_frames
-from benchmarks.loopback import free_endpoint
 from coordinator.config import PoetConfig
 from coordinator.storage import RunStore
 from coordinator.storage.reader import RunReader
+from poet_zenoh.testing import free_endpoint
 from protocol.encoding import EnvEncoding
 from worker.physics.course import build_course
 from worker.rollouts.policy import BatchedPolicy
@@ -179,8 +179,8 @@ def test_status_counts_transfers_as_the_paper_does(tmp_path: Path) -> None:
     at 5 onto envs 2 and 1, at 6 onto env 1, each successful (1 direct candidate accepted at 3, 5 and
     6, 1 proposal at 5); and one more here, at 7 onto env 3, whose 2 candidates are both refused.
     5 replacement attempts, 4 successful (80.0%), 3 direct and 1 proposal; 7 candidates evaluated."""
-    db = tmp_path / "run.sqlite"
-    store = _staged_run(db)
+    db = _staged_run(tmp_path / "run.sqlite")
+    store = RunStore.open(db)
     refused = {"child": None, "score": 0.0, "target_score": 1.0, "accepted": 0}
     store.db["transfers"].insert_all(
         [
@@ -347,7 +347,6 @@ def test_rose_plot_vertices_are_normalised_by_table_1_maxima(tmp_path: Path) -> 
     np.testing.assert_allclose(plots.rose_values(envs[0].encoding), [0.5, 0.2, 0.7, 0.2, 0.6])
     np.testing.assert_allclose(plots.rose_values(envs[1].encoding), [0.0, 0.0, 0.0, 0.08, 0.52])
     assert_real_png(tmp_path / plots.rose_plots(envs, tmp_path / "roses.png"))
-
 
 
 def test_the_roses_key_fits_a_grid_of_one_rose() -> None:

@@ -13,12 +13,12 @@ from pathlib import Path
 import pytest
 from peers import Peer
 
-from benchmarks.loopback import free_endpoint
 from coordinator import cli as coordinator_cli
 from coordinator.config import SETTINGS, ConfigError, PoetConfig, build_config, load_toml
 from coordinator.security import SecretSource, worker_command
 from coordinator.status import format_status, status
 from coordinator.storage import RunStore
+from poet_zenoh.testing import free_endpoint
 from protocol.processes import package_version
 from protocol.transport import SessionOptions, TlsFiles
 from worker.rollouts.rollout import rollout_fingerprint
