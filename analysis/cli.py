@@ -31,7 +31,6 @@ from coordinator.storage.reader import Agent, RunReader
 from protocol.errors import PoetError
 
 DEFAULT_EVERY = 2  # frames: every 2nd of the walker's 50 steps per second
-DEFAULT_SEEDS = 5  # poet eval: episodes per test
 DEFAULT_MAX_SOLVED = 12  # poet report: solved pairs shown walking and evaluated (a few seconds each)
 
 
@@ -161,8 +160,7 @@ def _eval_parser(commands) -> None:
     p = commands.add_parser(
         "eval",
         help="an agent's scores on a named test suite over N seeds: a table, and CSV",
-        description=f"{evaluate.__doc__}\nSuites: {', '.join(suites.SUITES)} ({suites.DEFAULT_SUITE} is all "
-        f"of them).\n\n{suites.__doc__}",
+        description=f"{evaluate.__doc__}\nSuites: {', '.join(suites.SUITES)}.\n\n{suites.__doc__}",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _agent_source(p)
@@ -172,8 +170,8 @@ def _eval_parser(commands) -> None:
     p.add_argument(
         "--seeds",
         type=arguments.whole_number(1),
-        default=DEFAULT_SEEDS,
-        help=f"seeds 0..N-1 per test (default {DEFAULT_SEEDS})",
+        help=f"seeds 0..N-1 per test (default {suites.DEFAULT_SEEDS}; {suites.DCD_EPISODES} for the dcd "
+        "suites, as dcd)",
     )
     p.add_argument(
         "--max-steps",
@@ -386,10 +384,12 @@ def _render_active(args: argparse.Namespace) -> str:
 
 def _eval(args: argparse.Namespace) -> str:
     from analysis.evaluation.evaluate import evaluate, format_table, write_csv
+    from analysis.evaluation.suites import default_seeds
 
     if args.out is not None:
         check_output(args.out, (".csv",), "an evaluation")
-    (evaluation,) = evaluate([_agent(args)], args.suite, args.seeds, args.max_steps)
+    seeds = default_seeds(args.suite) if args.seeds is None else args.seeds
+    (evaluation,) = evaluate([_agent(args)], args.suite, seeds, args.max_steps)
     lines = [format_table(evaluation)]
     if args.out is not None:
         write_csv([evaluation], args.out)

@@ -7,13 +7,15 @@ Gymnasium's walkers run through ``gymnasium.make`` itself, with their own course
 time limits and rewards; their courses come from NumPy's ``Generator`` and may
 differ between NumPy releases.  A walker *reached the end* when its hull passed the
 course's finish (``(TERRAIN_LENGTH - TERRAIN_GRASS) * TERRAIN_STEP``, the same for
-both), and *solved* it in the paper's sense: reached the end with a score of at
-least 230.
+both), and *solved* it by its suite's rule: in the paper's sense (reached the end with
+a score of at least 230), or for dcd's suites in dcd's (a return above 230).  The
+table ends with the suite's mean over its tests, the agent's own genes not counted:
+the mean score and the mean solved rate, as dcd and ACCEL report their benchmarks.
 
 The CSV has one row per episode: ``env_id`` (empty for an exported agent of no run),
 ``agent``, ``test``, ``group``, ``course`` (the genes as JSON, or the gymnasium id),
 ``seed``, ``max_steps``, ``score`` (full precision), ``steps``, ``reached_end`` and
-``solved`` (0 or 1).
+``solved`` (0 or 1, by the suite's rule).
 """
 
 from __future__ import annotations
@@ -23,16 +25,17 @@ import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import gymnasium
 import numpy as np
 from gymnasium.envs.box2d import bipedal_walker
 
-from analysis.evaluation.suites import SuiteTest, suite
+from analysis.evaluation.suites import OWN, SuiteTest, rule, suite
 from analysis.report.summary import genes_text
 from analysis.run import write_atomically
 from coordinator.storage.reader import Agent
-from protocol.encoding import DEFAULT_MAX_STEPS, is_solved
+from protocol.encoding import DEFAULT_MAX_STEPS
 from worker.rollouts.policy import BatchedPolicy
 from worker.rollouts.rollout import rollout_rows
 
@@ -58,7 +61,7 @@ class EpisodeResult:
 
     @property
     def solved(self) -> bool:
-        return is_solved(self.score, self.reached_end)
+        return self.test.rule.passes(self.score, self.reached_end)
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,14 @@ class SuiteTestSummary:
         return sum(episode.solved for episode in self.episodes)
 
 
+class SuiteMean(NamedTuple):
+    """A suite's mean over its tests (own genes not counted)."""
+
+    tests: int
+    score: float
+    solved_rate: float
+
+
 @dataclass(frozen=True)
 class Evaluation:
     """An agent's episodes on every test of a suite, in test order, seeds ascending."""
@@ -107,6 +118,16 @@ class Evaluation:
         for episode in self.episodes:
             by_test.setdefault(episode.test, []).append(episode)
         return [SuiteTestSummary(test, tuple(episodes)) for test, episodes in by_test.items()]
+
+    def suite_mean(self) -> SuiteMean:
+        """The mean score and solved rate averaged over the suite's tests, own genes not counted: a
+        benchmark's summary as dcd and ACCEL give it beside each level's."""
+        tests = [summary for summary in self.summaries() if summary.test.name != OWN]
+        return SuiteMean(
+            len(tests),
+            float(np.mean([summary.mean for summary in tests])),
+            float(np.mean([summary.solved / len(summary.episodes) for summary in tests])),
+        )
 
 
 def episode_limit(test: SuiteTest, max_steps: int | None) -> int:
@@ -250,4 +271,9 @@ def format_table(evaluation: Evaluation) -> str:
     seeds = "seed 0" if evaluation.seeds == 1 else f"seeds 0-{evaluation.seeds - 1}"
     agent = evaluation.agent
     title = f"{agent.describe()} ({genes_text(agent.encoding)}): suite {evaluation.suite}, {seeds}"
-    return "\n".join([title, *lines])
+    mean = evaluation.suite_mean()
+    footer = (
+        f"suite mean over {mean.tests} tests ({OWN} not counted): score {mean.score:.1f}, solved rate "
+        f"{mean.solved_rate:.1%} (solved: {rule(evaluation.suite).text})"
+    )
+    return "\n".join([title, *lines, footer])

@@ -16,18 +16,46 @@ encoding.  The groups:
   stumps, gaps, and stairs of 3 steps;
 * ``extreme``: extremely challenging courses in the manner of the paper's Figure 5
   top rows (high, narrow ranges of stumps and gaps on rough ground) and of its wide
-  ranges.
+  ranges;
+* ``full``: the four above;
+* ``dcd-bipedal`` and ``dcd-poet-rose``: the zero-shot levels that dcd (PAIRED, Robust
+  PLR, ACCEL) reports, its ``--benchmark bipedal`` (gymnasium's two walkers and four
+  Med levels) and ``--benchmark poetrose`` (six levels POET solved), their obstacle
+  courses mapped onto Table 1 genes (``analysis.evaluation.dcd``).  They count an
+  episode solved by dcd's rule, a return above 230, and default to dcd's 100 episodes.
 
-Every suite first scores the agent on its own genes (the test ``own genes``) at the same seeds.
+Every suite first scores the agent on its own genes (the test ``own genes``) at the same
+seeds, by the suite's rule.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
-from protocol.encoding import EnvEncoding
+from analysis.evaluation import dcd
+from protocol.encoding import SOLVED_SCORE, EnvEncoding, is_solved
 
 OWN = "own genes"
+DEFAULT_SEEDS = 5  # episodes per test, unless the suite has its own
+DCD_EPISODES = 100  # dcd's eval.py --num_episodes
+
+
+@dataclass(frozen=True)
+class SolvedRule:
+    """When an episode of score ``score`` that did or did not reach the end counts as solved."""
+
+    text: str  # the rule in words, for tables
+    passes: Callable[[float, bool], bool]
+
+
+def _return_above(score: float, reached_end: bool) -> bool:
+    # dcd (eval.py) counts the return alone, strictly above its threshold, the paper's 230.
+    return score > SOLVED_SCORE
+
+
+PAPER_RULE = SolvedRule(f"reached the end with at least {SOLVED_SCORE:g}", is_solved)
+DCD_RULE = SolvedRule(f"a return above {SOLVED_SCORE:g}, dcd's rule", _return_above)
 
 
 @dataclass(frozen=True)
@@ -38,10 +66,15 @@ class SuiteTest:
     group: str
     encoding: EnvEncoding | None = None
     gym_id: str | None = None
+    rule: SolvedRule = PAPER_RULE
 
 
 def _poet(name: str, group: str, **genes: object) -> SuiteTest:
     return SuiteTest(name, group, encoding=EnvEncoding.from_dict(genes))
+
+
+def _dcd(level: dcd.DcdLevel, group: str) -> SuiteTest:
+    return SuiteTest(level.name, group, encoding=dcd.course_genes(level), rule=DCD_RULE)
 
 
 _STUMPS = (1.2, 2.4)  # Table 2's thresholds as tops of ranges, with the bottom at half the top
@@ -70,16 +103,35 @@ EXTREME = (
     _poet("extreme: high, narrow", "extreme", roughness=5.0, stump_height=(2.6, 3.0), gap_width=(6.4, 7.2)),
     _poet("extreme: wide ranges", "extreme", roughness=6.0, stump_height=(0.4, 3.4), gap_width=(0.8, 8.0)),
 )
+DCD_BIPEDAL = (
+    *(SuiteTest(test.name, "dcd-bipedal", gym_id=test.gym_id, rule=DCD_RULE) for test in GYMNASIUM),
+    *(_dcd(level, "dcd-bipedal") for level in dcd.BIPEDAL_MED),
+)
+DCD_POET_ROSE = tuple(_dcd(level, "dcd-poet-rose") for level in dcd.POET_ROSES)
 SUITES: dict[str, tuple[SuiteTest, ...]] = {
     "full": GYMNASIUM + TABLE2 + SINGLE + EXTREME,
     "gymnasium": GYMNASIUM,
     "table2": TABLE2,
     "single": SINGLE,
     "extreme": EXTREME,
+    "dcd-bipedal": DCD_BIPEDAL,
+    "dcd-poet-rose": DCD_POET_ROSE,
 }
+SUITE_SEEDS = {"dcd-bipedal": DCD_EPISODES, "dcd-poet-rose": DCD_EPISODES}
 DEFAULT_SUITE = "full"
 
 
+def default_seeds(name: str) -> int:
+    """How many seeds suite ``name`` runs unless told: dcd's 100 for its suites, else ``DEFAULT_SEEDS``."""
+    return SUITE_SEEDS.get(name, DEFAULT_SEEDS)
+
+
+def rule(name: str) -> SolvedRule:
+    """The one rule by which every test of suite ``name`` counts an episode solved."""
+    (only,) = {test.rule for test in SUITES[name]}
+    return only
+
+
 def suite(name: str, own: EnvEncoding) -> tuple[SuiteTest, ...]:
-    """The tests of suite ``name``, after the agent's own genes ``own``."""
-    return (SuiteTest(OWN, "own", encoding=own), *SUITES[name])
+    """The tests of suite ``name``, after the agent's own genes ``own`` (scored by the suite's rule)."""
+    return (SuiteTest(OWN, "own", encoding=own, rule=rule(name)), *SUITES[name])

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from analysis.evaluation.evaluate import Evaluation, SuiteTestSummary, evaluate, write_csv
+from analysis.evaluation.suites import rule
 from analysis.report import plots
 from analysis.report.html_parts import Markup, document, escape, img, note, section, table
 from analysis.report.summary import EnvSummary, RunSummary, difficulty_counts, genes_text, summarize
@@ -269,8 +270,8 @@ def _evaluation(solved: Sequence[SolvedAgent], shown: str, csv_name: str | None)
     limit = first.episodes[0].max_steps
     explanation = note(
         f"{shown}: each latest agent's mean score on every test of the suite {first.suite!r} ({seeds}; "
-        f"episodes of at most {limit} steps, the run's limit); * every episode solved the test (reached "
-        f"the end with at least {SOLVED_SCORE:g}), (k/n): k of n episodes did."
+        f"episodes of at most {limit} steps, the run's limit); * every episode solved the test "
+        f"({rule(first.suite).text}), (k/n): k of n episodes did."
     )
     link = f'<p><a href="{escape(csv_name)}">every episode as CSV</a></p>' if csv_name else ""
     return section("Solved environments on the eval suite", explanation, table(headers, rows), link)
