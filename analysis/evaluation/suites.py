@@ -51,7 +51,7 @@ class SolvedRule:
 
 def _return_above(score: float, reached_end: bool) -> bool:
     # dcd (eval.py) counts the return alone, strictly above its threshold, the paper's 230.
-    return score > SOLVED_SCORE
+    return bool(score > SOLVED_SCORE)
 
 
 PAPER_RULE = SolvedRule(f"reached the end with at least {SOLVED_SCORE:g}", is_solved)
