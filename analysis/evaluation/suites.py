@@ -3,7 +3,7 @@
 Each test is a family of courses, one per seed: an encoding of this project's
 obstacle course (``poet/ObstacleCourse-v0``), or one of gymnasium's own walkers,
 run through gymnasium itself.  Sizes are in terrain steps (14/30 m), as in the
-encoding.  The groups:
+encoding.  The suites:
 
 * ``gymnasium``: ``BipedalWalker-v3`` and ``BipedalWalkerHardcore-v3``, with
   gymnasium's own courses, time limits (1600 and 2000 steps) and rewards;
@@ -43,7 +43,7 @@ DCD_EPISODES = 100  # dcd's eval.py --num_episodes
 
 @dataclass(frozen=True)
 class SolvedRule:
-    """When an episode of score ``score`` that did or did not reach the end counts as solved."""
+    """When a suite counts an episode solved, so its numbers read as its source reports them."""
 
     text: str  # the rule in words, for tables
     passes: Callable[[float, bool], bool]
