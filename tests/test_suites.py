@@ -9,6 +9,7 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from poet_command import csv_rows, poet
 
 from analysis.evaluation import dcd, suites
 from analysis.evaluation.evaluate import EpisodeResult, evaluate, format_table
@@ -16,7 +17,6 @@ from analysis.export import save_agent
 from coordinator.algorithm.environments import difficulty_class
 from coordinator.storage.reader import Agent
 from protocol.encoding import FLAT, INTERVAL_GENES, EnvEncoding
-from tests.poet_command import csv_rows, poet
 from worker.physics.course import TERRAIN_STEP, build_course
 
 
